@@ -1,0 +1,11 @@
+//! e2t-core: the numeric inner loops of e2t, in plain Rust (no Python).
+//!
+//! - [`resample`]: anti-aliased, linear-phase rational resampling, streaming in blocks.
+//! - [`muscle`]: MuJoCo's muscle gain, bias and activation dynamics, vectorised.
+//! - [`boxqp`]: projected-Newton box-constrained QP (Tassa, Mansard, Todorov 2014).
+//! - [`tendon`]: the per-frame tendon QP of the emg2tendon paper.
+
+pub mod boxqp;
+pub mod muscle;
+pub mod resample;
+pub mod tendon;

@@ -1,0 +1,13 @@
+//! The private compiled module `e2t._core`: thin wrappers around `e2t-core`.
+use pyo3::prelude::*;
+
+mod qp;
+mod resample;
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    resample::register(m)?;
+    qp::register(m)?;
+    Ok(())
+}
