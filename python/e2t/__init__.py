@@ -5,5 +5,18 @@ their hand pose, stores the result and feeds it to training code.
 """
 
 from e2t._core import __version__
+from e2t.errors import E2TError, SourceError
+from e2t.source import Problem, Session, SessionMeta, Source, open_source, read_session, split_filter
 
-__all__ = ["__version__"]
+__all__ = [
+    "E2TError",
+    "Problem",
+    "Session",
+    "SessionMeta",
+    "Source",
+    "SourceError",
+    "__version__",
+    "open_source",
+    "read_session",
+    "split_filter",
+]

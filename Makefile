@@ -1,0 +1,40 @@
+# e2t developer tasks. A fresh machine needs only: `make demo` and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+DEMO   ?= demo
+
+.PHONY: setup build demo test rust-check py-test stubs bench clean
+
+$(VENV)/.deps: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip "maturin>=1.8,<2"
+	touch $@
+
+setup: $(VENV)/.deps  ## a venv with maturin
+
+build: setup  ## the extension in release mode, installed editable into the venv with its dependencies
+	$(VENV)/bin/maturin develop --release -q --extras test,plot
+
+demo: build  ## synthesise a small emg2pose-format dataset and process it
+	$(VENV)/bin/e2t synth $(DEMO)/source --sessions 6 --seconds 20 --seed 0
+	$(VENV)/bin/e2t inspect $(DEMO)/source
+
+rust-check:
+	cargo fmt --all --check
+	cargo clippy --workspace --all-targets --locked -- -D warnings
+	cargo test --workspace --locked
+
+stubs: build  ## the hand-kept e2t/_core.pyi agrees with the compiled module
+	$(PY) -m mypy.stubtest e2t._core
+
+py-test: build
+	$(PY) -m pytest -q
+
+test: rust-check stubs py-test  ## everything CI runs
+
+bench: build
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf $(VENV) target $(DEMO)

@@ -1,0 +1,18 @@
+"""Errors e2t raises for bad input. Each names the file and the problem."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class E2TError(Exception):
+    """Base class of e2t's own errors."""
+
+
+class SourceError(E2TError):
+    """A source file (or metadata file) is unusable: names the file and the problem."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")

@@ -1,0 +1,474 @@
+"""Reading emg2pose source data: session HDF5 files and the dataset's metadata.csv.
+
+Strict about the format (group, dataset, fields, shapes, time, finite values, sample
+rate, side), lenient where real recordings vary (float widths, attributes stored as
+bytes or numpy scalars, stray files). Every error is a `SourceError` naming the file.
+
+Which value wins when two places disagree:
+- file name vs. the ``filename``/``side`` attributes: the file name wins (it is the key
+  of metadata.csv and of every emg2pose tool); the disagreement is a warning.
+- metadata.csv row vs. the ``user``/``stage``/``session``/``side`` attributes: the
+  row wins; the disagreement is a warning.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from e2t.errors import SourceError
+from e2t.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE
+
+GROUP = "emg2pose"
+DATASET = "timeseries"
+FIELDS = ("time", "joint_angles", "emg")
+METADATA_NAMES = ("metadata.csv", "emg2pose_metadata.csv")
+SPLITS = ("train", "val", "test")
+GENERALIZATIONS = ("user", "stage", "user_stage")
+RATE_TOLERANCE = 0.01  # relative: median sample interval vs. 1/2000 s
+IK_TOLERANCE = 1e-6  # rad: a frame whose 20 angles are all within this of 0 is an IK failure
+
+_STEM_RE = re.compile(r"^(?P<session>.+)-recording-(?P<recording>\d+)_(?P<side>left|right)$")
+
+
+@dataclass(frozen=True)
+class SessionMeta:
+    """What is known of a session file: its attributes, reconciled with its name."""
+
+    filename: str
+    session: str
+    stage: str
+    user: str
+    side: str
+    sample_rate: float
+    start: float
+    end: float
+    num_samples: int
+    path: str
+    warnings: tuple[str, ...] = ()
+
+
+@dataclass
+class Session:
+    """One emg2pose session file (or a time range of it), in memory."""
+
+    time: np.ndarray  # (T,) float64, unix seconds
+    emg: np.ndarray  # (T, 16) float32
+    joint_angles: np.ndarray  # (T, 20) float32, radians
+    meta: SessionMeta
+    offset: int = 0  # index of time[0] in the file
+
+    @property
+    def ik_valid(self) -> np.ndarray:
+        """(T,) bool: false where all 20 joint angles are (close to) zero."""
+        return ik_valid(self.joint_angles)
+
+    @property
+    def name(self) -> str:
+        return self.meta.filename
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    def __repr__(self) -> str:
+        m = self.meta
+        return (
+            f"Session({m.filename!r}, user={m.user!r}, stage={m.stage!r}, side={m.side!r}, "
+            f"samples={len(self)}, seconds={len(self) / SAMPLE_RATE:.1f})"
+        )
+
+
+def ik_valid(joint_angles: np.ndarray, tol: float = IK_TOLERANCE) -> np.ndarray:
+    """True where a frame is not an IK failure (not all angles within `tol` of zero)."""
+    return np.any(np.abs(joint_angles) > tol, axis=-1)
+
+
+def parse_stem(stem: str) -> dict[str, str] | None:
+    """``<session>-recording-<k>_<side>`` -> its parts, or None if it does not match."""
+    m = _STEM_RE.match(stem)
+    return m.groupdict() if m else None
+
+
+def _attr_str(value) -> str:
+    if isinstance(value, bytes):
+        return value.decode("utf-8", errors="replace")
+    if isinstance(value, np.ndarray):
+        value = value.item() if value.size == 1 else value.tolist()
+        return _attr_str(value)
+    if isinstance(value, np.generic):
+        return _attr_str(value.item())
+    return str(value)
+
+
+def _attr_float(path: str, attrs, key: str) -> float | None:
+    if key not in attrs:
+        return None
+    try:
+        return float(_attr_str(attrs[key]))
+    except ValueError:
+        raise SourceError(path, f"attribute {key!r} is not a number: {attrs[key]!r}") from None
+
+
+def _open_h5(path: str):
+    import h5py
+
+    if not os.path.isfile(path):
+        raise SourceError(path, "no such file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise SourceError(path, f"not a readable HDF5 file (truncated or not HDF5): {e}") from None
+
+
+def _check_dataset(path: str, f):
+    """The timeseries dataset, checked for layout (group, fields, shapes, dtypes)."""
+    import h5py
+
+    if GROUP not in f or not isinstance(f[GROUP], h5py.Group):
+        raise SourceError(path, f"missing group '/{GROUP}'")
+    group = f[GROUP]
+    if DATASET not in group or not isinstance(group[DATASET], h5py.Dataset):
+        raise SourceError(path, f"missing dataset '/{GROUP}/{DATASET}'")
+    ds = group[DATASET]
+    dt = ds.dtype
+    if dt.names is None:
+        raise SourceError(path, f"'/{GROUP}/{DATASET}' is not a compound dataset (dtype {dt})")
+    if ds.ndim != 1:
+        raise SourceError(path, f"'/{GROUP}/{DATASET}' must be 1-D, has shape {ds.shape}")
+    want = {"time": (), "joint_angles": (len(JOINT_NAMES),), "emg": (EMG_CHANNELS,)}
+    for name, shape in want.items():
+        if name not in dt.names:
+            raise SourceError(path, f"missing field {name!r} in '/{GROUP}/{DATASET}' (has {dt.names})")
+        fdt = dt.fields[name][0]
+        base, fshape = fdt.base, fdt.shape
+        if fshape != shape:
+            raise SourceError(path, f"field {name!r} has shape {fshape}, expected {shape}")
+        if base.kind != "f":
+            raise SourceError(path, f"field {name!r} has dtype {base}, expected a float")
+    return group, ds
+
+
+def read_meta(path: str | os.PathLike, row: dict | None = None) -> SessionMeta:
+    """A session file's metadata without reading its samples.
+
+    `row` is its metadata.csv row, if known: it wins over the file's attributes.
+    """
+    path = os.fspath(path)
+    with _open_h5(path) as f:
+        group, ds = _check_dataset(path, f)
+        return _meta(path, group.attrs, ds.shape[0], row)
+
+
+def _meta(path: str, attrs, num_samples: int, row: dict | None) -> SessionMeta:
+    stem = Path(path).name.removesuffix(".hdf5").removesuffix(".h5")
+    parts = parse_stem(stem)
+    warns: list[str] = []
+    a = {k: _attr_str(attrs[k]) for k in ("filename", "session", "stage", "user", "side") if k in attrs}
+
+    if "filename" in a and a["filename"] != stem:
+        warns.append(f"attribute filename={a['filename']!r} differs from the file name {stem!r}; the file name wins")
+
+    side = None
+    if parts is not None:
+        side = parts["side"]
+        if "side" in a and a["side"] != side:
+            warns.append(f"attribute side={a['side']!r} differs from the file name's {side!r}; the file name wins")
+    elif "side" in a:
+        side = a["side"]
+    if row is not None and row.get("side") is not None and side is not None and row["side"] != side:
+        warns.append(f"metadata side={row['side']!r} differs from the file's {side!r}; the file name wins")
+    if side is None and row is not None:
+        side = row.get("side")
+    if side not in ("left", "right"):
+        raise SourceError(path, f"side must be 'left' or 'right', got {side!r}")
+
+    def pick(key: str, fallback: str | None) -> str:
+        attr = a.get(key)
+        val = row.get(key) if row is not None else None
+        if val is not None:
+            val = str(val)
+            if attr is not None and attr != val:
+                warns.append(f"attribute {key}={attr!r} differs from metadata {val!r}; metadata wins")
+            return val
+        if attr is not None:
+            return attr
+        if fallback is not None:
+            return fallback
+        raise SourceError(path, f"missing attribute {key!r} (and no metadata row gives it)")
+
+    session = pick("session", parts["session"] if parts else None)
+    stage = pick("stage", None)
+    user = pick("user", None)
+
+    rate = _attr_float(path, attrs, "sample_rate")
+    if rate is None:
+        raise SourceError(path, "missing attribute 'sample_rate'")
+    if abs(rate - SAMPLE_RATE) > 1e-6 * SAMPLE_RATE:
+        raise SourceError(path, f"sample_rate is {rate:g} Hz, e2t reads 2 kHz emg2pose data only")
+    nch = _attr_float(path, attrs, "num_channels")
+    if nch is not None and int(nch) != EMG_CHANNELS:
+        raise SourceError(path, f"num_channels is {int(nch)}, expected {EMG_CHANNELS}")
+    start = _attr_float(path, attrs, "start")
+    end = _attr_float(path, attrs, "end")
+    return SessionMeta(
+        filename=stem,
+        session=session,
+        stage=stage,
+        user=user,
+        side=side,
+        sample_rate=rate,
+        start=float("nan") if start is None else start,
+        end=float("nan") if end is None else end,
+        num_samples=int(num_samples),
+        path=path,
+        warnings=tuple(warns),
+    )
+
+
+def _check_time(path: str, time: np.ndarray, offset: int) -> None:
+    if time.size == 0:
+        return
+    if not np.all(np.isfinite(time)):
+        i = int(np.flatnonzero(~np.isfinite(time))[0]) + offset
+        raise SourceError(path, f"time is not finite at sample {i}")
+    if time.size < 2:
+        return
+    dt = np.diff(time)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        i = int(bad[0]) + offset
+        kind = "duplicate" if dt[bad[0]] == 0 else "non-monotonic"
+        raise SourceError(
+            path, f"{kind} time at sample {i + 1}: {time[bad[0] + 1]!r} after {time[bad[0]]!r} ({bad.size} such samples)"
+        )
+    med = float(np.median(dt))
+    if abs(med * SAMPLE_RATE - 1.0) > RATE_TOLERANCE:
+        raise SourceError(path, f"time advances {med * 1e3:.4f} ms per sample (median); 2 kHz data advances 0.5 ms")
+
+
+def _check_finite(path: str, name: str, x: np.ndarray, offset: int) -> None:
+    ok = np.isfinite(x)
+    if not ok.all():
+        flat = np.flatnonzero(~ok.reshape(len(x), -1).all(axis=1))
+        raise SourceError(path, f"{name} has NaN or inf values at {flat.size} samples, first at sample {int(flat[0]) + offset}")
+
+
+def _index_of_time(ds, n: int, t: float) -> int:
+    """First index whose time is >= t, by bisection with single-element reads."""
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if float(ds[mid]["time"]) < t:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def read_session(
+    path: str | os.PathLike,
+    start: float | None = None,
+    end: float | None = None,
+    *,
+    row: dict | None = None,
+) -> Session:
+    """Read an emg2pose session file, checked.
+
+    `start`/`end` select a time range ``start <= time < end`` in seconds from the first
+    sample (not unix time); only that range is read from the file. `row` is the file's
+    metadata.csv row, if known.
+    """
+    path = os.fspath(path)
+    with _open_h5(path) as f:
+        group, ds = _check_dataset(path, f)
+        n = ds.shape[0]
+        meta = _meta(path, group.attrs, n, row)
+        i0, i1 = 0, n
+        if n and (start is not None or end is not None):
+            t0 = float(ds[0]["time"])
+            if start is not None:
+                i0 = _index_of_time(ds, n, t0 + float(start))
+            if end is not None:
+                i1 = max(i0, _index_of_time(ds, n, t0 + float(end)))
+        try:
+            rec = ds[i0:i1]
+        except OSError as e:
+            raise SourceError(path, f"cannot read samples {i0}..{i1} (truncated file?): {e}") from None
+    time = np.ascontiguousarray(rec["time"], dtype=np.float64)
+    _check_time(path, time, i0)
+    emg = np.ascontiguousarray(rec["emg"], dtype=np.float32)
+    ja = np.ascontiguousarray(rec["joint_angles"], dtype=np.float32)
+    del rec
+    _check_finite(path, "emg", emg, i0)
+    _check_finite(path, "joint_angles", ja, i0)
+    return Session(time=time, emg=emg, joint_angles=ja, meta=meta, offset=i0)
+
+
+# ---------------------------------------------------------------------------
+# datasets
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Something wrong with a dataset that does not stop the rest from being read."""
+
+    path: str
+    message: str
+    level: str = "warning"  # "warning": reconciled or skipped; "error": unusable
+
+    def __str__(self) -> str:
+        return f"{self.level}: {self.path}: {self.message}"
+
+
+_BOOL_COLUMNS = ("held_out_user", "held_out_stage", "moving_hand_bool")
+_REQUIRED_COLUMNS = ("filename", "split")
+
+
+def split_filter(split: str | None = None, generalization: str | None = None) -> pl.Expr:
+    """A Polars filter for an emg2pose split (train / val / test) and, for the test set,
+    a generalization group (user / stage / user_stage)."""
+    expr = pl.lit(True)
+    if split is not None:
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        expr = expr & (pl.col("split") == split)
+    if generalization is not None:
+        if generalization not in GENERALIZATIONS:
+            raise ValueError(f"generalization must be one of {GENERALIZATIONS}, got {generalization!r}")
+        expr = expr & (pl.col("generalization") == generalization)
+    return expr
+
+
+def read_metadata(path: str | os.PathLike) -> tuple[pl.DataFrame, list[Problem]]:
+    """metadata.csv -> (DataFrame, problems). Strict on the key columns."""
+    path = os.fspath(path)
+    try:
+        df = pl.read_csv(path, infer_schema_length=0)  # all strings; typed below
+    except Exception as e:  # polars raises several kinds for unreadable CSV
+        raise SourceError(path, f"not a readable CSV file: {e}") from None
+    missing = [c for c in _REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise SourceError(path, f"missing column(s) {missing} (has {df.columns})")
+    problems: list[Problem] = []
+    casts = []
+    for c in df.columns:
+        if c in _BOOL_COLUMNS or c.startswith("held_out"):
+            casts.append(
+                pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(
+                    {"true": True, "false": False, "1": True, "0": False, "": None}, default=None,
+                    return_dtype=pl.Boolean,
+                )
+            )
+        elif c in ("start", "end"):
+            casts.append(pl.col(c).cast(pl.Float64, strict=False))
+        else:
+            casts.append(pl.col(c).str.strip_chars())
+    df = df.with_columns(casts)
+    df = df.with_columns(pl.col("filename").str.replace(r"\.hdf5$", ""))
+    for c in ("user", "session", "stage", "side", "generalization"):
+        if c not in df.columns:
+            df = df.with_columns(pl.lit(None, dtype=pl.String).alias(c))
+    if df["generalization"].dtype != pl.String:
+        df = df.with_columns(pl.col("generalization").cast(pl.String))
+    df = df.with_columns(pl.when(pl.col("generalization") == "").then(None).otherwise(pl.col("generalization")).alias("generalization"))
+
+    bad_split = df.filter(~pl.col("split").is_in(SPLITS) | pl.col("split").is_null())
+    for r in bad_split.iter_rows(named=True):
+        problems.append(Problem(path, f"row {r['filename']!r}: split {r['split']!r} is not one of {SPLITS}; row dropped"))
+    bad_gen = df.filter(pl.col("generalization").is_not_null() & ~pl.col("generalization").is_in(GENERALIZATIONS))
+    for r in bad_gen.iter_rows(named=True):
+        problems.append(Problem(path, f"row {r['filename']!r}: generalization {r['generalization']!r} is not one of {GENERALIZATIONS}"))
+    dup = df.filter(pl.col("filename").is_duplicated())["filename"].unique().sort()
+    for name in dup:
+        problems.append(Problem(path, f"filename {name!r} appears in more than one row; the first is used"))
+    df = df.filter(pl.col("split").is_in(SPLITS)).unique("filename", keep="first", maintain_order=True)
+    return df, problems
+
+
+@dataclass
+class Source:
+    """An emg2pose dataset folder: its files and metadata, reconciled.
+
+    `metadata` has one row per session present both as a file and as a metadata row,
+    with a ``path`` column. Everything that did not reconcile is in `problems`.
+    """
+
+    root: str
+    metadata: pl.DataFrame
+    problems: list[Problem] = field(default_factory=list)
+    metadata_path: str | None = None
+
+    def select(self, split: str | None = None, generalization: str | None = None, where: pl.Expr | None = None) -> pl.DataFrame:
+        """Rows of a split / generalization group, optionally filtered further."""
+        df = self.metadata.filter(split_filter(split, generalization))
+        return df.filter(where) if where is not None else df
+
+    def paths(self, **selection) -> list[str]:
+        return self.select(**selection)["path"].to_list()
+
+    def row(self, filename: str) -> dict:
+        rows = self.metadata.filter(pl.col("filename") == filename)
+        if rows.height == 0:
+            raise KeyError(f"no session {filename!r} in {self.root}")
+        return rows.row(0, named=True)
+
+    def read(self, filename: str, start: float | None = None, end: float | None = None) -> Session:
+        r = self.row(filename)
+        return read_session(r["path"], start, end, row=r)
+
+    def __len__(self) -> int:
+        return self.metadata.height
+
+
+def _scan(root: Path) -> tuple[dict[str, Path], list[Problem]]:
+    files: dict[str, Path] = {}
+    problems: list[Problem] = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "ground_truth")
+        for name in sorted(filenames):
+            if name.startswith("._") or name.startswith("."):
+                continue
+            if not name.endswith(".hdf5"):
+                continue
+            p = Path(dirpath) / name
+            stem = name[: -len(".hdf5")]
+            if stem in files:
+                problems.append(Problem(str(p), f"same file name as {files[stem]}; this one is ignored"))
+                continue
+            files[stem] = p
+    return files, problems
+
+
+def open_source(root: str | os.PathLike) -> Source:
+    """Scan an emg2pose dataset folder and reconcile its files with metadata.csv.
+
+    Files without a metadata row and rows without a file are reported in
+    ``.problems``, not fatal. A folder without metadata.csv is an error.
+    """
+    root_path = Path(root)
+    if not root_path.is_dir():
+        raise SourceError(root_path, "not a directory")
+    meta_path = next((root_path / n for n in METADATA_NAMES if (root_path / n).is_file()), None)
+    if meta_path is None:
+        raise SourceError(root_path, f"no metadata file ({' or '.join(METADATA_NAMES)}) in the dataset folder")
+    df, problems = read_metadata(meta_path)
+    files, scan_problems = _scan(root_path)
+    problems.extend(scan_problems)
+    listed = set(df["filename"].to_list())
+    for stem, p in files.items():
+        if stem not in listed:
+            problems.append(Problem(str(p), "file has no row in the metadata; skipped"))
+    for stem in df["filename"].to_list():
+        if stem not in files:
+            problems.append(Problem(str(root_path / f"{stem}.hdf5"), "metadata row has no file; skipped"))
+    present = df.filter(pl.col("filename").is_in(list(files)))
+    present = present.with_columns(
+        pl.col("filename").replace_strict({k: str(v) for k, v in files.items()}, default=None).alias("path")
+    )
+    return Source(root=str(root_path), metadata=present, problems=problems, metadata_path=str(meta_path))
+

@@ -1,0 +1,378 @@
+"""`e2t synth`: an emg2pose-format dataset with ground truth, made by simulation.
+
+Real emg2pose data cannot be fetched here, and tests must not pretend. This writes HDF5
+files laid out exactly as emg2pose's (see docs/source-format.md) and a metadata.csv,
+whose hand motion is physically feasible: it is MyoHand (myo-sim) forward-simulated at
+its own 500 Hz step under smooth muscle controls. The controls come from a simple
+feedback controller that steers the hand along a smooth random posture target kept in
+the interior of the joint ranges (inverse dynamics + a bounded least-squares muscle
+allocation with MuJoCo's ``mju_boxQP``, at 100 Hz, ramped linearly in between). The
+controller is only a way to make varied, plausible motion: the ground truth is what
+the simulation did under the controls it was given, not the target.
+
+The simulated MyoHand joints are mapped to emg2pose order by name (the joint map),
+brought to 2 kHz by cubic Hermite interpolation from the simulated positions and
+velocities, and written as float32 (as the real files appear to have). IK failures are
+runs of all-zero frames. EMG is band-limited noise whose amplitude follows the muscle
+activations through a per-user mixing matrix, so EMG genuinely predicts the controls.
+
+Next to the dataset, ``ground_truth/<filename>.npz`` holds the applied controls, the
+activations, the 500 Hz joint trajectory and the initial state (see `write_session`).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from e2t.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
+
+STAGES = ("HandOpenClose", "FingerTaps", "ThumbSwipes", "Counting", "FreeForm", "PinchGrasp")
+GROUND_TRUTH = "ground_truth"
+_DAY = 86400
+
+
+@dataclass(frozen=True)
+class SessionPlan:
+    filename: str
+    session: str
+    user: str
+    stage: str
+    side: str
+    start: float
+    seconds: float
+    seed: int
+    held_out_user: bool
+    held_out_stage: bool
+    split: str
+    generalization: str | None
+
+
+def plan_dataset(sessions: int, seconds: float, seed: int) -> list[SessionPlan]:
+    """Who, what and when for each file: several users and stages, both hands, and
+    test files that hold out a user, a stage, and both."""
+    if sessions < 1:
+        raise ValueError("sessions must be at least 1")
+    rng = np.random.default_rng(seed)
+    n_users = max(3, -(-sessions // 3))
+    users = [f"{rng.integers(16**6):06x}" for _ in range(n_users)]
+    days = {u: 1_670_284_800 + _DAY * int(rng.integers(0, 300)) for u in users}
+    tags = {u: f"{rng.integers(16**5):05x}" for u in users}
+    held_user, held_stage = users[0], STAGES[0]
+    # the first files cover every test group; the rest are train/val
+    combos = [(users[0], STAGES[0]), (users[0], STAGES[1]), (users[1], STAGES[0])]
+    plans: list[SessionPlan] = []
+    recording: dict[str, int] = {}
+    for i in range(sessions):
+        if i < len(combos):
+            user, stage = combos[i]
+        else:
+            user = users[1 + (i % (n_users - 1))]
+            stage = STAGES[1 + int(rng.integers(len(STAGES) - 1))]
+        side = "left" if i % 2 else "right"
+        session = f"{_date(days[user])}-{days[user]}-{tags[user]}-cv-emg-pose-train@2"
+        k = recording.get(session, 0)
+        recording[session] = k + 1
+        hu, hs = user == held_user, stage == held_stage
+        if hu or hs:
+            split, gen = "test", ("user_stage" if hu and hs else "user" if hu else "stage")
+        else:
+            split, gen = ("val" if i % 5 == 4 else "train"), None
+        start = days[user] + 36_000 + 600.0 * k
+        plans.append(
+            SessionPlan(
+                filename=f"{session}-recording-{k}_{side}",
+                session=session,
+                user=user,
+                stage=stage,
+                side=side,
+                start=start,
+                seconds=float(seconds),
+                seed=int(rng.integers(2**31)),
+                held_out_user=hu,
+                held_out_stage=hs,
+                split=split,
+                generalization=gen,
+            )
+        )
+    return plans
+
+
+def _date(unix_midnight: int) -> str:
+    return _time.strftime("%Y-%m-%d", _time.gmtime(unix_midnight))
+
+
+# ---------------------------------------------------------------------------
+# motion
+
+
+class _Target:
+    """A smooth random posture target inside the joint ranges, with derivatives.
+
+    Each joint is a sum of a few sinusoids (0.1-1.0 Hz); PIP and DIP flexion follow the
+    finger's MCP flexion as in a real hand. Wrist joints stay at 0.
+    """
+
+    def __init__(self, model, rng: np.random.Generator, margin: float = 0.15, k: int = 4):
+        nq = model.nq
+        lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+        self.f = 2 * np.pi * rng.uniform(0.1, 1.0, (nq, k))
+        self.ph = rng.uniform(0, 2 * np.pi, (nq, k))
+        a = rng.uniform(0.2, 1.0, (nq, k))
+        self.a = a / a.sum(axis=1, keepdims=True)
+        self.mid = (lo + hi) / 2
+        self.amp = (0.5 - margin) * (hi - lo)
+        wrist = [model.joint(n).qposadr[0] for n in ("pro_sup_r", "deviation_r", "flexion_r")]
+        self.mid[wrist] = 0.0
+        self.amp[wrist] = 0.0
+        self.chains = []
+        for n in (2, 3, 4, 5):
+            mcp, pip, dip = (model.joint(f"{j}{n}_flexion_r").qposadr[0] for j in ("mcp", "pm", "md"))
+            self.chains.append((mcp, pip, dip))
+
+    def __call__(self, t: float):
+        ph = self.f * t + self.ph
+        s = (self.a * np.sin(ph)).sum(1)
+        sd = (self.a * self.f * np.cos(ph)).sum(1)
+        sdd = -(self.a * self.f**2 * np.sin(ph)).sum(1)
+        for mcp, pip, dip in self.chains:
+            for j, w in ((pip, 0.8), (dip, 0.55)):
+                s[j] = w * s[mcp] + 0.2 * s[j]
+                sd[j] = w * sd[mcp] + 0.2 * sd[j]
+                sdd[j] = w * sdd[mcp] + 0.2 * sdd[j]
+        return self.mid + self.amp * s, self.amp * sd, self.amp * sdd
+
+
+def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, every: int = 5, reg: float = 1e-4) -> dict:
+    """Forward-simulate MyoHand for `n_steps` model steps under feedback muscle control.
+
+    Returns per step k (state k is at time k*dt; ctrl[k] acts from state k to k+1):
+    ``qpos`` (n, nq), ``qvel`` (n, nv), ``act`` (n, nu), ``ctrl`` (n, nu).
+    """
+    import mujoco
+
+    model = load_model()
+    d, probe = mujoco.MjData(model), mujoco.MjData(model)
+    nu, nv = model.nu, model.nv
+    dt = model.opt.timestep
+    target = _Target(model, rng)
+    q0, v0, _ = target(0.0)
+    d.qpos[:], d.qvel[:] = q0, v0
+    d.act[:] = 0.05
+    mujoco.mj_forward(model, d)
+
+    kd = 2 * np.sqrt(kp)
+    moment = np.zeros((nu, nv))
+    chol = np.zeros(nu * (nu + 7))
+    sol = np.full(nu, 0.05)
+    lower, upper = np.zeros(nu), np.ones(nu)
+    gainprm, biasprm = model.actuator_gainprm[:, :9].copy(), model.actuator_biasprm[:, :9].copy()
+    lrange, acc0 = model.actuator_lengthrange.copy(), model.actuator_acc0.copy()
+    # a per-muscle baseline co-contraction the allocation is pulled towards
+    base = 0.03 + 0.02 * rng.random(nu)
+
+    out = {
+        "qpos": np.empty((n_steps, model.nq)),
+        "qvel": np.empty((n_steps, nv)),
+        "act": np.empty((n_steps, nu)),
+        "ctrl": np.empty((n_steps, nu)),
+    }
+    prev = new = np.full(nu, 0.05)
+    for i in range(n_steps):
+        if i % every == 0:
+            qt, vt, at = target((i + every / 2) * dt)
+            probe.qpos[:], probe.qvel[:], probe.act[:] = d.qpos, d.qvel, d.act
+            probe.qacc[:] = at + kp * (qt - d.qpos) + kd * (vt - d.qvel)
+            mujoco.mj_inverse(model, probe)
+            mujoco.mju_sparse2dense(moment, probe.actuator_moment, probe.moment_rownnz, probe.moment_rowadr, probe.moment_colind)
+            length, vel = probe.actuator_length, probe.actuator_velocity
+            gain = np.array([mujoco.mju_muscleGain(length[k], vel[k], lrange[k], acc0[k], gainprm[k]) for k in range(nu)])
+            bias = np.array([mujoco.mju_muscleBias(length[k], lrange[k], acc0[k], biasprm[k]) for k in range(nu)])
+            b = moment.T * gain
+            r = probe.qfrc_inverse - moment.T @ bias
+            hess = 2 * (b.T @ b + reg * np.eye(nu))
+            grad = -2 * (b.T @ r) - 2 * reg * base
+            if mujoco.mju_boxQP(sol, chol, None, hess, grad, lower, upper) < 0:
+                sol[:] = base  # the allocation failed; relax to the baseline
+            prev, new = new, np.clip(sol, 0.0, 1.0)
+        w = (i % every + 1) / every
+        out["qpos"][i], out["qvel"][i], out["act"][i] = d.qpos, d.qvel, d.act
+        d.ctrl[:] = (1 - w) * prev + w * new
+        out["ctrl"][i] = d.ctrl
+        mujoco.mj_step(model, d)
+    return out
+
+
+def hermite(t_src: np.ndarray, y: np.ndarray, dy: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation of samples `y` with derivatives `dy` at uniform
+    times `t_src` onto times `t` (inside [t_src[0], t_src[-1]])."""
+    h = t_src[1] - t_src[0]
+    u = (t - t_src[0]) / h
+    i = np.clip(np.floor(u).astype(np.int64), 0, len(t_src) - 2)
+    s = (u - i)[:, None]
+    s2, s3 = s * s, s * s * s
+    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
+    return h00 * y[i] + h10 * h * dy[i] + h01 * y[i + 1] + h11 * h * dy[i + 1]
+
+
+def _bandlimited_noise(rng: np.random.Generator, n: int, channels: int, lo: float = 20.0, hi: float = 450.0) -> np.ndarray:
+    spec = np.fft.rfft(rng.standard_normal((channels, n)), axis=1)
+    f = np.fft.rfftfreq(n, 1 / SAMPLE_RATE)
+    spec[:, (f < lo) | (f > hi)] = 0
+    x = np.fft.irfft(spec, n=n, axis=1).T
+    return x / (x.std(axis=0, keepdims=True) + 1e-12)
+
+
+def user_mixing(user: str, nu: int) -> np.ndarray:
+    """A user's (16, nu) non-negative mixing of muscle activations into EMG amplitude:
+    each electrode picks up the muscles nearest to it around the forearm."""
+    rng = np.random.default_rng(int(user, 16))
+    angle_ch = np.linspace(0, 2 * np.pi, EMG_CHANNELS, endpoint=False) + rng.uniform(0, 0.4)
+    angle_mu = rng.uniform(0, 2 * np.pi, nu)
+    dist = np.abs(np.angle(np.exp(1j * (angle_ch[:, None] - angle_mu[None, :]))))
+    w = np.exp(-((dist / 0.6) ** 2)) * rng.uniform(0.5, 1.5, (EMG_CHANNELS, nu))
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def _ik_failures(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n,) bool, True where the IK failed: a few runs of 0.1-2 s, none in the first 0.5 s."""
+    fail = np.zeros(n, dtype=bool)
+    seconds = n / SAMPLE_RATE
+    for _ in range(rng.poisson(seconds / 12.0) + (1 if seconds >= 5 else 0)):
+        length = int(rng.uniform(0.1, 2.0) * SAMPLE_RATE)
+        start = int(rng.integers(int(0.5 * SAMPLE_RATE), max(int(0.5 * SAMPLE_RATE) + 1, n - length)))
+        fail[start : start + length] = True
+    return fail
+
+
+def make_session(plan: SessionPlan, joint_map: JointMap | None = None) -> dict:
+    """Simulate one session: the 2 kHz file contents and the 500 Hz ground truth."""
+    model = load_model()
+    jm = joint_map or JointMap.default()
+    rng = np.random.default_rng(plan.seed)
+    dt = model.opt.timestep
+    n_src = int(round(plan.seconds * SAMPLE_RATE))
+    ratio = int(round(dt * SAMPLE_RATE))  # 2 kHz samples per model step (4)
+    n_steps = (n_src - 1) // ratio + 2
+    sim = simulate(n_steps, rng)
+    t_model = np.arange(n_steps) * dt
+    t_src = np.arange(n_src) / SAMPLE_RATE
+    qidx = jm.qpos_index(model)
+    q2k = hermite(t_model, sim["qpos"][:, qidx], sim["qvel"][:, qidx], t_src)
+    angles = jm.to_emg2pose(q2k).astype(np.float32)
+    fail = _ik_failures(rng, n_src)
+    angles[fail] = 0.0
+    act2k = np.stack([np.interp(t_src, t_model, a) for a in sim["act"].T], axis=1)
+    envelope = 0.02 + act2k @ user_mixing(plan.user, model.nu).T
+    emg = (envelope * _bandlimited_noise(rng, n_src, EMG_CHANNELS)).astype(np.float32)
+    return {
+        "time": plan.start + t_src,
+        "joint_angles": angles,
+        "emg": emg,
+        "ik_failure": fail,
+        "truth": {
+            "time": plan.start + t_model,
+            "ctrl": sim["ctrl"],
+            "act": sim["act"],
+            "qpos": sim["qpos"],
+            "qvel": sim["qvel"],
+            "joint_angles": jm.to_emg2pose(sim["qpos"][:, qidx]),
+        },
+    }
+
+
+def write_session(path: Path, plan: SessionPlan, data: dict, *, angle_dtype=np.float32) -> None:
+    """One session file, laid out as emg2pose's: group /emg2pose, compound dataset
+    `timeseries` with fields time (f8), joint_angles (20,) and emg (16,), attributes."""
+    import h5py
+
+    n = len(data["time"])
+    dtype = np.dtype([("time", "<f8"), ("joint_angles", angle_dtype, (len(JOINT_NAMES),)), ("emg", "<f4", (EMG_CHANNELS,))])
+    rec = np.empty(n, dtype=dtype)
+    rec["time"], rec["joint_angles"], rec["emg"] = data["time"], data["joint_angles"], data["emg"]
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        g = f.create_group("emg2pose")
+        g.create_dataset("timeseries", data=rec)
+        attrs = {
+            "filename": plan.filename,
+            "session": plan.session,
+            "stage": plan.stage,
+            "user": plan.user,
+            "side": plan.side,
+            "sample_rate": SAMPLE_RATE,
+            "num_channels": np.int64(EMG_CHANNELS),
+            "start": float(data["time"][0]),
+            "end": float(data["time"][-1]),
+        }
+        for k, v in attrs.items():
+            g.attrs[k] = v
+    os.replace(tmp, path)
+
+
+def write_truth(path: Path, data: dict) -> None:
+    import mujoco
+    import myo_sim
+
+    model = load_model()
+    t = data["truth"]
+    np.savez_compressed(
+        path,
+        time=t["time"],
+        ctrl=t["ctrl"],
+        act=t["act"],
+        qpos=t["qpos"],
+        qvel=t["qvel"],
+        joint_angles=t["joint_angles"],
+        ik_failure=data["ik_failure"],
+        qpos_names=np.array([model.joint(i).name for i in range(model.njnt)]),
+        muscle_names=np.array([model.actuator(i).name for i in range(model.nu)]),
+        joint_names=np.array(JOINT_NAMES),
+        versions=np.array([mujoco.__version__, myo_sim.__version__]),
+    )
+
+
+METADATA_COLUMNS = (
+    "session", "user", "stage", "start", "end", "side", "filename", "moving_hand",
+    "held_out_user", "held_out_stage", "split", "generalization",
+)  # fmt: skip
+
+
+def synthesize(out: str | os.PathLike, sessions: int = 6, seconds: float = 10.0, seed: int = 0, progress: bool = True) -> list[SessionPlan]:
+    """Write a synthetic emg2pose-format dataset (and its ground truth) to `out`."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    (out / GROUND_TRUTH).mkdir(parents=True, exist_ok=True)
+    plans = plan_dataset(sessions, seconds, seed)
+    rows = []
+    for plan in tqdm(plans, desc="synth", unit="session", disable=not progress):
+        data = make_session(plan)
+        write_session(out / f"{plan.filename}.hdf5", plan, data)
+        write_truth(out / GROUND_TRUTH / f"{plan.filename}.npz", data)
+        rows.append(
+            {
+                "session": plan.session,
+                "user": plan.user,
+                "stage": plan.stage,
+                "start": repr(float(data["time"][0])),
+                "end": repr(float(data["time"][-1])),
+                "side": plan.side,
+                "filename": plan.filename,
+                "moving_hand": plan.side,
+                "held_out_user": str(plan.held_out_user),
+                "held_out_stage": str(plan.held_out_stage),
+                "split": plan.split,
+                "generalization": plan.generalization or "",
+            }
+        )
+    with open(out / "metadata.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METADATA_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    return plans
