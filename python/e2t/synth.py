@@ -114,8 +114,9 @@ def _date(unix_midnight: int) -> str:
 class _Target:
     """A smooth random posture target inside the joint ranges, with derivatives.
 
-    Each joint is a sum of a few sinusoids (0.1-1.0 Hz); PIP and DIP flexion follow the
-    finger's MCP flexion as in a real hand. Wrist joints stay at 0.
+    Each joint is a sum of a few sinusoids (0.1-1.0 Hz); PIP flexion follows the
+    finger's MCP flexion and DIP follows PIP, as in a real hand (MyoHand's extrinsic
+    finger muscles cannot move DIP independently of PIP). Wrist joints stay at 0.
     """
 
     def __init__(self, model, rng: np.random.Generator, margin: float = 0.15, k: int = 4):
@@ -140,16 +141,23 @@ class _Target:
         s = (self.a * np.sin(ph)).sum(1)
         sd = (self.a * self.f * np.cos(ph)).sum(1)
         sdd = -(self.a * self.f**2 * np.sin(ph)).sum(1)
+        q, qd, qdd = self.mid + self.amp * s, self.amp * sd, self.amp * sdd
         for mcp, pip, dip in self.chains:
-            for j, w in ((pip, 0.8), (dip, 0.55)):
-                s[j] = w * s[mcp] + 0.2 * s[j]
-                sd[j] = w * sd[mcp] + 0.2 * sd[j]
-                sdd[j] = w * sdd[mcp] + 0.2 * sdd[j]
-        return self.mid + self.amp * s, self.amp * sd, self.amp * sdd
+            q[pip] = self.mid[pip] + self.amp[pip] * (0.8 * s[mcp] + 0.3 * s[pip])
+            qd[pip] = self.amp[pip] * (0.8 * sd[mcp] + 0.3 * sd[pip])
+            qdd[pip] = self.amp[pip] * (0.8 * sdd[mcp] + 0.3 * sdd[pip])
+            q[dip], qd[dip], qdd[dip] = 0.1 + 0.35 * q[pip], 0.35 * qd[pip], 0.35 * qdd[pip]
+        return q, qd, qdd
 
 
-def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, every: int = 5, reg: float = 1e-4) -> dict:
+def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: float = 30.0, every: int = 5, reg: float = 1e-4) -> dict:
     """Forward-simulate MyoHand for `n_steps` model steps under feedback muscle control.
+
+    Every `every` steps: joint forces by inverse dynamics for a desired acceleration
+    (PD on the target with `kp`) at a desired velocity (target velocity plus `kv` times
+    the position error: the finger joints are light and damped, so velocity feedback is
+    what moves them), then muscle activations in [0, 1] whose forces best produce them
+    (bounded least squares, `reg` pulls towards a small co-contraction).
 
     Returns per step k (state k is at time k*dt; ctrl[k] acts from state k to k+1):
     ``qpos`` (n, nq), ``qvel`` (n, nv), ``act`` (n, nu), ``ctrl`` (n, nu).
@@ -186,7 +194,7 @@ def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, every
     for i in range(n_steps):
         if i % every == 0:
             qt, vt, at = target((i + every / 2) * dt)
-            probe.qpos[:], probe.qvel[:], probe.act[:] = d.qpos, d.qvel, d.act
+            probe.qpos[:], probe.qvel[:], probe.act[:] = d.qpos, vt + kv * (qt - d.qpos), d.act
             probe.qacc[:] = at + kp * (qt - d.qpos) + kd * (vt - d.qvel)
             mujoco.mj_inverse(model, probe)
             mujoco.mju_sparse2dense(moment, probe.actuator_moment, probe.moment_rownnz, probe.moment_rowadr, probe.moment_colind)
@@ -240,11 +248,12 @@ def user_mixing(user: str, nu: int) -> np.ndarray:
 
 
 def _ik_failures(rng: np.random.Generator, n: int) -> np.ndarray:
-    """(n,) bool, True where the IK failed: a few runs of 0.1-2 s, none in the first 0.5 s."""
+    """(n,) bool, True where the IK failed: runs of 0.1 s to min(2 s, a fifth of the
+    session), about one per 12 s and at least one from 2 s on, none in the first 0.5 s."""
     fail = np.zeros(n, dtype=bool)
     seconds = n / SAMPLE_RATE
-    for _ in range(rng.poisson(seconds / 12.0) + (1 if seconds >= 5 else 0)):
-        length = int(rng.uniform(0.1, 2.0) * SAMPLE_RATE)
+    for _ in range(rng.poisson(seconds / 12.0) + (1 if seconds >= 2 else 0)):
+        length = int(rng.uniform(0.1, min(2.0, max(0.1, 0.2 * seconds))) * SAMPLE_RATE)
         start = int(rng.integers(int(0.5 * SAMPLE_RATE), max(int(0.5 * SAMPLE_RATE) + 1, n - length)))
         fail[start : start + length] = True
     return fail

@@ -1,0 +1,109 @@
+"""`e2t synth`: the data is in emg2pose's format, feasible, deterministic and has the
+ground truth it claims."""
+
+from __future__ import annotations
+
+import h5py
+import mujoco
+import numpy as np
+import polars as pl
+
+import e2t
+from e2t.myohand import JointMap, load_model
+from e2t.synth import GROUND_TRUTH, synthesize, user_mixing
+
+
+def _truth(root, name):
+    return np.load(root / GROUND_TRUTH / f"{name}.npz")
+
+
+def test_dataset_has_every_group(synth_dir):
+    src = e2t.open_source(synth_dir)
+    md = src.metadata
+    assert src.problems == []
+    assert set(md["side"]) == {"left", "right"}
+    assert md["user"].n_unique() >= 2 and md["stage"].n_unique() >= 2
+    assert {"train", "test"} <= set(md["split"])
+    assert set(md.filter(pl.col("split") == "test")["generalization"]) == {"user", "stage", "user_stage"}
+    for r in md.iter_rows(named=True):
+        with h5py.File(r["path"]) as f:
+            ds = f["emg2pose/timeseries"]
+            assert ds.dtype.names == ("time", "joint_angles", "emg")
+            assert ds.dtype["joint_angles"].base == np.float32
+            assert dict(f["emg2pose"].attrs)["side"] == r["side"]
+        s = src.read(r["filename"])
+        assert s.meta.warnings == ()
+        assert abs(len(s) / 2000.0 - 3.0) < 1e-9
+
+
+def test_files_match_ground_truth(synth_dir):
+    src = e2t.open_source(synth_dir)
+    for name in src.metadata["filename"]:
+        s = src.read(name)
+        t = _truth(synth_dir, name)
+        # the 2 kHz file is the 500 Hz truth interpolated: every 4th sample is a model step
+        n = len(s.time[::4])
+        np.testing.assert_allclose(s.time[::4], t["time"][:n], rtol=0, atol=1e-6)
+        valid = s.ik_valid[::4]
+        np.testing.assert_allclose(s.joint_angles[::4][valid], t["joint_angles"][:n][valid], atol=1e-6)
+        np.testing.assert_array_equal(~s.ik_valid, t["ik_failure"])
+        assert 0.02 < t["ik_failure"].mean() < 0.5  # IK-failure runs exist, in moderation
+
+
+def test_motion_is_feasible_replay(synth_dir):
+    """Replaying the applied controls from the recorded initial state reproduces the
+    ground-truth trajectory: it is what MyoHand does under those controls."""
+    model = load_model()
+    name = e2t.open_source(synth_dir).metadata["filename"][0]
+    t = _truth(synth_dir, name)
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:], d.act[:] = t["qpos"][0], t["qvel"][0], t["act"][0]
+    for k in range(len(t["ctrl"]) - 1):
+        d.ctrl[:] = t["ctrl"][k]
+        mujoco.mj_step(model, d)
+        np.testing.assert_array_equal(d.qpos, t["qpos"][k + 1])
+    np.testing.assert_array_equal(d.act, t["act"][-1])
+
+
+def test_motion_is_varied_and_mostly_off_the_limits(synth_dir):
+    model = load_model()
+    qi = JointMap.default().qpos_index(model)
+    lo, hi = model.jnt_range[qi, 0], model.jnt_range[qi, 1]
+    near = []
+    for name in e2t.open_source(synth_dir).metadata["filename"]:
+        q = _truth(synth_dir, name)["qpos"][:, qi]
+        assert np.degrees(q.std(axis=0)).min() > 0.3  # every joint moves
+        near.append((q < lo + 0.02 * (hi - lo)) | (q > hi - 0.02 * (hi - lo)))
+    frac = np.concatenate(near).mean()
+    assert frac < 0.15, f"{frac:.1%} of joint samples within 2% of a limit"
+
+
+def test_emg_follows_the_activations(synth_dir):
+    """The EMG amplitude is the user's mixing of the activations: the smoothed rectified
+    EMG correlates with the mixed activations."""
+    src = e2t.open_source(synth_dir)
+    r = src.metadata.row(0, named=True)
+    s, t = src.read(r["filename"]), _truth(synth_dir, r["filename"])
+    n = len(s)
+    act = np.stack([np.interp(np.arange(n) / 2000, np.arange(len(t["act"])) / 500, a) for a in t["act"].T], 1)
+    expect = act @ user_mixing(r["user"], act.shape[1]).T
+    k = np.ones(200) / 200
+    env = np.stack([np.convolve(np.abs(c), k, mode="same") for c in s.emg.T.astype(np.float64)], 1)
+    sl = slice(300, n - 300)
+    corr = [np.corrcoef(env[sl, c], expect[sl, c])[0, 1] for c in range(16)]
+    assert np.median(corr) > 0.7, corr
+
+
+def test_deterministic_for_a_seed(tmp_path):
+    a, b, c = (tmp_path / x for x in "abc")
+    synthesize(a, sessions=1, seconds=0.5, seed=3, progress=False)
+    synthesize(b, sessions=1, seconds=0.5, seed=3, progress=False)
+    synthesize(c, sessions=1, seconds=0.5, seed=4, progress=False)
+    fa, fb = sorted(a.glob("*.hdf5")), sorted(b.glob("*.hdf5"))
+    assert [f.name for f in fa] == [f.name for f in fb]
+    sa, sb = e2t.read_session(fa[0]), e2t.read_session(fb[0])
+    np.testing.assert_array_equal(sa.emg, sb.emg)
+    np.testing.assert_array_equal(sa.joint_angles, sb.joint_angles)
+    assert (a / "metadata.csv").read_text() == (b / "metadata.csv").read_text()
+    sc = e2t.read_session(sorted(c.glob("*.hdf5"))[0])
+    assert not np.array_equal(sa.emg, sc.emg)
