@@ -1,1 +1,824 @@
-//! placeholder, filled in by the tendon work
+//! The per-frame tendon step of the emg2tendon paper (section "Computation of control
+//! signals"), which follows MyoSuite's inverse-dynamics tutorial.
+//!
+//! Given, for one model step, the joint force `qfrc` to produce (nv), the dense
+//! moment matrix `moment` (nu x nv row-major, actuator-major as
+//! `mujoco.mju_sparse2dense` gives it; `AM = moment'` is nv x nu), the muscle lengths,
+//! velocities and current activations (nu), the step computes:
+//!
+//! 1. `gain = min(-1, muscleGain(len, vel))`, `bias = muscleBias(len)`;
+//! 2. from the activation `act`: `tA = tau_act (0.5 + 1.5 act)`,
+//!    `tD = tau_deact / (0.5 + 1.5 act)`, `tau1 = (tA - tD) 1.875 / tausmooth`,
+//!    `tau2 = (tA + tD) / 2` (the tangent of MuJoCo's smooth step at 0.5 makes the
+//!    time constant affine in `ctrl - act`: `tau ~ tau2 + (ctrl - act) tau1`);
+//! 3. `k = AM (gain * act) + AM bias - qfrc`, `P = 2 AM'AM (+ effort I)`,
+//!    `q = 2 AM'k`, `lb = dt gain (1 - act) / ((1 - act) tau1 + tau2)` (ctrl = 1),
+//!    `ub = -dt gain act / (tau2 - act tau1)` (ctrl = 0), and the box QP
+//!    `min 1/2 x'Px + q'x, lb <= x <= ub`, i.e. the least-squares fit of
+//!    `AM x + k = 0` with `x = dt gain (ctrl - act) / ((ctrl - act) tau1 + tau2)`;
+//! 4. `ctrl = clip(act + x tau2 / (dt gain - x tau1), 0, 1)` (the inverse of that map)
+//!    and the next activation by MuJoCo's own (non-linearised) muscle dynamics,
+//!    [`crate::muscle::next_activation_scalar`].
+//!
+//! `P` has rank at most nv (23 < nu = 39 for MyoHand), so without regularisation the
+//! minimiser is not unique and the controls depend on the solver and the warm start.
+//! The optional `effort >= 0` adds `effort I` to `P`, i.e. the Tikhonov term
+//! `effort/2 |x|^2` to the objective: it makes the minimiser unique (the smallest
+//! activation changes among the near-equivalent fits) at the cost of a fit that is
+//! off by `O(effort)`. `effort = 0` (default) is the paper's problem.
+//!
+//! The stepper keeps every workspace, and the previous frame's `x` as the warm start of
+//! the next solve.
+
+use crate::boxqp::{self, BoxQp, Info, Solver, Status};
+use crate::muscle::{self, NDYN, NPRM};
+
+/// Errors of shape or parameter validation (numerical outcomes are [`Status`]es).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TendonError(pub String);
+
+impl std::fmt::Display for TendonError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for TendonError {}
+
+fn err<T>(msg: String) -> Result<T, TendonError> {
+    Err(TendonError(msg))
+}
+
+/// Per-muscle model parameters, as in MuJoCo's `actuator_lengthrange`,
+/// `actuator_acc0`, `actuator_gainprm[:, :9]`, `actuator_biasprm[:, :9]` and
+/// `actuator_dynprm[:, :3]` (`tau_act, tau_deact, tausmooth`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MuscleParams {
+    pub lengthrange: Vec<[f64; 2]>,
+    pub acc0: Vec<f64>,
+    pub gainprm: Vec<[f64; NPRM]>,
+    pub biasprm: Vec<[f64; NPRM]>,
+    pub dynprm: Vec<[f64; NDYN]>,
+}
+
+impl MuscleParams {
+    /// Checks that all arrays have one entry per muscle and are finite, and that
+    /// `tausmooth > 0` for every muscle (the linearisation of the smooth step divides
+    /// by it: with MuJoCo's hard switch, `tausmooth = 0`, the QP is not defined; the
+    /// paper and the tutorial set 5).
+    pub fn new(
+        lengthrange: Vec<[f64; 2]>,
+        acc0: Vec<f64>,
+        gainprm: Vec<[f64; NPRM]>,
+        biasprm: Vec<[f64; NPRM]>,
+        dynprm: Vec<[f64; NDYN]>,
+    ) -> Result<Self, TendonError> {
+        let nu = acc0.len();
+        for (name, len) in [
+            ("lengthrange", lengthrange.len()),
+            ("gainprm", gainprm.len()),
+            ("biasprm", biasprm.len()),
+            ("dynprm", dynprm.len()),
+        ] {
+            if len != nu {
+                return err(format!("{name} has {len} rows, acc0 has {nu} muscles"));
+            }
+        }
+        let finite = lengthrange.iter().flatten().all(|v| v.is_finite())
+            && acc0.iter().all(|v| v.is_finite())
+            && gainprm.iter().flatten().all(|v| v.is_finite())
+            && biasprm.iter().flatten().all(|v| v.is_finite())
+            && dynprm.iter().flatten().all(|v| v.is_finite());
+        if !finite {
+            return err("muscle parameters must be finite".into());
+        }
+        if let Some(i) = dynprm.iter().position(|d| !(d[2] > 0.0)) {
+            return err(format!(
+                "dynprm[{i}, 2] (tausmooth) = {} must be > 0: the tendon QP linearises \
+                 MuJoCo's smooth activation switch (the paper sets 5)",
+                dynprm[i][2]
+            ));
+        }
+        if let Some(i) = dynprm.iter().position(|d| !(d[0] > 0.0 && d[1] > 0.0)) {
+            return err(format!(
+                "dynprm[{i}, :2] (tau_act, tau_deact) must be > 0, got {:?}",
+                &dynprm[i][..2]
+            ));
+        }
+        Ok(MuscleParams {
+            lengthrange,
+            acc0,
+            gainprm,
+            biasprm,
+            dynprm,
+        })
+    }
+
+    /// Number of muscles.
+    pub fn nu(&self) -> usize {
+        self.acc0.len()
+    }
+}
+
+/// What one step reports besides its outputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInfo {
+    /// Status of the QP solve (or [`Status::InvalidBounds`] / `NonFiniteInput` if the
+    /// frame's QP could not be formed).
+    pub status: Status,
+    pub iterations: usize,
+    /// QP objective at the solution (`|AM x + k|^2 - |k|^2 + effort/2 |x|^2`).
+    pub objective: f64,
+}
+
+/// The per-frame tendon step with its workspaces and warm start (see module docs).
+#[derive(Debug, Clone)]
+pub struct TendonStepper {
+    params: MuscleParams,
+    dt: f64,
+    effort: f64,
+    solver: Solver,
+    qp: BoxQp,
+    /// Solution of the previous frame (the warm start), valid if `warm`.
+    x: Vec<f64>,
+    warm: bool,
+    // per-frame workspaces
+    gain: Vec<f64>,
+    bias: Vec<f64>,
+    tau1: Vec<f64>,
+    tau2: Vec<f64>,
+    force: Vec<f64>,
+    k: Vec<f64>,
+    p: Vec<f64>,
+    q: Vec<f64>,
+    lb: Vec<f64>,
+    ub: Vec<f64>,
+}
+
+impl TendonStepper {
+    /// `dt` is the model time step (> 0); `effort >= 0` the Tikhonov weight.
+    pub fn new(
+        params: MuscleParams,
+        dt: f64,
+        solver: Solver,
+        effort: f64,
+    ) -> Result<Self, TendonError> {
+        if !(dt > 0.0 && dt.is_finite()) {
+            return err(format!("dt must be positive and finite, got {dt}"));
+        }
+        if !(effort >= 0.0 && effort.is_finite()) {
+            return err(format!("effort must be >= 0 and finite, got {effort}"));
+        }
+        let nu = params.nu();
+        Ok(TendonStepper {
+            params,
+            dt,
+            effort,
+            solver,
+            qp: BoxQp::new(nu),
+            x: vec![0.0; nu],
+            warm: false,
+            gain: vec![0.0; nu],
+            bias: vec![0.0; nu],
+            tau1: vec![0.0; nu],
+            tau2: vec![0.0; nu],
+            force: vec![0.0; nu],
+            k: Vec::new(),
+            p: vec![0.0; nu * nu],
+            q: vec![0.0; nu],
+            lb: vec![0.0; nu],
+            ub: vec![0.0; nu],
+        })
+    }
+
+    pub fn nu(&self) -> usize {
+        self.params.nu()
+    }
+
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    pub fn effort(&self) -> f64 {
+        self.effort
+    }
+
+    pub fn solver(&self) -> Solver {
+        self.solver
+    }
+
+    pub fn params(&self) -> &MuscleParams {
+        &self.params
+    }
+
+    /// The projected-Newton solver's settings (used when the solver is Newton).
+    pub fn qp_settings_mut(&mut self) -> &mut boxqp::Settings {
+        self.qp.settings_mut()
+    }
+
+    /// Drops the warm start: the next solve starts from `x = 0` (`ctrl = act`).
+    pub fn reset(&mut self) {
+        self.warm = false;
+        self.x.fill(0.0);
+    }
+
+    /// The last frame's QP (for inspection and tests): `(P, q, lb, ub, x)`.
+    pub fn last_qp(&self) -> (&[f64], &[f64], &[f64], &[f64], &[f64]) {
+        (&self.p, &self.q, &self.lb, &self.ub, &self.x)
+    }
+
+    /// One frame. `qfrc` has nv entries, `moment` nu x nv (row-major), the others nu.
+    /// Writes the controls into `ctrl` and the activation after the step into
+    /// `act_next`. Shape errors are `Err`; a QP that cannot be formed (non-finite
+    /// inputs, crossed bounds) or solved is reported in [`StepInfo::status`], and then
+    /// `ctrl` and `act_next` are NaN for a QP that could not be formed, or come from
+    /// the best feasible point the solver found (in [0, 1]) otherwise.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step(
+        &mut self,
+        qfrc: &[f64],
+        moment: &[f64],
+        length: &[f64],
+        velocity: &[f64],
+        act: &[f64],
+        ctrl: &mut [f64],
+        act_next: &mut [f64],
+    ) -> Result<StepInfo, TendonError> {
+        let nu = self.nu();
+        let nv = qfrc.len();
+        if moment.len() != nu * nv {
+            return err(format!(
+                "moment has {} entries, expected nu * nv = {nu} * {nv}",
+                moment.len()
+            ));
+        }
+        for (name, len) in [
+            ("length", length.len()),
+            ("velocity", velocity.len()),
+            ("act", act.len()),
+            ("ctrl", ctrl.len()),
+            ("act_next", act_next.len()),
+        ] {
+            if len != nu {
+                return err(format!("{name} has {len} entries, expected nu = {nu}"));
+            }
+        }
+        if self.k.len() != nv {
+            self.k.resize(nv, 0.0);
+        }
+        let finite = qfrc
+            .iter()
+            .chain(moment)
+            .chain(length)
+            .chain(velocity)
+            .chain(act)
+            .all(|v| v.is_finite());
+        if !finite {
+            return Ok(self.reject(Status::NonFiniteInput, ctrl, act_next));
+        }
+        self.form_qp(qfrc, moment, length, velocity, act);
+        if !self
+            .lb
+            .iter()
+            .zip(&self.ub)
+            .all(|(l, u)| l.is_finite() && u.is_finite() && l <= u)
+        {
+            return Ok(self.reject(Status::InvalidBounds, ctrl, act_next));
+        }
+
+        if !self.warm {
+            self.x.fill(0.0);
+        }
+        let info: Info = match self.solver {
+            Solver::Newton => self
+                .qp
+                .solve(&self.p, &self.q, &self.lb, &self.ub, &mut self.x),
+            Solver::Clarabel => {
+                boxqp::solve_clarabel(&self.p, &self.q, &self.lb, &self.ub, &mut self.x)
+            }
+        };
+        if matches!(
+            info.status,
+            Status::NonFiniteInput
+                | Status::InvalidBounds
+                | Status::DimensionMismatch
+                | Status::SolverFailed
+        ) {
+            return Ok(self.reject(info.status, ctrl, act_next));
+        }
+        self.warm = true;
+        let dt = self.dt;
+        for i in 0..nu {
+            let (x, g) = (self.x[i], self.gain[i]);
+            let c = act[i] + x * self.tau2[i] / (dt * g - x * self.tau1[i]);
+            ctrl[i] = c.clamp(0.0, 1.0);
+            act_next[i] =
+                muscle::next_activation_scalar(ctrl[i], act[i], &self.params.dynprm[i], dt, None);
+        }
+        Ok(StepInfo {
+            status: info.status,
+            iterations: info.iterations,
+            objective: info.objective,
+        })
+    }
+
+    fn reject(&mut self, status: Status, ctrl: &mut [f64], act_next: &mut [f64]) -> StepInfo {
+        ctrl.fill(f64::NAN);
+        act_next.fill(f64::NAN);
+        self.reset();
+        StepInfo {
+            status,
+            iterations: 0,
+            objective: f64::NAN,
+        }
+    }
+
+    /// Steps 1-3 of the module docs: fills gain, bias, tau1, tau2, k, P, q, lb, ub.
+    fn form_qp(
+        &mut self,
+        qfrc: &[f64],
+        moment: &[f64],
+        length: &[f64],
+        velocity: &[f64],
+        act: &[f64],
+    ) {
+        let nu = self.nu();
+        let nv = qfrc.len();
+        let dt = self.dt;
+        let pr = &self.params;
+        for i in 0..nu {
+            let g = muscle::gain_scalar(
+                length[i],
+                velocity[i],
+                pr.lengthrange[i],
+                pr.acc0[i],
+                &pr.gainprm[i],
+            );
+            self.gain[i] = g.min(-1.0);
+            self.bias[i] =
+                muscle::bias_scalar(length[i], pr.lengthrange[i], pr.acc0[i], &pr.biasprm[i]);
+            let [tau_act, tau_deact, tausmooth] = pr.dynprm[i];
+            let a = act[i];
+            let ta = tau_act * (0.5 + 1.5 * a);
+            let td = tau_deact / (0.5 + 1.5 * a);
+            self.tau1[i] = (ta - td) * 1.875 / tausmooth;
+            self.tau2[i] = 0.5 * (ta + td);
+            self.force[i] = self.gain[i] * a + self.bias[i];
+            let (t1, t2, gi) = (self.tau1[i], self.tau2[i], self.gain[i]);
+            // ctrl = 1 and ctrl = 0; a bound with a non-positive denominator (a
+            // tausmooth so small that the affine time constant turns negative) is
+            // reported as invalid by the caller
+            let den_lb = (1.0 - a) * t1 + t2;
+            let den_ub = t2 - a * t1;
+            self.lb[i] = if den_lb > 0.0 {
+                dt * gi * (1.0 - a) / den_lb
+            } else {
+                f64::NAN
+            };
+            self.ub[i] = if den_ub > 0.0 {
+                -dt * gi * a / den_ub
+            } else {
+                f64::NAN
+            };
+        }
+        // k = AM force - qfrc, AM = moment'
+        for j in 0..nv {
+            self.k[j] = -qfrc[j];
+        }
+        for i in 0..nu {
+            let f = self.force[i];
+            let row = &moment[i * nv..(i + 1) * nv];
+            for (kj, m) in self.k.iter_mut().zip(row) {
+                *kj += m * f;
+            }
+        }
+        // P = 2 moment moment' + effort I, q = 2 moment k
+        for i in 0..nu {
+            let ri = &moment[i * nv..(i + 1) * nv];
+            self.q[i] = 2.0 * ri.iter().zip(&self.k).map(|(m, k)| m * k).sum::<f64>();
+            for j in 0..=i {
+                let rj = &moment[j * nv..(j + 1) * nv];
+                let v = 2.0 * ri.iter().zip(rj).map(|(a, b)| a * b).sum::<f64>();
+                self.p[i * nu + j] = v;
+                self.p[j * nu + i] = v;
+            }
+            self.p[i * nu + i] += self.effort;
+        }
+    }
+
+    /// Runs [`TendonStepper::step`] over `T` frames with the activation chained
+    /// internally: frame `t` uses `act_t` (`act0` for `t = 0`) and produces
+    /// `act_{t+1}`. Inputs are stacked frame-major: `qfrc` T x nv, `moment`
+    /// T x nu x nv, `length` and `velocity` T x nu; outputs `ctrl` and `act` (the
+    /// activation after each step) T x nu, and one [`StepInfo`] per frame pushed onto
+    /// `infos`. A frame that fails to form its QP yields NaN controls and stops the
+    /// chain there (later frames are NaN too, with the same status).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &mut self,
+        nv: usize,
+        qfrc: &[f64],
+        moment: &[f64],
+        length: &[f64],
+        velocity: &[f64],
+        act0: &[f64],
+        ctrl: &mut [f64],
+        act: &mut [f64],
+        infos: &mut Vec<StepInfo>,
+    ) -> Result<(), TendonError> {
+        let nu = self.nu();
+        if nv == 0 || qfrc.len() % nv != 0 {
+            return err(format!(
+                "qfrc has {} entries, not a multiple of nv = {nv}",
+                qfrc.len()
+            ));
+        }
+        let t = qfrc.len() / nv;
+        for (name, len, want) in [
+            ("moment", moment.len(), t * nu * nv),
+            ("length", length.len(), t * nu),
+            ("velocity", velocity.len(), t * nu),
+            ("act0", act0.len(), nu),
+            ("ctrl", ctrl.len(), t * nu),
+            ("act", act.len(), t * nu),
+        ] {
+            if len != want {
+                return err(format!(
+                    "{name} has {len} entries, expected {want} ({t} frames)"
+                ));
+            }
+        }
+        let mut cur = act0.to_vec();
+        infos.reserve(t);
+        for f in 0..t {
+            let r = f * nu..(f + 1) * nu;
+            let info = self.step(
+                &qfrc[f * nv..(f + 1) * nv],
+                &moment[f * nu * nv..(f + 1) * nu * nv],
+                &length[r.clone()],
+                &velocity[r.clone()],
+                &cur,
+                &mut ctrl[r.clone()],
+                &mut act[r.clone()],
+            )?;
+            cur.copy_from_slice(&act[r]);
+            infos.push(info);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::boxqp::{kkt_residual, objective};
+
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn sym(&mut self) -> f64 {
+            2.0 * self.uniform() - 1.0
+        }
+    }
+
+    const NU: usize = 39;
+    const NV: usize = 23;
+
+    fn params(rng: &mut Rng) -> MuscleParams {
+        let mut lr = Vec::new();
+        let mut gp = Vec::new();
+        for _ in 0..NU {
+            let l0 = 0.1 + 0.2 * rng.uniform();
+            lr.push([l0, l0 + 0.02 + 0.05 * rng.uniform()]);
+            gp.push([
+                0.75,
+                1.05,
+                50.0 + 300.0 * rng.uniform(),
+                200.0,
+                0.5,
+                1.6,
+                1.5,
+                1.3,
+                1.2,
+            ]);
+        }
+        MuscleParams::new(
+            lr,
+            vec![20.0; NU],
+            gp.clone(),
+            gp,
+            vec![[0.01, 0.04, 5.0]; NU],
+        )
+        .unwrap()
+    }
+
+    /// A sparse-ish random moment matrix (each muscle acts on a few joints), lengths
+    /// inside the length range, activations in [0, 1], and a qfrc that some
+    /// activation pattern could produce.
+    fn frame(
+        rng: &mut Rng,
+        pr: &MuscleParams,
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+        let mut moment = vec![0.0; NU * NV];
+        for i in 0..NU {
+            for j in 0..NV {
+                if rng.uniform() < 0.25 {
+                    moment[i * NV + j] = 0.02 * rng.sym();
+                }
+            }
+        }
+        let length: Vec<f64> = pr
+            .lengthrange
+            .iter()
+            .map(|r| r[0] + (r[1] - r[0]) * rng.uniform())
+            .collect();
+        let velocity: Vec<f64> = (0..NU).map(|_| 0.05 * rng.sym()).collect();
+        let act: Vec<f64> = (0..NU).map(|_| rng.uniform()).collect();
+        let qfrc: Vec<f64> = (0..NV).map(|_| 0.5 * rng.sym()).collect();
+        (qfrc, moment, length, velocity, act)
+    }
+
+    #[test]
+    fn qp_matches_the_paper_equations() {
+        let mut rng = Rng(11);
+        let pr = params(&mut rng);
+        let (qfrc, moment, length, velocity, act) = frame(&mut rng, &pr);
+        let mut st = TendonStepper::new(pr.clone(), 0.002, Solver::Newton, 0.0).unwrap();
+        let mut ctrl = vec![0.0; NU];
+        let mut an = vec![0.0; NU];
+        let info = st
+            .step(&qfrc, &moment, &length, &velocity, &act, &mut ctrl, &mut an)
+            .unwrap();
+        assert_eq!(info.status, Status::Converged);
+        let (p, q, lb, ub, x) = st.last_qp();
+        // recompute independently, naively
+        let dt = 0.002;
+        let mut gain = vec![0.0; NU];
+        let mut k = qfrc.iter().map(|v| -v).collect::<Vec<_>>();
+        for i in 0..NU {
+            gain[i] = muscle::gain_scalar(
+                length[i],
+                velocity[i],
+                pr.lengthrange[i],
+                20.0,
+                &pr.gainprm[i],
+            )
+            .min(-1.0);
+            let b = muscle::bias_scalar(length[i], pr.lengthrange[i], 20.0, &pr.biasprm[i]);
+            for j in 0..NV {
+                k[j] += moment[i * NV + j] * (gain[i] * act[i] + b);
+            }
+        }
+        for i in 0..NU {
+            let mut qi = 0.0;
+            for j in 0..NV {
+                qi += 2.0 * moment[i * NV + j] * k[j];
+            }
+            assert!((q[i] - qi).abs() <= 1e-12 * qi.abs().max(1e-6));
+            for l in 0..NU {
+                let pij: f64 = (0..NV)
+                    .map(|j| 2.0 * moment[i * NV + j] * moment[l * NV + j])
+                    .sum();
+                assert!((p[i * NU + l] - pij).abs() <= 1e-15);
+            }
+            let a = act[i];
+            let ta = 0.01 * (0.5 + 1.5 * a);
+            let td = 0.04 / (0.5 + 1.5 * a);
+            let (t1, t2) = ((ta - td) * 1.875 / 5.0, (ta + td) / 2.0);
+            let l = dt * gain[i] * (1.0 - a) / ((1.0 - a) * t1 + t2);
+            let u = dt * gain[i] * (-a) / (-a * t1 + t2);
+            assert!((lb[i] - l).abs() <= 1e-15 && (ub[i] - u).abs() <= 1e-15);
+            assert!(lb[i] <= 0.0 && ub[i] >= 0.0);
+            // the map x -> ctrl inverts ctrl -> x, and the bounds are ctrl = 1 and 0
+            let c = |xx: f64| a + xx * t2 / (dt * gain[i] - xx * t1);
+            assert!((c(l) - 1.0).abs() < 1e-12 && c(u).abs() < 1e-12);
+            assert!((ctrl[i] - c(x[i]).clamp(0.0, 1.0)).abs() < 1e-15);
+            let want = muscle::next_activation_scalar(ctrl[i], a, &[0.01, 0.04, 5.0], dt, None);
+            assert_eq!(an[i], want);
+        }
+        // the objective is |AM x + k|^2 - |k|^2
+        let mut r2 = 0.0;
+        for j in 0..NV {
+            let mut r = k[j];
+            for i in 0..NU {
+                r += moment[i * NV + j] * x[i];
+            }
+            r2 += r * r;
+        }
+        let k2: f64 = k.iter().map(|v| v * v).sum();
+        assert!((info.objective - (r2 - k2)).abs() <= 1e-9 * k2);
+        assert!(kkt_residual(p, q, lb, ub, x, 0.0) < 1e-9);
+    }
+
+    #[test]
+    fn newton_and_clarabel_agree_on_frames_and_effort_makes_ctrl_unique() {
+        let mut rng = Rng(12);
+        let pr = params(&mut rng);
+        let mut newton = TendonStepper::new(pr.clone(), 0.002, Solver::Newton, 0.0).unwrap();
+        let mut clar = TendonStepper::new(pr.clone(), 0.002, Solver::Clarabel, 0.0).unwrap();
+        let mut newton_e = TendonStepper::new(pr.clone(), 0.002, Solver::Newton, 1e-4).unwrap();
+        let mut clar_e = TendonStepper::new(pr.clone(), 0.002, Solver::Clarabel, 1e-4).unwrap();
+        let (mut c1, mut c2, mut a1, mut a2) =
+            (vec![0.0; NU], vec![0.0; NU], vec![0.0; NU], vec![0.0; NU]);
+        let mut max_dctrl_unreg: f64 = 0.0;
+        for _ in 0..10 {
+            let (qfrc, moment, length, velocity, act) = frame(&mut rng, &pr);
+            let i1 = newton
+                .step(&qfrc, &moment, &length, &velocity, &act, &mut c1, &mut a1)
+                .unwrap();
+            let i2 = clar
+                .step(&qfrc, &moment, &length, &velocity, &act, &mut c2, &mut a2)
+                .unwrap();
+            assert_eq!(i1.status, Status::Converged);
+            assert!(i2.status.is_ok());
+            let (p, q, _, _, x) = newton.last_qp();
+            assert!((objective(p, q, x) - i1.objective).abs() < 1e-12);
+            let scale = i1.objective.abs().max(i2.objective.abs());
+            assert!(
+                (i1.objective - i2.objective).abs() <= 1e-8 * scale,
+                "{i1:?} {i2:?}"
+            );
+            for i in 0..NU {
+                max_dctrl_unreg = max_dctrl_unreg.max((c1[i] - c2[i]).abs());
+            }
+            let i1 = newton_e
+                .step(&qfrc, &moment, &length, &velocity, &act, &mut c1, &mut a1)
+                .unwrap();
+            let i2 = clar_e
+                .step(&qfrc, &moment, &length, &velocity, &act, &mut c2, &mut a2)
+                .unwrap();
+            assert_eq!(i1.status, Status::Converged);
+            assert!(i2.status.is_ok());
+            for i in 0..NU {
+                assert!(
+                    (c1[i] - c2[i]).abs() < 1e-6,
+                    "muscle {i}: {} vs {}",
+                    c1[i],
+                    c2[i]
+                );
+                assert!((0.0..=1.0).contains(&c1[i]));
+            }
+        }
+        // without effort the minimiser is not unique: the solvers pick different ones
+        assert!(max_dctrl_unreg > 1e-6, "{max_dctrl_unreg}");
+    }
+
+    #[test]
+    fn run_chains_activation_and_equals_steps() {
+        let mut rng = Rng(13);
+        let pr = params(&mut rng);
+        let t = 5;
+        let mut qfrc = Vec::new();
+        let mut moment = Vec::new();
+        let mut length = Vec::new();
+        let mut velocity = Vec::new();
+        let mut act0 = Vec::new();
+        for f in 0..t {
+            let (a, b, c, d, e) = frame(&mut rng, &pr);
+            qfrc.extend(a);
+            moment.extend(b);
+            length.extend(c);
+            velocity.extend(d);
+            if f == 0 {
+                act0 = e;
+            }
+        }
+        let mut st = TendonStepper::new(pr.clone(), 0.002, Solver::Newton, 1e-5).unwrap();
+        let mut ctrl = vec![0.0; t * NU];
+        let mut act = vec![0.0; t * NU];
+        let mut infos = Vec::new();
+        st.run(
+            NV, &qfrc, &moment, &length, &velocity, &act0, &mut ctrl, &mut act, &mut infos,
+        )
+        .unwrap();
+        assert_eq!(infos.len(), t);
+        let mut st2 = TendonStepper::new(pr, 0.002, Solver::Newton, 1e-5).unwrap();
+        let mut cur = act0.clone();
+        let (mut c, mut a) = (vec![0.0; NU], vec![0.0; NU]);
+        for f in 0..t {
+            let r = f * NU..(f + 1) * NU;
+            let info = st2
+                .step(
+                    &qfrc[f * NV..(f + 1) * NV],
+                    &moment[f * NU * NV..(f + 1) * NU * NV],
+                    &length[r.clone()],
+                    &velocity[r.clone()],
+                    &cur,
+                    &mut c,
+                    &mut a,
+                )
+                .unwrap();
+            assert_eq!(info, infos[f]);
+            assert_eq!(&c[..], &ctrl[r.clone()]);
+            assert_eq!(&a[..], &act[r]);
+            cur.copy_from_slice(&a);
+        }
+        assert!(st
+            .run(
+                NV,
+                &qfrc[1..],
+                &moment,
+                &length,
+                &velocity,
+                &act0,
+                &mut ctrl,
+                &mut act,
+                &mut infos
+            )
+            .is_err());
+    }
+
+    #[test]
+    fn validation_and_rejection() {
+        let mut rng = Rng(14);
+        let pr = params(&mut rng);
+        let mut bad = pr.dynprm.clone();
+        bad[3][2] = 0.0;
+        assert!(MuscleParams::new(
+            pr.lengthrange.clone(),
+            pr.acc0.clone(),
+            pr.gainprm.clone(),
+            pr.biasprm.clone(),
+            bad
+        )
+        .is_err());
+        assert!(MuscleParams::new(
+            pr.lengthrange.clone(),
+            vec![1.0; 3],
+            pr.gainprm.clone(),
+            pr.biasprm.clone(),
+            pr.dynprm.clone()
+        )
+        .is_err());
+        assert!(TendonStepper::new(pr.clone(), 0.0, Solver::Newton, 0.0).is_err());
+        assert!(TendonStepper::new(pr.clone(), 0.002, Solver::Newton, -1.0).is_err());
+        let mut st = TendonStepper::new(pr.clone(), 0.002, Solver::Newton, 0.0).unwrap();
+        let (mut qfrc, moment, length, velocity, act) = frame(&mut rng, &pr);
+        let (mut c, mut a) = (vec![0.0; NU], vec![0.0; NU]);
+        assert!(st
+            .step(
+                &qfrc,
+                &moment[1..],
+                &length,
+                &velocity,
+                &act,
+                &mut c,
+                &mut a
+            )
+            .is_err());
+        qfrc[0] = f64::NAN;
+        let info = st
+            .step(&qfrc, &moment, &length, &velocity, &act, &mut c, &mut a)
+            .unwrap();
+        assert_eq!(info.status, Status::NonFiniteInput);
+        assert!(c.iter().all(|v| v.is_nan()));
+        // a tiny tausmooth makes the affine time constant negative: invalid bounds
+        let mut dp = pr.dynprm.clone();
+        dp[0][2] = 0.01;
+        let pr2 = MuscleParams::new(
+            pr.lengthrange.clone(),
+            pr.acc0.clone(),
+            pr.gainprm.clone(),
+            pr.biasprm.clone(),
+            dp,
+        )
+        .unwrap();
+        let mut st = TendonStepper::new(pr2, 0.002, Solver::Newton, 0.0).unwrap();
+        qfrc[0] = 0.0;
+        let mut act2 = act.clone();
+        act2[0] = 0.9;
+        let info = st
+            .step(&qfrc, &moment, &length, &velocity, &act2, &mut c, &mut a)
+            .unwrap();
+        assert_eq!(info.status, Status::InvalidBounds);
+    }
+
+    #[test]
+    fn warm_start_is_used_and_reset_drops_it() {
+        let mut rng = Rng(15);
+        let pr = params(&mut rng);
+        let (qfrc, moment, length, velocity, act) = frame(&mut rng, &pr);
+        let mut st = TendonStepper::new(pr, 0.002, Solver::Newton, 1e-5).unwrap();
+        let (mut c, mut a) = (vec![0.0; NU], vec![0.0; NU]);
+        let cold = st
+            .step(&qfrc, &moment, &length, &velocity, &act, &mut c, &mut a)
+            .unwrap();
+        let again = st
+            .step(&qfrc, &moment, &length, &velocity, &act, &mut c, &mut a)
+            .unwrap();
+        assert!(cold.iterations > 1);
+        // the same problem again from its own solution: nothing left to do
+        assert_eq!(again.iterations, 0);
+        st.reset();
+        let after = st
+            .step(&qfrc, &moment, &length, &velocity, &act, &mut c, &mut a)
+            .unwrap();
+        assert_eq!(after.iterations, cold.iterations);
+    }
+}
