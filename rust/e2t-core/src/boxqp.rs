@@ -4,34 +4,50 @@
 //! - [`BoxQp`]: projected Newton, after Tassa, Mansard and Todorov, "Control-Limited
 //!   Differential Dynamic Programming" (ICRA 2014), Algorithm 1. Each iteration splits
 //!   the variables into a *clamped* set (at a bound with the gradient pushing outward)
-//!   and a *free* set, takes a Newton step on the free subspace with the clamped
-//!   variables held, and runs a projected backtracking (Armijo) line search. It is
-//!   warm-startable and allocation-free after construction (one workspace for a given
-//!   `n`, reused across solves): on a sequence of slowly changing problems it typically
-//!   converges in one to three iterations.
+//!   and a *free* set, and takes a Newton step on the free subspace with the clamped
+//!   variables held. The step length comes from a projected search: where the paper
+//!   backtracks (Armijo) along `clamp(x + t d)`, this solver minimises the objective
+//!   exactly along that piecewise-linear arc (a piecewise quadratic in `t`, walked
+//!   breakpoint by breakpoint at O(n) each), which avoids the long runs of tiny
+//!   backtracked steps that the kinks of the arc cause on the tendon QPs. If the
+//!   Newton direction does not descend along its arc, the projected gradient is
+//!   searched instead. Warm-startable and allocation-free after construction (one
+//!   workspace for a given `n`, reused across solves).
 //! - [`solve_clarabel`]: the interior-point solver Clarabel on the same problem
 //!   (`A = [I; -I]`, `b = [ub; -lb]`, nonnegative cone). Slower, no warm start, but
 //!   independent: it is the oracle of the tests and can be selected instead.
 //!
 //! # Singular `P`
-//! `P` must be symmetric positive *semi*-definite. When the free block `P_ff` is
-//! singular (the tendon QP's `P` is 39x39 of rank <= 23) its Cholesky factorisation is
-//! taken of `P_ff + delta I` with `delta = reg * max(diag P_ff)` (`reg = 1e-13` by
-//! default: just above the rounding error of a factorisation of this size; raised
-//! a hundredfold at a time, at most 4 times, if the factorisation still fails). The
-//! regularisation enters only the *step* `d = -(P_ff + delta I)^{-1} g_f`, computed
-//! from the true gradient `g = Px + q`; the line search, the objective and the
-//! convergence test use the unmodified problem. The fixed points are therefore the KKT
-//! points of the original problem (the step acts as an iterative refinement of the
-//! regularised solve), and where the gradient has a component along a null direction
-//! of `P_ff` (objective linear along it) the long step runs into the bounds, as it
-//! should. For singular `P` the minimiser is not unique: any KKT point is a minimiser.
+//! `P` must be symmetric positive *semi*-definite. The free block (singular whenever
+//! more variables are free than the rank: the tendon QP's `P` is 39x39 of rank <= 23)
+//! is always factorised as `P_ff + delta I`, `delta = reg * max(diag P_ff)`
+//! (`reg = 1e-13` by default: just above the rounding error of a Cholesky
+//! factorisation of this size; raised a hundredfold at a time, at most 5 times, if
+//! the factorisation still fails). The regularisation enters only the *direction*
+//! `d = -(P_ff + delta I)^{-1} g_f`, computed from the true gradient `g = Px + q`; the
+//! step length (exact minimisation along the projected arc with the true `P`), the
+//! objective and the convergence test use the unmodified problem. The fixed points
+//! are therefore the KKT points of the original problem (the step acts as an
+//! iterative refinement of the regularised solve), and where the gradient has a
+//! component along a null direction of `P_ff` (objective linear along it) the long
+//! step runs into the bounds, as it should. For singular `P` the minimiser is not
+//! unique: any KKT point is a minimiser, and which one is returned depends on the
+//! warm start.
+//!
+//! Two additions to the paper's algorithm: a free variable at a bound whose Newton
+//! component points out of the box is clamped as well and the direction recomputed
+//! (up to 4 rounds per iteration), and the step length is the exact minimiser along
+//! the projected arc rather than a backtracking one. Together they bring the mean
+//! iteration count on warm-started MyoHand frames from about 9 to about 1.5.
 //!
 //! # Convergence and statuses
 //! The solver stops with [`Status::Converged`] when every variable is clamped or the
 //! largest free-gradient entry is below `grad_tol * max(|q|_inf, |Px|_inf)` (a scaled
 //! KKT test). It never returns an unflagged non-solution: a stop for any other reason
 //! has its own [`Status`], and `x` is then the best feasible point found.
+
+// dense numeric kernels: index loops over several arrays read best as such
+#![allow(clippy::needless_range_loop)]
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
@@ -47,8 +63,8 @@ pub enum Status {
     /// The iteration limit was reached before convergence.
     MaxIterations,
     /// Neither the Newton nor the projected-gradient direction gave a decrease while
-    /// the KKT test fails (e.g. `P` not positive semi-definite).
-    LineSearchFailed,
+    /// the KKT test fails, even loosely (e.g. `P` not positive semi-definite).
+    NoDescent,
     /// The free block could not be factorised even with the largest regularisation
     /// (`P` far from positive semi-definite).
     FactorizationFailed,
@@ -78,7 +94,7 @@ impl Status {
             Status::Converged => "converged",
             Status::Stalled => "stalled",
             Status::MaxIterations => "max_iterations",
-            Status::LineSearchFailed => "line_search_failed",
+            Status::NoDescent => "no_descent",
             Status::FactorizationFailed => "factorization_failed",
             Status::Unbounded => "unbounded",
             Status::NonFiniteInput => "non_finite_input",
@@ -138,6 +154,9 @@ impl std::str::FromStr for Solver {
     }
 }
 
+/// Rounds of clamping free variables that the Newton step would push out of the box.
+const MAX_BLOCK_ROUNDS: usize = 4;
+
 /// Tuning of [`BoxQp`]. The defaults suit problems of tens of variables in double
 /// precision.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -151,12 +170,6 @@ pub struct Settings {
     pub improve_tol: f64,
     /// Factor on `grad_tol` of the KKT test accepted when progress has stopped.
     pub loose_factor: f64,
-    /// Sufficient-decrease constant of the Armijo test.
-    pub armijo: f64,
-    /// Backtracking factor of the line search.
-    pub step_dec: f64,
-    /// Smallest step length tried (relative to the initial step).
-    pub min_step: f64,
     /// Regularisation of the free-block factorisation, relative to its largest
     /// diagonal entry (see the module documentation).
     pub reg: f64,
@@ -169,9 +182,6 @@ impl Default for Settings {
             grad_tol: 1e-10,
             improve_tol: 1e-15,
             loose_factor: 1e4,
-            armijo: 0.1,
-            step_dec: 0.5,
-            min_step: 1e-12,
             reg: 1e-13,
         }
     }
@@ -201,8 +211,20 @@ pub struct BoxQp {
     nfree: usize,
     /// Cholesky factor of the free block, row-major `nfree x nfree` (lower triangle).
     chol: Vec<f64>,
+    /// Reciprocals of the factor's diagonal.
+    inv_diag: Vec<f64>,
     /// Right-hand side / solution of the free-block solve.
     rhs: Vec<f64>,
+    // arc search: breakpoints, their order, the moving part of the direction, P times
+    // it, and the gradient along the arc
+    tbreak: Vec<f64>,
+    order: Vec<usize>,
+    /// The Newton trial point and `P` times it, kept while the gradient is tried.
+    xn: Vec<f64>,
+    pxn: Vec<f64>,
+    dm: Vec<f64>,
+    pdm: Vec<f64>,
+    gz: Vec<f64>,
 }
 
 impl BoxQp {
@@ -227,7 +249,15 @@ impl BoxQp {
             free_idx: vec![0; n],
             nfree: 0,
             chol: vec![0.0; n * n],
+            inv_diag: vec![0.0; n],
             rhs: vec![0.0; n],
+            tbreak: vec![0.0; n],
+            order: vec![0; n],
+            xn: vec![0.0; n],
+            pxn: vec![0.0; n],
+            dm: vec![0.0; n],
+            pdm: vec![0.0; n],
+            gz: vec![0.0; n],
         }
     }
 
@@ -305,7 +335,7 @@ impl BoxQp {
                 break if gmax <= s.loose_factor * s.grad_tol * g_scale {
                     Status::Stalled
                 } else {
-                    Status::LineSearchFailed
+                    Status::NoDescent
                 };
             }
             if iter >= s.max_iter {
@@ -313,67 +343,118 @@ impl BoxQp {
             }
             iter += 1;
 
-            // factorise the free block if the free set changed
-            if !self.factor_ok || self.clamped != self.factor_clamped {
-                if !self.factorize(p) {
-                    break Status::FactorizationFailed;
+            // Newton direction on the free subspace, d_f = -(P_ff + delta I)^{-1} g_f.
+            // A free variable at a bound (its gradient points inwards) whose Newton
+            // component points out of the box would stop the step at once: it is
+            // clamped too and the direction recomputed on the rest (a few rounds).
+            let mut rounds = 0;
+            let mut factor_failed = false;
+            loop {
+                if !self.factor_ok || self.clamped != self.factor_clamped {
+                    if !self.factorize(p) {
+                        factor_failed = true;
+                        break;
+                    }
+                    self.factor_clamped.copy_from_slice(&self.clamped);
+                    self.factor_ok = true;
                 }
-                self.factor_clamped.copy_from_slice(&self.clamped);
-                self.factor_ok = true;
+                let nf = self.nfree;
+                for k in 0..nf {
+                    self.rhs[k] = -self.grad[self.free_idx[k]];
+                }
+                chol_solve(
+                    &self.chol[..nf * nf],
+                    nf,
+                    &self.inv_diag[..nf],
+                    &mut self.rhs[..nf],
+                );
+                self.dir.fill(0.0);
+                for k in 0..nf {
+                    self.dir[self.free_idx[k]] = self.rhs[k];
+                }
+                if rounds >= MAX_BLOCK_ROUNDS {
+                    break;
+                }
+                let mut blocked = false;
+                for k in 0..nf {
+                    let i = self.free_idx[k];
+                    let d = self.dir[i];
+                    if (x[i] == lb[i] && d < 0.0) || (x[i] == ub[i] && d > 0.0) {
+                        self.clamped[i] = true;
+                        blocked = true;
+                    }
+                }
+                if !blocked {
+                    break;
+                }
+                rounds += 1;
+                let mut nf = 0;
+                for i in 0..n {
+                    if !self.clamped[i] {
+                        self.free_idx[nf] = i;
+                        nf += 1;
+                    }
+                }
+                self.nfree = nf;
+                if nf == 0 {
+                    self.dir.fill(0.0);
+                    break;
+                }
             }
-
-            // Newton direction on the free subspace: d_f = -(P_ff + delta I)^{-1} g_f
-            for k in 0..nfree {
-                self.rhs[k] = -self.grad[self.free_idx[k]];
-            }
-            chol_solve(&self.chol[..nfree * nfree], nfree, &mut self.rhs[..nfree]);
-            self.dir.fill(0.0);
-            for k in 0..nfree {
-                self.dir[self.free_idx[k]] = self.rhs[k];
-            }
-            if !self.dir.iter().all(|d| d.is_finite()) {
+            if factor_failed || !self.dir.iter().all(|d| d.is_finite()) {
                 break Status::FactorizationFailed;
             }
             if self.unbounded_ray(p, lb, ub) {
                 break Status::Unbounded;
             }
-            let mut accepted = self.line_search(p, lb, ub, x, 1.0);
-            if !accepted {
-                // projected gradient direction: always a descent direction for small
-                // steps, since free variables at a bound have an inward gradient
-                self.dir.fill(0.0);
-                for k in 0..nfree {
-                    let i = self.free_idx[k];
-                    self.dir[i] = -self.grad[i];
+            // exact search along the projected arc clamp(x + t d); if the Newton
+            // direction does not make progress, the projected gradient (steepest
+            // descent on the gradient-free variables: a descent direction, since free
+            // variables at a bound have an inward gradient)
+            let mut progress = match self.arc_search(p, lb, ub, x) {
+                Arc::Step => self.decrease(q, x),
+                Arc::NoDescent => None,
+                Arc::Unbounded => break Status::Unbounded,
+            };
+            if !progress.is_some_and(|(dec, scale)| dec > s.improve_tol * scale) {
+                if progress.is_some() {
+                    // keep the Newton point in case the gradient does no better
+                    self.xn.copy_from_slice(&self.xt);
+                    self.pxn.copy_from_slice(&self.pxt);
                 }
-                let step0 = self.gradient_step(p, lb, ub, x);
-                accepted =
-                    step0 > 0.0 && step0.is_finite() && self.line_search(p, lb, ub, x, step0);
-                if !accepted && step0.is_infinite() {
-                    break Status::Unbounded;
+                for i in 0..n {
+                    let g = self.grad[i];
+                    let c = (x[i] == lb[i] && g > 0.0) || (x[i] == ub[i] && g < 0.0);
+                    self.dir[i] = if c { 0.0 } else { -g };
                 }
+                let by_gradient = match self.arc_search(p, lb, ub, x) {
+                    Arc::Step => self.decrease(q, x),
+                    Arc::NoDescent => None,
+                    Arc::Unbounded => break Status::Unbounded,
+                };
+                match (by_gradient, progress) {
+                    (Some((dg, _)), Some((dn, _))) if dg <= dn => {
+                        std::mem::swap(&mut self.xt, &mut self.xn);
+                        std::mem::swap(&mut self.pxt, &mut self.pxn);
+                    }
+                    (None, Some(_)) => {
+                        std::mem::swap(&mut self.xt, &mut self.xn);
+                        std::mem::swap(&mut self.pxt, &mut self.pxn);
+                    }
+                    _ => progress = by_gradient,
+                }
+                // neither direction makes real progress: stop after this step
+                no_progress = !progress.is_some_and(|(dec, scale)| dec > s.improve_tol * scale);
             }
-            if !accepted {
+            let Some(_) = progress else {
                 no_progress = true;
                 continue;
-            }
-            // the line search left the accepted point in xt / pxt
-            let mut decrease = 0.0;
-            let mut fscale = 0.0;
-            for i in 0..n {
-                let dx = self.xt[i] - x[i];
-                // f(xt) - f(x) = g'dx + 1/2 dx' P dx, with P dx = pxt - px
-                decrease -= dx * (self.grad[i] + 0.5 * (self.pxt[i] - self.px[i]));
-                fscale += (q[i] * self.xt[i]).abs() + 0.5 * (self.xt[i] * self.pxt[i]).abs();
+            };
+            if self.xt.iter().any(|v| !v.is_finite()) {
+                break Status::Unbounded;
             }
             x.copy_from_slice(&self.xt);
             std::mem::swap(&mut self.px, &mut self.pxt);
-            if x.iter().any(|v| !v.is_finite()) || !fscale.is_finite() {
-                break Status::Unbounded;
-            }
-            if decrease <= s.improve_tol * fscale {
-                no_progress = true;
-            }
         };
         Info {
             status,
@@ -382,42 +463,35 @@ impl BoxQp {
         }
     }
 
-    /// Cholesky factorisation of the free block into `self.chol`: first of `P_ff`
-    /// itself, accepted if every pivot exceeds `reg * max(diag P_ff)` (then the Newton
-    /// step is exact); otherwise of `P_ff + delta I`, `delta = reg * max(diag P_ff)`,
-    /// raised a hundredfold at a time if that fails too. Sets `self.delta`.
+    /// Cholesky factorisation of the free block into `self.chol`, of
+    /// `P_ff + delta I` with `delta = reg * max(diag P_ff)` (raised a hundredfold at
+    /// a time, at most 5 times, if that fails). Sets `self.delta`.
     fn factorize(&mut self, p: &[f64]) -> bool {
         let n = self.n;
         let nf = self.nfree;
         let mut maxdiag: f64 = 0.0;
-        for k in 0..nf {
-            let i = self.free_idx[k];
+        for a in 0..nf {
+            let i = self.free_idx[a];
             maxdiag = maxdiag.max(p[i * n + i].abs());
         }
         // a zero free block (linear objective on it): any positive delta makes the
         // step long enough to reach the bounds
         let base = if maxdiag > 0.0 { maxdiag } else { 1.0 };
-        let threshold = self.settings.reg * base;
-        let mut delta = 0.0;
-        for attempt in 0..6 {
+        let mut delta = self.settings.reg * base;
+        for _ in 0..6 {
             for a in 0..nf {
                 let i = self.free_idx[a];
+                let row = &p[i * n..(i + 1) * n];
                 for b in 0..=a {
-                    let j = self.free_idx[b];
-                    self.chol[a * nf + b] = p[i * n + j];
+                    self.chol[a * nf + b] = row[self.free_idx[b]];
                 }
                 self.chol[a * nf + a] += delta;
             }
-            let min_pivot = if attempt == 0 { threshold } else { 0.0 };
-            if chol_factor(&mut self.chol[..nf * nf], nf, min_pivot) {
+            if chol_factor(&mut self.chol[..nf * nf], nf, &mut self.inv_diag[..nf], 0.0).is_some() {
                 self.delta = delta;
                 return true;
             }
-            delta = if attempt == 0 {
-                threshold
-            } else {
-                100.0 * delta
-            };
+            delta *= 100.0;
         }
         false
     }
@@ -455,66 +529,117 @@ impl BoxQp {
         gu < 0.0 && curv <= 1e3 * self.delta * uu
     }
 
-    /// Initial step along the projected-gradient direction in `self.dir`: the exact
-    /// minimiser along the ray if it has curvature, else the longest distance to a
-    /// bound (infinite if there is none: the problem is unbounded).
-    fn gradient_step(&mut self, p: &[f64], lb: &[f64], ub: &[f64], x: &[f64]) -> f64 {
-        matvec(p, &self.dir, &mut self.pxt);
-        let gg: f64 = self.dir.iter().map(|d| d * d).sum();
-        let curv: f64 = self.dir.iter().zip(&self.pxt).map(|(d, pd)| d * pd).sum();
-        if curv > 0.0 {
-            return gg / curv;
-        }
-        let mut tmax: f64 = 0.0;
+    /// Decrease of the objective from `x` to `self.xt` (with `P xt` in `self.pxt`),
+    /// computed as `-(g'dx + 1/2 dx'P dx)` without cancellation between objective
+    /// values, and the magnitude of the objective's terms at `xt`; `None` if the
+    /// objective does not decrease.
+    fn decrease(&self, q: &[f64], x: &[f64]) -> Option<(f64, f64)> {
+        let mut dec = 0.0;
+        let mut scale = 0.0;
         for i in 0..self.n {
+            let dx = self.xt[i] - x[i];
+            dec -= dx * (self.grad[i] + 0.5 * (self.pxt[i] - self.px[i]));
+            scale += (q[i] * self.xt[i]).abs() + 0.5 * (self.xt[i] * self.pxt[i]).abs();
+        }
+        (dec > 0.0 && dec.is_finite() && scale.is_finite()).then_some((dec, scale))
+    }
+
+    /// Minimises the objective along the projected arc `x(t) = clamp(x + t d)`,
+    /// `t >= 0`, `d = self.dir`: the arc is a chain of straight segments between the
+    /// breakpoints at which coordinates reach their bounds, on each of which the
+    /// objective is a quadratic in `t`. Walks the segments in order, keeping the
+    /// gradient and `P d_moving` up to date in O(n) per breakpoint, and stops at the
+    /// first local minimiser. Writes it to `self.xt` and `P xt` to `self.pxt`.
+    fn arc_search(&mut self, p: &[f64], lb: &[f64], ub: &[f64], x: &[f64]) -> Arc {
+        let n = self.n;
+        let mut nb = 0;
+        for i in 0..n {
             let d = self.dir[i];
-            let t = if d > 0.0 {
+            let tb = if d > 0.0 {
                 (ub[i] - x[i]) / d
             } else if d < 0.0 {
                 (lb[i] - x[i]) / d
             } else {
-                continue;
+                f64::INFINITY
             };
-            tmax = tmax.max(t);
+            self.tbreak[i] = tb;
+            if d != 0.0 && tb > 0.0 {
+                self.dm[i] = d;
+                if tb < f64::INFINITY {
+                    self.order[nb] = i;
+                    nb += 1;
+                }
+            } else {
+                self.dm[i] = 0.0;
+            }
         }
-        tmax
-    }
-
-    /// Projected backtracking line search along `self.dir` from step `step0`:
-    /// accepts the first `xt = clamp(x + t d)` with `g'(xt - x) < 0` and
-    /// `f(xt) - f(x) <= armijo * g'(xt - x)`. The decrease is evaluated as
-    /// `g'dx + 1/2 dx'P dx` (no cancellation between large objective values).
-    fn line_search(&mut self, p: &[f64], lb: &[f64], ub: &[f64], x: &[f64], step0: f64) -> bool {
-        let s = self.settings;
-        let n = self.n;
-        let mut t = step0;
-        while t >= s.min_step * step0 {
-            let mut gdx = 0.0;
+        let tbreak = &self.tbreak;
+        self.order[..nb].sort_unstable_by(|&a, &b| tbreak[a].total_cmp(&tbreak[b]));
+        matvec(p, &self.dm, &mut self.pdm);
+        self.gz.copy_from_slice(&self.grad);
+        let mut t = 0.0;
+        let mut next = 0;
+        let tstar = loop {
+            let slope = dot(&self.gz, &self.dm);
+            let curv = dot(&self.dm, &self.pdm);
+            let t_next = if next < nb {
+                self.tbreak[self.order[next]]
+            } else {
+                f64::INFINITY
+            };
+            if slope >= 0.0 || slope.is_nan() {
+                break t;
+            }
+            if curv > 0.0 {
+                let step = -slope / curv;
+                if t + step <= t_next {
+                    break t + step;
+                }
+            } else if t_next == f64::INFINITY {
+                return Arc::Unbounded;
+            }
+            // on to the next breakpoint, where the coordinates reaching it stop
+            let ds = t_next - t;
             for i in 0..n {
-                self.xt[i] = (x[i] + t * self.dir[i]).clamp(lb[i], ub[i]);
-                gdx += self.grad[i] * (self.xt[i] - x[i]);
+                self.gz[i] += ds * self.pdm[i];
             }
-            if gdx < 0.0 && gdx.is_finite() {
-                // P xt = P x + P dx: compute P xt directly (it is reused as the next P x)
-                matvec(p, &self.xt, &mut self.pxt);
-                let mut quad = 0.0;
-                for i in 0..n {
-                    quad += (self.xt[i] - x[i]) * (self.pxt[i] - self.px[i]);
+            t = t_next;
+            while next < nb && self.tbreak[self.order[next]] <= t {
+                let i = self.order[next];
+                let di = self.dm[i];
+                self.dm[i] = 0.0;
+                // P is symmetric: its column i is its row i
+                let row = &p[i * n..(i + 1) * n];
+                for (pd, r) in self.pdm.iter_mut().zip(row) {
+                    *pd -= di * r;
                 }
-                let change = gdx + 0.5 * quad;
-                if change <= s.armijo * gdx {
-                    return true;
-                }
+                next += 1;
             }
-            t *= s.step_dec;
+        };
+        if tstar <= 0.0 || !tstar.is_finite() {
+            return Arc::NoDescent;
         }
-        false
+        for i in 0..n {
+            self.xt[i] = (x[i] + tstar * self.dir[i]).clamp(lb[i], ub[i]);
+        }
+        matvec(p, &self.xt, &mut self.pxt);
+        Arc::Step
     }
+}
+
+/// Outcome of [`BoxQp::arc_search`].
+enum Arc {
+    /// A point with a lower model objective is in `xt`.
+    Step,
+    /// The direction does not descend along the arc.
+    NoDescent,
+    /// The objective decreases without bound along the arc.
+    Unbounded,
 }
 
 /// Shared input checks: NaN / infinite data, NaN or crossed bounds.
 fn check_problem(p: &[f64], q: &[f64], lb: &[f64], ub: &[f64]) -> Option<Status> {
-    if p.iter().chain(q).any(|v| !v.is_finite()) {
+    if !all_finite(p) || !all_finite(q) {
         return Some(Status::NonFiniteInput);
     }
     if lb.iter().chain(ub).any(|v| v.is_nan()) {
@@ -530,8 +655,54 @@ fn check_problem(p: &[f64], q: &[f64], lb: &[f64], ub: &[f64]) -> Option<Status>
     None
 }
 
+/// True if no entry is infinite or NaN (`x * 0` is 0 exactly for finite `x`, NaN
+/// otherwise; summed in four lanes so that the loop vectorises).
+fn all_finite(v: &[f64]) -> bool {
+    let mut acc = [0.0f64; 4];
+    let mut c = v.chunks_exact(4);
+    for x in &mut c {
+        for k in 0..4 {
+            acc[k] += x[k] * 0.0;
+        }
+    }
+    let tail: f64 = c.remainder().iter().map(|x| x * 0.0).sum();
+    (acc[0] + acc[1] + acc[2] + acc[3] + tail) == 0.0
+}
+
+/// Largest absolute entry (of finite data), in four lanes.
 fn inf_norm(v: &[f64]) -> f64 {
-    v.iter().fold(0.0, |m: f64, x| m.max(x.abs()))
+    let mut m = [0.0f64; 4];
+    let mut c = v.chunks_exact(4);
+    for x in &mut c {
+        for k in 0..4 {
+            let a = x[k].abs();
+            m[k] = if a > m[k] { a } else { m[k] };
+        }
+    }
+    let tail = c.remainder().iter().fold(0.0f64, |a, x| a.max(x.abs()));
+    m[0].max(m[1]).max(m[2]).max(m[3]).max(tail)
+}
+
+/// Dot product with four independent partial sums (the additions of one running
+/// sum would wait on each other: this is the hot kernel of the solver).
+#[inline]
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let mut ca = a.chunks_exact(4);
+    let mut cb = b.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        acc[0] += x[0] * y[0];
+        acc[1] += x[1] * y[1];
+        acc[2] += x[2] * y[2];
+        acc[3] += x[3] * y[3];
+    }
+    let mut tail = 0.0;
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        tail += x * y;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 /// `y = A x` for a row-major square `A`.
@@ -539,7 +710,7 @@ fn matvec(a: &[f64], x: &[f64], y: &mut [f64]) {
     let n = x.len();
     for (i, yi) in y.iter_mut().enumerate() {
         let row = &a[i * n..(i + 1) * n];
-        *yi = row.iter().zip(x).map(|(r, v)| r * v).sum();
+        *yi = dot(row, x);
     }
 }
 
@@ -557,52 +728,68 @@ pub fn objective(p: &[f64], q: &[f64], x: &[f64]) -> f64 {
     let mut f = 0.0;
     for i in 0..n {
         let row = &p[i * n..(i + 1) * n];
-        let pxi: f64 = row.iter().zip(x).map(|(r, v)| r * v).sum();
+        let pxi = dot(row, x);
         f += x[i] * (q[i] + 0.5 * pxi);
     }
     f
 }
 
-/// In-place Cholesky `A = L L'` of a row-major `n x n` matrix whose lower triangle is
-/// set; `L` overwrites the lower triangle. False if a pivot (of `A`'s Schur
-/// complements, i.e. `L_jj^2`) is not above `min_pivot`, or not positive.
-fn chol_factor(a: &mut [f64], n: usize, min_pivot: f64) -> bool {
+/// In-place Cholesky `A + E = L L'` of a row-major `n x n` matrix whose lower
+/// triangle is set; `L` overwrites the lower triangle, and `inv_diag` (n entries)
+/// receives the reciprocals `1 / L_jj` (multiplications instead of divisions in the
+/// hot loops). A pivot (Schur complement diagonal, `L_jj^2`) not above `min_pivot`
+/// is replaced by `min_pivot` (`E` is diagonal, zero elsewhere); a zero `min_pivot`
+/// makes that a failure instead. Returns the number of replaced pivots, or `None` on
+/// failure or non-finite data.
+fn chol_factor(a: &mut [f64], n: usize, inv_diag: &mut [f64], min_pivot: f64) -> Option<usize> {
+    let mut replaced = 0;
     for j in 0..n {
         let (head, tail) = a.split_at_mut(j * n);
         let rowj = &mut tail[..n];
         // finish row j of L (entries k < j), using rows of L above it
         for k in 0..j {
             let rowk = &head[k * n..k * n + k];
-            let dot: f64 = rowk.iter().zip(&rowj[..k]).map(|(u, v)| u * v).sum();
-            rowj[k] = (rowj[k] - dot) / head[k * n + k];
+            let s = dot(rowk, &rowj[..k]);
+            rowj[k] = (rowj[k] - s) * inv_diag[k];
         }
-        let d = rowj[j] - rowj[..j].iter().map(|v| v * v).sum::<f64>();
-        if !(d > min_pivot && d > 0.0) || !d.is_finite() {
-            return false;
+        let mut d = rowj[j] - dot(&rowj[..j], &rowj[..j]);
+        if !d.is_finite() {
+            return None;
+        }
+        if d <= min_pivot {
+            if min_pivot <= 0.0 {
+                return None;
+            }
+            d = min_pivot;
+            replaced += 1;
         }
         rowj[j] = d.sqrt();
+        inv_diag[j] = 1.0 / rowj[j];
     }
-    true
+    Some(replaced)
 }
 
-/// Solves `L L' y = b` in place, `L` from [`chol_factor`].
-fn chol_solve(l: &[f64], n: usize, b: &mut [f64]) {
+/// Solves `L L' y = b` in place, `L` and `inv_diag` from [`chol_factor`].
+fn chol_solve(l: &[f64], n: usize, inv_diag: &[f64], b: &mut [f64]) {
     for i in 0..n {
         let row = &l[i * n..i * n + i];
-        let dot: f64 = row.iter().zip(&b[..i]).map(|(u, v)| u * v).sum();
-        b[i] = (b[i] - dot) / l[i * n + i];
+        let s = dot(row, &b[..i]);
+        b[i] = (b[i] - s) * inv_diag[i];
     }
     for i in (0..n).rev() {
-        let mut s = b[i];
-        for k in i + 1..n {
-            s -= l[k * n + i] * b[k];
+        let bi = b[i] * inv_diag[i];
+        b[i] = bi;
+        // eliminate column i of L' from the rows above
+        let row = &l[i * n..i * n + i];
+        for (bk, lik) in b[..i].iter_mut().zip(row) {
+            *bk -= lik * bi;
         }
-        b[i] = s / l[i * n + i];
     }
 }
 
 /// Solves the same box QP with Clarabel (`verbose = false`, tolerances tightened to
-/// 1e-10). The rows of infinite bounds are left out. The solution is clamped into the
+/// 1e-10, the objective scaled by `1 / max(|P|_max, |q|_inf)` so that they act as
+/// relative ones). The rows of infinite bounds are left out. The solution is clamped into the
 /// bounds (the interior-point iterate can miss them by its tolerance) and written into
 /// `x`; the iteration count is Clarabel's. `x` is not read (no warm start).
 pub fn solve_clarabel(p: &[f64], q: &[f64], lb: &[f64], ub: &[f64], x: &mut [f64]) -> Info {
@@ -628,6 +815,16 @@ pub fn solve_clarabel(p: &[f64], q: &[f64], lb: &[f64], ub: &[f64], x: &mut [f64
         }
         colptr.push(rowval.len());
     }
+    // scale the objective to O(1) data: Clarabel's gap tolerances are partly absolute,
+    // and the tendon QPs have objectives of order 1e-6
+    let scale = inf_norm(p).max(inf_norm(q));
+    let scale = if scale > 0.0 && scale.is_finite() {
+        1.0 / scale
+    } else {
+        1.0
+    };
+    nzval.iter_mut().for_each(|v| *v *= scale);
+    let qs: Vec<f64> = q.iter().map(|v| v * scale).collect();
     let pm = CscMatrix::new(n, n, colptr, rowval, nzval);
     // A: one row +x_i <= ub_i per finite ub, one row -x_i <= -lb_i per finite lb
     let mut rows_ub = Vec::new();
@@ -668,7 +865,7 @@ pub fn solve_clarabel(p: &[f64], q: &[f64], lb: &[f64], ub: &[f64], x: &mut [f64
         tol_feas: 1e-10,
         ..DefaultSettings::default()
     };
-    let mut solver = match DefaultSolver::new(&pm, q, &am, &b, &cones, settings) {
+    let mut solver = match DefaultSolver::new(&pm, &qs, &am, &b, &cones, settings) {
         Ok(s) => s,
         Err(_) => return Info::rejected(Status::SolverFailed),
     };
@@ -1027,19 +1224,25 @@ mod tests {
         let n = 6;
         let (p, _) = gram(&mut rng, n, n, 1.0);
         let mut l = p.clone();
-        assert!(chol_factor(&mut l, n, 0.0));
+        let mut inv = vec![0.0; n];
+        assert_eq!(chol_factor(&mut l, n, &mut inv, 0.0), Some(0));
         let b: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
         let mut y = b.clone();
-        chol_solve(&l, n, &mut y);
+        chol_solve(&l, n, &inv, &mut y);
         let mut py = vec![0.0; n];
         matvec(&p, &y, &mut py);
         for i in 0..n {
             assert!((py[i] - b[i]).abs() < 1e-10);
         }
         let mut bad = vec![1.0, 2.0, 2.0, 1.0];
-        assert!(!chol_factor(&mut bad, 2, 0.0));
+        assert_eq!(chol_factor(&mut bad.clone(), 2, &mut inv, 0.0), None);
+        // an indefinite or singular pivot is replaced when a floor is given
+        assert_eq!(chol_factor(&mut bad, 2, &mut inv, 1e-13), Some(1));
         let mut tiny = vec![1.0, 0.0, 0.0, 1e-14];
-        assert!(!chol_factor(&mut tiny, 2, 1e-13));
+        assert_eq!(chol_factor(&mut tiny, 2, &mut inv, 1e-13), Some(1));
+        assert_eq!(tiny[3], 1e-13f64.sqrt());
+        let mut nan = vec![f64::NAN, 0.0, 0.0, 1.0];
+        assert_eq!(chol_factor(&mut nan, 2, &mut inv, 1e-13), None);
     }
 
     impl BoxQp {

@@ -14,7 +14,8 @@
 //! - normalised length `L = range0 + (len - lengthrange0) / L0`,
 //!   normalised velocity `V = vel / (L0 * vmax)`;
 //! - peak force `F0 = force`, or `scale / acc0` when `force < 0`;
-//! - `gain = -F0 * FL(L) * FV(V)`, `bias = -F0 * FP(L)`;
+//! - `gain = -F0 * FL(L) * FV(V)`, `bias = -F0 * FP(L)` (the curves are described at
+//!   their functions below);
 //! - activation dynamics `actdot = (ctrl - act) / tau`, `ctrl` clamped to [0, 1],
 //!   `tau` from the activation and deactivation time constants scaled by the
 //!   (clamped) activation, switched hard on the sign of `ctrl - act`
@@ -81,8 +82,11 @@ fn velocity_curve(v: f64, fvmax: f64) -> f64 {
     }
 }
 
-/// Passive force-length curve: 0 up to `L = 1`, a cubic up to `fpmax/4` at the middle
-/// `b` of `[1, lmax]`, then linear with the cubic's slope at `b`.
+/// Passive force-length curve: 0 up to `L = 1`, a parabola up to `fpmax/2` at the
+/// middle `b` of `[1, lmax]`, then linear with the parabola's slope at `b` (so that
+/// `FP(lmax) = 1.5 fpmax`). This is the curve of MuJoCo 3.x's engine (checked against
+/// `mju_muscleBias` of mujoco 3.17 by the tests); some older plots of the model show a
+/// cubic first piece instead.
 #[inline]
 fn passive_length(l: f64, lmax: f64, fpmax: f64) -> f64 {
     let b = 0.5 * (1.0 + lmax);
@@ -90,10 +94,10 @@ fn passive_length(l: f64, lmax: f64, fpmax: f64) -> f64 {
         0.0
     } else if l <= b {
         let x = (l - 1.0) / (b - 1.0).max(MINVAL);
-        0.25 * fpmax * x * x * x
+        fpmax * 0.5 * x * x
     } else {
         let x = (l - b) / (b - 1.0).max(MINVAL);
-        0.25 * fpmax * (1.0 + 3.0 * x)
+        fpmax * (0.5 + x)
     }
 }
 
@@ -363,8 +367,16 @@ mod tests {
         // force < 0: F0 = scale / acc0
         let mut prm = MYO;
         prm[2] = -1.0;
+        // at the middle b = 1.3 of [1, lmax]: FP = fpmax / 2; at lmax: 1.5 fpmax
         let b = bias_scalar(len_for(1.3), lr, 4.0, &prm);
-        assert!((b - (-(200.0 / 4.0) * 0.25 * 1.3)).abs() < 1e-12);
+        assert!((b - (-(200.0 / 4.0) * 0.5 * 1.3)).abs() < 1e-12);
+        let b = bias_scalar(len_for(1.6), lr, 4.0, &prm);
+        assert!((b - (-(200.0 / 4.0) * 1.5 * 1.3)).abs() < 1e-12);
+        // continuous and C1 at b
+        let f = |l: f64| bias_scalar(len_for(l), lr, 4.0, &prm);
+        assert!((f(1.3 - 1e-9) - f(1.3 + 1e-9)).abs() < 1e-6);
+        let slope = |l: f64| (f(l + 1e-7) - f(l - 1e-7)) / 2e-7;
+        assert!((slope(1.3 - 1e-5) - slope(1.3 + 1e-5)).abs() < 1e-2 * slope(1.3 + 1e-5).abs());
         assert_eq!(bias_scalar(len_for(0.9), lr, 4.0, &prm), 0.0);
     }
 

@@ -30,6 +30,9 @@
 //! The stepper keeps every workspace, and the previous frame's `x` as the warm start of
 //! the next solve.
 
+// dense numeric kernels: index loops over several arrays read best as such
+#![allow(clippy::needless_range_loop)]
+
 use crate::boxqp::{self, BoxQp, Info, Solver, Status};
 use crate::muscle::{self, NDYN, NPRM};
 
@@ -92,7 +95,7 @@ impl MuscleParams {
         if !finite {
             return err("muscle parameters must be finite".into());
         }
-        if let Some(i) = dynprm.iter().position(|d| !(d[2] > 0.0)) {
+        if let Some(i) = dynprm.iter().position(|d| d[2].is_nan() || d[2] <= 0.0) {
             return err(format!(
                 "dynprm[{i}, 2] (tausmooth) = {} must be > 0: the tendon QP linearises \
                  MuJoCo's smooth activation switch (the paper sets 5)",
@@ -118,6 +121,17 @@ impl MuscleParams {
     pub fn nu(&self) -> usize {
         self.acc0.len()
     }
+}
+
+/// The QP of the last frame: `P` (nu x nu row-major), `q`, `lb`, `ub`, and the
+/// solution `x` (the next frame's warm start).
+#[derive(Debug, Clone, Copy)]
+pub struct LastQp<'a> {
+    pub p: &'a [f64],
+    pub q: &'a [f64],
+    pub lb: &'a [f64],
+    pub ub: &'a [f64],
+    pub x: &'a [f64],
 }
 
 /// What one step reports besides its outputs.
@@ -153,6 +167,10 @@ pub struct TendonStepper {
     q: Vec<f64>,
     lb: Vec<f64>,
     ub: Vec<f64>,
+    /// The moment matrix by joint (compressed columns), sized for the last nv.
+    col_ptr: Vec<usize>,
+    col_idx: Vec<usize>,
+    col_val: Vec<f64>,
 }
 
 impl TendonStepper {
@@ -188,6 +206,9 @@ impl TendonStepper {
             q: vec![0.0; nu],
             lb: vec![0.0; nu],
             ub: vec![0.0; nu],
+            col_ptr: Vec::new(),
+            col_idx: Vec::new(),
+            col_val: Vec::new(),
         })
     }
 
@@ -222,9 +243,15 @@ impl TendonStepper {
         self.x.fill(0.0);
     }
 
-    /// The last frame's QP (for inspection and tests): `(P, q, lb, ub, x)`.
-    pub fn last_qp(&self) -> (&[f64], &[f64], &[f64], &[f64], &[f64]) {
-        (&self.p, &self.q, &self.lb, &self.ub, &self.x)
+    /// The last frame's QP and its solution (for inspection and tests).
+    pub fn last_qp(&self) -> LastQp<'_> {
+        LastQp {
+            p: &self.p,
+            q: &self.q,
+            lb: &self.lb,
+            ub: &self.ub,
+            x: &self.x,
+        }
     }
 
     /// One frame. `qfrc` has nv entries, `moment` nu x nv (row-major), the others nu.
@@ -265,6 +292,9 @@ impl TendonStepper {
         }
         if self.k.len() != nv {
             self.k.resize(nv, 0.0);
+            self.col_ptr.resize(nv + 1, 0);
+            self.col_idx.resize(nu * nv, 0);
+            self.col_val.resize(nu * nv, 0.0);
         }
         let finite = qfrc
             .iter()
@@ -392,15 +422,42 @@ impl TendonStepper {
                 *kj += m * f;
             }
         }
-        // P = 2 moment moment' + effort I, q = 2 moment k
+        // q = 2 moment k
         for i in 0..nu {
             let ri = &moment[i * nv..(i + 1) * nv];
-            self.q[i] = 2.0 * ri.iter().zip(&self.k).map(|(m, k)| m * k).sum::<f64>();
-            for j in 0..=i {
-                let rj = &moment[j * nv..(j + 1) * nv];
-                let v = 2.0 * ri.iter().zip(rj).map(|(a, b)| a * b).sum::<f64>();
-                self.p[i * nu + j] = v;
-                self.p[j * nu + i] = v;
+            self.q[i] = 2.0 * boxqp::dot(ri, &self.k);
+        }
+        // P = 2 moment moment' + effort I, summed joint by joint over the muscles
+        // that span the joint (a muscle crosses few joints: the moment matrix is
+        // mostly zeros)
+        self.col_ptr[0] = 0;
+        let mut nnz = 0;
+        for j in 0..nv {
+            for i in 0..nu {
+                let v = moment[i * nv + j];
+                if v != 0.0 {
+                    self.col_idx[nnz] = i;
+                    self.col_val[nnz] = v;
+                    nnz += 1;
+                }
+            }
+            self.col_ptr[j + 1] = nnz;
+        }
+        self.p.fill(0.0);
+        for j in 0..nv {
+            let (start, end) = (self.col_ptr[j], self.col_ptr[j + 1]);
+            for a in start..end {
+                let (i, vi) = (self.col_idx[a], 2.0 * self.col_val[a]);
+                let row = &mut self.p[i * nu..(i + 1) * nu];
+                for b in start..=a {
+                    // col_idx ascending within a joint: the lower triangle (i >= l)
+                    row[self.col_idx[b]] += vi * self.col_val[b];
+                }
+            }
+        }
+        for i in 0..nu {
+            for l in 0..i {
+                self.p[l * nu + i] = self.p[i * nu + l];
             }
             self.p[i * nu + i] += self.effort;
         }
@@ -521,6 +578,7 @@ mod tests {
     /// A sparse-ish random moment matrix (each muscle acts on a few joints), lengths
     /// inside the length range, activations in [0, 1], and a qfrc that some
     /// activation pattern could produce.
+    #[allow(clippy::type_complexity)]
     fn frame(
         rng: &mut Rng,
         pr: &MuscleParams,
@@ -556,7 +614,7 @@ mod tests {
             .step(&qfrc, &moment, &length, &velocity, &act, &mut ctrl, &mut an)
             .unwrap();
         assert_eq!(info.status, Status::Converged);
-        let (p, q, lb, ub, x) = st.last_qp();
+        let LastQp { p, q, lb, ub, x } = st.last_qp();
         // recompute independently, naively
         let dt = 0.002;
         let mut gain = vec![0.0; NU];
@@ -637,7 +695,7 @@ mod tests {
                 .unwrap();
             assert_eq!(i1.status, Status::Converged);
             assert!(i2.status.is_ok());
-            let (p, q, _, _, x) = newton.last_qp();
+            let LastQp { p, q, x, .. } = newton.last_qp();
             assert!((objective(p, q, x) - i1.objective).abs() < 1e-12);
             let scale = i1.objective.abs().max(i2.objective.abs());
             assert!(

@@ -59,9 +59,7 @@ fn rows<const K: usize>(
         )));
     }
     let v = a.as_array();
-    Ok((0..n)
-        .map(|i| std::array::from_fn(|j| v[[i, j]]))
-        .collect())
+    Ok((0..n).map(|i| std::array::from_fn(|j| v[[i, j]])).collect())
 }
 
 fn flat<const K: usize>(r: &[[f64; K]]) -> Vec<f64> {

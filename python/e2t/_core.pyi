@@ -1,0 +1,190 @@
+"""Type stubs of the compiled module e2t._core."""
+
+from typing import final
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+# each section below extends __all__ with the names it declares
+__all__ = ["__version__"]
+
+# --- qp/muscle (begin)
+# MuJoCo's muscle functions vectorised over muscles, the box-QP solvers and the
+# per-frame tendon step (e2t-core's muscle, boxqp and tendon modules). Inputs are
+# anything numpy converts to float64; outputs are float64 arrays. Shape mismatches
+# raise ValueError.
+
+__all__ += [
+    "TendonStepper",
+    "boxqp_solve",
+    "muscle_bias",
+    "muscle_dynamics",
+    "muscle_gain",
+    "next_activation",
+]
+
+_F = npt.ArrayLike
+_A = npt.NDArray[np.float64]
+
+def muscle_gain(length: _F, velocity: _F, lengthrange: _F, acc0: _F, gainprm: _F) -> _A:
+    """Per-muscle ``mju_muscleGain``: length, velocity, acc0 (n,), lengthrange (n, 2),
+    gainprm (n, >=9; the first 9 columns are used)."""
+
+def muscle_bias(length: _F, lengthrange: _F, acc0: _F, biasprm: _F) -> _A:
+    """Per-muscle ``mju_muscleBias``; biasprm (n, >=9)."""
+
+def muscle_dynamics(ctrl: _F, act: _F, dynprm: _F) -> _A:
+    """Per-muscle ``mju_muscleDynamics``; dynprm (n, >=3) = (tau_act, tau_deact, tausmooth)."""
+
+def next_activation(
+    ctrl: _F, act: _F, dynprm: _F, dt: float, actrange: _F | None = None
+) -> _A:
+    """``act + dt * mju_muscleDynamics(ctrl, act, dynprm)`` (mj_step's Euler update),
+    clamped to ``actrange`` (n, 2) when given, as MuJoCo does for actlimited actuators."""
+
+def boxqp_solve(
+    p: _F,
+    q: _F,
+    lb: _F,
+    ub: _F,
+    x0: _F | None = None,
+    solver: str = "newton",
+) -> tuple[_A, str, int]:
+    """Solve ``min 1/2 x'Px + q'x`` s.t. ``lb <= x <= ub`` (P symmetric PSD, bounds may be
+    infinite). ``solver`` is "newton" (projected Newton, warm-started from ``x0``
+    clamped into the bounds) or "clarabel". Returns ``(x, status, iterations)``;
+    status is one of "converged", "stalled" (near-optimal), "max_iterations",
+    "no_descent", "factorization_failed", "unbounded", "non_finite_input",
+    "invalid_bounds", "dimension_mismatch", "solver_failed"."""
+
+@final
+class TendonStepper:
+    """The per-frame tendon QP of the emg2tendon paper with its warm start.
+
+    lengthrange (nu, 2), acc0 (nu,), gainprm and biasprm (nu, >=9), dynprm (nu, >=3)
+    with tausmooth > 0; dt the model time step; solver "newton" or "clarabel";
+    effort >= 0 adds ``effort * I`` to P (a Tikhonov term making the minimiser unique).
+    """
+
+    def __new__(
+        cls,
+        lengthrange: _F,
+        acc0: _F,
+        gainprm: _F,
+        biasprm: _F,
+        dynprm: _F,
+        dt: float,
+        solver: str = "newton",
+        effort: float = 0.0,
+    ) -> TendonStepper: ...
+    def step(
+        self, qfrc: _F, moment: _F, length: _F, velocity: _F, act: _F
+    ) -> tuple[_A, _A, str, int]:
+        """qfrc (nv,), moment (nu, nv) dense actuator-major, length/velocity/act (nu,).
+        Returns ``(ctrl, act_next, status, iterations)``; ctrl and act_next are NaN when
+        the frame's QP could not be formed (status "non_finite_input"/"invalid_bounds")."""
+    def run(
+        self, qfrc: _F, moment: _F, length: _F, velocity: _F, act0: _F
+    ) -> tuple[_A, _A, list[str], npt.NDArray[np.int64]]:
+        """T frames with the activation chained internally: qfrc (T, nv), moment
+        (T, nu, nv), length/velocity (T, nu), act0 (nu,). Returns ``(ctrl (T, nu),
+        act (T, nu) after each step, statuses, iterations (T,))``."""
+    def reset(self) -> None:
+        """Drop the warm start."""
+    @property
+    def last_objective(self) -> float | None: ...
+    @property
+    def nu(self) -> int: ...
+    @property
+    def dt(self) -> float: ...
+    @property
+    def effort(self) -> float: ...
+    @property
+    def solver(self) -> str: ...
+
+# --- qp/muscle (end)
+
+# --- resample (begin)
+# Rational polyphase resampling (e2t-core's resample module). Signals are time-major
+# numpy arrays, (T,) or (T, C), of float64 or float32; outputs are float64. Output k is
+# the band-limited signal at input time k*down/up (no delay); T inputs give
+# ceil(T*up/down) outputs. Anti-aliasing: Kaiser-windowed sinc, stop band from the lower
+# Nyquist frequency with `atten_db` of attenuation, pass band up to (1 - transition) of
+# it. Ends are extended by odd reflection (constants and ramps are kept exactly). A
+# reduced ratio of 1/1 is an exact copy. Invalid input raises ValueError.
+
+__all__ += ["Resampler", "interp_to_times", "resample"]
+
+_Sig = npt.NDArray[np.float64] | npt.NDArray[np.float32]
+
+def resample(
+    x: _Sig,
+    up: int,
+    down: int,
+    *,
+    atten_db: float = 80.0,
+    transition: float = 0.2,
+) -> npt.NDArray[np.float64]:
+    """Resample ``x`` (T,) or (T, C) by ``up/down`` (reduced by their gcd). Returns
+    (ceil(T*up/down),) or (ceil(T*up/down), C); output k is at input time k*down/up."""
+
+def interp_to_times(
+    x: _Sig,
+    t0: float,
+    rate: float,
+    times: npt.NDArray[np.float64],
+    *,
+    up: int | None = None,
+    down: int | None = None,
+    atten_db: float = 80.0,
+    transition: float = 0.2,
+) -> npt.NDArray[np.float64]:
+    """Values of ``x`` ((n,) or (n, C), sample m at ``t0 + m/rate``) at the sorted 1-D
+    float64 ``times``: polyphase resampling by up/down onto the grid
+    ``t0 + j*down/(up*rate)``, then linear interpolation between grid samples (exact on
+    the grid, to 1e-9 of a grid step). With up and down both None, the ratio is
+    estimated from the median spacing of ``times`` (round(r)/1 or 1/round(1/r)); if only
+    one is given, the other is 1. Times before t0 or after the last grid sample take the
+    end value. Returns (len(times),) or (len(times), C)."""
+
+@final
+class Resampler:
+    """Streaming resampler: ``process`` blocks of any length, then ``finish``. The
+    concatenated outputs equal ``resample`` of the concatenated input (bit for bit);
+    the state kept between blocks is bounded by the filter length."""
+
+    def __new__(
+        cls,
+        channels: int,
+        up: int,
+        down: int,
+        *,
+        atten_db: float = 80.0,
+        transition: float = 0.2,
+    ) -> Resampler: ...
+    def process(self, block: _Sig) -> npt.NDArray[np.float64]:
+        """Feed a (n, channels) block (or (n,) when channels == 1); returns the
+        (m, channels) outputs it completes (m may be 0)."""
+    def finish(self) -> npt.NDArray[np.float64]:
+        """Extend past the last sample, return the remaining (m, channels) outputs, and
+        reset for a new stream."""
+    def reset(self) -> None:
+        """Drop the stream state without producing the remaining outputs."""
+    @property
+    def channels(self) -> int: ...
+    @property
+    def up(self) -> int:
+        """Reduced interpolation factor."""
+    @property
+    def down(self) -> int:
+        """Reduced decimation factor."""
+    @property
+    def taps(self) -> npt.NDArray[np.float64]:
+        """Prototype lowpass at rate up*fs_in: odd length, symmetric, sum ``up``."""
+    @property
+    def samples_in(self) -> int: ...
+    @property
+    def samples_out(self) -> int: ...
+
+# --- resample (end)
