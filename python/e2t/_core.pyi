@@ -188,3 +188,37 @@ class Resampler:
     def samples_out(self) -> int: ...
 
 # --- resample (end)
+
+# --- track (begin)
+__all__ += ["TrackStepper"]
+
+@final
+class TrackStepper:
+    """e2t's tracking step: the next step's activations as the QP variable, bounded by
+    what one step of MuJoCo's activation dynamics can reach, and the control found by
+    inverting those dynamics exactly. Same constructor arguments as `TendonStepper`;
+    effort >= 0 weights ``|a|^2``."""
+
+    def __new__(
+        cls,
+        lengthrange: _F,
+        acc0: _F,
+        gainprm: _F,
+        biasprm: _F,
+        dynprm: _F,
+        dt: float,
+        solver: str = "newton",
+        effort: float = 0.0,
+    ) -> TrackStepper: ...
+    def initial(self, qfrc: _F, moment: _F, length: _F, velocity: _F) -> tuple[_A, str, int]:
+        """Activations in [0, 1] whose force best gives qfrc: ``(act, status, iterations)``."""
+    def step(
+        self, qfrc: _F, moment: _F, length: _F, velocity: _F, act: _F
+    ) -> tuple[_A, _A, str, int]:
+        """One frame: ``(ctrl, act_next, status, iterations)``."""
+    def reset(self) -> None:
+        """Drops the warm start."""
+    @property
+    def nu(self) -> int: ...
+
+# --- track (end)

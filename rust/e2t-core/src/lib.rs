@@ -4,8 +4,10 @@
 //! - [`muscle`]: MuJoCo's muscle gain, bias and activation dynamics, vectorised.
 //! - [`boxqp`]: projected-Newton box-constrained QP (Tassa, Mansard, Todorov 2014).
 //! - [`tendon`]: the per-frame tendon QP of the emg2tendon paper.
+//! - [`track`]: e2t's tracking step: next-step activations as the QP variable.
 
 pub mod boxqp;
 pub mod muscle;
 pub mod resample;
 pub mod tendon;
+pub mod track;

@@ -3,11 +3,13 @@ use pyo3::prelude::*;
 
 mod qp;
 mod resample;
+mod track;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     resample::register(m)?;
     qp::register(m)?;
+    track::register(m)?;
     Ok(())
 }

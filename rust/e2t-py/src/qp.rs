@@ -19,23 +19,23 @@ use numpy::{
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-type In1<'py> = PyArrayLike1<'py, f64, AllowTypeChange>;
-type In2<'py> = PyArrayLike2<'py, f64, AllowTypeChange>;
+pub(crate) type In1<'py> = PyArrayLike1<'py, f64, AllowTypeChange>;
+pub(crate) type In2<'py> = PyArrayLike2<'py, f64, AllowTypeChange>;
 type In3<'py> = PyArrayLike3<'py, f64, AllowTypeChange>;
 
-fn value_error(msg: impl Into<String>) -> PyErr {
+pub(crate) fn value_error(msg: impl Into<String>) -> PyErr {
     PyValueError::new_err(msg.into())
 }
 
 /// The data of an array as a slice in C order (borrowed when it is contiguous).
-fn data<'a, D: Dimension>(a: &'a PyReadonlyArray<'_, f64, D>) -> Cow<'a, [f64]> {
+pub(crate) fn data<'a, D: Dimension>(a: &'a PyReadonlyArray<'_, f64, D>) -> Cow<'a, [f64]> {
     match a.as_slice() {
         Ok(s) => Cow::Borrowed(s),
         Err(_) => Cow::Owned(a.as_array().iter().copied().collect()),
     }
 }
 
-fn check_len(name: &str, got: usize, want: usize) -> PyResult<()> {
+pub(crate) fn check_len(name: &str, got: usize, want: usize) -> PyResult<()> {
     if got == want {
         Ok(())
     } else {
@@ -46,7 +46,7 @@ fn check_len(name: &str, got: usize, want: usize) -> PyResult<()> {
 }
 
 /// Rows of a `(n, >= K)` array, keeping the first `K` columns.
-fn rows<const K: usize>(
+pub(crate) fn rows<const K: usize>(
     name: &str,
     a: &PyReadonlyArray<'_, f64, Ix2>,
     n: usize,
@@ -66,7 +66,7 @@ fn flat<const K: usize>(r: &[[f64; K]]) -> Vec<f64> {
     r.iter().flatten().copied().collect()
 }
 
-fn solver_of(name: &str) -> PyResult<Solver> {
+pub(crate) fn solver_of(name: &str) -> PyResult<Solver> {
     Solver::from_str(name).map_err(value_error)
 }
 

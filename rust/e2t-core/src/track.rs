@@ -1,0 +1,464 @@
+//! e2t's tracking step (the `track` preset): the muscle activations of the next model
+//! step as the QP's variable, with MuJoCo's activation dynamics inverted exactly.
+//!
+//! In MuJoCo (stock `actearly = false`, Euler integrator) the muscle force of a step is
+//! `gain(len, vel) * act + bias(len)` with the activation `act` at the start of the step,
+//! and `ctrl` only moves the activation of the next step:
+//! `act' = act + dt * actdot(ctrl, act)`. So the control of frame `t` decides the force
+//! of the step from `t+1` to `t+2`, at the state of frame `t+1` (which it does not
+//! influence). Given, at that state, the joint force `qfrc` (nv) that brings frame
+//! `t+2` onto the reference, the moment matrix (nu x nv, row-major), muscle lengths and
+//! velocities, and the activation `act` of frame `t`, the step solves
+//!
+//! ```text
+//! min_a |AM (gain * a + bias) - qfrc|^2 + effort |a|^2,   a_lo <= a <= a_hi
+//! ```
+//!
+//! with `a_lo = act'(ctrl = 0)` and `a_hi = act'(ctrl = 1)`: exactly the activations
+//! reachable in one step. The control is then the solution `c` in [0, 1] of
+//! `act'(c) = a` (MuJoCo's own dynamics, including the smooth switch of `tausmooth`,
+//! which is monotone in `ctrl`), found by safeguarded Newton iterations. Nothing is
+//! linearised: if the fit is exact, the next step lands on the reference.
+//!
+//! `effort > 0` makes the minimiser unique (39 muscles, 23 joints): among the fits, the
+//! least total squared activation.
+
+#![allow(clippy::needless_range_loop)] // index arithmetic over muscles and joints reads best as indices
+
+use crate::boxqp::{self, BoxQp, Info, Solver, Status};
+use crate::muscle;
+use crate::tendon::{MuscleParams, TendonError};
+
+fn err<T>(msg: String) -> Result<T, TendonError> {
+    Err(TendonError(msg))
+}
+
+/// The tracking step with its workspaces and warm start.
+#[derive(Debug, Clone)]
+pub struct TrackStepper {
+    params: MuscleParams,
+    dt: f64,
+    effort: f64,
+    solver: Solver,
+    qp: BoxQp,
+    /// Previous solution (activations), the warm start.
+    a: Vec<f64>,
+    warm: bool,
+    gain: Vec<f64>,
+    bias: Vec<f64>,
+    /// `B = AM diag(gain)`, nv x nu row-major.
+    b: Vec<f64>,
+    r: Vec<f64>,
+    p: Vec<f64>,
+    q: Vec<f64>,
+    lb: Vec<f64>,
+    ub: Vec<f64>,
+}
+
+/// Tolerance of the activation inversion, absolute on the activation.
+const INVERT_TOL: f64 = 1e-14;
+
+impl TrackStepper {
+    pub fn new(
+        params: MuscleParams,
+        dt: f64,
+        solver: Solver,
+        effort: f64,
+    ) -> Result<Self, TendonError> {
+        if !(dt > 0.0 && dt.is_finite()) {
+            return err(format!("dt must be positive and finite, got {dt}"));
+        }
+        if !(effort >= 0.0 && effort.is_finite()) {
+            return err(format!("effort must be >= 0 and finite, got {effort}"));
+        }
+        let nu = params.nu();
+        Ok(TrackStepper {
+            params,
+            dt,
+            effort,
+            solver,
+            qp: BoxQp::new(nu),
+            a: vec![0.0; nu],
+            warm: false,
+            gain: vec![0.0; nu],
+            bias: vec![0.0; nu],
+            b: Vec::new(),
+            r: Vec::new(),
+            p: vec![0.0; nu * nu],
+            q: vec![0.0; nu],
+            lb: vec![0.0; nu],
+            ub: vec![0.0; nu],
+        })
+    }
+
+    pub fn nu(&self) -> usize {
+        self.params.nu()
+    }
+
+    /// Drops the warm start.
+    pub fn reset(&mut self) {
+        self.warm = false;
+    }
+
+    fn check(
+        &self,
+        qfrc: &[f64],
+        moment: &[f64],
+        length: &[f64],
+        velocity: &[f64],
+    ) -> Result<(), TendonError> {
+        let nu = self.nu();
+        let nv = qfrc.len();
+        if moment.len() != nu * nv {
+            return err(format!(
+                "moment has {} entries, expected nu * nv = {nu} * {nv}",
+                moment.len()
+            ));
+        }
+        for (name, len) in [("length", length.len()), ("velocity", velocity.len())] {
+            if len != nu {
+                return err(format!("{name} has {len} entries, expected nu = {nu}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Forms `P = 2 (B'B + effort I)`, `q = -2 B'r` for the current lengths/velocities.
+    fn form(&mut self, qfrc: &[f64], moment: &[f64], length: &[f64], velocity: &[f64]) {
+        let nu = self.nu();
+        let nv = qfrc.len();
+        let prm = &self.params;
+        for i in 0..nu {
+            self.gain[i] = muscle::gain_scalar(
+                length[i],
+                velocity[i],
+                prm.lengthrange[i],
+                prm.acc0[i],
+                &prm.gainprm[i],
+            );
+            self.bias[i] =
+                muscle::bias_scalar(length[i], prm.lengthrange[i], prm.acc0[i], &prm.biasprm[i]);
+        }
+        self.b.resize(nv * nu, 0.0);
+        self.r.resize(nv, 0.0);
+        for j in 0..nv {
+            let mut passive = 0.0;
+            for i in 0..nu {
+                let m = moment[i * nv + j];
+                self.b[j * nu + i] = m * self.gain[i];
+                passive += m * self.bias[i];
+            }
+            self.r[j] = qfrc[j] - passive;
+        }
+        // P = 2 B'B (+ 2 effort I), q = -2 B'r; B is nv x nu with nv < nu.
+        self.p.fill(0.0);
+        self.q.fill(0.0);
+        for j in 0..nv {
+            let row = &self.b[j * nu..(j + 1) * nu];
+            let rj = self.r[j];
+            for (i1, &b1) in row.iter().enumerate() {
+                if b1 == 0.0 {
+                    continue;
+                }
+                self.q[i1] -= 2.0 * b1 * rj;
+                let prow = &mut self.p[i1 * nu..(i1 + 1) * nu];
+                for (pv, &b2) in prow.iter_mut().zip(row) {
+                    *pv += 2.0 * b1 * b2;
+                }
+            }
+        }
+        for i in 0..nu {
+            self.p[i * nu + i] += 2.0 * self.effort;
+        }
+    }
+
+    fn solve(&mut self) -> Info {
+        let nu = self.nu();
+        if !self.warm {
+            for i in 0..nu {
+                self.a[i] = 0.5 * (self.lb[i] + self.ub[i]);
+            }
+        }
+        match self.solver {
+            Solver::Newton => self
+                .qp
+                .solve(&self.p, &self.q, &self.lb, &self.ub, &mut self.a),
+            Solver::Clarabel => {
+                boxqp::solve_clarabel(&self.p, &self.q, &self.lb, &self.ub, &mut self.a)
+            }
+        }
+    }
+
+    /// The activations in [0, 1] whose force best gives `qfrc` (no dynamics bound): the
+    /// initial activation of a run. Writes them into `act` and starts the warm start.
+    pub fn initial(
+        &mut self,
+        qfrc: &[f64],
+        moment: &[f64],
+        length: &[f64],
+        velocity: &[f64],
+        act: &mut [f64],
+    ) -> Result<Info, TendonError> {
+        self.check(qfrc, moment, length, velocity)?;
+        if act.len() != self.nu() {
+            return err(format!(
+                "act has {} entries, expected nu = {}",
+                act.len(),
+                self.nu()
+            ));
+        }
+        self.form(qfrc, moment, length, velocity);
+        self.lb.fill(0.0);
+        self.ub.fill(1.0);
+        self.warm = false;
+        let info = self.solve();
+        for (o, &a) in act.iter_mut().zip(&self.a) {
+            *o = a.clamp(0.0, 1.0);
+        }
+        self.warm = info.status.is_ok();
+        Ok(info)
+    }
+
+    /// One frame (see the module docs). Writes `ctrl` and the activation it gives,
+    /// `act_next` (MuJoCo's Euler step of the activation). A QP that cannot be formed or
+    /// solved is reported in the status; `ctrl` is then NaN if the QP had non-finite
+    /// input, else it comes from the best feasible point found.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step(
+        &mut self,
+        qfrc: &[f64],
+        moment: &[f64],
+        length: &[f64],
+        velocity: &[f64],
+        act: &[f64],
+        ctrl: &mut [f64],
+        act_next: &mut [f64],
+    ) -> Result<Info, TendonError> {
+        self.check(qfrc, moment, length, velocity)?;
+        let nu = self.nu();
+        for (name, len) in [
+            ("act", act.len()),
+            ("ctrl", ctrl.len()),
+            ("act_next", act_next.len()),
+        ] {
+            if len != nu {
+                return err(format!("{name} has {len} entries, expected nu = {nu}"));
+            }
+        }
+        let finite = qfrc
+            .iter()
+            .chain(moment)
+            .chain(length)
+            .chain(velocity)
+            .chain(act)
+            .all(|v| v.is_finite());
+        if !finite {
+            ctrl.fill(f64::NAN);
+            act_next.fill(f64::NAN);
+            self.warm = false;
+            return Ok(Info {
+                status: Status::NonFiniteInput,
+                iterations: 0,
+                objective: f64::NAN,
+            });
+        }
+        self.form(qfrc, moment, length, velocity);
+        for i in 0..nu {
+            let prm = &self.params.dynprm[i];
+            self.lb[i] = muscle::next_activation_scalar(0.0, act[i], prm, self.dt, None);
+            self.ub[i] = muscle::next_activation_scalar(1.0, act[i], prm, self.dt, None);
+        }
+        let info = self.solve();
+        for i in 0..nu {
+            let prm = &self.params.dynprm[i];
+            let c = invert_activation(self.a[i], act[i], prm, self.dt, self.lb[i], self.ub[i]);
+            ctrl[i] = c;
+            act_next[i] = muscle::next_activation_scalar(c, act[i], prm, self.dt, None);
+        }
+        self.warm = info.status.is_ok();
+        Ok(info)
+    }
+}
+
+/// The control `c` in [0, 1] with `act + dt * actdot(c, act) = target`, given the values
+/// `lo`, `hi` of the left side at `c = 0` and `c = 1` (it is increasing in `c`).
+/// Safeguarded Newton with a numerical slope, bracketed by bisection.
+pub fn invert_activation(target: f64, act: f64, prm: &[f64], dt: f64, lo: f64, hi: f64) -> f64 {
+    if hi.is_nan() || lo.is_nan() || hi <= lo || target <= lo {
+        return 0.0;
+    }
+    if target >= hi {
+        return 1.0;
+    }
+    let f = |c: f64| muscle::next_activation_scalar(c, act, prm, dt, None) - target;
+    let (mut a, mut b) = (0.0_f64, 1.0_f64);
+    let (mut fa, mut fb) = (lo - target, hi - target);
+    // start from the secant of the bracket
+    let mut c = a - fa * (b - a) / (fb - fa);
+    for _ in 0..60 {
+        let fc = f(c);
+        if fc.abs() <= INVERT_TOL {
+            return c;
+        }
+        if fc < 0.0 {
+            a = c;
+            fa = fc;
+        } else {
+            b = c;
+            fb = fc;
+        }
+        // Newton with a central-difference slope; fall back to bisection outside the bracket
+        let h = 1e-7;
+        let slope =
+            (f((c + h).min(1.0)) - f((c - h).max(0.0))) / ((c + h).min(1.0) - (c - h).max(0.0));
+        let mut next = if slope > 0.0 {
+            c - fc / slope
+        } else {
+            f64::NAN
+        };
+        if !(next > a && next < b) {
+            next = if fb - fa > 0.0 { 0.5 * (a + b) } else { c };
+        }
+        if (next - c).abs() < 1e-16 {
+            return next;
+        }
+        c = next;
+    }
+    c
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prm() -> [f64; 3] {
+        [0.01, 0.04, 5.0]
+    }
+
+    #[test]
+    fn inversion_recovers_the_control() {
+        let dt = 0.002;
+        for &act in &[0.0, 0.01, 0.3, 0.7, 0.99, 1.0] {
+            let lo = muscle::next_activation_scalar(0.0, act, &prm(), dt, None);
+            let hi = muscle::next_activation_scalar(1.0, act, &prm(), dt, None);
+            for k in 0..=50 {
+                let c = k as f64 / 50.0;
+                let target = muscle::next_activation_scalar(c, act, &prm(), dt, None);
+                let got = invert_activation(target, act, &prm(), dt, lo, hi);
+                let back = muscle::next_activation_scalar(got, act, &prm(), dt, None);
+                assert!(
+                    (back - target).abs() < 1e-13,
+                    "act {act} c {c}: {back} vs {target}"
+                );
+                if hi > lo {
+                    assert!((got - c).abs() < 1e-9, "act {act} c {c}: got {got}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_activation_step_is_increasing_in_the_control() {
+        let dt = 0.002;
+        for &act in &[0.0, 0.2, 0.5, 0.9] {
+            let mut prev = f64::NEG_INFINITY;
+            for k in 0..=1000 {
+                let v = muscle::next_activation_scalar(k as f64 / 1000.0, act, &prm(), dt, None);
+                assert!(
+                    v > prev,
+                    "act {act}: not increasing at ctrl {}",
+                    k as f64 / 1000.0
+                );
+                prev = v;
+            }
+        }
+    }
+
+    fn stepper(nu: usize, effort: f64, solver: Solver) -> TrackStepper {
+        let params = MuscleParams::new(
+            vec![[0.2, 0.3]; nu],
+            vec![10.0; nu],
+            vec![[0.75, 1.05, 100.0, 200.0, 0.5, 1.6, 1.5, 1.3, 1.2]; nu],
+            vec![[0.75, 1.05, 100.0, 200.0, 0.5, 1.6, 1.5, 1.3, 1.2]; nu],
+            vec![prm(); nu],
+        )
+        .unwrap();
+        TrackStepper::new(params, 0.002, solver, effort).unwrap()
+    }
+
+    /// A reachable force is met exactly: the activations that make it are found, and the
+    /// controls bring the activation there in one step.
+    #[test]
+    fn reachable_force_is_met() {
+        let (nu, nv) = (6, 3);
+        let mut s = stepper(nu, 0.0, Solver::Newton);
+        let moment: Vec<f64> = (0..nu * nv)
+            .map(|k| 0.01 * (((k * 7919) % 13) as f64 - 6.0))
+            .collect();
+        let length = vec![0.25; nu];
+        let velocity = vec![0.0; nu];
+        let act = vec![0.3; nu];
+        // a target activation inside the reachable box, and the force it would make
+        let mut s0 = stepper(nu, 0.0, Solver::Newton);
+        s0.form(&vec![0.0; nv], &moment, &length, &velocity);
+        let target: Vec<f64> = (0..nu).map(|i| 0.3 + 0.01 * (i as f64 - 2.5)).collect();
+        let mut qfrc = vec![0.0; nv];
+        for (j, q) in qfrc.iter_mut().enumerate() {
+            for i in 0..nu {
+                *q += moment[i * nv + j] * (s0.gain[i] * target[i] + s0.bias[i]);
+            }
+        }
+        let (mut ctrl, mut next) = (vec![0.0; nu], vec![0.0; nu]);
+        let info = s
+            .step(
+                &qfrc, &moment, &length, &velocity, &act, &mut ctrl, &mut next,
+            )
+            .unwrap();
+        assert!(info.status.is_ok(), "{:?}", info.status);
+        let mut resid = 0.0_f64;
+        for (j, &q) in qfrc.iter().enumerate() {
+            let mut f = 0.0;
+            for i in 0..nu {
+                f += moment[i * nv + j] * (s.gain[i] * next[i] + s.bias[i]);
+            }
+            resid = resid.max((f - q).abs());
+        }
+        assert!(
+            resid < 1e-9 * qfrc.iter().fold(1.0_f64, |m, v| m.max(v.abs())),
+            "residual {resid}"
+        );
+        assert!(ctrl.iter().all(|c| (0.0..=1.0).contains(c)));
+    }
+
+    #[test]
+    fn newton_and_clarabel_agree_with_effort() {
+        let (nu, nv) = (8, 3);
+        let moment: Vec<f64> = (0..nu * nv)
+            .map(|k| 0.01 * (((k * 104729) % 17) as f64 - 8.0))
+            .collect();
+        let length = vec![0.26; nu];
+        let velocity = vec![0.01; nu];
+        let act = vec![0.2; nu];
+        let qfrc = vec![0.5, -0.2, 0.1];
+        let mut out = vec![];
+        for solver in [Solver::Newton, Solver::Clarabel] {
+            let mut s = stepper(nu, 1e-4, solver);
+            let (mut ctrl, mut next) = (vec![0.0; nu], vec![0.0; nu]);
+            let info = s
+                .step(
+                    &qfrc, &moment, &length, &velocity, &act, &mut ctrl, &mut next,
+                )
+                .unwrap();
+            assert!(info.status.is_ok(), "{solver:?}: {:?}", info.status);
+            out.push(next);
+        }
+        for i in 0..nu {
+            assert!(
+                (out[0][i] - out[1][i]).abs() < 1e-7,
+                "{i}: {} vs {}",
+                out[0][i],
+                out[1][i]
+            );
+        }
+    }
+}

@@ -1,0 +1,142 @@
+//! Bindings of `e2t_core::track`: the `track` preset's per-frame step.
+
+use e2t_core::boxqp::Info;
+use e2t_core::muscle::{NDYN, NPRM};
+use e2t_core::tendon::MuscleParams;
+use e2t_core::track::TrackStepper;
+use numpy::{IntoPyArray, PyArray1, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+
+use crate::qp::{check_len, data, rows, solver_of, value_error, In1, In2};
+
+/// The tracking step (see `e2t_core::track`), with its warm start.
+#[pyclass(name = "TrackStepper", module = "e2t._core")]
+struct PyTrackStepper {
+    inner: TrackStepper,
+}
+
+fn check_moment(moment: &In2<'_>, nu: usize, nv: usize) -> PyResult<()> {
+    let shape = moment.shape();
+    if shape != [nu, nv] {
+        return Err(value_error(format!(
+            "moment: expected shape (nu, nv) = ({nu}, {nv}), got ({}, {})",
+            shape[0], shape[1]
+        )));
+    }
+    Ok(())
+}
+
+#[pymethods]
+impl PyTrackStepper {
+    #[new]
+    #[pyo3(signature = (lengthrange, acc0, gainprm, biasprm, dynprm, dt, solver="newton", effort=0.0))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        lengthrange: In2<'_>,
+        acc0: In1<'_>,
+        gainprm: In2<'_>,
+        biasprm: In2<'_>,
+        dynprm: In2<'_>,
+        dt: f64,
+        solver: &str,
+        effort: f64,
+    ) -> PyResult<Self> {
+        let solver = solver_of(solver)?;
+        let n = acc0.len();
+        let params = MuscleParams::new(
+            rows::<2>("lengthrange", &lengthrange, n)?,
+            data(&acc0).into_owned(),
+            rows::<NPRM>("gainprm", &gainprm, n)?,
+            rows::<NPRM>("biasprm", &biasprm, n)?,
+            rows::<NDYN>("dynprm", &dynprm, n)?,
+        )
+        .map_err(|e| value_error(e.0))?;
+        let inner = TrackStepper::new(params, dt, solver, effort).map_err(|e| value_error(e.0))?;
+        Ok(PyTrackStepper { inner })
+    }
+
+    /// The initial activation of a run: returns `(act, status, iterations)`.
+    fn initial<'py>(
+        &mut self,
+        py: Python<'py>,
+        qfrc: In1<'py>,
+        moment: In2<'py>,
+        length: In1<'py>,
+        velocity: In1<'py>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, &'static str, usize)> {
+        let nu = self.inner.nu();
+        check_moment(&moment, nu, qfrc.len())?;
+        check_len("length", length.len(), nu)?;
+        check_len("velocity", velocity.len(), nu)?;
+        let mut act = vec![0.0; nu];
+        let info: Info = self
+            .inner
+            .initial(
+                &data(&qfrc),
+                &data(&moment),
+                &data(&length),
+                &data(&velocity),
+                &mut act,
+            )
+            .map_err(|e| value_error(e.0))?;
+        Ok((act.into_pyarray(py), info.status.as_str(), info.iterations))
+    }
+
+    /// One frame: returns `(ctrl, act_next, status, iterations)`.
+    #[allow(clippy::type_complexity)]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        qfrc: In1<'py>,
+        moment: In2<'py>,
+        length: In1<'py>,
+        velocity: In1<'py>,
+        act: In1<'py>,
+    ) -> PyResult<(
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        &'static str,
+        usize,
+    )> {
+        let nu = self.inner.nu();
+        check_moment(&moment, nu, qfrc.len())?;
+        check_len("length", length.len(), nu)?;
+        check_len("velocity", velocity.len(), nu)?;
+        check_len("act", act.len(), nu)?;
+        let mut ctrl = vec![0.0; nu];
+        let mut act_next = vec![0.0; nu];
+        let info = self
+            .inner
+            .step(
+                &data(&qfrc),
+                &data(&moment),
+                &data(&length),
+                &data(&velocity),
+                &data(&act),
+                &mut ctrl,
+                &mut act_next,
+            )
+            .map_err(|e| value_error(e.0))?;
+        Ok((
+            ctrl.into_pyarray(py),
+            act_next.into_pyarray(py),
+            info.status.as_str(),
+            info.iterations,
+        ))
+    }
+
+    /// Drops the warm start.
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+
+    #[getter]
+    fn nu(&self) -> usize {
+        self.inner.nu()
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyTrackStepper>()?;
+    Ok(())
+}
