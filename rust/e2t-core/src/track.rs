@@ -41,8 +41,12 @@ pub struct TrackStepper {
     effort: f64,
     solver: Solver,
     qp: BoxQp,
-    /// Previous solution (activations), the warm start.
+    /// The solution (activations).
     a: Vec<f64>,
+    /// The previous solution's relative place in its box, the warm start.
+    s: Vec<f64>,
+    /// Per joint, the muscles with a non-zero moment (the moment matrix is sparse).
+    nz: Vec<Vec<usize>>,
     warm: bool,
     gain: Vec<f64>,
     bias: Vec<f64>,
@@ -79,6 +83,8 @@ impl TrackStepper {
             solver,
             qp: BoxQp::new(nu),
             a: vec![0.0; nu],
+            s: vec![0.5; nu],
+            nz: Vec::new(),
             warm: false,
             gain: vec![0.0; nu],
             bias: vec![0.0; nu],
@@ -141,29 +147,31 @@ impl TrackStepper {
         }
         self.b.resize(nv * nu, 0.0);
         self.r.resize(nv, 0.0);
+        self.nz.resize_with(nv, Vec::new);
         for j in 0..nv {
             let mut passive = 0.0;
+            self.nz[j].clear();
             for i in 0..nu {
                 let m = moment[i * nv + j];
                 self.b[j * nu + i] = m * self.gain[i];
                 passive += m * self.bias[i];
+                if m != 0.0 {
+                    self.nz[j].push(i);
+                }
             }
             self.r[j] = qfrc[j] - passive;
         }
-        // P = 2 B'B (+ 2 effort I), q = -2 B'r; B is nv x nu with nv < nu.
+        // P = 2 B'B (+ 2 effort I), q = -2 B'r; B is nv x nu, sparse by rows.
         self.p.fill(0.0);
         self.q.fill(0.0);
         for j in 0..nv {
             let row = &self.b[j * nu..(j + 1) * nu];
             let rj = self.r[j];
-            for (i1, &b1) in row.iter().enumerate() {
-                if b1 == 0.0 {
-                    continue;
-                }
+            for &i1 in &self.nz[j] {
+                let b1 = row[i1];
                 self.q[i1] -= 2.0 * b1 * rj;
-                let prow = &mut self.p[i1 * nu..(i1 + 1) * nu];
-                for (pv, &b2) in prow.iter_mut().zip(row) {
-                    *pv += 2.0 * b1 * b2;
+                for &i2 in &self.nz[j] {
+                    self.p[i1 * nu + i2] += 2.0 * b1 * row[i2];
                 }
             }
         }
@@ -174,19 +182,29 @@ impl TrackStepper {
 
     fn solve(&mut self) -> Info {
         let nu = self.nu();
-        if !self.warm {
-            for i in 0..nu {
-                self.a[i] = 0.5 * (self.lb[i] + self.ub[i]);
-            }
+        // warm start: the previous solution's place in its box, carried into the new
+        // box (a muscle at its rate limit last frame most likely is again)
+        for i in 0..nu {
+            let s = if self.warm { self.s[i] } else { 0.5 };
+            self.a[i] = self.lb[i] + s * (self.ub[i] - self.lb[i]);
         }
-        match self.solver {
+        let info = match self.solver {
             Solver::Newton => self
                 .qp
                 .solve(&self.p, &self.q, &self.lb, &self.ub, &mut self.a),
             Solver::Clarabel => {
                 boxqp::solve_clarabel(&self.p, &self.q, &self.lb, &self.ub, &mut self.a)
             }
+        };
+        for i in 0..nu {
+            let w = self.ub[i] - self.lb[i];
+            self.s[i] = if w > 0.0 {
+                ((self.a[i] - self.lb[i]) / w).clamp(0.0, 1.0)
+            } else {
+                0.5
+            };
         }
+        info
     }
 
     /// The activations in [0, 1] whose force best gives `qfrc` (no dynamics bound): the
