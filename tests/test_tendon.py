@@ -149,3 +149,34 @@ def test_bad_parameters_are_refused(session):
         compute_tendons(session, "track", qfrc_scale=3)
     with pytest.raises(ValueError, match="solver"):
         compute_tendons(session, "track", solver="osqp")
+
+
+def test_left_hand_model_is_the_mirror_of_the_right():
+    """Why one model serves both hands: in myo-sim's left MyoHand every muscle has the
+    same length and the same moment arms as in the right one at the same joint angles
+    (the joint conventions are mirrored), so the same angles take the same muscle
+    forces. What differs is the hand's placement under gravity, which emg2pose does not
+    record for either hand."""
+    from e2t.myohand import load_model
+
+    right, left = load_model("right"), load_model("left")
+    dr, dl = mujoco.MjData(right), mujoco.MjData(left)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = rng.uniform(right.jnt_range[:, 0], right.jnt_range[:, 1])
+        dr.qpos[:], dl.qpos[:] = q, q
+        mujoco.mj_fwdPosition(right, dr)
+        mujoco.mj_fwdPosition(left, dl)
+        mr, ml = np.zeros((right.nu, right.nv)), np.zeros((left.nu, left.nv))
+        mujoco.mju_sparse2dense(mr, dr.actuator_moment, dr.moment_rownnz, dr.moment_rowadr, dr.moment_colind)
+        mujoco.mju_sparse2dense(ml, dl.actuator_moment, dl.moment_rownnz, dl.moment_rowadr, dl.moment_colind)
+        np.testing.assert_allclose(dl.actuator_length, dr.actuator_length, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ml, mr, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(left.actuator_gainprm, right.actuator_gainprm)
+    np.testing.assert_array_equal(left.jnt_range, right.jnt_range)
+
+
+def test_left_model_can_be_chosen(session):
+    r = compute_tendons(session, "track", hand="left")
+    assert r.report["rms_deg_median"] < 0.5
+    assert r.report["model"]["changed"]["hand"] == "left"

@@ -28,14 +28,19 @@ SAMPLE_RATE: float = 2000.0
 
 
 @functools.cache
-def load_model():  # -> mujoco.MjModel
-    """MyoHand (right hand) from myo-sim, compiled once per process. Do not modify it:
-    take ``copy.copy`` or use `model_with` for a changed model."""
+def load_model(hand: str = "right"):  # -> mujoco.MjModel
+    """MyoHand from myo-sim (the right hand, or its mirror image the left hand),
+    compiled once per process. Do not modify it: take ``copy.copy``."""
     import myo_sim
 
+    if hand not in ("right", "left"):
+        raise ValueError(f"hand must be 'right' or 'left', got {hand!r}")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-        model, _ = myo_sim.load("myohand")
+        if hand == "right":
+            model, _ = myo_sim.load("myohand")
+        else:
+            model = myo_sim.FRAGMENT_SPEC_BUILDERS["myohand_l"]().compile()
     return model
 
 
@@ -92,7 +97,10 @@ class JointMap:
         import mujoco
 
         idx = []
+        left = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, self.myohand[0]) < 0
         for name in self.myohand:
+            if left and name.endswith("_r"):  # the left MyoHand names its joints *_l
+                name = name[:-2] + "_l"
             jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
             if jid < 0:
                 raise ValueError(f"joint map: MyoHand has no joint named {name!r}")

@@ -57,6 +57,10 @@ class Params:
     """QP solver: ``newton`` (projected Newton, warm-started) or ``clarabel``."""
     min_run_seconds: float = 0.05
     """Valid runs shorter than this are not simulated (masked)."""
+    hand: str = "right"
+    """The MyoHand model: ``right`` for every session (the default: emg2pose's angles are
+    in the right-hand convention and MyoHand's left hand is its mirror image, so it needs
+    the same controls, see docs/tendon.md), or ``left`` (myo-sim's left hand)."""
     bandwidth_hz: float = 0.0
     """track: the desired acceleration is the reference's (finite differences) plus PD
     feedback with natural frequency `bandwidth_hz`, critically damped; 0 means dead-beat
@@ -82,6 +86,8 @@ class Params:
             raise ValueError("qfrc_scaler and qvel_scaler must be positive")
         if self.effort < 0:
             raise ValueError("effort must be >= 0")
+        if self.hand not in ("right", "left"):
+            raise ValueError(f"hand must be 'right' or 'left', got {self.hand!r}")
         if self.bandwidth_hz < 0:
             raise ValueError("bandwidth_hz must be >= 0")
 
@@ -105,10 +111,10 @@ class Engine:
 
         self.mj = mujoco
         self.params = params
-        self.model = copy.copy(load_model())
+        self.model = copy.copy(load_model(params.hand))
         m = self.model
         m.actuator_dynprm[:, 2] = params.tausmooth
-        self.changed = {"actuator_dynprm[:, 2] (tausmooth)": params.tausmooth}
+        self.changed = {"actuator_dynprm[:, 2] (tausmooth)": params.tausmooth, "hand": params.hand}
         self.data = mujoco.MjData(m)
         self.probe = mujoco.MjData(m)
         self.dt = float(m.opt.timestep)
