@@ -216,6 +216,30 @@ class TrackStepper:
         self, qfrc: _F, moment: _F, length: _F, velocity: _F, act: _F
     ) -> tuple[_A, _A, str, int]:
         """One frame: ``(ctrl, act_next, status, iterations)``."""
+    def frame(
+        self,
+        c: npt.NDArray[np.float64],
+        kp: float,
+        kd: float,
+        qpos: npt.NDArray[np.float64],
+        qvel: npt.NDArray[np.float64],
+        mass: npt.NDArray[np.float64],
+        damping: npt.NDArray[np.float64],
+        qfrc_bias: npt.NDArray[np.float64],
+        qfrc_passive: npt.NDArray[np.float64],
+        moment: npt.NDArray[np.float64],
+        rownnz: npt.NDArray[np.int32],
+        rowadr: npt.NDArray[np.int32],
+        colind: npt.NDArray[np.int32],
+        length: npt.NDArray[np.float64],
+        velocity: npt.NDArray[np.float64],
+        act: npt.NDArray[np.float64],
+        ctrl: npt.NDArray[np.float64],
+        act_next: npt.NDArray[np.float64],
+    ) -> tuple[str, int]:
+        """One frame from MjData's raw arrays (qacc = c - kp qpos - kd qvel; the joint
+        force of the discrete step; the sparse moments densified); writes ctrl and
+        act_next in place and returns ``(status, iterations)``."""
     def reset(self) -> None:
         """Drops the warm start."""
     @property

@@ -230,25 +230,33 @@ def _track_run(eng: Engine, ref: np.ndarray) -> RunOutput:
         act0, status, iters = eng.stepper.initial(eng.inverse_force(d, qacc, discrete=True), eng.densify(d), d.actuator_length, d.actuator_velocity)
         d.act[:] = act0
     out.qpos[0], out.qvel[0], out.act[0] = d.qpos, d.qvel, d.act
+    # qacc = c[t] - kp qpos - kd qvel at frame t+1, for the step to t+2
+    if kp > 0:  # feed-forward of the reference plus PD feedback
+        c = (ref[2:] - 2 * ref[1:-1] + ref[:-2]) / dt**2 + kp * ref[1:-1] + kd * (ref[1:-1] - ref[:-2]) / dt
+    else:  # dead-beat: land on ref[t + 2]
+        c, kp, kd = ref[2:] / dt**2, 1 / dt**2, 1 / dt
+    c = np.ascontiguousarray(c)
+    mass = np.zeros((eng.nv, eng.nv))
+    frame, codes, failed = eng.stepper.frame, _STATUS_CODE, _STATUS_CODE["failed"]
+    dynprm = np.ascontiguousarray(m.actuator_dynprm[:, :3])
     for t in range(n - 1):
-        act = d.act.copy()
-        mj.mj_step2(m, d)  # frame t -> t+1 under act (ctrl[t] only changes act[t+1])
+        mj.mj_step2(m, d)  # frame t -> t+1 under act[t] (ctrl[t] only changes act[t+1])
         mj.mj_step1(m, d)  # position and velocity stages of frame t+1
         out.qpos[t + 1], out.qvel[t + 1] = d.qpos, d.qvel
         if t + 2 < n:
-            if kp > 0:  # feed-forward of the reference plus PD feedback
-                qacc = (ref[t + 2] - 2 * ref[t + 1] + ref[t]) / dt**2 + kp * (ref[t + 1] - d.qpos) + kd * ((ref[t + 1] - ref[t]) / dt - d.qvel)
-            else:  # dead-beat: land on ref[t + 2]
-                qacc = ((ref[t + 2] - d.qpos) / dt - d.qvel) / dt
-            qfrc = eng.inverse_force(d, qacc, discrete=True)
-            ctrl, act_next, status, iters = eng.stepper.step(qfrc, eng.densify(d), d.actuator_length, d.actuator_velocity, act)
+            mj.mj_fullM(m, d, mass)
+            status, iters = frame(
+                c[t], kp, kd, d.qpos, d.qvel, mass, eng.damping, d.qfrc_bias, d.qfrc_passive,
+                d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind,
+                d.actuator_length, d.actuator_velocity, out.act[t], out.ctrl[t], out.act[t + 1],
+            )  # fmt: skip
+            out.status[t], out.iterations[t] = codes.get(status, failed), iters
         else:  # nothing left to track: hold the control
-            ctrl = out.ctrl[t - 1] if t > 0 else act
-            act_next, status, iters = _core.next_activation(ctrl, act, eng.model.actuator_dynprm[:, :3], dt), "final", 0
-        out.ctrl[t], out.status[t], out.iterations[t] = ctrl, _STATUS_CODE.get(status, _STATUS_CODE["failed"]), iters
-        d.act[:] = act_next
-        d.ctrl[:] = ctrl
-        out.act[t + 1] = act_next
+            out.ctrl[t] = out.ctrl[t - 1] if t > 0 else out.act[t]
+            out.act[t + 1] = _core.next_activation(out.ctrl[t], out.act[t], dynprm, dt)
+            out.status[t] = codes["final"]
+        d.act[:] = out.act[t + 1]
+        d.ctrl[:] = out.ctrl[t]
     _finish(out, n)
     return out
 

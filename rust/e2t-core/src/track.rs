@@ -50,6 +50,10 @@ pub struct TrackStepper {
     warm: bool,
     gain: Vec<f64>,
     bias: Vec<f64>,
+    /// Scratch of [`TrackStepper::frame`]: desired acceleration, joint force, dense moments.
+    qacc: Vec<f64>,
+    qfrc: Vec<f64>,
+    moment: Vec<f64>,
     /// `B = AM diag(gain)`, nv x nu row-major.
     b: Vec<f64>,
     r: Vec<f64>,
@@ -85,6 +89,9 @@ impl TrackStepper {
             a: vec![0.0; nu],
             s: vec![0.5; nu],
             nz: Vec::new(),
+            qacc: Vec::new(),
+            qfrc: Vec::new(),
+            moment: Vec::new(),
             warm: false,
             gain: vec![0.0; nu],
             bias: vec![0.0; nu],
@@ -295,6 +302,95 @@ impl TrackStepper {
         }
         self.warm = info.status.is_ok();
         Ok(info)
+    }
+
+    /// One frame of the `track` loop from MuJoCo's raw arrays, without intermediate
+    /// allocations: the desired acceleration `qacc = c - kp qpos - kd qvel` (`c` holds the
+    /// reference's feed-forward and feedback terms), the joint force of the discrete
+    /// step `qfrc = M qacc + dt damping qacc + qfrc_bias - qfrc_passive` (`mass` is the
+    /// dense nv x nv inertia, `damping` the per-dof damping), the moment matrix densified
+    /// from MuJoCo's sparse rows (`moment`, `rownnz`, `rowadr`, `colind`), then [`step`].
+    ///
+    /// [`step`]: TrackStepper::step
+    #[allow(clippy::too_many_arguments)]
+    pub fn frame(
+        &mut self,
+        c: &[f64],
+        kp: f64,
+        kd: f64,
+        dyn_state: (&[f64], &[f64]),
+        mass: &[f64],
+        damping: &[f64],
+        qfrc_bias: &[f64],
+        qfrc_passive: &[f64],
+        sparse_moment: (&[f64], &[i32], &[i32], &[i32]),
+        length: &[f64],
+        velocity: &[f64],
+        act: &[f64],
+        ctrl: &mut [f64],
+        act_next: &mut [f64],
+    ) -> Result<Info, TendonError> {
+        let (qpos, qvel) = dyn_state;
+        let nv = c.len();
+        let nu = self.nu();
+        for (name, len) in [
+            ("qpos", qpos.len()),
+            ("qvel", qvel.len()),
+            ("damping", damping.len()),
+            ("qfrc_bias", qfrc_bias.len()),
+            ("qfrc_passive", qfrc_passive.len()),
+        ] {
+            if len != nv {
+                return err(format!("{name} has {len} entries, expected nv = {nv}"));
+            }
+        }
+        if mass.len() != nv * nv {
+            return err(format!(
+                "mass has {} entries, expected nv * nv = {}",
+                mass.len(),
+                nv * nv
+            ));
+        }
+        let (values, rownnz, rowadr, colind) = sparse_moment;
+        if rownnz.len() != nu || rowadr.len() != nu || colind.len() != values.len() {
+            return err(
+                "sparse moment: rownnz and rowadr need nu entries, colind as many as values".into(),
+            );
+        }
+        self.qacc.resize(nv, 0.0);
+        self.qfrc.resize(nv, 0.0);
+        for j in 0..nv {
+            self.qacc[j] = c[j] - kp * qpos[j] - kd * qvel[j];
+        }
+        for j in 0..nv {
+            let row = &mass[j * nv..(j + 1) * nv];
+            let mut f = 0.0;
+            for (mj, aj) in row.iter().zip(&self.qacc) {
+                f += mj * aj;
+            }
+            self.qfrc[j] = f + self.dt * damping[j] * self.qacc[j] + qfrc_bias[j] - qfrc_passive[j];
+        }
+        self.moment.clear();
+        self.moment.resize(nu * nv, 0.0);
+        for i in 0..nu {
+            let (adr, nnz) = (rowadr[i] as usize, rownnz[i] as usize);
+            if adr + nnz > values.len() {
+                return err(format!("sparse moment: row {i} runs past the values"));
+            }
+            for k in adr..adr + nnz {
+                let col = colind[k] as usize;
+                if col >= nv {
+                    return err(format!("sparse moment: column {col} out of range"));
+                }
+                self.moment[i * nv + col] = values[k];
+            }
+        }
+        let qfrc = std::mem::take(&mut self.qfrc);
+        let moment = std::mem::take(&mut self.moment);
+        let info = self.step(&qfrc, &moment, length, velocity, act, ctrl, act_next);
+        self.qfrc = qfrc;
+        self.moment = moment;
+        info
     }
 }
 

@@ -4,7 +4,10 @@ use e2t_core::boxqp::Info;
 use e2t_core::muscle::{NDYN, NPRM};
 use e2t_core::tendon::MuscleParams;
 use e2t_core::track::TrackStepper;
-use numpy::{IntoPyArray, PyArray1, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
+    PyUntypedArrayMethods,
+};
 use pyo3::prelude::*;
 
 use crate::qp::{check_len, data, rows, solver_of, value_error, In1, In2};
@@ -123,6 +126,78 @@ impl PyTrackStepper {
             info.status.as_str(),
             info.iterations,
         ))
+    }
+
+    /// One frame from MuJoCo's raw arrays (see `e2t_core::track::TrackStepper::frame`):
+    /// writes `ctrl` and `act_next` in place, returns `(status, iterations)`. All arrays
+    /// must be C-contiguous float64 (int32 for the sparse indices), as MjData's are.
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (c, kp, kd, qpos, qvel, mass, damping, qfrc_bias, qfrc_passive, moment, rownnz, rowadr, colind, length, velocity, act, ctrl, act_next))]
+    fn frame(
+        &mut self,
+        c: PyReadonlyArray1<'_, f64>,
+        kp: f64,
+        kd: f64,
+        qpos: PyReadonlyArray1<'_, f64>,
+        qvel: PyReadonlyArray1<'_, f64>,
+        mass: PyReadonlyArray2<'_, f64>,
+        damping: PyReadonlyArray1<'_, f64>,
+        qfrc_bias: PyReadonlyArray1<'_, f64>,
+        qfrc_passive: PyReadonlyArray1<'_, f64>,
+        moment: PyReadonlyArray1<'_, f64>,
+        rownnz: PyReadonlyArray1<'_, i32>,
+        rowadr: PyReadonlyArray1<'_, i32>,
+        colind: PyReadonlyArray1<'_, i32>,
+        length: PyReadonlyArray1<'_, f64>,
+        velocity: PyReadonlyArray1<'_, f64>,
+        act: PyReadonlyArray1<'_, f64>,
+        mut ctrl: PyReadwriteArray1<'_, f64>,
+        mut act_next: PyReadwriteArray1<'_, f64>,
+    ) -> PyResult<(&'static str, usize)> {
+        fn sl<'a, T: numpy::Element>(
+            name: &str,
+            a: &'a PyReadonlyArray1<'_, T>,
+        ) -> PyResult<&'a [T]> {
+            a.as_slice()
+                .map_err(|_| value_error(format!("{name} must be C-contiguous")))
+        }
+        if !mass.as_array().is_standard_layout() {
+            return Err(value_error("mass must be C-contiguous"));
+        }
+        let mass_s = mass
+            .as_slice()
+            .map_err(|_| value_error("mass must be C-contiguous"))?;
+        let ctrl_s = ctrl
+            .as_slice_mut()
+            .map_err(|_| value_error("ctrl must be C-contiguous"))?;
+        let act_next_s = act_next
+            .as_slice_mut()
+            .map_err(|_| value_error("act_next must be C-contiguous"))?;
+        let info = self
+            .inner
+            .frame(
+                sl("c", &c)?,
+                kp,
+                kd,
+                (sl("qpos", &qpos)?, sl("qvel", &qvel)?),
+                mass_s,
+                sl("damping", &damping)?,
+                sl("qfrc_bias", &qfrc_bias)?,
+                sl("qfrc_passive", &qfrc_passive)?,
+                (
+                    sl("moment", &moment)?,
+                    sl("rownnz", &rownnz)?,
+                    sl("rowadr", &rowadr)?,
+                    sl("colind", &colind)?,
+                ),
+                sl("length", &length)?,
+                sl("velocity", &velocity)?,
+                sl("act", &act)?,
+                ctrl_s,
+                act_next_s,
+            )
+            .map_err(|e| value_error(e.0))?;
+        Ok((info.status.as_str(), info.iterations))
     }
 
     /// Drops the warm start.
