@@ -8,7 +8,8 @@ Measured in the same run, on the same reference trajectory:
 - the Rust step alone (the recorded QP inputs, replayed through the stepper);
 - Python overhead = end-to-end loop time minus the two;
 - the tutorial's sequence of MuJoCo calls per frame (mj_inverse, a second MjData run
-  through mj_step1, mj_step), for comparison with e2t's cheaper sequence;
+  through mj_step1, mj_step; the calls only, not the MjData copies the tutorial makes),
+  for comparison with e2t's cheaper sequences;
 - memory: peak traced allocation per model frame, for two session lengths.
 """
 
@@ -64,15 +65,15 @@ def mujoco_sequences(eng, qpos, qvel, act):
             mujoco.mju_sparse2dense(moment, probe.actuator_moment, probe.moment_rownnz, probe.moment_rowadr, probe.moment_colind)
             mujoco.mj_step2(m, d)
 
-    def tutorial():
+    inv, tgt = mujoco.MjData(m), mujoco.MjData(m)
+
+    def tutorial():  # its MuJoCo calls only: the MjData copies it makes are not counted
         for k in range(n):
             d.qpos[:], d.qvel[:], d.act[:] = qpos[k], qvel[k], act[k]
-            inv = mujoco.MjData(m)
             inv.qpos[:], inv.qvel[:], inv.qacc[:] = d.qpos, d.qvel, qvel[k]
             m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
             mujoco.mj_inverse(m, inv)
             m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
-            tgt = mujoco.MjData(m)
             tgt.qpos[:], tgt.qvel[:] = qpos[min(k + 1, n - 1)], qvel[k]
             mujoco.mj_step1(m, tgt)
             mujoco.mju_sparse2dense(moment, tgt.actuator_moment, tgt.moment_rownnz, tgt.moment_rowadr, tgt.moment_colind)
