@@ -246,3 +246,30 @@ class TrackStepper:
     def nu(self) -> int: ...
 
 # --- track (end)
+
+# --- window (begin)
+__all__ += ["runs_of", "window_index"]
+
+def window_index(
+    lengths: npt.NDArray[np.int64],
+    run_session: npt.NDArray[np.int64],
+    run_start: npt.NDArray[np.int64],
+    run_len: npt.NDArray[np.int64],
+    window: int,
+    stride: int,
+    *,
+    pad_left: int = 0,
+    pad_right: int = 0,
+    jitter: bool = False,
+    require_valid: bool = True,
+    seed: int = 0,
+    epoch: int = 0,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """The loaders' windows ``(session, start)``: cores inside valid runs (or tiling the
+    session without ``require_valid``), padding inside the session, jittered first
+    offsets deterministic in ``(seed, epoch)``."""
+
+def runs_of(mask: npt.NDArray[np.bool_]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """Valid runs of a boolean mask: ``(start, len)``."""
+
+# --- window (end)

@@ -5,9 +5,11 @@
 //! - [`boxqp`]: projected-Newton box-constrained QP (Tassa, Mansard, Todorov 2014).
 //! - [`tendon`]: the per-frame tendon QP of the emg2tendon paper.
 //! - [`track`]: e2t's tracking step: next-step activations as the QP variable.
+//! - [`window`]: the window index of the training loaders.
 
 pub mod boxqp;
 pub mod muscle;
 pub mod resample;
 pub mod tendon;
 pub mod track;
+pub mod window;

@@ -4,6 +4,7 @@ use pyo3::prelude::*;
 mod qp;
 mod resample;
 mod track;
+mod window;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -11,5 +12,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     resample::register(m)?;
     qp::register(m)?;
     track::register(m)?;
+    window::register(m)?;
     Ok(())
 }
