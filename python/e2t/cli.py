@@ -40,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("inspect", help="summarise an emg2pose dataset folder or one session file")
     i.add_argument("src", help="dataset folder or .hdf5 file")
     i.set_defaults(func=_cmd_inspect)
+
+    from e2t.convert import add_commands
+
+    add_commands(sub)
     return p
 
 
