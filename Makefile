@@ -11,7 +11,8 @@ $(VENV)/.deps: pyproject.toml
 	$(PY) -m pip install -q --upgrade pip "maturin>=1.8,<2"
 	touch $@
 
-setup: $(VENV)/.deps  ## a venv with maturin
+setup: $(VENV)/.deps  ## a venv with maturin; Debian's OSMesa for `e2t render` (offscreen MuJoCo on the CPU)
+	@dpkg -s libosmesa6 >/dev/null 2>&1 || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y libosmesa6)
 
 build: setup  ## the extension in release mode, installed editable into the venv with its dependencies
 	$(VENV)/bin/maturin develop --release -q --extras test,plot

@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     from e2t.convert import add_commands
 
     add_commands(sub)
+
+    from e2t.plot import add_commands as add_picture_commands
+
+    add_picture_commands(sub)
     return p
 
 

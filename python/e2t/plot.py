@@ -1,0 +1,608 @@
+"""Pictures of the data, with matplotlib: one session's figure, and a store's summary.
+
+- `session_figure(data, ...)`: the EMG channels, reference vs achieved joint angles per
+  finger, the 39 tendon controls as a heat map and the most active few as traces, the
+  frames that were not simulated shaded, and the session's fidelity in the title.
+  `data` is the dict `StoredSession.read` returns; `session_data(session, result)` makes
+  the same dict from an `e2t.Session` and its `TendonResult`, without a store.
+- `summary_figure(manifest)`: fidelity distributions across the sessions of a store,
+  by split and test group, and per joint.
+- `add_commands(subparsers)`: the ``e2t plot`` and ``e2t render`` commands.
+
+Figures are drawn on matplotlib's Agg canvas (no pyplot, no global backend change).
+docs/pictures.md shows them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from e2t.errors import E2TError
+from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+
+FINGERS: tuple[str, ...] = ("THUMB", "INDEX", "MIDDLE", "RING", "PINKY")
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+GROUPS: tuple[tuple[str, str | None, str], ...] = (
+    ("train", None, "train"),
+    ("val", None, "val"),
+    ("test", "user", "test: user"),
+    ("test", "stage", "test: stage"),
+    ("test", "user_stage", "test: user+stage"),
+)
+"""(split, generalization, label) of the summary's groups, in order."""
+
+_SEP = " \u00b7 "
+_SHADE = "0.86"  # not simulated (IK failure or too short a run): the same grey everywhere
+_JOINT_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd")
+
+
+class PlotError(E2TError):
+    """A picture cannot be made: names the store / session / file and the problem."""
+
+    def __init__(self, where: str, problem: str) -> None:
+        self.where = str(where)
+        self.problem = problem
+        super().__init__(f"{self.where}: {problem}")
+
+
+def _figure_class():
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise PlotError("e2t plot", "needs matplotlib: pip install 'e2t[plot]'") from None
+    return Figure
+
+
+# ---------------------------------------------------------------------------
+# data
+
+
+def session_data(session, result) -> dict[str, np.ndarray]:
+    """The dict `StoredSession.read` returns, from an `e2t.Session` and its
+    `e2t.TendonResult` (frame k of the result at the session's sample 4k)."""
+    r_valid = np.asarray(result.valid, dtype=bool)
+
+    def nan_outside(x):
+        y = np.array(x, dtype=np.float32, copy=True)
+        y[~r_valid] = np.nan
+        return y
+
+    return {
+        "time": np.asarray(session.time, dtype=np.float64),
+        "emg": np.asarray(session.emg),
+        "joint_angles": np.asarray(session.joint_angles),
+        "ik_valid": np.asarray(session.ik_valid, dtype=bool),
+        "tendon_time": np.asarray(result.time, dtype=np.float64),
+        "tendon_ctrl": nan_outside(result.ctrl),
+        "tendon_act": nan_outside(result.act),
+        "tendon_joint_angles": nan_outside(result.joint_angles),
+        "tendon_status": np.asarray(result.status),
+        "tendon_valid": r_valid,
+        "offset": np.int64(getattr(session, "offset", 0)),
+        "tendon_offset": np.int64(0),
+    }
+
+
+def session_info(session, result=None) -> dict[str, Any]:
+    """Title fields of a Session (and result): as the store's manifest row names them."""
+    m = session.meta
+    info = {"filename": m.filename, "user": m.user, "stage": m.stage, "side": m.side, "duration_s": len(session.time) / SAMPLE_RATE}
+    if result is not None:
+        info["param_preset"] = getattr(result.params, "preset", None)
+    return info
+
+
+def seconds_axes(data: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds from the session's first sample of the source samples and of the model
+    frames in `data`."""
+    time = np.asarray(data["time"], dtype=np.float64)
+    ttime = np.asarray(data["tendon_time"], dtype=np.float64)
+    if len(time) == 0:
+        return time, ttime
+    off = float(data.get("offset", 0)) / SAMPLE_RATE
+    return off + (time - time[0]), off + (ttime - time[0])
+
+
+def invalid_spans(t: np.ndarray, valid: np.ndarray) -> list[tuple[float, float]]:
+    """(start, end) seconds of each run of frames where `valid` is False, each frame
+    covering half a frame interval either side."""
+    valid = np.asarray(valid, dtype=bool)
+    if len(t) == 0 or valid.all():
+        return []
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / 500.0
+    bad = np.concatenate([[False], ~valid, [False]]).astype(np.int8)
+    starts, ends = np.flatnonzero(np.diff(bad) == 1), np.flatnonzero(np.diff(bad) == -1)
+    return [(float(t[a]) - dt / 2, float(t[b - 1]) + dt / 2) for a, b in zip(starts, ends)]
+
+
+def _envelope(t: np.ndarray, y: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Min and max of y in `bins` equal slices of t (for series longer than the picture is wide)."""
+    n = len(t) // bins * bins
+    tb = t[:n].reshape(bins, -1).mean(axis=1)
+    yb = y[:n].reshape(bins, -1, *y.shape[1:])
+    return tb, yb.min(axis=1), yb.max(axis=1)
+
+
+def _fmt_deg(x: Any) -> str:
+    if x is None or not isinstance(x, (int, float)) or not math.isfinite(x):
+        return "n/a"
+    return f"{x:.3g}\u00b0"
+
+
+def _fmt_pct(x: Any) -> str:
+    if x is None or not isinstance(x, (int, float)) or not math.isfinite(x):
+        return "n/a"
+    return f"{100 * x:.1f}%"
+
+
+def fidelity_line(report: dict) -> str:
+    """The fidelity numbers of a report, as one line."""
+    rms = report.get("rms_deg") or {}
+    worst = max(rms, key=lambda j: rms[j] if rms[j] is not None else -1) if rms else None
+    parts = [
+        f"tracking RMS: median over joints {_fmt_deg(report.get('rms_deg_median'))}",
+        f"worst {_fmt_deg(report.get('rms_deg_max'))}" + (f" ({worst})" if worst else ""),
+        f"worst thumb joint {_fmt_deg(report.get('thumb_rms_deg_max'))}",
+        f"clipped {_fmt_pct(report.get('clipped_fraction'))}",
+        f"simulated {_fmt_pct(report.get('valid_fraction'))}",
+    ]
+    if report.get("solves") is not None:
+        parts.append(f"failed solves {report.get('failed_solves', 0)} of {report.get('solves')}")
+    return _SEP.join(parts)
+
+
+def _title(info: dict, report: dict, window: tuple[float, float] | None) -> str:
+    name = info.get("filename") or info.get("name") or "session"
+    bits = []
+    for key, fmt in (("user", "user {}"), ("stage", "stage {}"), ("side", "{} hand")):
+        if info.get(key):
+            bits.append(fmt.format(info[key]))
+    if info.get("split"):
+        bits.append(info["split"] + (f" ({info['generalization']})" if info.get("generalization") else ""))
+    preset = info.get("param_preset") or (report.get("params") or {}).get("preset")
+    if preset:
+        bits.append(f"preset {preset}")
+    if window is not None:
+        dur = info.get("duration_s")
+        bits.append(f"{window[0]:.2f}\u2013{window[1]:.2f} s" + (f" of {dur:.1f} s" if isinstance(dur, (int, float)) else ""))
+    return f"{name}\n{_SEP.join(bits)}\n{fidelity_line(report)}"
+
+
+# ---------------------------------------------------------------------------
+# one session
+
+
+def session_figure(
+    data: dict,
+    *,
+    report: dict | None = None,
+    info: dict | None = None,
+    channel_names: tuple[str, ...] | list[str] | None = None,
+    muscle_names: tuple[str, ...] | list[str] | None = None,
+    traces: int = 6,
+    width_in: float = 15.0,
+):
+    """A matplotlib Figure of one session window (see the module docstring). `data`: as
+    `StoredSession.read` returns (or `session_data`); `report`: the fidelity report (its
+    numbers go in the title); `info`: title fields (the manifest row, or
+    `session_info`)."""
+    Figure = _figure_class()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    report, info = report or {}, info or {}
+    t, tt = seconds_axes(data)
+    if len(t) == 0:
+        raise PlotError(info.get("filename", "session"), "nothing to plot (no samples in the window)")
+    emg = np.asarray(data["emg"], dtype=np.float64)
+    ref = np.degrees(np.asarray(data["joint_angles"], dtype=np.float64))
+    ref[~np.asarray(data["ik_valid"], dtype=bool)] = np.nan  # IK failures are all-zero rows: not a pose
+    ach = np.degrees(np.asarray(data["tendon_joint_angles"], dtype=np.float64))
+    ctrl = np.asarray(data["tendon_ctrl"], dtype=np.float64)
+    valid = np.asarray(data["tendon_valid"], dtype=bool)
+    n_ch, n_mus = emg.shape[1], ctrl.shape[1]
+    channel_names = list(channel_names or [f"emg{i:02d}" for i in range(n_ch)])
+    muscle_names = list(muscle_names or [f"muscle {i}" for i in range(n_mus)])
+    spans = invalid_spans(tt, valid) if len(tt) else []
+    rms = report.get("rms_deg") or {}
+    window = (float(t[0]), float(t[-1] + 1.0 / SAMPLE_RATE))
+    xlim = window
+
+    fig = Figure(figsize=(width_in, width_in * 0.95), dpi=100, layout="constrained")
+    gs = fig.add_gridspec(4, 6, height_ratios=[3.0, 2.3, 4.4, 2.0], width_ratios=[1, 1, 1, 1, 1, 0.035])
+    fig.suptitle(_title(info, report, window), fontsize=11, linespacing=1.5)
+
+    def shade(ax):
+        for a, b in spans:
+            ax.axvspan(a, b, color=_SHADE, lw=0, zorder=0)
+
+    # EMG: each channel scaled to its own range, stacked
+    ax = fig.add_subplot(gs[0, :5])
+    bins = 3000
+    for i in range(n_ch):
+        y = emg[:, i] - np.median(emg[:, i])
+        scale = np.percentile(np.abs(y), 99.5) if len(y) else 1.0
+        y = y / (2.2 * scale) if scale > 0 else y
+        colour = "#2b4c7e" if i % 2 == 0 else "#7a3b69"
+        if len(t) > 2 * bins:
+            tb, lo, hi = _envelope(t, y, bins)
+            ax.fill_between(tb, n_ch - 1 - i + lo, n_ch - 1 - i + hi, color=colour, lw=0)
+        else:
+            ax.plot(t, n_ch - 1 - i + y, color=colour, lw=0.5)
+    shade(ax)
+    ax.set_yticks(range(n_ch), channel_names[::-1], fontsize=7)
+    ax.set_ylim(-0.8, n_ch - 0.2)
+    ax.set_xlim(*xlim)
+    ax.set_title("sEMG, 16 channels (each scaled to its own 99.5th percentile)", fontsize=9, loc="left")
+    ax.tick_params(labelbottom=False)
+    ax.legend(handles=[Patch(color=_SHADE, label="not simulated (IK failure)")], loc="upper right", fontsize=7, framealpha=0.9)
+    top = ax
+
+    # joint angles, per finger: reference (thick, pale) vs achieved (thin)
+    for f, finger in enumerate(FINGERS):
+        ax = fig.add_subplot(gs[1, f], sharex=top)
+        joints = [j for j, name in enumerate(JOINT_NAMES) if name.startswith(finger)]
+        handles = []
+        for c, j in enumerate(joints):
+            colour = _JOINT_COLOURS[c % len(_JOINT_COLOURS)]
+            ax.plot(t, ref[:, j], color=colour, lw=3.0, alpha=0.3, solid_capstyle="butt")
+            ax.plot(tt, ach[:, j], color=colour, lw=0.9)
+            short = JOINT_NAMES[j][len(finger) + 1 :]
+            handles.append(Line2D([], [], color=colour, lw=1.5, label=f"{short} {_fmt_deg(rms.get(JOINT_NAMES[j]))}"))
+        if f == 0:
+            handles += [Line2D([], [], color="0.4", lw=3.0, alpha=0.3, label="reference"), Line2D([], [], color="0.2", lw=0.9, label="achieved")]
+            ax.set_ylabel("joint angle (deg)", fontsize=8)
+        shade(ax)
+        ax.set_title(f"{finger.title()} (legend: RMS error)", fontsize=9, loc="left")
+        ax.legend(handles=handles, fontsize=6.5, loc="best", framealpha=0.85, handlelength=1.4, borderaxespad=0.3)
+        ax.tick_params(labelsize=7)
+        ax.set_xlabel("s", fontsize=7, labelpad=0)
+
+    # tendon controls as a heat map
+    ax = fig.add_subplot(gs[2, :5], sharex=top)
+    cax = fig.add_subplot(gs[2, 5])
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"].with_extremes(bad=_SHADE)
+    if len(tt):
+        dt = float(np.median(np.diff(tt))) if len(tt) > 1 else 1.0 / 500.0
+        img = ax.imshow(np.ma.masked_invalid(ctrl.T), aspect="auto", cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest" if len(tt) < 3000 else "antialiased",
+                        extent=(tt[0] - dt / 2, tt[-1] + dt / 2, n_mus - 0.5, -0.5))  # fmt: skip
+        cb = fig.colorbar(img, cax=cax)
+        cb.set_label("control (0..1)", fontsize=8)
+        cb.ax.tick_params(labelsize=7)
+    ax.set_yticks(range(n_mus), muscle_names, fontsize=5.5)
+    ax.set_xlim(*xlim)
+    ax.set_title(f"tendon controls, {n_mus} MyoHand muscles (grey: not simulated)", fontsize=9, loc="left")
+    ax.tick_params(labelbottom=False, axis="x")
+
+    # a few traces: the muscles with the largest mean control
+    ax = fig.add_subplot(gs[3, :5], sharex=top)
+    with np.errstate(all="ignore"):
+        mean = np.nanmean(np.where(valid[:, None], ctrl, np.nan), axis=0) if valid.any() else np.zeros(n_mus)
+    order = np.argsort(-np.nan_to_num(mean, nan=-1.0))[: max(0, traces)]
+    palette = ("#e6550d", "#3182bd", "#31a354", "#756bb1", "#d6616b", "#636363", "#8c6d31", "#17becf")
+    for c, m in enumerate(order):
+        ax.plot(tt, ctrl[:, m], lw=0.9, color=palette[c % len(palette)], label=muscle_names[m])
+    shade(ax)
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_xlim(*xlim)
+    ax.set_ylabel("control", fontsize=8)
+    ax.set_xlabel("seconds from the start of the session", fontsize=8)
+    ax.set_title(f"the {len(order)} muscles with the largest mean control", fontsize=9, loc="left")
+    ax.legend(fontsize=7, ncol=max(1, len(order)), loc="upper right", framealpha=0.85)
+    ax.tick_params(labelsize=7)
+    return fig
+
+
+def save_figure(fig, out: str | os.PathLike, *, dpi: int = 100) -> Path:
+    """Write a figure (PNG, PDF or SVG by suffix) atomically; returns the path."""
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in FIGURE_SUFFIXES:
+        raise PlotError(str(out), f"unknown figure kind {out.suffix or '(no suffix)'!r}: use {', '.join(FIGURE_SUFFIXES)}")
+    if not out.parent.is_dir():
+        raise PlotError(str(out), "its folder does not exist")
+    tmp = out.with_name(f".{out.stem}.part{out.suffix}")
+    try:
+        fig.savefig(tmp, dpi=dpi, format=suffix[1:])
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return out
+
+
+def plot_session(data: dict, out: str | os.PathLike, *, dpi: int = 100, **kw) -> Path:
+    """`session_figure(data, **kw)` written to `out`."""
+    return save_figure(session_figure(data, **kw), out, dpi=dpi)
+
+
+# ---------------------------------------------------------------------------
+# a store's summary
+
+
+def _groups(manifest) -> list[tuple[str, Any]]:
+    """(label, rows) of each split / test group with rows, in GROUPS order."""
+    import polars as pl
+
+    out = []
+    for split, gen, label in GROUPS:
+        expr = pl.col("split") == split
+        if gen is not None:
+            expr &= pl.col("generalization") == gen
+        rows = manifest.filter(expr)
+        if rows.height:
+            out.append((label, rows))
+    rest = manifest.filter(~pl.col("split").is_in(["train", "val", "test"]) | pl.col("split").is_null())
+    if rest.height:
+        out.append(("other", rest))
+    return out
+
+
+def _strip(ax, groups: list[tuple[str, np.ndarray]], *, colour: str, offset: float = 0.0, marker: str = "o", hollow: bool = False, label: str | None = None, box: bool = True) -> None:
+    rng = np.random.default_rng(0)
+    for i, (_, v) in enumerate(groups):
+        v = v[np.isfinite(v)]
+        if not len(v):
+            continue
+        x = i + offset + rng.uniform(-0.12, 0.12, len(v))
+        kw = {"facecolors": "none", "edgecolors": colour} if hollow else {"color": colour}
+        ax.scatter(x, v, s=14 if len(v) < 200 else 5, alpha=0.75 if len(v) < 200 else 0.35, marker=marker, lw=0.9, zorder=3, label=label if i == 0 else None, rasterized=len(v) > 500, **kw)
+        if box and len(v) >= 3:
+            ax.boxplot([v], positions=[i + offset], widths=0.35, showfliers=False, zorder=2, medianprops={"color": colour, "lw": 1.6}, boxprops={"color": "0.45"}, whiskerprops={"color": "0.45"}, capprops={"color": "0.45"})
+
+
+def _fmt_duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "n/a"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def summary_figure(manifest, *, title: str | None = None, width_in: float = 14.0):
+    """Fidelity distributions across the converted (``ok``) sessions of a manifest
+    (Polars DataFrame, as `Store.manifest`): by split / test group, and per joint."""
+    import polars as pl
+
+    Figure = _figure_class()
+    ok = manifest.filter(pl.col("status") == "ok") if "status" in manifest.columns else manifest
+    if ok.height == 0:
+        raise PlotError(title or "store", "no converted sessions to summarise")
+    groups = _groups(ok)
+    labels = [f"{label}\n(n={rows.height})" for label, rows in groups]
+
+    def col(name: str) -> list[tuple[str, np.ndarray]]:
+        return [(label, rows[name].cast(pl.Float64).fill_null(np.nan).to_numpy() if name in rows.columns else np.full(rows.height, np.nan)) for label, rows in groups]
+
+    fig = Figure(figsize=(width_in, width_in * 0.7), dpi=100, layout="constrained")
+    gs = fig.add_gridspec(2, 2, width_ratios=[1, 1.25])
+    hours = float(np.nansum(ok["duration_s"].cast(pl.Float64).fill_null(0).to_numpy())) / 3600 if "duration_s" in ok.columns else float("nan")
+    failed = manifest.filter(pl.col("status") != "ok").height if "status" in manifest.columns else 0
+    fsolves = int(ok["failed_solves"].fill_null(0).sum()) if "failed_solves" in ok.columns else 0
+    solves = int(ok["solves"].fill_null(0).sum()) if "solves" in ok.columns else 0
+    head = f"{title}\n" if title else ""
+    fig.suptitle(f"{head}{ok.height} converted sessions ({_fmt_duration(hours * 3600)} of recording), {failed} not converted \u00b7 failed QP solves {fsolves} of {solves:,}", fontsize=11, linespacing=1.5)
+
+    def deg_axis(ax, values):
+        v = np.concatenate([x for _, x in values]) if values else np.zeros(0)
+        v = v[np.isfinite(v) & (v > 0)]
+        if len(v) and v.max() / max(v.min(), 1e-12) > 30:
+            ax.set_yscale("log")
+        ax.set_ylabel("degrees", fontsize=8)
+        ax.grid(axis="y", color="0.9", lw=0.6)
+        ax.tick_params(labelsize=7.5)
+
+    ax = fig.add_subplot(gs[0, 0])
+    med = col("rms_deg_median")
+    _strip(ax, med, colour="#1f77b4")
+    ax.set_xticks(range(len(labels)), labels, fontsize=8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    ax.set_title("median over joints of the per-joint RMS error, per session", fontsize=9, loc="left")
+    deg_axis(ax, med)
+
+    ax = fig.add_subplot(gs[1, 0])
+    worst, thumb = col("rms_deg_max"), col("thumb_rms_deg_max")
+    _strip(ax, worst, colour="#d62728", offset=-0.18, label="worst joint")
+    _strip(ax, thumb, colour="#9467bd", offset=0.18, marker="D", hollow=True, label="worst thumb joint")
+    ax.set_xticks(range(len(labels)), labels, fontsize=8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    ax.set_title("worst joint RMS error per session", fontsize=9, loc="left")
+    ax.legend(fontsize=7.5, loc="upper right")
+    deg_axis(ax, worst + thumb)
+
+    ax = fig.add_subplot(gs[0, 1])
+    per_joint = []
+    for j in JOINT_NAMES:
+        c = f"rms_deg_{j}"
+        per_joint.append(ok[c].cast(pl.Float64).fill_null(np.nan).to_numpy() if c in ok.columns else np.full(ok.height, np.nan))
+    colours = {"THUMB": "#9467bd", "INDEX": "#1f77b4", "MIDDLE": "#2ca02c", "RING": "#ff7f0e", "PINKY": "#8c564b"}
+    rng = np.random.default_rng(1)
+    for i, (j, v) in enumerate(zip(JOINT_NAMES, per_joint)):
+        v = v[np.isfinite(v)]
+        colour = colours[j.split("_")[0]]
+        if len(v) >= 3:
+            ax.boxplot([v], positions=[i], widths=0.6, showfliers=False, medianprops={"color": colour, "lw": 1.6}, boxprops={"color": "0.45"}, whiskerprops={"color": "0.45"}, capprops={"color": "0.45"})
+        if len(v):
+            ax.scatter(i + rng.uniform(-0.15, 0.15, len(v)), v, s=8 if len(v) < 200 else 3, color=colour, alpha=0.7 if len(v) < 200 else 0.3, zorder=3, rasterized=len(v) > 500)
+    ax.set_xticks(range(len(JOINT_NAMES)), JOINT_NAMES, rotation=60, ha="right", fontsize=7)
+    ax.set_xlim(-0.7, len(JOINT_NAMES) - 0.3)
+    ax.set_title("per-joint RMS error across sessions", fontsize=9, loc="left")
+    deg_axis(ax, [("", v) for v in per_joint])
+
+    ax = fig.add_subplot(gs[1, 1])
+    clipped, valid = col("clipped_fraction"), col("valid_fraction")
+    _strip(ax, [(n, 100 * v) for n, v in valid], colour="#2ca02c", offset=-0.18, label="simulated (valid) frames")
+    _strip(ax, [(n, 100 * v) for n, v in clipped], colour="#ff7f0e", offset=0.18, marker="s", label="frames with a clipped reference")
+    ax.set_xticks(range(len(labels)), labels, fontsize=8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    ax.set_ylim(-3, 103)
+    ax.set_ylabel("% of frames", fontsize=8)
+    ax.set_title("valid and clipped frames per session", fontsize=9, loc="left")
+    ax.grid(axis="y", color="0.9", lw=0.6)
+    ax.tick_params(labelsize=7.5)
+    ax.legend(fontsize=7.5, loc="center right")
+    return fig
+
+
+def plot_summary(manifest, out: str | os.PathLike, *, dpi: int = 100, **kw) -> Path:
+    """`summary_figure(manifest, **kw)` written to `out`."""
+    return save_figure(summary_figure(manifest, **kw), out, dpi=dpi)
+
+
+# ---------------------------------------------------------------------------
+# stores
+
+
+def resolve_session(store, name: str) -> str:
+    """A converted session of `store` by name (file stem), or by a part of its name that
+    only one converted session has. Errors name the store and list some candidates."""
+    from e2t.store import StoreError
+
+    names = store.sessions()
+    if name in names:
+        return name
+    if name in store.manifest["filename"].to_list():
+        store.session(name)  # raises the store's own error: failed, pending, incomplete
+    hits = [n for n in names if name in n]
+    if len(hits) == 1:
+        return hits[0]
+    if not names:
+        raise StoreError(store.url, f"no session {name!r}: the store has no converted sessions")
+    if hits:
+        more = ", ..." if len(hits) > 4 else ""
+        raise StoreError(store.url, f"session {name!r} is ambiguous: {len(hits)} sessions match ({', '.join(hits[:4])}{more})")
+    more = ", ..." if len(names) > 3 else ""
+    raise StoreError(store.url, f"no session {name!r} (it has {len(names)}: {', '.join(names[:3])}{more}; `e2t info` summarises them)")
+
+
+def check_window(session, start: float, seconds: float | None, error: type[E2TError] = PlotError) -> tuple[float, float]:
+    """[start, end) seconds of a stored session, checked against its length."""
+    dur = float(session.duration)
+    where = f"{session.store.url}: session {session.name!r}"
+    if not math.isfinite(start) or start < 0:
+        raise error(where, f"--start must be >= 0, got {start:g}")
+    if start >= dur:
+        raise error(where, f"--start {start:g} s is past its end (it is {dur:.2f} s long)")
+    if seconds is not None and (not math.isfinite(seconds) or seconds <= 0):
+        raise error(where, f"--seconds must be > 0, got {seconds:g}")
+    return start, dur if seconds is None else min(dur, start + seconds)
+
+
+def plot_stored_session(store, name: str, out: str | os.PathLike, *, start: float = 0.0, seconds: float | None = 10.0, dpi: int = 100, **kw) -> Path:
+    """The figure of a stored session's window [start, start + seconds) written to `out`.
+    `store`: an `e2t.store.Store` or its URL."""
+    from e2t.store import open_store
+
+    if isinstance(store, (str, os.PathLike)):
+        store = open_store(store)
+    name = resolve_session(store, name)
+    s = store.session(name)
+    start, end = check_window(s, start, seconds)
+    data = s.read(start, end)
+    muscles = s.tendon.muscle_names or None
+    return plot_session(data, out, dpi=dpi, report=s.report, info=s.row, channel_names=s.channel_names, muscle_names=muscles, **kw)
+
+
+def plot_store_summary(store, out: str | os.PathLike, *, dpi: int = 100) -> Path:
+    """The summary figure of a store (an `e2t.store.Store` or its URL) written to `out`."""
+    from e2t.store import open_store
+
+    if isinstance(store, (str, os.PathLike)):
+        store = open_store(store)
+    try:
+        fig = summary_figure(store.manifest, title=str(store.url))
+    except PlotError as e:
+        raise PlotError(store.url, e.problem) from None
+    return save_figure(fig, out, dpi=dpi)
+
+
+# ---------------------------------------------------------------------------
+# the command line
+
+
+def _png_size(path: Path) -> str:
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return f"{im.width}x{im.height}"
+    except Exception:
+        return "?"
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    if args.summary and args.session:
+        raise PlotError(args.store, "--summary plots the whole store: give no SESSION")
+    if not args.summary and not args.session:
+        raise PlotError(args.store, "give a SESSION to plot (a name, or a unique part of one), or --summary")
+    if args.summary:
+        out = plot_store_summary(args.store, args.out, dpi=args.dpi)
+    else:
+        out = plot_stored_session(args.store, args.session, args.out, start=args.start, seconds=args.seconds, dpi=args.dpi)
+    print(f"wrote {out} ({_png_size(out)})" if out.suffix.lower() == ".png" else f"wrote {out}")
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from e2t.render import render_session
+
+    kw = {}
+    if args.azimuth is not None:
+        kw["azimuth"] = args.azimuth
+    if args.elevation is not None:
+        kw["elevation"] = args.elevation
+    info = render_session(
+        args.store, args.session, args.out, start=args.start, seconds=args.seconds, fps=args.fps, width=args.width, height=args.height, reference=not args.no_reference, progress=not args.quiet, **kw
+    )
+    print(f"wrote {info.path}: {info.frames} frame{'s' if info.frames != 1 else ''} of {info.width}x{info.height} at {info.fps:g} fps in {info.seconds:.1f} s ({info.seconds_per_frame:.2f} s a frame)")
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """Add ``plot`` and ``render`` to an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "plot",
+        help="a PNG of one stored session (EMG, joint angles, tendon controls, fidelity), or --summary of a store",
+        description="Plot a session of an e2t store: the EMG channels, reference vs achieved joint angles per finger, "
+        "the 39 tendon controls (heat map and the most active few), frames not simulated shaded, and the session's fidelity "
+        "in the title. With --summary: fidelity distributions across the store's sessions, by split and test group.",
+    )
+    p.add_argument("store", help="store: a local path or an fsspec URL")
+    p.add_argument("session", nargs="?", help="session name (file stem), or a part of it that only one session has")
+    p.add_argument("-o", "--out", required=True, help="output file (.png; .pdf and .svg work too)")
+    p.add_argument("--summary", action="store_true", help="the whole store's fidelity instead of one session")
+    p.add_argument("--start", type=float, default=0.0, help="window start, seconds from the session's start (default 0)")
+    p.add_argument("--seconds", type=float, default=10.0, help="window length in seconds (default 10)")
+    p.add_argument("--dpi", type=int, default=100, help="pixels per inch (default 100: a 1500 px wide session figure)")
+    p.set_defaults(func=_cmd_plot)
+
+    r = subparsers.add_parser(
+        "render",
+        help="a video (.mp4/.gif) or still (.png) of MyoHand driven by a stored session's achieved pose, beside the reference",
+        description="Render MyoHand at a stored session's achieved pose (its muscle paths coloured by activation), beside "
+        "the recorded reference pose, offscreen on the CPU (MUJOCO_GL=osmesa unless set; needs Debian's libosmesa6, which "
+        "`make setup` installs). A side-by-side frame of two 320x240 pictures takes about 0.1 s on two cores, after about 1 s to start.",
+    )
+    r.add_argument("store", help="store: a local path or an fsspec URL")
+    r.add_argument("session", help="session name (file stem), or a part of it that only one session has")
+    r.add_argument("-o", "--out", required=True, help="output file: .mp4 (H.264), .gif, or .png (the first frame)")
+    r.add_argument("--start", type=float, default=0.0, help="window start, seconds from the session's start (default 0)")
+    r.add_argument("--seconds", type=float, default=5.0, help="window length in seconds (default 5)")
+    r.add_argument("--fps", type=float, default=25.0, help="video frames per second of recording time (default 25)")
+    r.add_argument("--width", type=int, default=320, help="pixels, each hand (default 320)")
+    r.add_argument("--height", type=int, default=240, help="pixels (default 240)")
+    r.add_argument("--no-reference", action="store_true", help="only the achieved hand")
+    r.add_argument("--azimuth", type=float, default=None, help="camera azimuth in degrees (default 225)")
+    r.add_argument("--elevation", type=float, default=None, help="camera elevation in degrees (default -45: from above)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_render)
