@@ -1,0 +1,167 @@
+"""The training loader: right windows, right values, picklable, over HTTP."""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import multiprocessing as mp
+import os
+import pickle
+import threading
+
+import numpy as np
+import pytest
+
+import e2t
+from e2t.convert import convert
+from e2t.loader import WindowDataset, collate
+from e2t.store import open_store
+
+
+@pytest.fixture(scope="module")
+def store_dir(synth_dir, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("loader") / "store.zarr"
+    rep = convert(synth_dir, dst, workers=0, progress=False)
+    assert rep.failed == 0
+    return dst
+
+
+def test_windows_are_the_stored_and_source_samples(store_dir, synth_dir):
+    ds = WindowDataset(store_dir, window=1000, stride=500)
+    assert len(ds) > 0
+    src = e2t.open_source(synth_dir)
+    for i in (0, len(ds) // 2, len(ds) - 1):
+        w = ds[i]
+        s = src.read(w["session"])
+        t = w["start"]
+        np.testing.assert_array_equal(w["emg"], s.emg[t : t + 1000].T)
+        np.testing.assert_array_equal(w["joint_angles"], s.joint_angles[t : t + 1000].T)
+        assert w["emg"].shape == (16, 1000) and w["emg"].dtype == np.float32
+        assert w["no_ik_failure"].all()  # skip_invalid: windows avoid IK failures
+        assert s.ik_valid[t : t + 1000].all()
+
+
+def test_tiling_returns_masks(store_dir):
+    ds = WindowDataset(store_dir, window=1000, skip_invalid=False)
+    masks = np.stack([ds[i]["no_ik_failure"] for i in range(len(ds))])
+    assert (~masks).any() and masks.any()
+
+
+def test_tendon_fields_on_the_source_samples(store_dir):
+    ds = WindowDataset(store_dir, window=800, fields=("ctrl", "act", "tendon_valid", "joint_angles"))
+    st = open_store(store_dir)
+    w = ds[len(ds) // 3]
+    assert w["ctrl"].shape == (39, 800) and w["act"].dtype == np.float32
+    assert w["tendon_valid"].all()
+    assert np.isfinite(w["act"]).all() and (w["ctrl"] >= 0).all() and (w["ctrl"] <= 1).all()
+    t = w["start"]
+    frames = st.session(w["session"]).read()["tendon_act"]
+    on = np.arange(t, t + 800)
+    grid = on[on % 4 == 0]
+    np.testing.assert_allclose(w["act"][:, grid - t], frames[grid // 4].T, atol=0.05)
+    assert np.abs(w["act"][:, grid - t] - frames[grid // 4].T).mean() < 2e-3
+    model = WindowDataset(store_dir, window=800, fields=("act",), tendon_rate="model")[len(ds) // 3]
+    assert model["act"].shape[0] == 39 and model["act"].shape[1] == 200
+
+
+def test_selection_padding_and_jitter(store_dir):
+    st = open_store(store_dir)
+    test_names = set(st.sessions("test"))
+    ds = WindowDataset(store_dir, "test", window=500)
+    assert {ds[i]["session"] for i in range(len(ds))} <= test_names
+    user = WindowDataset(store_dir, "test", "user", window=500)
+    assert 0 < len(user) < len(ds)
+    pad = WindowDataset(store_dir, window=500, padding=(100, 50))
+    w = pad[0]
+    assert w["emg"].shape == (16, 650) and w["window_start"] == w["start"] - 100
+    j0 = WindowDataset(store_dir, window=500, jitter=True, seed=3)
+    j1 = WindowDataset(store_dir, window=500, jitter=True, seed=3)
+    np.testing.assert_array_equal(j0.index_start, j1.index_start)
+    j1.set_epoch(1)
+    assert not np.array_equal(j0.index_start, j1.index_start)
+    with pytest.raises(ValueError, match="unknown field"):
+        WindowDataset(store_dir, fields=("emgx",))
+
+
+def test_batches(store_dir):
+    ds = WindowDataset(store_dir, window=500)
+    batches = list(ds.batches(7, shuffle=True, seed=0))
+    assert sum(len(b["session"]) for b in batches) == len(ds)
+    assert batches[0]["emg"].shape == (7, 16, 500)
+    assert sorted(s for b in batches for s in b["start"]) == sorted(ds[i]["start"] for i in range(len(ds)))
+    assert collate([ds[0], ds[1]])["joint_angles"].shape == (2, 20, 500)
+
+
+def _item(ds, i):
+    return ds[i]["emg"]
+
+
+def test_picklable_for_spawned_workers(store_dir):
+    ds = WindowDataset(store_dir, window=500)
+    ds[0]  # opens files and fills the cache: must not travel
+    clone = pickle.loads(pickle.dumps(ds))
+    np.testing.assert_array_equal(clone[3]["emg"], ds[3]["emg"])
+    with mp.get_context("spawn").Pool(2) as pool:
+        got = pool.starmap(_item, [(ds, i) for i in range(4)])
+    for i, g in enumerate(got):
+        np.testing.assert_array_equal(g, ds[i]["emg"])
+
+
+def test_torch_dataloader(store_dir):
+    torch = pytest.importorskip("torch")
+    ds = WindowDataset(store_dir, window=500)
+    dl = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=2, multiprocessing_context="spawn")
+    b = next(iter(dl))
+    assert tuple(b["emg"].shape) == (4, 16, 500)
+
+
+class _RangeHandler(http.server.SimpleHTTPRequestHandler):
+    """A static file server that honours byte ranges (as nginx or any CDN does)."""
+
+    def log_message(self, *args):
+        pass
+
+    def send_head(self):
+        rng = self.headers.get("Range")
+        path = self.translate_path(self.path)
+        if not rng or not os.path.isfile(path):
+            return super().send_head()
+        size = os.path.getsize(path)
+        spec = rng.split("=", 1)[1]
+        a, b = spec.split("-")
+        start, end = (size - int(b), size - 1) if a == "" else (int(a), int(b) if b else size - 1)
+        end = min(end, size - 1)
+        f = open(path, "rb")
+        f.seek(start)
+        self.send_response(206)
+        self.send_header("Content-Type", "application/octet-stream")
+        self.send_header("Content-Range", f"bytes {start}-{end}/{size}")
+        self.send_header("Content-Length", str(end - start + 1))
+        self.end_headers()
+        self._remaining = end - start + 1
+        return f
+
+    def copyfile(self, source, outputfile):
+        n = getattr(self, "_remaining", None)
+        if n is None:
+            return super().copyfile(source, outputfile)
+        outputfile.write(source.read(n))
+
+
+def test_over_http(store_dir):
+    pytest.importorskip("aiohttp")
+    handler = functools.partial(_RangeHandler, directory=str(store_dir))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}"
+        remote = WindowDataset(url, window=500, fields=("emg", "joint_angles", "act"))
+        local = WindowDataset(store_dir, window=500, fields=("emg", "joint_angles", "act"))
+        assert len(remote) == len(local) > 0
+        for i in (0, len(local) - 1):
+            r, l_ = remote[i], local[i]
+            np.testing.assert_array_equal(r["emg"], l_["emg"])
+            np.testing.assert_array_equal(r["act"], l_["act"])
+    finally:
+        server.shutdown()
