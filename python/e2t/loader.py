@@ -154,47 +154,49 @@ class _Array:
         return f"{self.path}/c{self.sep}" + self.sep.join([str(shard)] + ["0"] * (len(self.shape) - 1))
 
     def _chunk(self, c: int) -> np.ndarray:
+        """Inner chunk `c`, decoded, time on the LAST axis ((C, rows) for 2-D arrays,
+        which is how e2t stores them: channel-major through a transpose codec)."""
         key = (self.path, c)
         x = self.cache.get(key)
         if x is not None:
             return x
+        n_valid = min(self.rows, self.shape[0] - c * self.rows)
         if not self.sharded:
             r0 = c * self.rows
-            x = np.asarray(self._zarr_array()[r0 : r0 + self.rows])
+            x = np.ascontiguousarray(np.asarray(self._zarr_array()[r0 : r0 + n_valid]).T)
         else:
             shard, k = divmod(c, self.per_shard)
             off, nb = self._shard_index(shard)[k]
             if off == _EMPTY:
-                x = np.full(self.inner, self.fill, dtype=self.dtype)
+                x = np.full(self.inner[::-1], self.fill, dtype=self.dtype)
             else:
                 raw = self.fs.cat_file(self._key(shard), start=int(off), end=int(off + nb))
                 order, endian, comp = self.dec
                 for codec in reversed(comp):
                     raw = codec.decode(raw)
                 dt = self.dtype.newbyteorder("<" if endian == "little" else ">")
-                shape = self.inner if order is None else tuple(self.inner[o] for o in order)
-                x = np.frombuffer(raw, dtype=dt, count=int(np.prod(shape))).reshape(shape)
-                if order is not None:
-                    x = np.ascontiguousarray(x.transpose(np.argsort(order)))
+                stored = self.inner if order is None else tuple(self.inner[o] for o in order)
+                x = np.frombuffer(raw, dtype=dt, count=int(np.prod(stored))).reshape(stored)
+                if order is None or order[-1] != 0:  # stored time-major: bring time last
+                    x = x.transpose(np.argsort(order)) if order is not None else x
+                    x = np.ascontiguousarray(np.moveaxis(x, 0, -1))
                 x = x.astype(self.dtype, copy=False)
-            n_valid = min(self.rows, self.shape[0] - c * self.rows)
-            x = x[:n_valid]
+            x = x[..., :n_valid]
         self.cache.put(key, x)
         return x
 
     def read(self, r0: int, r1: int) -> np.ndarray:
-        """Rows r0..r1 (clipped to the array); whole chunks are read and cached."""
+        """Rows r0..r1 (clipped to the array) with time on the last axis: (C, T) for 2-D
+        arrays, (T,) for 1-D. Whole chunks are read and cached."""
         r0, r1 = max(0, r0), min(self.shape[0], r1)
         if r1 <= r0:
-            return np.zeros((0, *self.shape[1:]), dtype=self.dtype)
+            return np.zeros((*self.shape[1:], 0), dtype=self.dtype)
         c0, c1 = r0 // self.rows, (r1 - 1) // self.rows
-        if c0 == c1:
-            base = c0 * self.rows
-            return self._chunk(c0)[r0 - base : r1 - base]
-        parts = [self._chunk(c) for c in range(c0, c1 + 1)]
-        x = np.concatenate(parts, axis=0)
         base = c0 * self.rows
-        return x[r0 - base : r1 - base]
+        if c0 == c1:
+            return self._chunk(c0)[..., r0 - base : r1 - base].copy()
+        x = np.concatenate([self._chunk(c) for c in range(c0, c1 + 1)], axis=-1)
+        return x[..., r0 - base : r1 - base]
 
 
 def _runs_from_manifest(df: pl.DataFrame, col: str):
@@ -351,13 +353,12 @@ class WindowDataset:
         arr = self._array(session, f"tendon/{name}")
         if self.tendon_rate == "model":
             k0, k1 = -(-max(i0, 0) // f), -(-i1 // f)
-            return np.ascontiguousarray(arr.read(k0, k1).T, dtype=np.float32)
+            return np.ascontiguousarray(arr.read(k0, k1), dtype=np.float32)
         from e2t import _core
 
         margin = 32  # frames: more than half the upsampling filter (207 taps at 2 kHz)
         k0, k1 = max(0, i0 // f - margin), min(arr.shape[0], -(-i1 // f) + margin)
-        y = arr.read(k0, k1).astype(np.float64)
-        y = _fill_nan(y)
+        y = _fill_nan(arr.read(k0, k1).T.astype(np.float64))
         up = _core.resample(y, f, 1)  # sample j is at source sample k0*f + j
         a, b = i0 - k0 * f, i1 - k0 * f
         out = np.full((b - a, y.shape[1]), np.nan)
@@ -378,9 +379,9 @@ class WindowDataset:
         out: dict = {"session": name, "start": t, "window_start": i0, "window_end": i1}
         for f in self.fields:
             if f == "emg":
-                out["emg"] = np.ascontiguousarray(self._array(name, "emg").read(i0, i1).T)
+                out["emg"] = self._array(name, "emg").read(i0, i1)
             elif f == "joint_angles":
-                out["joint_angles"] = np.ascontiguousarray(self._array(name, "joint_angles").read(i0, i1).T)
+                out["joint_angles"] = self._array(name, "joint_angles").read(i0, i1)
             elif f == "no_ik_failure":
                 out["no_ik_failure"] = np.asarray(self._array(name, "ik_valid").read(i0, i1))
             elif f in ("ctrl", "act"):
