@@ -17,9 +17,13 @@ setup: $(VENV)/.deps  ## a venv with maturin; Debian's OSMesa for `e2t render` (
 build: setup  ## the extension in release mode, installed editable into the venv with its dependencies
 	$(VENV)/bin/maturin develop --release -q --extras test,plot
 
-demo: build  ## synthesise a small emg2pose-format dataset and process it
+demo: build  ## synthesise a small emg2pose-format dataset and convert it into an e2t store
 	$(VENV)/bin/e2t synth $(DEMO)/source --sessions 6 --seconds 20 --seed 0
 	$(VENV)/bin/e2t inspect $(DEMO)/source
+	$(VENV)/bin/e2t convert $(DEMO)/source $(DEMO)/emg2tendon.zarr
+	$(VENV)/bin/e2t validate $(DEMO)/emg2tendon.zarr
+	$(VENV)/bin/e2t info $(DEMO)/emg2tendon.zarr
+	$(VENV)/bin/e2t plot $(DEMO)/emg2tendon.zarr --summary -o $(DEMO)/summary.png
 
 rust-check:
 	cargo fmt --all --check

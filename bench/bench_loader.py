@@ -61,11 +61,27 @@ def rate(ds, reads, seed=0):
     return reads / dt, nbytes / dt / 1e6
 
 
-def construct(store: str) -> None:
-    t = time.perf_counter()
-    ds = WindowDataset(store, window=2000)
-    dt = time.perf_counter() - t
-    print(f"WindowDataset({store!r}): {len(ds.sessions)} sessions, {len(ds)} windows, built in {dt:.2f} s")
+def construct(store: str, count: int = 25_000) -> None:
+    """Dataset construction over `count` sessions: a store whose manifest has `count`
+    rows (copies of the given store's rows under new names; construction reads only the
+    root metadata and the manifest)."""
+    import shutil
+
+    import polars as pl
+
+    with TemporaryDirectory() as tmp:
+        big = Path(tmp) / "big.zarr"
+        big.mkdir()
+        shutil.copy(Path(store) / "zarr.json", big / "zarr.json")
+        m = pl.read_parquet(Path(store) / "manifest.parquet").filter(pl.col("status") == "ok")
+        reps = -(-count // m.height)
+        rows = pl.concat([m.with_columns((pl.col("filename") + f"-copy{k}").alias("filename")) for k in range(reps)]).head(count)
+        rows.write_parquet(big / "manifest.parquet")
+        for window in (2000, 10000):
+            t = time.perf_counter()
+            ds = WindowDataset(big, window=window)
+            dt = time.perf_counter() - t
+            print(f"WindowDataset over {len(ds.sessions):,} sessions, window {window}: {len(ds):,} windows, built in {dt:.2f} s")
 
 
 def main() -> None:

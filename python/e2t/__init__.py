@@ -7,6 +7,7 @@ their hand pose, stores the result and feeds it to training code.
 from e2t._core import __version__
 from e2t.errors import E2TError, SourceError
 from e2t.source import Problem, Session, SessionMeta, Source, open_source, read_session, split_filter
+from e2t.store import Store, open_store
 from e2t.tendon import PRESETS, Params, TendonResult, compute_tendons
 
 __all__ = [
@@ -18,9 +19,11 @@ __all__ = [
     "SessionMeta",
     "Source",
     "SourceError",
+    "Store",
     "TendonResult",
     "__version__",
     "compute_tendons",
+    "open_store",
     "open_source",
     "read_session",
     "split_filter",

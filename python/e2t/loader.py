@@ -200,11 +200,13 @@ class _Array:
 
 
 def _runs_from_manifest(df: pl.DataFrame, col: str):
-    if f"{col}_start" not in df.columns:
+    """Per session, the valid runs' starts and lengths (source samples) from the
+    manifest's list columns ``<col>_start`` and ``<col>_len``; None if the store
+    predates them."""
+    a, b = f"{col}_start", f"{col}_len"
+    if a not in df.columns or b not in df.columns or df[a].null_count() or df[b].null_count():
         return None
-    starts = df[f"{col}_start"].to_list()
-    lens = df[f"{col}_len"].to_list()
-    return starts, lens
+    return df[a].to_list(), df[b].to_list()
 
 
 class WindowDataset:
