@@ -52,6 +52,18 @@ fn err<T>(msg: String) -> Result<T, TendonError> {
     Err(TendonError(msg))
 }
 
+/// Checks the model time step (positive, finite) and the effort weight (>= 0, finite)
+/// that every stepper takes.
+pub(crate) fn check_step_params(dt: f64, effort: f64) -> Result<(), TendonError> {
+    if !(dt > 0.0 && dt.is_finite()) {
+        return err(format!("dt must be positive and finite, got {dt}"));
+    }
+    if !(effort >= 0.0 && effort.is_finite()) {
+        return err(format!("effort must be >= 0 and finite, got {effort}"));
+    }
+    Ok(())
+}
+
 /// Per-muscle model parameters, as in MuJoCo's `actuator_lengthrange`,
 /// `actuator_acc0`, `actuator_gainprm[:, :9]`, `actuator_biasprm[:, :9]` and
 /// `actuator_dynprm[:, :3]` (`tau_act, tau_deact, tausmooth`).
@@ -181,12 +193,7 @@ impl TendonStepper {
         solver: Solver,
         effort: f64,
     ) -> Result<Self, TendonError> {
-        if !(dt > 0.0 && dt.is_finite()) {
-            return err(format!("dt must be positive and finite, got {dt}"));
-        }
-        if !(effort >= 0.0 && effort.is_finite()) {
-            return err(format!("effort must be >= 0 and finite, got {effort}"));
-        }
+        check_step_params(dt, effort)?;
         let nu = params.nu();
         Ok(TendonStepper {
             params,

@@ -27,7 +27,7 @@
 
 use crate::boxqp::{self, BoxQp, Info, Solver, Status};
 use crate::muscle;
-use crate::tendon::{MuscleParams, TendonError};
+use crate::tendon::{check_step_params, MuscleParams, TendonError};
 
 fn err<T>(msg: String) -> Result<T, TendonError> {
     Err(TendonError(msg))
@@ -73,12 +73,7 @@ impl TrackStepper {
         solver: Solver,
         effort: f64,
     ) -> Result<Self, TendonError> {
-        if !(dt > 0.0 && dt.is_finite()) {
-            return err(format!("dt must be positive and finite, got {dt}"));
-        }
-        if !(effort >= 0.0 && effort.is_finite()) {
-            return err(format!("effort must be >= 0 and finite, got {effort}"));
-        }
+        check_step_params(dt, effort)?;
         let nu = params.nu();
         Ok(TrackStepper {
             params,

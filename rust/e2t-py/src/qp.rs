@@ -66,6 +66,26 @@ fn flat<const K: usize>(r: &[[f64; K]]) -> Vec<f64> {
     r.iter().flatten().copied().collect()
 }
 
+/// The per-muscle parameters of MuJoCo's arrays (`actuator_lengthrange`, `acc0`,
+/// `gainprm[:, :9]`, `biasprm[:, :9]`, `dynprm[:, :3]`), checked.
+pub(crate) fn muscle_params(
+    lengthrange: In2<'_>,
+    acc0: In1<'_>,
+    gainprm: In2<'_>,
+    biasprm: In2<'_>,
+    dynprm: In2<'_>,
+) -> PyResult<MuscleParams> {
+    let n = acc0.len();
+    MuscleParams::new(
+        rows::<2>("lengthrange", &lengthrange, n)?,
+        data(&acc0).into_owned(),
+        rows::<NPRM>("gainprm", &gainprm, n)?,
+        rows::<NPRM>("biasprm", &biasprm, n)?,
+        rows::<NDYN>("dynprm", &dynprm, n)?,
+    )
+    .map_err(|e| value_error(e.0))
+}
+
 pub(crate) fn solver_of(name: &str) -> PyResult<Solver> {
     Solver::from_str(name).map_err(value_error)
 }
@@ -237,15 +257,7 @@ impl PyTendonStepper {
         effort: f64,
     ) -> PyResult<Self> {
         let solver = solver_of(solver)?;
-        let n = acc0.len();
-        let params = MuscleParams::new(
-            rows::<2>("lengthrange", &lengthrange, n)?,
-            data(&acc0).into_owned(),
-            rows::<NPRM>("gainprm", &gainprm, n)?,
-            rows::<NPRM>("biasprm", &biasprm, n)?,
-            rows::<NDYN>("dynprm", &dynprm, n)?,
-        )
-        .map_err(|e| value_error(e.0))?;
+        let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
         let inner = TendonStepper::new(params, dt, solver, effort).map_err(|e| value_error(e.0))?;
         Ok(PyTendonStepper { inner, last: None })
     }

@@ -1,8 +1,6 @@
 //! Bindings of `e2t_core::track`: the `track` preset's per-frame step.
 
 use e2t_core::boxqp::Info;
-use e2t_core::muscle::{NDYN, NPRM};
-use e2t_core::tendon::MuscleParams;
 use e2t_core::track::TrackStepper;
 use numpy::{
     IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
@@ -10,7 +8,7 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::qp::{check_len, data, rows, solver_of, value_error, In1, In2};
+use crate::qp::{check_len, data, muscle_params, solver_of, value_error, In1, In2};
 
 /// The tracking step (see `e2t_core::track`), with its warm start.
 #[pyclass(name = "TrackStepper", module = "e2t._core")]
@@ -45,15 +43,7 @@ impl PyTrackStepper {
         effort: f64,
     ) -> PyResult<Self> {
         let solver = solver_of(solver)?;
-        let n = acc0.len();
-        let params = MuscleParams::new(
-            rows::<2>("lengthrange", &lengthrange, n)?,
-            data(&acc0).into_owned(),
-            rows::<NPRM>("gainprm", &gainprm, n)?,
-            rows::<NPRM>("biasprm", &biasprm, n)?,
-            rows::<NDYN>("dynprm", &dynprm, n)?,
-        )
-        .map_err(|e| value_error(e.0))?;
+        let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
         let inner = TrackStepper::new(params, dt, solver, effort).map_err(|e| value_error(e.0))?;
         Ok(PyTrackStepper { inner })
     }
