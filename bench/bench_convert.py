@@ -1,6 +1,6 @@
 """Benchmark: `e2t convert` with 1 and 2 worker processes, in the same run.
 
-    .venv/bin/python bench/bench_convert.py [--sessions 24] [--seconds 20] [--repeat 2] [--work DIR]
+    .venv/bin/python bench/bench_convert.py [--sessions 48] [--seconds 20] [--repeat 2] [--work DIR]
 
 Synthesises an emg2pose-format dataset (kept in --work for the next run), converts it
 into a fresh store with --workers 1 and --workers 2, alternating, `--repeat` times each,
@@ -52,7 +52,7 @@ def ceiling(path: str, k: int = 3) -> tuple[float, float, float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sessions", type=int, default=24)
+    ap.add_argument("--sessions", type=int, default=48)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])

@@ -100,7 +100,7 @@ def test_params_hash_is_stable_and_sensitive():
 
 
 def test_layout_and_bit_exact_sources(converted, synth_dir):
-    s = e2t.open_store(converted) if hasattr(e2t, "open_store") else st.open_store(converted)
+    s = e2t.open_store(converted)  # the package-level export
     assert s.manifest.height == 5
     assert set(s.manifest["status"]) == {"ok"}
     for name in s.sessions():
