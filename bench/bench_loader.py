@@ -61,6 +61,20 @@ def rate(ds, reads, seed=0):
     return reads / dt, nbytes / dt / 1e6
 
 
+def local_rate(ds, reads, seed=0):
+    """Windows/s of `batches(pool_chunks=8)` (a chunk-local shuffle), batches of 32."""
+    for _ in range(2):
+        t = time.perf_counter()
+        n = nbytes = 0
+        for b in ds.batches(32, pool_chunks=8, seed=seed):
+            n += len(b["session"])
+            nbytes += b["emg"].nbytes + b["joint_angles"].nbytes
+            if n >= reads:
+                break
+        dt = time.perf_counter() - t
+    return n / dt, nbytes / dt / 1e6
+
+
 def construct(store: str, count: int = 25_000) -> None:
     """Dataset construction over `count` sessions: a store whose manifest has `count`
     rows (copies of the given store's rows under new names; construction reads only the
@@ -113,6 +127,9 @@ def main() -> None:
                 ds = WindowDataset(store, window=window, fields=fields, cache_mb=64)
                 r, mb = rate(ds, args.reads)
                 print(f"| {label:<34} | {window:>6} | {r:>9.0f} | {mb:>7.0f} | {r / base:>10.2f}x |")
+            ds = WindowDataset(store, window=window, fields=("emg", "joint_angles"), cache_mb=64)
+            r, mb = local_rate(ds, args.reads)
+            print(f"| {'e2t batches(pool_chunks=8)':<34} | {window:>6} | {r:>9.0f} | {mb:>7.0f} | {r / base:>10.2f}x |")
 
 
 if __name__ == "__main__":

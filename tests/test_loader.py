@@ -165,3 +165,13 @@ def test_over_http(store_dir):
             np.testing.assert_array_equal(r["act"], l_["act"])
     finally:
         server.shutdown()
+
+
+def test_local_shuffle_yields_every_window_once(store_dir):
+    ds = WindowDataset(store_dir, window=500, stride=250)
+    got = [(n, s) for b in ds.batches(8, pool_chunks=2, seed=1) for n, s in zip(b["session"], b["start"])]
+    expect = [(ds.sessions[int(k)], int(t)) for k, t in zip(ds.index_session, ds.index_start)]
+    assert sorted(got) == sorted(expect) and len(got) == len(expect)
+    assert got != expect  # shuffled
+    again = [(n, s) for b in ds.batches(8, pool_chunks=2, seed=1) for n, s in zip(b["session"], b["start"])]
+    assert got == again  # deterministic for a seed

@@ -396,19 +396,49 @@ class WindowDataset:
                 out["tendon_valid"] = fr[np.clip(idx, 0, max(len(fr) - 1, 0))] if len(fr) else np.zeros(i1 - i0, bool)
         return out
 
-    def batches(self, batch_size: int, *, shuffle: bool = True, drop_last: bool = False, seed: int | None = None) -> Iterator[dict]:
+    def batches(
+        self,
+        batch_size: int,
+        *,
+        shuffle: bool = True,
+        drop_last: bool = False,
+        seed: int | None = None,
+        pool_chunks: int = 0,
+    ) -> Iterator[dict]:
         """Ready batches (dicts of stacked arrays, plus lists of names and starts) over
         one pass of the windows; shuffled with `seed` (default: the dataset's seed plus
-        its epoch)."""
-        order = np.arange(len(self))
-        if shuffle:
-            np.random.default_rng(self.seed + self.epoch if seed is None else seed).shuffle(order)
+        its epoch).
+
+        `pool_chunks > 0` shuffles locally, for speed on compressed data: windows are
+        grouped by the stored chunk they start in, the groups are visited in random
+        order, and the windows of `pool_chunks` groups at a time are shuffled together
+        (a shuffle buffer), so each chunk is decoded about once per pass. Keep the cache
+        (`cache_mb`) larger than `pool_chunks` chunks of every field read."""
+        rng = np.random.default_rng(self.seed + self.epoch if seed is None else seed)
+        order = self._local_order(rng, pool_chunks) if (shuffle and pool_chunks > 0) else np.arange(len(self))
+        if shuffle and pool_chunks <= 0:
+            rng.shuffle(order)
         for b in range(0, len(order), batch_size):
             idx = order[b : b + batch_size]
             if drop_last and len(idx) < batch_size:
                 return
             items = [self[int(i)] for i in idx]
             yield collate(items)
+
+    def _local_order(self, rng: np.random.Generator, pool_chunks: int) -> np.ndarray:
+        if len(self) == 0:
+            return np.zeros(0, dtype=np.int64)
+        rows = self._array(self.sessions[int(self.index_session[0])], "emg").rows if "emg" in self.fields else 16384
+        key = self.index_session.astype(np.int64) * (1 << 32) + self.index_start // rows
+        groups = np.unique(key, return_inverse=True)[1]
+        perm = rng.permutation(groups.max() + 1)  # a random visiting order of the groups
+        rank = perm[groups]
+        order = np.lexsort((rng.random(len(self)), rank))  # by group rank, random within
+        ranks = rank[order]  # sorted: each pool of groups is one slice
+        bounds = np.searchsorted(ranks, np.arange(0, int(ranks.max()) + 1 + pool_chunks, pool_chunks))
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            rng.shuffle(order[a:b])
+        return order
 
     def cache_stats(self) -> dict:
         c = self._open()["cache"]
