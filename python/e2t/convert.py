@@ -1203,21 +1203,11 @@ def add_commands(subparsers) -> None:
     i.set_defaults(func=_cmd_info)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="e2t")
-    sub = p.add_subparsers(dest="command", required=True)
-    add_commands(sub)
-    return p
-
-
 def main_for_tests(argv: list[str] | None = None) -> int:
-    """Run ``convert``/``validate``/``info`` as the e2t command line would."""
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except E2TError as e:
-        print(f"e2t {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    """Run the e2t command line (`e2t.cli.main`) in this process."""
+    from e2t.cli import main
+
+    return main(argv)
 
 
 if __name__ == "__main__":
