@@ -22,7 +22,7 @@ from __future__ import annotations
 import copy
 import functools
 import platform
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -152,13 +152,9 @@ class Engine:
 
 
 @functools.cache
-def _engine(params: Params) -> Engine:
-    return Engine(params)
-
-
 def engine(params: Params) -> Engine:
     """The process's engine for these parameters (built once, reused)."""
-    return _engine(params)
+    return Engine(params)
 
 
 # ---------------------------------------------------------------------------
@@ -340,9 +336,6 @@ class TendonResult:
     params: Params
     source: dict | None = None  # the same quantities on the source timestamps, on request
     muscle_names: tuple[str, ...] = field(default=())
-
-    def replay_info(self) -> dict:
-        return {"params": asdict(self.params), "runs": self.runs, **self.report["model"]}
 
 
 def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = False, joint_map: JointMap | None = None, progress=None, **params) -> TendonResult:
