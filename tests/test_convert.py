@@ -235,6 +235,25 @@ def test_lock(dataset, tmp_path):
     assert not lock.exists()
 
 
+def test_zarr_temp_files_of_a_killed_run(dataset, tmp_path):
+    """zarr's LocalStore writes a parent group's ``zarr.json`` through a temporary
+    ``zarr.<hex>.partial`` each time a group is created under it; a kill at that moment
+    leaves the file (seen in CI). It is not a session: validate passes over it and the
+    next convert removes it."""
+    dst = tmp_path / "t.zarr"
+    convert(dataset, dst, workers=0, progress=False, limit=1)
+    left = [dst / "sessions" / "zarr.0123abcd.partial", dst / "zarr.4567ef.partial"]
+    for p in left:
+        p.write_bytes(b'{"zarr_format": 3, "node_')  # cut short
+    v = validate(dst)
+    assert v.ok, v.text()
+    assert st.open_store(dst).sessions() == st.open_store(dst).manifest.filter(pl.col("status") == "ok")["filename"].to_list()
+    assert [p.exists() for p in left] == [True, True]
+    rep = convert(dataset, dst, workers=0, progress=False, limit=1)
+    assert rep.up_to_date == 1 and rep.converted == 0
+    assert [p.exists() for p in left] == [False, False]
+
+
 # ---------------------------------------------------------------------------
 # URLs
 

@@ -638,6 +638,7 @@ def convert(
 
 
 def _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start) -> ConvertReport:
+    st.remove_temp_files(loc)
     old = st.read_manifest(loc) if loc.exists(st.MANIFEST) else st.empty_manifest()
     old_rows = {r["filename"]: r for r in old.iter_rows(named=True)}
     names = present["filename"].to_list() + missing["filename"].to_list()

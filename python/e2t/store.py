@@ -617,8 +617,30 @@ def read_markers(loc: Location, names: list[str]) -> dict[str, dict | None]:
     return {n: parse_marker(raw[f"{session_key(n)}/zarr.json"]) for n in names}
 
 
+def is_temp_name(name: str) -> bool:
+    """A temporary file of zarr's LocalStore (``zarr.<hex>.partial``): it writes
+    ``zarr.json`` through one, and creating a group writes one for each parent group
+    (dropped when the parent exists). A process killed at that moment leaves it."""
+    return name.endswith(".partial")
+
+
 def list_session_groups(loc: Location) -> list[str]:
-    return [n for n in loc.list_dir(SESSIONS) if n != "zarr.json" and not n.startswith(".")]
+    return [n for n in loc.list_dir(SESSIONS) if n != "zarr.json" and not n.startswith(".") and not is_temp_name(n)]
+
+
+def remove_temp_files(loc: Location) -> list[str]:
+    """Delete the temporary files an interrupted run left at the root and in
+    ``sessions/`` (call only while holding the store's lock). Returns their keys.
+    Temporary files inside a session group need no care: such a group has no
+    completeness marker and is rewritten whole."""
+    gone = []
+    for base in ("", SESSIONS):
+        for n in loc.list_dir(base):
+            if is_temp_name(n):
+                key = f"{base}/{n}" if base else n
+                loc.delete(key)
+                gone.append(key)
+    return gone
 
 
 # ---------------------------------------------------------------------------
