@@ -242,16 +242,16 @@ def test_zarr_temp_files_of_a_killed_run(dataset, tmp_path):
     next convert removes it."""
     dst = tmp_path / "t.zarr"
     convert(dataset, dst, workers=0, progress=False, limit=1)
-    left = [dst / "sessions" / "zarr.0123abcd.partial", dst / "zarr.4567ef.partial"]
+    left = [dst / "sessions" / "zarr.0123abcd.partial", dst / "zarr.4567ef.partial", dst / f"{st.MANIFEST}.tmp-89ab"]
     for p in left:
         p.write_bytes(b'{"zarr_format": 3, "node_')  # cut short
     v = validate(dst)
     assert v.ok, v.text()
     assert st.open_store(dst).sessions() == st.open_store(dst).manifest.filter(pl.col("status") == "ok")["filename"].to_list()
-    assert [p.exists() for p in left] == [True, True]
+    assert all(p.exists() for p in left)
     rep = convert(dataset, dst, workers=0, progress=False, limit=1)
     assert rep.up_to_date == 1 and rep.converted == 0
-    assert [p.exists() for p in left] == [False, False]
+    assert not any(p.exists() for p in left)
 
 
 # ---------------------------------------------------------------------------

@@ -620,8 +620,9 @@ def read_markers(loc: Location, names: list[str]) -> dict[str, dict | None]:
 def is_temp_name(name: str) -> bool:
     """A temporary file of zarr's LocalStore (``zarr.<hex>.partial``): it writes
     ``zarr.json`` through one, and creating a group writes one for each parent group
-    (dropped when the parent exists). A process killed at that moment leaves it."""
-    return name.endswith(".partial")
+    (dropped when the parent exists). A process killed at that moment leaves it. Also
+    e2t's own ``<name>.tmp-<hex>`` of :meth:`Location.write_bytes` (the manifest)."""
+    return name.endswith(".partial") or ".tmp-" in name
 
 
 def list_session_groups(loc: Location) -> list[str]:
