@@ -175,3 +175,85 @@ def test_local_shuffle_yields_every_window_once(store_dir):
     assert got != expect  # shuffled
     again = [(n, s) for b in ds.batches(8, pool_chunks=2, seed=1) for n, s in zip(b["session"], b["start"])]
     assert got == again  # deterministic for a seed
+
+
+# ---------------------------------------------------------------------------
+# the read paths: whole-chunk decoding with a cache, partial (block) decoding in Rust
+
+
+@pytest.fixture(scope="module")
+def fast_store_dir(synth_dir, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("loader-fast") / "store.zarr"
+    rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
+    assert rep.failed == 0
+    return dst
+
+
+def test_fast_layout_is_plain_zarr_and_recorded(fast_store_dir, synth_dir):
+    import json
+
+    import zarr
+
+    st = open_store(fast_store_dir)
+    assert set(st.manifest["param_layout"]) == {"fast"}
+    name = st.sessions()[0]
+    meta = json.loads((fast_store_dir / "sessions" / name / "emg" / "zarr.json").read_text())
+    blosc = meta["codecs"][0]["configuration"]["codecs"][-1]["configuration"]
+    assert blosc["cname"] == "lz4hc" and blosc["blocksize"] == 8192
+    src = e2t.open_source(synth_dir).read(name)
+    np.testing.assert_array_equal(zarr.open_group(fast_store_dir / "sessions" / name, mode="r")["emg"][:], src.emg)
+
+
+@pytest.mark.parametrize("layout", ["compact", "fast"])
+def test_every_read_path_gives_the_same_windows(layout, store_dir, fast_store_dir, synth_dir):
+    path = store_dir if layout == "compact" else fast_store_dir
+    fields = ("emg", "joint_angles", "no_ik_failure", "act")
+    ref = WindowDataset(path, window=3000, stride=1100, fields=fields, decode="chunk")
+    assert ref.whole_chunks
+    src = e2t.open_source(synth_dir)
+    idx = list(range(0, len(ref), 3))
+    want = [ref[i] for i in idx]
+    for w in want[:4]:  # the reference itself: the source's samples
+        s = src.read(w["session"])
+        np.testing.assert_array_equal(w["emg"], s.emg[w["start"] : w["start"] + 3000].T)
+        np.testing.assert_array_equal(w["joint_angles"], s.joint_angles[w["start"] : w["start"] + 3000].T)
+    for kw in ({"decode": "window"}, {"decode": "window", "threads": 2}, {"decode": "chunk", "threads": 2}, {"decode": "chunk", "cache_mb": 0.5}):
+        ds = WindowDataset(path, window=3000, stride=1100, fields=fields, **kw)
+        batch = ds.read_batch(idx)
+        items = ds.__getitems__(idx)
+        for j, w in enumerate(want):
+            for f in ("emg", "joint_angles", "no_ik_failure"):
+                np.testing.assert_array_equal(batch[f][j], w[f], err_msg=f"{kw} {f}")
+                np.testing.assert_array_equal(items[j][f], w[f], err_msg=f"{kw} {f}")
+            # act brought to 2 kHz: per window (decode="window") or per cached stretch of
+            # the session: the same filter, edges apart; inside valid runs they agree
+            np.testing.assert_allclose(batch["act"][j], w["act"], atol=2e-6, err_msg=f"{kw} act")
+            assert batch["session"][j] == w["session"] and batch["start"][j] == w["start"]
+    small = WindowDataset(path, window=3000, stride=1100, fields=fields, decode="chunk", cache_mb=0.5)
+    for _ in range(2):  # a cache far below the data: chunks evicted, buffers reused
+        for i in idx:
+            np.testing.assert_array_equal(small[i]["emg"], want[idx.index(i)]["emg"])
+
+
+def test_auto_decoding_follows_the_cache_size(store_dir):
+    big = WindowDataset(store_dir, window=1000)
+    tiny = WindowDataset(store_dir, window=1000, cache_mb=0.01)
+    assert big.whole_chunks and not tiny.whole_chunks
+    assert tiny.decoded_bytes == big.decoded_bytes > 0
+
+
+def test_a_corrupt_chunk_names_the_array(fast_store_dir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad.zarr"
+    shutil.copytree(fast_store_dir, bad)
+    ds = WindowDataset(bad, window=1000, fields=("emg",), decode="window")
+    name = ds.sessions[int(ds.index_session[0])]
+    shard = bad / "sessions" / name / "emg" / "c" / "0" / "0"
+    raw = bytearray(shard.read_bytes())
+    raw[1:16] = b"\xff" * 15  # the first chunk's Blosc header
+    shard.write_bytes(bytes(raw))
+    with pytest.raises(e2t.loader.LoaderError, match=r"emg"):
+        ds[0]
+    with pytest.raises(e2t.loader.LoaderError, match=r"emg"):
+        WindowDataset(bad, window=1000, fields=("emg",), decode="chunk")[0]

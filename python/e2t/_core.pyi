@@ -1,5 +1,6 @@
 """Type stubs of the compiled module e2t._core."""
 
+from collections.abc import Sequence
 from typing import final
 
 import numpy as np
@@ -273,3 +274,35 @@ def runs_of(mask: npt.NDArray[np.bool_]) -> tuple[npt.NDArray[np.int64], npt.NDA
     """Valid runs of a boolean mask: ``(start, len)``."""
 
 # --- window (end)
+
+# --- blosc (begin)
+# Decoding Blosc (c-blosc 1.x, Zarr v3's `blosc` codec) chunks for the loaders
+# (e2t-core's blosc module). Chunks are any bytes-like object (bytes, a memoryview of an
+# mmap); every buffer is validated before decoding; a bad one raises ValueError naming
+# the task. The work runs with the GIL released.
+
+__all__ += ["blosc_decompress", "blosc_decompress_into", "blosc_gather"]
+
+_Bytes = bytes | bytearray | memoryview  # any object with the buffer protocol
+
+def blosc_gather(
+    tasks: Sequence[tuple[_Bytes, int, int, int, int, int]],
+    out: npt.NDArray[np.float32],
+    *,
+    threads: int = 1,
+) -> None:
+    """Rows ``r0..r1`` of channel-major float32 chunks into ``out`` (windows, channels,
+    length), in place; a task is ``(chunk, rows, r0, r1, window, offset)``. Only the
+    Blosc blocks holding the rows are decompressed."""
+
+def blosc_decompress_into(
+    tasks: Sequence[tuple[_Bytes, npt.NDArray[np.float32]]],
+    *,
+    threads: int = 1,
+) -> None:
+    """Whole chunks into float32 arrays of exactly their decompressed size, in place."""
+
+def blosc_decompress(src: _Bytes) -> bytes:
+    """A whole chunk, decompressed."""
+
+# --- blosc (end)

@@ -55,9 +55,10 @@ class ConvertError(E2TError):
 # parameters
 
 
-def conversion_params(preset: str = "track", overrides: dict | None = None, keep_bits: int = st.DEFAULT_KEEP_BITS) -> dict:
+def conversion_params(preset: str = "track", overrides: dict | None = None, keep_bits: int = st.DEFAULT_KEEP_BITS, layout: str = st.DEFAULT_LAYOUT) -> dict:
     """Every parameter that decides a converted session's content: the tendon method's
-    (`e2t.tendon.Params`, in full) and the store's rounding of tendon outputs."""
+    (`e2t.tendon.Params`, in full), the store's rounding of tendon outputs, and the
+    array layout (`e2t.store.LAYOUTS`)."""
     from e2t.tendon import Params
 
     try:
@@ -67,11 +68,13 @@ def conversion_params(preset: str = "track", overrides: dict | None = None, keep
         raise ConvertError(f"tendon parameters: {e}") from None
     if not 1 <= int(keep_bits) <= 23:
         raise ConvertError(f"--keep-bits must be in 1..23, got {keep_bits}")
-    return {**dataclasses.asdict(p), "keep_bits": int(keep_bits)}
+    if layout not in st.LAYOUTS:
+        raise ConvertError(f"--layout must be one of {', '.join(st.LAYOUTS)}, got {layout!r}")
+    return {**dataclasses.asdict(p), "keep_bits": int(keep_bits), "layout": layout}
 
 
 def _split_params(params: dict) -> tuple[str, dict, int]:
-    tendon = {k: v for k, v in params.items() if k not in ("keep_bits", "preset")}
+    tendon = {k: v for k, v in params.items() if k not in ("keep_bits", "preset", "layout")}
     return params["preset"], tendon, int(params["keep_bits"])
 
 
@@ -169,7 +172,7 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
         preset, tendon_params, keep_bits = _split_params(params)
         fn = compute or _load(task.get("compute") or DEFAULT_COMPUTE)
         result = fn(session, preset, **tendon_params)
-        payload = st.session_payload(session, result, row=meta_row, source=source, params=params, phash=phash, keep_bits=keep_bits)
+        payload = st.session_payload(session, result, row=meta_row, source=source, params=params, phash=phash, keep_bits=keep_bits, layout=params.get("layout", st.DEFAULT_LAYOUT))
         row = st.manifest_row(meta_row, status="ok", source=source, params=params, phash=phash, payload=payload)
         row["convert_seconds"] = time.perf_counter() - t0
         payload.attrs["row"] = st.jsonable(row)
@@ -578,6 +581,7 @@ def convert(
     preset: str = "track",
     params: dict | None = None,
     keep_bits: int = st.DEFAULT_KEEP_BITS,
+    layout: str = st.DEFAULT_LAYOUT,
     workers: int | None = None,
     strict: bool = False,
     overwrite: bool = False,
@@ -597,6 +601,8 @@ def convert(
     or ``n_workers``) to use instead of local worker processes; it is closed at the end.
     `scheduler`: run the sessions on a Dask cluster instead (``tcp://host:port``, or
     ``local`` for a LocalCluster of `workers` processes; see `e2t.distributed`).
+    `layout`: ``"compact"`` (default: smallest store) or ``"fast"`` (faster random
+    windows when the data does not fit the loader's cache; docs/store.md).
     Returns a `ConvertReport`; its `exit_code` is non-zero if any session failed or was
     left unfinished.
     """
@@ -604,7 +610,7 @@ def convert(
 
     t_start = time.perf_counter()
     src, dst = os.fspath(src), os.fspath(dst)
-    cparams = conversion_params(preset, params, keep_bits)
+    cparams = conversion_params(preset, params, keep_bits, layout)
     phash = st.params_hash(cparams)
     try:
         source = open_source(src)
@@ -1141,6 +1147,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         preset=args.preset,
         params=overrides,
         keep_bits=args.keep_bits,
+        layout=args.layout,
         workers=args.workers,
         strict=args.strict,
         overwrite=args.overwrite,
@@ -1184,6 +1191,7 @@ def add_commands(subparsers) -> None:
     tp.add_argument("--preset", choices=sorted(PRESETS), default=DEFAULT_PRESET, help=f"default {DEFAULT_PRESET}")
     for name, typ, default, _ in _param_fields():
         tp.add_argument(f"--{name.replace('_', '-')}", dest=f"p_{name}", type=typ, default=None, metavar=type(default).__name__.upper(), help=f"(the preset's value unless given; track: {getattr(PRESETS[DEFAULT_PRESET], name)!r})")
+    tp.add_argument("--layout", choices=st.LAYOUTS, default=st.DEFAULT_LAYOUT, help="array codecs: compact (default, smallest) or fast (blosc-lz4hc in 8 KiB blocks: random windows read 1.3-1.8x faster when the data exceeds the loader cache, store ~7%% larger; docs/store.md)")
     tp.add_argument("--keep-bits", type=int, default=st.DEFAULT_KEEP_BITS, help=f"mantissa bits kept in the float32 tendon outputs, 1..23 (default {st.DEFAULT_KEEP_BITS}; 23 = all)")
     run = c.add_argument_group("run")
     run.add_argument("--workers", type=int, default=None, help="worker processes (default: the cores; 0: in this process)")

@@ -17,6 +17,7 @@ object storage.
 from __future__ import annotations
 
 import json
+import sys
 import threading
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -32,6 +33,11 @@ FIELDS = ("emg", "joint_angles", "ctrl", "act", "no_ik_failure", "tendon_valid")
 500 Hz, (39, n), with ``tendon_rate="model"``); no_ik_failure and tendon_valid (T,) masks."""
 
 _EMPTY = (1 << 64) - 1
+UP_ROWS = 16384
+"""Source samples per cached stretch of ctrl/act brought to 2 kHz (chunk decoding)."""
+PARTIAL_MAX_BLOCK = 1 << 16
+"""Largest Blosc block (bytes) for which a window decodes only its blocks (``decode=
+"window"``); chunks of larger blocks are decoded whole and cached."""
 
 
 class LoaderError(E2TError):
@@ -39,8 +45,8 @@ class LoaderError(E2TError):
 
 
 class _LRU:
-    """Decoded chunks, bounded in bytes; one per process (thread-safe enough for
-    DataLoader threads)."""
+    """Decoded chunks (and, for remote stores, compressed chunk bytes), bounded in
+    bytes; one per process (thread-safe enough for DataLoader threads)."""
 
     def __init__(self, max_bytes: int):
         self.max_bytes = max_bytes
@@ -48,6 +54,7 @@ class _LRU:
         self.items: OrderedDict = OrderedDict()
         self.lock = threading.Lock()
         self.hits = self.misses = 0
+        self.free: dict[int, list[np.ndarray]] = {}
 
     def get(self, key):
         with self.lock:
@@ -59,15 +66,69 @@ class _LRU:
                 self.misses += 1
             return v
 
-    def put(self, key, value: np.ndarray) -> None:
+    def buffer(self, n: int) -> np.ndarray:
+        """A float32 buffer of `n` values for a decoded chunk: one an evicted chunk left
+        (fresh memory costs page faults, on some virtual machines ~6 us a page), or new."""
+        with self.lock:
+            free = self.free.get(n)
+            if free:
+                return free.pop()
+        return np.empty(n, dtype=np.float32)
+
+    def _recycle(self, old) -> None:
+        base = old.base if isinstance(old, np.ndarray) else None
+        while isinstance(base, np.ndarray) and base.base is not None:
+            base = base.base
+        # ours (a 1-D float32 buffer) and referenced by nothing else: old, base, and the
+        # getrefcount argument; a view still held elsewhere keeps it out of the free list
+        if isinstance(base, np.ndarray) and base.ndim == 1 and base.dtype == np.float32 and sys.getrefcount(base) <= 3:
+            free = self.free.setdefault(base.size, [])
+            if len(free) < 16:
+                free.append(base)
+
+    def __contains__(self, key) -> bool:
+        return key in self.items
+
+    def put(self, key, value) -> None:
+        size = value.nbytes if isinstance(value, np.ndarray) else len(value)
         with self.lock:
             if key in self.items:
                 return
             self.items[key] = value
-            self.bytes += value.nbytes
+            self.bytes += size
             while self.bytes > self.max_bytes and len(self.items) > 1:
                 _, old = self.items.popitem(last=False)
-                self.bytes -= old.nbytes
+                self.bytes -= old.nbytes if isinstance(old, np.ndarray) else len(old)
+                self._recycle(old)
+                del old
+
+
+class _Files:
+    """Read-only memory maps of local shard files (bounded number kept open): chunk
+    bytes are sliced out without copying and only the pages decoded are touched."""
+
+    def __init__(self, max_open: int = 512):
+        self.max_open = max_open
+        self.maps: OrderedDict = OrderedDict()
+
+    def get(self, path: str):
+        m = self.maps.get(path)
+        if m is None:
+            import mmap
+
+            try:
+                with open(path, "rb") as f:
+                    m = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+            except FileNotFoundError:
+                return None
+            except ValueError:  # an empty file cannot be mapped
+                return memoryview(b"")
+            self.maps[path] = m
+            while len(self.maps) > self.max_open:
+                self.maps.popitem(last=False)
+        else:
+            self.maps.move_to_end(path)
+        return m
 
 
 def _decoder(codecs: list[dict]):
@@ -95,10 +156,14 @@ def _decoder(codecs: list[dict]):
 
 
 class _Array:
-    """Row ranges of one array of the store, read chunk-wise through the cache."""
+    """Row ranges of one array of the store, read chunk-wise.
 
-    def __init__(self, fs, path: str, meta: dict, cache: _LRU):
-        self.fs, self.path, self.cache = fs, path, cache
+    Two ways to a window's rows: decode the whole inner chunk and keep it in the cache
+    (`_chunk`), or, for e2t's float32 arrays (channel-major Blosc chunks inside shards),
+    decode only the Blosc blocks the window touches (`plan`, in Rust, no cache)."""
+
+    def __init__(self, fs, path: str, meta: dict, cache: _LRU, files: _Files | None):
+        self.fs, self.path, self.cache, self.files = fs, path, cache, files
         self.shape = tuple(meta["shape"])
         self.dtype = np.dtype({"float32": "f4", "float64": "f8", "bool": "?", "uint8": "u1", "int32": "i4", "int64": "i8"}[meta["data_type"]])
         fill = meta.get("fill_value", 0)
@@ -108,6 +173,7 @@ class _Array:
         sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         self.sep = sep
         self._zarr = None
+        self.partial = self.blosc_f32 = False
         self.sharded = len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed" and codecs[0]["configuration"].get("index_location", "end") == "end"
         if self.sharded:
             cfg = codecs[0]["configuration"]
@@ -118,6 +184,17 @@ class _Array:
             self.index_crc = "crc32c" in idx_names
             if self.dec is None or any(n not in ("bytes", "crc32c") for n in idx_names) or any(o % i for o, i in zip(outer, self.inner)):
                 self.sharded = False
+            else:
+                names = [c["name"] for c in cfg["codecs"]]
+                order, endian, _ = self.dec
+                block = int(cfg["codecs"][-1].get("configuration", {}).get("blocksize", 0) or 0)
+                # rows of every channel contiguous, float32 little-endian, Blosc only: decoded
+                # in Rust; in part when the blocks are small against the chunk
+                self.blosc_f32 = (
+                    names == ["transpose", "bytes", "blosc"] and order == (1, 0) and endian == "little"
+                    and self.dtype == np.float32 and len(self.shape) == 2 and self.inner[1] == self.shape[1]
+                )  # fmt: skip
+                self.partial = self.blosc_f32 and 0 < block <= PARTIAL_MAX_BLOCK
         if not self.sharded:
             self.inner = outer
             self.outer = outer
@@ -138,11 +215,17 @@ class _Array:
             n = self.per_shard * int(np.prod([o // i for o, i in zip(self.outer[1:], self.inner[1:])], dtype=np.int64))
             nbytes = 16 * n + (4 if self.index_crc else 0)
             f = self._key(shard)
-            try:
-                size = self.fs.size(f)
-                raw = self.fs.cat_file(f, start=size - nbytes, end=size)
-            except FileNotFoundError:
-                raw = None
+            raw = None
+            if self.files is not None:
+                m = self.files.get(f)
+                if m is not None and len(m) >= nbytes:
+                    raw = bytes(m[len(m) - nbytes :])
+            else:
+                try:
+                    size = self.fs.size(f)
+                    raw = self.fs.cat_file(f, start=size - nbytes, end=size)
+                except FileNotFoundError:
+                    raw = None
             if raw is None:
                 idx = np.full((n, 2), _EMPTY, dtype=np.uint64)
             else:
@@ -152,6 +235,27 @@ class _Array:
 
     def _key(self, shard: int) -> str:
         return f"{self.path}/c{self.sep}" + self.sep.join([str(shard)] + ["0"] * (len(self.shape) - 1))
+
+    def _raw(self, c: int):
+        """The stored (compressed) bytes of inner chunk `c`, or None if it was never
+        written. Local: a slice of the memory-mapped shard; remote: fetched once and
+        kept in the cache."""
+        shard, k = divmod(c, self.per_shard)
+        off, nb = self._shard_index(shard)[k]
+        if off == _EMPTY:
+            return None
+        off, nb = int(off), int(nb)
+        if self.files is not None:
+            m = self.files.get(self._key(shard))
+            if m is None or off + nb > len(m):
+                raise LoaderError(f"{self.path}: shard {shard} is shorter than its index says (truncated file?)")
+            return m[off : off + nb]
+        key = (self.path, "raw", c)
+        raw = self.cache.get(key)
+        if raw is None:
+            raw = self.fs.cat_file(self._key(shard), start=off, end=off + nb)
+            self.cache.put(key, raw)
+        return raw
 
     def _chunk(self, c: int) -> np.ndarray:
         """Inner chunk `c`, decoded, time on the LAST axis ((C, rows) for 2-D arrays,
@@ -165,12 +269,14 @@ class _Array:
             r0 = c * self.rows
             x = np.ascontiguousarray(np.asarray(self._zarr_array()[r0 : r0 + n_valid]).T)
         else:
-            shard, k = divmod(c, self.per_shard)
-            off, nb = self._shard_index(shard)[k]
-            if off == _EMPTY:
+            raw = self._raw(c)
+            if raw is None:
                 x = np.full(self.inner[::-1], self.fill, dtype=self.dtype)
+            elif self.blosc_f32:
+                need = {key: (self, c, raw, self.cache.buffer(self.shape[1] * self.rows))}
+                _decode_many(need, 1)
+                return self.cache.get(key)
             else:
-                raw = self.fs.cat_file(self._key(shard), start=int(off), end=int(off + nb))
                 order, endian, comp = self.dec
                 for codec in reversed(comp):
                     raw = codec.decode(raw)
@@ -198,6 +304,52 @@ class _Array:
         x = np.concatenate([self._chunk(c) for c in range(c0, c1 + 1)], axis=-1)
         return x[..., r0 - base : r1 - base]
 
+    def missing(self, r0: int, r1: int, need: dict) -> None:
+        """Add to `need` the chunks of rows r0..r1 that are not in the cache and can be
+        decoded in Rust (for `_decode_many`)."""
+        if not self.blosc_f32:
+            return
+        for c in range(r0 // self.rows, (r1 - 1) // self.rows + 1):
+            key = (self.path, c)
+            if key not in need and key not in self.cache:
+                raw = self._raw(c)
+                if raw is not None:
+                    need[key] = (self, c, raw, self.cache.buffer(self.shape[1] * self.rows))
+
+    def plan(self, r0: int, r1: int, out: np.ndarray, w: int, at: int, tasks: list, whole: bool) -> None:
+        """Put rows r0..r1 (inside the array) into ``out[w, :, at:]``: from a cached
+        decoded chunk, by decoding the chunk whole (`whole`, or a layout that cannot be
+        read in part), or as a task for `_core.blosc_gather` (the blocks it needs)."""
+        c0, c1 = r0 // self.rows, (r1 - 1) // self.rows
+        for c in range(c0, c1 + 1):
+            a, b = max(r0, c * self.rows) - c * self.rows, min(r1, (c + 1) * self.rows) - c * self.rows
+            o = at + c * self.rows + a - r0
+            x = self.cache.get((self.path, c)) if (whole or not self.partial) else None
+            if x is None and self.partial and not whole:
+                raw = self._raw(c)
+                if raw is None:
+                    out[w, :, o : o + b - a] = self.fill
+                else:
+                    tasks.append((raw, self.rows, a, b, w, o))
+                continue
+            if x is None:
+                x = self._chunk(c)
+            out[w, :, o : o + b - a] = x[:, a:b]
+
+def _decode_many(need: dict, threads: int) -> None:
+    """Decode the chunks `_Array.missing` collected, on `threads` threads, into the cache."""
+    if not need:
+        return
+    from e2t import _core
+
+    try:
+        _core.blosc_decompress_into([(raw, out) for _, _, raw, out in need.values()], threads=threads)
+    except ValueError as e:
+        raise LoaderError(f"{next(iter(need.values()))[0].path}...: {e}") from None
+    for a, c, _, out in need.values():
+        n_valid = min(a.rows, a.shape[0] - c * a.rows)
+        a.cache.put((a.path, c), out.reshape(a.shape[1], a.rows)[:, :n_valid])
+
 
 def _runs_from_manifest(df: pl.DataFrame, col: str):
     """Per session, the valid runs' starts and lengths (source samples) from the
@@ -221,7 +373,11 @@ class WindowDataset:
     fields are asked for, are skipped; with False windows tile the sessions and the
     masks say what is valid). `fields`: see `FIELDS`. `tendon_rate`: ``"source"`` (2 kHz,
     default) or ``"model"`` (500 Hz). `seed`: for jitter and `batches` shuffling.
-    `cache_mb`: the per-process chunk cache.
+    `cache_mb`: the per-process chunk cache. `decode`: ``"window"`` decodes only the
+    compressed blocks a window touches (no cache of decoded data: for data larger than
+    the cache), ``"chunk"`` decodes whole chunks into the cache, ``"auto"`` (default)
+    picks ``"chunk"`` when the selection's decoded fields fit in `cache_mb`. `threads`:
+    decode threads per process (the GIL is released; keep 1 with DataLoader workers).
     """
 
     def __init__(
@@ -241,6 +397,8 @@ class WindowDataset:
         seed: int = 0,
         epoch: int = 0,
         cache_mb: float = 256,
+        decode: str = "auto",
+        threads: int = 1,
         storage_options: dict | None = None,
     ):
         from e2t.store import Store, open_store
@@ -250,6 +408,10 @@ class WindowDataset:
             raise ValueError(f"unknown field(s) {unknown}; fields are {FIELDS}")
         if tendon_rate not in ("source", "model"):
             raise ValueError(f"tendon_rate must be 'source' or 'model', got {tendon_rate!r}")
+        if decode not in ("auto", "window", "chunk"):
+            raise ValueError(f"decode must be 'auto', 'window' or 'chunk', got {decode!r}")
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
         if window < 1 or (stride is not None and stride < 1) or min(padding) < 0:
             raise ValueError("window and stride must be >= 1 and padding >= 0")
         st = store if isinstance(store, Store) else open_store(store, storage_options=storage_options)
@@ -261,6 +423,7 @@ class WindowDataset:
         self.tendon_rate = tendon_rate
         self.seed, self.epoch = int(seed), int(epoch)
         self.cache_mb = cache_mb
+        self.decode, self.threads = decode, int(threads)
         rows = st.select(split, generalization, where=where)
         self.sessions = rows["filename"].to_list()
         self.lengths = rows["samples"].cast(pl.Int64).to_numpy() if rows.height else np.zeros(0, np.int64)
@@ -269,6 +432,13 @@ class WindowDataset:
         self._runs = self._valid_runs(st, rows)
         self._build_index()
         self._state = None
+        # decoded bytes of the fields read, over the selection: "auto" caches whole
+        # chunks only when all of them fit the cache
+        per_sample = {"emg": 64, "joint_angles": 80, "no_ik_failure": 1}
+        up = 5 if tendon_rate == "source" else 1  # the frames, and 4 samples a frame at 2 kHz
+        per_frame = {"ctrl": 156 * up, "act": 156 * up, "tendon_valid": 1}
+        self.decoded_bytes = int(self.lengths.sum()) * sum(per_sample.get(f, 0) for f in self.fields) + int(self.frames.sum()) * sum(per_frame.get(f, 0) for f in self.fields)
+        self.whole_chunks = decode == "chunk" or (decode == "auto" and self.decoded_bytes <= self.cache_mb * 2**20)
 
     # -- the index ---------------------------------------------------------------
 
@@ -332,7 +502,8 @@ class WindowDataset:
             import fsspec
 
             fs, root = fsspec.core.url_to_fs(self.url, **(self.storage_options or {}))
-            self._state = {"fs": fs, "root": root.rstrip("/"), "cache": _LRU(int(self.cache_mb * 2**20)), "arrays": {}}
+            local = "file" in (fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,))
+            self._state = {"fs": fs, "root": root.rstrip("/"), "cache": _LRU(int(self.cache_mb * 2**20)), "arrays": {}, "files": _Files() if local else None}
         return self._state
 
     def _array(self, session: str, name: str) -> _Array:
@@ -345,56 +516,178 @@ class WindowDataset:
                 meta = json.loads(s["fs"].cat_file(f"{path}/zarr.json"))
             except FileNotFoundError:
                 raise LoaderError(f"{self.url}: session {session!r} has no array {name!r}") from None
-            a = _Array(s["fs"], path, meta, s["cache"])
+            a = _Array(s["fs"], path, meta, s["cache"], s["files"])
             s["arrays"][key] = a
         return a
-
-    def _tendon(self, session: str, name: str, i0: int, i1: int) -> np.ndarray:
-        """ctrl or act for source samples i0..i1 (2 kHz) or the frames they cover."""
-        f = self.factor
-        arr = self._array(session, f"tendon/{name}")
-        if self.tendon_rate == "model":
-            k0, k1 = -(-max(i0, 0) // f), -(-i1 // f)
-            return np.ascontiguousarray(arr.read(k0, k1), dtype=np.float32)
-        from e2t import _core
-
-        margin = 32  # frames: more than half the upsampling filter (207 taps at 2 kHz)
-        k0, k1 = max(0, i0 // f - margin), min(arr.shape[0], -(-i1 // f) + margin)
-        y = _fill_nan(arr.read(k0, k1).T.astype(np.float64))
-        up = _core.resample(y, f, 1)  # sample j is at source sample k0*f + j
-        a, b = i0 - k0 * f, i1 - k0 * f
-        out = np.full((b - a, y.shape[1]), np.nan)
-        lo, hi = max(a, 0), min(b, len(up))
-        if hi > lo:
-            out[lo - a : hi - a] = up[lo:hi]
-        return np.clip(out, 0.0, 1.0).T.astype(np.float32)
 
     def __getitem__(self, i: int) -> dict:
         if i < 0:
             i += len(self)
         if not 0 <= i < len(self):
             raise IndexError(f"window {i} out of range ({len(self)} windows)")
-        s = int(self.index_session[i])
-        name = self.sessions[s]
-        t = int(self.index_start[i])
-        i0, i1 = t - self.padding[0], t + self.window + self.padding[1]
-        out: dict = {"session": name, "start": t, "window_start": i0, "window_end": i1}
+        b = self._read([i])
+        return {k: (v[0] if isinstance(v, (list, np.ndarray)) else v) for k, v in b.items()}
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict]:
+        """Many windows in one read (torch's DataLoader calls this for a batch)."""
+        n = len(self)
+        idx = [int(i) + n if int(i) < 0 else int(i) for i in indices]
+        bad = [i for i in idx if not 0 <= i < n]
+        if bad:
+            raise IndexError(f"window {bad[0]} out of range ({n} windows)")
+        b = self._read(idx)
+        return [{k: v[j] for k, v in b.items()} for j in range(len(idx))]
+
+    def read_batch(self, indices: Sequence[int]) -> dict:
+        """Windows `indices` as one batch: arrays stacked on a first axis, and lists of
+        session names and offsets (what `collate` of the single windows gives)."""
+        n = len(self)
+        idx = [int(i) + n if int(i) < 0 else int(i) for i in indices]
+        if any(not 0 <= i < n for i in idx):
+            raise IndexError(f"a window of {list(indices)[:5]}... is out of range ({n} windows)")
+        return self._read(idx)
+
+    def _read(self, idx: list[int], whole: bool | None = None) -> dict:
+        from e2t import _core
+
+        whole = self.whole_chunks if whole is None else whole
+        sess = [int(self.index_session[i]) for i in idx]
+        starts = [int(self.index_start[i]) for i in idx]
+        names = [self.sessions[k] for k in sess]
+        length = self.window + self.padding[0] + self.padding[1]
+        i0s = [t - self.padding[0] for t in starts]
+        out: dict = {"session": names, "start": starts, "window_start": i0s, "window_end": [a + length for a in i0s]}
+        nw = len(idx)
         for f in self.fields:
-            if f == "emg":
-                out["emg"] = self._array(name, "emg").read(i0, i1)
-            elif f == "joint_angles":
-                out["joint_angles"] = self._array(name, "joint_angles").read(i0, i1)
+            if f in ("emg", "joint_angles"):
+                arrs = [self._array(nm, f) for nm in names]
+                cols = arrs[0].shape[1] if arrs else (16 if f == "emg" else 20)
+                buf = np.empty((nw, cols, length), dtype=np.float32)
+                tasks: list = []
+                if whole:
+                    need: dict = {}
+                    for a, i0 in zip(arrs, i0s):
+                        r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
+                        if r1 > r0:
+                            a.missing(r0, r1, need)
+                    _decode_many(need, self.threads)
+                for w, (a, i0) in enumerate(zip(arrs, i0s)):
+                    if a.shape[1] != cols:
+                        raise LoaderError(f"{self.url}: {names[w]}/{f} has {a.shape[1]} columns, others {cols}")
+                    r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
+                    if r0 > i0 or r1 < i0 + length or r1 <= r0:
+                        buf[w] = 0.0  # outside the session (padding at its edges)
+                    if r1 > r0:
+                        a.plan(r0, r1, buf, w, r0 - i0, tasks, whole)
+                if tasks:
+                    try:
+                        _core.blosc_gather(tasks, buf, threads=self.threads)
+                    except ValueError as e:
+                        raise LoaderError(f"{self.url}: {f} of {sorted(set(names))[:3]}: {e}") from None
+                out[f] = buf
             elif f == "no_ik_failure":
-                out["no_ik_failure"] = np.asarray(self._array(name, "ik_valid").read(i0, i1))
+                v = np.zeros((nw, length), dtype=bool)
+                for w, (nm, i0) in enumerate(zip(names, i0s)):
+                    a = self._array(nm, "ik_valid")
+                    r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
+                    if r1 > r0:
+                        v[w, r0 - i0 : r1 - i0] = a.read(r0, r1)
+                out[f] = v
             elif f in ("ctrl", "act"):
-                out[f] = self._tendon(name, f, i0, i1)
+                out[f] = self._tendon(names, f, i0s, length, whole)
             elif f == "tendon_valid":
-                v = self._array(name, "tendon/valid")
-                k0 = i0 // self.factor
-                fr = v.read(k0, -(-i1 // self.factor) + 1)
-                idx = np.arange(i0, i1) // self.factor - k0
-                out["tendon_valid"] = fr[np.clip(idx, 0, max(len(fr) - 1, 0))] if len(fr) else np.zeros(i1 - i0, bool)
+                v = np.zeros((nw, length), dtype=bool)
+                for w, (nm, i0) in enumerate(zip(names, i0s)):
+                    a = self._array(nm, "tendon/valid")
+                    k0 = max(0, i0) // self.factor
+                    fr = a.read(k0, -(-(i0 + length) // self.factor) + 1)
+                    if len(fr):
+                        j = np.arange(i0, i0 + length) // self.factor - k0
+                        inside = (j >= 0) & (j < len(fr)) & (np.arange(i0, i0 + length) >= 0)
+                        v[w, inside] = fr[j[inside]]
+                out[f] = v
         return out
+
+    def _tendon(self, names: list[str], name: str, i0s: list[int], length: int, whole: bool) -> np.ndarray:
+        """ctrl or act of each window: the stored 500 Hz frames, brought onto the 2 kHz
+        samples by the Rust resampler (one call for the batch), or the frames the
+        window covers (``tendon_rate="model"``)."""
+        from e2t import _core
+
+        f = self.factor
+        arrs = [self._array(nm, f"tendon/{name}") for nm in names]
+        cols = arrs[0].shape[1] if arrs else 39
+        nw = len(names)
+        if self.tendon_rate == "source" and whole:
+            res = np.empty((nw, cols, length), dtype=np.float32)
+            for w, (a, i0) in enumerate(zip(arrs, i0s)):
+                for c in range(i0 // UP_ROWS, (i0 + length - 1) // UP_ROWS + 1):
+                    x = self._upsampled(a, c)
+                    lo, hi = max(i0, c * UP_ROWS), min(i0 + length, (c + 1) * UP_ROWS)
+                    res[w, :, lo - i0 : hi - i0] = x[:, lo - c * UP_ROWS : hi - c * UP_ROWS]
+            return res
+        if self.tendon_rate == "model":
+            nf = -(-length // f) + 1
+            k0s = [-(-i0 // f) for i0 in i0s]
+            n_each = [-(-(i0 + length) // f) - k0 for i0, k0 in zip(i0s, k0s)]
+            nf = max(n_each) if n_each else nf
+            buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
+        else:
+            margin = 32  # frames: more than half the upsampling filter (207 taps at 2 kHz)
+            k0s = [i0 // f - margin for i0 in i0s]
+            nf = (length + f - 1) // f + 2 + 2 * margin
+            buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
+        tasks: list = []
+        if whole:
+            need: dict = {}
+            for a, k0 in zip(arrs, k0s):
+                r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
+                if r1 > r0:
+                    a.missing(r0, r1, need)
+            _decode_many(need, self.threads)
+        for w, (a, k0) in enumerate(zip(arrs, k0s)):
+            r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
+            if r1 > r0:
+                a.plan(r0, r1, buf, w, r0 - k0, tasks, whole)
+        if tasks:
+            try:
+                _core.blosc_gather(tasks, buf, threads=self.threads)
+            except ValueError as e:
+                raise LoaderError(f"{self.url}: tendon/{name} of {sorted(set(names))[:3]}: {e}") from None
+        if self.tendon_rate == "model":
+            if nw and len(set(n_each)) > 1:  # windows covering one frame fewer: NaN-padded at the end
+                for w, n in enumerate(n_each):
+                    buf[w, :, n:] = np.nan
+            return buf
+        res = np.empty((nw, cols, length), dtype=np.float32)
+        for w, (i0, k0) in enumerate(zip(i0s, k0s)):
+            # NaN frames (outside valid runs) held from the nearest valid frame
+            y = _fill_nan(buf[w].T.astype(np.float64))
+            up = _core.resample(y, f, 1)  # sample j is at source sample k0*f + j
+            a = i0 - k0 * f
+            res[w] = np.clip(up[a : a + length], 0.0, 1.0).T
+        return res
+
+    def _upsampled(self, a: _Array, c: int) -> np.ndarray:
+        """Chunk `c` (source samples c*UP_ROWS ..) of a tendon array brought to 2 kHz,
+        (muscles, UP_ROWS) float32, cached: the chunk-decoding path resamples each
+        stretch of a session once, not once per window."""
+        from e2t import _core
+
+        key = (a.path, "2kHz", c)
+        x = a.cache.get(key)
+        if x is not None:
+            return x
+        f, m = self.factor, 32  # frames of margin: more than half the filter (207 taps at 2 kHz)
+        k0, k1 = c * UP_ROWS // f - m, (c + 1) * UP_ROWS // f + m
+        r0, r1 = max(0, k0), min(a.shape[0], k1)
+        y = np.full((k1 - k0, a.shape[1]), np.nan)
+        if r1 > r0:
+            y[r0 - k0 : r1 - k0] = a.read(r0, r1).T
+        up = _core.resample(_fill_nan(y), f, 1)  # sample j is at source sample k0*f + j
+        x = np.ascontiguousarray(np.clip(up[m * f : m * f + UP_ROWS], 0.0, 1.0).T, dtype=np.float32)
+        a.cache.put(key, x)
+        return x
 
     def batches(
         self,
@@ -412,18 +705,20 @@ class WindowDataset:
         `pool_chunks > 0` shuffles locally, for speed on compressed data: windows are
         grouped by the stored chunk they start in, the groups are visited in random
         order, and the windows of `pool_chunks` groups at a time are shuffled together
-        (a shuffle buffer), so each chunk is decoded about once per pass. Keep the cache
-        (`cache_mb`) larger than `pool_chunks` chunks of every field read."""
+        (a shuffle buffer), so each chunk is decoded whole about once per pass and
+        every window is cut from decoded chunks. Keep the cache (`cache_mb`) larger than
+        `pool_chunks` + 1 chunks of every field read (a chunk: 16,384 samples, 1 MiB of
+        EMG and 1.25 MiB of joint angles)."""
         rng = np.random.default_rng(self.seed + self.epoch if seed is None else seed)
         order = self._local_order(rng, pool_chunks) if (shuffle and pool_chunks > 0) else np.arange(len(self))
         if shuffle and pool_chunks <= 0:
             rng.shuffle(order)
+        whole = True if pool_chunks > 0 else None
         for b in range(0, len(order), batch_size):
             idx = order[b : b + batch_size]
             if drop_last and len(idx) < batch_size:
                 return
-            items = [self[int(i)] for i in idx]
-            yield collate(items)
+            yield self._read([int(i) for i in idx], whole=whole)
 
     def _local_order(self, rng: np.random.Generator, pool_chunks: int) -> np.ndarray:
         if len(self) == 0:
@@ -455,17 +750,23 @@ def collate(items: list[dict]) -> dict:
 
 
 def _fill_nan(y: np.ndarray) -> np.ndarray:
-    """Hold the nearest valid row over NaN rows (edges of valid runs) before filtering."""
+    """Each NaN row (outside valid runs) replaced by the nearest valid row, before
+    filtering: a valid run is then extended by holding its own edge values (when the
+    gap to the next run is at least twice the filter's half length), so its filtered
+    values do not depend on where the stretch being filtered begins."""
     bad = np.isnan(y).any(axis=1)
     if not bad.any():
         return y
     if bad.all():
         return np.zeros_like(y)
-    idx = np.where(~bad, np.arange(len(y)), -1)
-    np.maximum.accumulate(idx, out=idx)
-    first = int(np.argmax(~bad))
-    idx[idx < 0] = first
-    return y[idx]
+    n = len(y)
+    pos = np.arange(n)
+    left = np.where(~bad, pos, -1)
+    np.maximum.accumulate(left, out=left)
+    right = np.where(~bad, pos, n)
+    right = np.minimum.accumulate(right[::-1])[::-1]
+    use_right = (left < 0) | ((right < n) & (right - pos < pos - left))
+    return y[np.where(use_right, right, left)]
 
 
 __all__ = ["FIELDS", "LoaderError", "WindowDataset", "collate"]

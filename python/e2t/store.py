@@ -72,6 +72,14 @@ CHUNK_SAMPLES = 16384  # rows per chunk of the 2 kHz 2-D arrays: 1 MiB of EMG, 1
 CHUNK_FRAMES = 8192  # rows per chunk of the 500 Hz 2-D arrays: 1.25 MiB of ctrl or act
 BLOSC_LEVEL = 3  # zstd level inside Blosc: 5 compresses 0.4-2% better at half the speed (docs/store.md)
 BLOSC_BLOCK = 1 << 20  # blosc block size: one block per ~1 MiB chunk compresses better than blosc's default
+LAYOUTS = ("compact", "fast")
+"""Array layouts: ``compact`` (Blosc-zstd in 1 MiB blocks: the smallest store) and
+``fast`` (the arrays training reads in Blosc-lz4hc blocks of 8 KiB: a random window
+decodes only the blocks it touches, at about twice zstd's speed; docs/store.md)."""
+DEFAULT_LAYOUT = "compact"
+FAST_CODEC = ("lz4hc", 5)
+FAST_BLOCK = 8192  # bytes: 2,048 samples of one channel
+FAST_ARRAYS = ("emg", "joint_angles", "tendon/ctrl", "tendon/act")
 
 
 class StoreError(E2TError):
@@ -379,6 +387,7 @@ class SessionPayload:
     arrays: dict[str, np.ndarray]
     attrs: dict
     tendon_attrs: dict
+    layout: str = DEFAULT_LAYOUT
 
     @property
     def nbytes(self) -> int:
@@ -398,7 +407,7 @@ def regular_time(layout: dict, i0: int, i1: int) -> np.ndarray:
     return layout["start"] + np.arange(i0, i1, dtype=np.float64) / layout["rate_hz"]
 
 
-def session_payload(session, result, *, row: dict, source: dict, params: dict, phash: str, keep_bits: int = DEFAULT_KEEP_BITS) -> SessionPayload:
+def session_payload(session, result, *, row: dict, source: dict, params: dict, phash: str, keep_bits: int = DEFAULT_KEEP_BITS, layout: str = DEFAULT_LAYOUT) -> SessionPayload:
     """Arrays and attributes of one converted session (`session`: an e2t.Session;
     `result`: its e2t.tendon.TendonResult)."""
     from e2t.tendon import QP_STATUS
@@ -449,6 +458,7 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         "params": jsonable(params),
         "params_hash": phash,
         "keep_bits": int(keep_bits),
+        "layout": layout,
         "arrays": arrays_doc,
         "channels": list(EMG_NAMES),
         "joints": list(JOINT_NAMES),
@@ -472,10 +482,10 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         "report": report,
         "runs": jsonable(result.runs),
     }
-    return SessionPayload(name=name, arrays=arrays, attrs=attrs, tendon_attrs=tendon_attrs)
+    return SessionPayload(name=name, arrays=arrays, attrs=attrs, tendon_attrs=tendon_attrs, layout=layout)
 
 
-def _array_spec(path: str, x: np.ndarray) -> dict:
+def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
     """Chunks, shard and codecs of one array (the measured choice: docs/store.md)."""
     from zarr.codecs import BloscCodec, TransposeCodec, ZstdCodec
 
@@ -483,7 +493,10 @@ def _array_spec(path: str, x: np.ndarray) -> dict:
     if x.dtype == np.float32 and x.ndim == 2:
         target = CHUNK_SAMPLES if not path.startswith("tendon/") else CHUNK_FRAMES
         filters = [TransposeCodec(order=(1, 0))]
-        compressors = [BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle="shuffle", typesize=4, blocksize=BLOSC_BLOCK)]
+        if layout == "fast" and path in FAST_ARRAYS:
+            compressors = [BloscCodec(cname=FAST_CODEC[0], clevel=FAST_CODEC[1], shuffle="shuffle", typesize=4, blocksize=FAST_BLOCK)]
+        else:
+            compressors = [BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle="shuffle", typesize=4, blocksize=BLOSC_BLOCK)]
     elif x.dtype == np.float64:
         target = CHUNK_SAMPLES * 4 if not path.startswith("tendon/") else CHUNK_FRAMES * 4
         filters = []
@@ -586,7 +599,7 @@ def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
             attributes=_ARRAY_ATTRS[path](payload),
             config={"write_empty_chunks": True},
             overwrite=False,
-            **_array_spec(path, x),
+            **_array_spec(path, x, payload.layout),
         )
         if x.size:
             await a.setitem(Ellipsis, x)

@@ -6,7 +6,9 @@
 //! - [`tendon`]: the per-frame tendon QP of the emg2tendon paper.
 //! - [`track`]: e2t's tracking step: next-step activations as the QP variable.
 //! - [`window`]: the window index of the training loaders.
+//! - [`blosc`]: decoding parts of Blosc-compressed chunks (the loaders' read path).
 
+pub mod blosc;
 pub mod boxqp;
 pub mod muscle;
 pub mod resample;

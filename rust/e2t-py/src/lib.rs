@@ -1,6 +1,7 @@
 //! The private compiled module `e2t._core`: thin wrappers around `e2t-core`.
 use pyo3::prelude::*;
 
+mod blosc;
 mod qp;
 mod resample;
 mod track;
@@ -10,6 +11,7 @@ mod window;
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     resample::register(m)?;
+    blosc::register(m)?;
     qp::register(m)?;
     track::register(m)?;
     window::register(m)?;
