@@ -1,13 +1,21 @@
 """Random-window reading: e2t's WindowDataset against emg2pose's way, same sessions.
 
-    .venv/bin/python bench/bench_loader.py [--sessions 8] [--seconds 60] [--reads 2000]
+    .venv/bin/python bench/bench_loader.py [--sessions 6] [--seconds 60] [--reads 1000] [--data DIR]
     .venv/bin/python bench/bench_loader.py --construct STORE   # dataset construction time
 
 emg2pose's way (its loader, restated): every HDF5 file opened at start-up, the whole
 joint-angle column read to build the IK mask, each item one contiguous h5py slice of
-the compound dataset. Both read the same sessions from warm page cache (each pass is
-run twice, the second is reported), one process, random windows; e2t reads compressed
-data through its chunk cache (sized below the data, so most reads decode).
+the compound dataset. Every reader reads the same random windows several times in one
+process (the first pass warms the page cache and e2t's chunk cache); the best later
+pass is reported, so a busy second core disturbs the ratios less.
+
+e2t is measured in two regimes:
+- warm: its chunk cache (default 256 MB) holds the selection's decoded arrays, as the
+  page cache holds the HDF5 files for emg2pose; each chunk was decoded once, in the
+  first pass;
+- cache below the data (`cache_mb=32`): random windows decode on every read, either
+  only the Blosc blocks they touch (`decode="window"`, the `fast` layout) or whole
+  chunks; and the chunk-local shuffle `batches(pool_chunks=8)`.
 """
 
 from __future__ import annotations
@@ -49,30 +57,46 @@ class Emg2poseStyle:
         return {"emg": rec["emg"].T, "joint_angles": rec["joint_angles"].T}
 
 
-def rate(ds, reads, seed=0):
+def _nbytes(b) -> int:
+    return sum(v.nbytes for k, v in b.items() if isinstance(v, np.ndarray) and k in ("emg", "joint_angles", "ctrl"))
+
+
+def rate(ds, reads, batch=0, passes=4, seed=0):
+    """Best windows/s (and MB/s) over passes 2.. of the same random windows: one by one
+    (`ds[i]`), or `batch` at a time (`read_batch`)."""
     idx = np.random.default_rng(seed).integers(0, len(ds), reads)
-    for _ in range(2):  # the first pass warms the page cache
+    best = (0.0, 0.0)
+    for k in range(passes):
         t = time.perf_counter()
         nbytes = 0
-        for i in idx:
-            w = ds[int(i)]
-            nbytes += w["emg"].nbytes + w["joint_angles"].nbytes
+        if batch:
+            for b in range(0, reads, batch):
+                nbytes += _nbytes(ds.read_batch(idx[b : b + batch]))
+        else:
+            for i in idx:
+                nbytes += _nbytes(ds[int(i)])
         dt = time.perf_counter() - t
-    return reads / dt, nbytes / dt / 1e6
+        if k and reads / dt > best[0]:
+            best = (reads / dt, nbytes / dt / 1e6)
+    return best
 
 
-def local_rate(ds, reads, seed=0):
-    """Windows/s of `batches(pool_chunks=8)` (a chunk-local shuffle), batches of 32."""
-    for _ in range(2):
+def local_rate(ds, reads, passes=4, seed=0):
+    """Windows/s of `batches(32, pool_chunks=8)` (a chunk-local shuffle)."""
+    best = (0.0, 0.0)
+    for k in range(passes):
         t = time.perf_counter()
         n = nbytes = 0
-        for b in ds.batches(32, pool_chunks=8, seed=seed):
-            n += len(b["session"])
-            nbytes += b["emg"].nbytes + b["joint_angles"].nbytes
-            if n >= reads:
-                break
+        while n < reads:
+            for b in ds.batches(32, pool_chunks=8, seed=seed + n):
+                n += len(b["session"])
+                nbytes += _nbytes(b)
+                if n >= reads:
+                    break
         dt = time.perf_counter() - t
-    return n / dt, nbytes / dt / 1e6
+        if k and n / dt > best[0]:
+            best = (n / dt, nbytes / dt / 1e6)
+    return best
 
 
 def construct(store: str, count: int = 25_000) -> None:
@@ -100,10 +124,10 @@ def construct(store: str, count: int = 25_000) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sessions", type=int, default=8)
+    ap.add_argument("--sessions", type=int, default=6)
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--reads", type=int, default=2000)
-    ap.add_argument("--data", type=Path, default=None, help="reuse a folder with src/ (e2t synth) and store.zarr")
+    ap.add_argument("--reads", type=int, default=1000)
+    ap.add_argument("--data", type=Path, default=None, help="reuse a folder with src/ (e2t synth), store.zarr and store-fast.zarr")
     ap.add_argument("--construct", default=None, help="only time dataset construction over this store")
     args = ap.parse_args()
     if args.construct:
@@ -111,25 +135,40 @@ def main() -> None:
         return
     with TemporaryDirectory() as tmp:
         root = args.data or Path(tmp)
-        src, store = root / "src", root / "store.zarr"
+        src = root / "src"
         if not (src / "metadata.csv").exists():
             e2t.synth.synthesize(src, sessions=args.sessions, seconds=args.seconds, seed=2, progress=False)
-        if not (store / "manifest.parquet").exists():
-            convert(src, store, workers=2, progress=False)
+        stores = {"compact": root / "store.zarr", "fast": root / "store-fast.zarr"}
+        for layout, store in stores.items():
+            if not (store / "manifest.parquet").exists():
+                convert(src, store, workers=2, progress=False, layout=layout)
         paths = e2t.open_source(src).metadata["path"].to_list()
-        print(f"{len(paths)} sessions of {args.seconds:g} s; {args.reads} random windows per row, one process, warm cache")
-        print(f"| {'reader':<34} | {'window':>6} | {'windows/s':>9} | {'MB/s':>7} | {'vs emg2pose':>11} |")
-        print(f"|{'-' * 36}|{'-' * 8}|{'-' * 11}|{'-' * 9}|{'-' * 13}|")
+        seconds = sum(h5py.File(p, "r")["emg2pose/timeseries"].shape[0] for p in paths) / 2000
+        print(f"{len(paths)} sessions, {seconds:.0f} s in all; {args.reads} random windows per row, one process, best of 3 warm passes")
+        print(f"| {'reader':<52} | {'window':>6} | {'windows/s':>9} | {'MB/s':>6} | {'vs emg2pose':>11} |")
+        print(f"|{'-' * 54}|{'-' * 8}|{'-' * 11}|{'-' * 8}|{'-' * 13}|")
+        ej, ejc = ("emg", "joint_angles"), ("emg", "joint_angles", "ctrl")
         for window in (2000, 10000):
             base, base_mb = rate(Emg2poseStyle(paths, window), args.reads)
-            print(f"| {'emg2pose-style h5py slices':<34} | {window:>6} | {base:>9.0f} | {base_mb:>7.0f} | {1.0:>10.2f}x |")
-            for label, fields in (("e2t emg + joint_angles", ("emg", "joint_angles")), ("e2t emg + joint_angles + ctrl", ("emg", "joint_angles", "ctrl"))):
-                ds = WindowDataset(store, window=window, fields=fields, cache_mb=64)
-                r, mb = rate(ds, args.reads)
-                print(f"| {label:<34} | {window:>6} | {r:>9.0f} | {mb:>7.0f} | {r / base:>10.2f}x |")
-            ds = WindowDataset(store, window=window, fields=("emg", "joint_angles"), cache_mb=64)
-            r, mb = local_rate(ds, args.reads)
-            print(f"| {'e2t batches(pool_chunks=8)':<34} | {window:>6} | {r:>9.0f} | {mb:>7.0f} | {r / base:>10.2f}x |")
+
+            def row(label, r, mb):
+                print(f"| {label:<52} | {window:>6} | {r:>9.0f} | {mb:>6.0f} | {r / base:>10.2f}x |", flush=True)
+
+            row("emg2pose-style h5py slices (emg + joint_angles)", base, base_mb)
+            for layout in ("compact", "fast"):
+                st = stores[layout]
+                row(f"e2t warm, {layout}: emg + joint_angles, ds[i]", *rate(WindowDataset(st, window=window, fields=ej), args.reads))
+                row(f"e2t warm, {layout}: emg + joint_angles, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ej), args.reads, batch=32))
+                row(f"e2t warm, {layout}: + ctrl at 2 kHz, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ejc), args.reads, batch=32))
+            for layout in ("compact", "fast"):
+                st = stores[layout]
+                for threads in (1, 2):
+                    ds = WindowDataset(st, window=window, fields=ej, cache_mb=32, decode="window", threads=threads)
+                    how = "blocks" if layout == "fast" else "chunks"
+                    row(f"e2t cache < data, {layout}: random, decode {how}, {threads} thr", *rate(ds, args.reads, batch=32))
+                row(f"e2t cache < data, {layout}: batches(pool_chunks=8)", *local_rate(WindowDataset(st, window=window, fields=ej, cache_mb=32), args.reads))
+            ds = WindowDataset(stores["fast"], window=window, fields=ejc, cache_mb=32, decode="window")
+            row("e2t cache < data, fast: + ctrl at 2 kHz, random", *rate(ds, max(100, args.reads // 4), batch=32))
 
 
 if __name__ == "__main__":
