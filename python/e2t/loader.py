@@ -257,9 +257,10 @@ class _Array:
             self.cache.put(key, raw)
         return raw
 
-    def _chunk(self, c: int) -> np.ndarray:
+    def _chunk(self, c: int, keep: bool = True) -> np.ndarray:
         """Inner chunk `c`, decoded, time on the LAST axis ((C, rows) for 2-D arrays,
-        which is how e2t stores them: channel-major through a transpose codec)."""
+        which is how e2t stores them: channel-major through a transpose codec); kept in
+        the cache unless `keep` is false."""
         key = (self.path, c)
         x = self.cache.get(key)
         if x is not None:
@@ -273,9 +274,8 @@ class _Array:
             if raw is None:
                 x = np.full(self.inner[::-1], self.fill, dtype=self.dtype)
             elif self.blosc_f32:
-                need = {key: (self, c, raw, self.cache.buffer(self.shape[1] * self.rows))}
-                _decode_many(need, 1)
-                return self.cache.get(key)
+                need = {key: (self, c, raw, self.cache.buffer(self.shape[1] * self.rows) if keep else np.empty(self.shape[1] * self.rows, np.float32))}
+                return _decode_many(need, 1, keep)[key]
             else:
                 order, endian, comp = self.dec
                 for codec in reversed(comp):
@@ -288,26 +288,29 @@ class _Array:
                     x = np.ascontiguousarray(np.moveaxis(x, 0, -1))
                 x = x.astype(self.dtype, copy=False)
             x = x[..., :n_valid]
-        self.cache.put(key, x)
+        if keep:
+            self.cache.put(key, x)
         return x
 
-    def read(self, r0: int, r1: int) -> np.ndarray:
+    def read(self, r0: int, r1: int, keep: bool = True) -> np.ndarray:
         """Rows r0..r1 (clipped to the array) with time on the last axis: (C, T) for 2-D
-        arrays, (T,) for 1-D. Whole chunks are read and cached."""
+        arrays, (T,) for 1-D. Whole chunks are read, and cached if `keep`."""
         r0, r1 = max(0, r0), min(self.shape[0], r1)
         if r1 <= r0:
             return np.zeros((*self.shape[1:], 0), dtype=self.dtype)
         c0, c1 = r0 // self.rows, (r1 - 1) // self.rows
         base = c0 * self.rows
         if c0 == c1:
-            return self._chunk(c0)[..., r0 - base : r1 - base].copy()
-        x = np.concatenate([self._chunk(c) for c in range(c0, c1 + 1)], axis=-1)
+            return self._chunk(c0, keep)[..., r0 - base : r1 - base].copy()
+        x = np.concatenate([self._chunk(c, keep) for c in range(c0, c1 + 1)], axis=-1)
         return x[..., r0 - base : r1 - base]
 
-    def missing(self, r0: int, r1: int, need: dict) -> None:
-        """Add to `need` the chunks of rows r0..r1 that are not in the cache and can be
-        decoded in Rust (for `_decode_many`)."""
-        if not self.blosc_f32:
+    def missing(self, r0: int, r1: int, need: dict, whole: bool = True) -> None:
+        """Add to `need` the chunks of rows r0..r1 that are not in the cache and are to
+        be decoded whole in Rust (for `_decode_many`: a batch's chunks at once, on the
+        dataset's threads): all of them with `whole`, else those of a layout that cannot
+        be decoded in part."""
+        if not self.blosc_f32 or (self.partial and not whole):
             return
         for c in range(r0 // self.rows, (r1 - 1) // self.rows + 1):
             key = (self.path, c)
@@ -336,19 +339,24 @@ class _Array:
                 x = self._chunk(c)
             out[w, :, o : o + b - a] = x[:, a:b]
 
-def _decode_many(need: dict, threads: int) -> None:
-    """Decode the chunks `_Array.missing` collected, on `threads` threads, into the cache."""
+def _decode_many(need: dict, threads: int, keep: bool = True) -> dict:
+    """Decode the chunks `_Array.missing` collected, on `threads` threads, into the cache
+    (if `keep`); returns them by key."""
     if not need:
-        return
+        return {}
     from e2t import _core
 
     try:
         _core.blosc_decompress_into([(raw, out) for _, _, raw, out in need.values()], threads=threads)
     except ValueError as e:
         raise LoaderError(f"{next(iter(need.values()))[0].path}...: {e}") from None
-    for a, c, _, out in need.values():
+    got = {}
+    for key, (a, c, _, out) in need.items():
         n_valid = min(a.rows, a.shape[0] - c * a.rows)
-        a.cache.put((a.path, c), out.reshape(a.shape[1], a.rows)[:, :n_valid])
+        got[key] = out.reshape(a.shape[1], a.rows)[:, :n_valid]
+        if keep:
+            a.cache.put(key, got[key])
+    return got
 
 
 def _runs_from_manifest(df: pl.DataFrame, col: str):
@@ -564,13 +572,12 @@ class WindowDataset:
                 cols = arrs[0].shape[1] if arrs else (16 if f == "emg" else 20)
                 buf = np.empty((nw, cols, length), dtype=np.float32)
                 tasks: list = []
-                if whole:
-                    need: dict = {}
-                    for a, i0 in zip(arrs, i0s):
-                        r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
-                        if r1 > r0:
-                            a.missing(r0, r1, need)
-                    _decode_many(need, self.threads)
+                need: dict = {}
+                for a, i0 in zip(arrs, i0s):
+                    r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
+                    if r1 > r0:
+                        a.missing(r0, r1, need, whole)
+                _decode_many(need, self.threads)
                 for w, (a, i0) in enumerate(zip(arrs, i0s)):
                     if a.shape[1] != cols:
                         raise LoaderError(f"{self.url}: {names[w]}/{f} has {a.shape[1]} columns, others {cols}")
@@ -638,13 +645,12 @@ class WindowDataset:
             nf = (length + f - 1) // f + 2 + 2 * margin
             buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
         tasks: list = []
-        if whole:
-            need: dict = {}
-            for a, k0 in zip(arrs, k0s):
-                r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
-                if r1 > r0:
-                    a.missing(r0, r1, need)
-            _decode_many(need, self.threads)
+        need: dict = {}
+        for a, k0 in zip(arrs, k0s):
+            r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
+            if r1 > r0:
+                a.missing(r0, r1, need, whole)
+        _decode_many(need, self.threads)
         for w, (a, k0) in enumerate(zip(arrs, k0s)):
             r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
             if r1 > r0:
@@ -683,7 +689,7 @@ class WindowDataset:
         r0, r1 = max(0, k0), min(a.shape[0], k1)
         y = np.full((k1 - k0, a.shape[1]), np.nan)
         if r1 > r0:
-            y[r0 - k0 : r1 - k0] = a.read(r0, r1).T
+            y[r0 - k0 : r1 - k0] = a.read(r0, r1, keep=False).T  # the 2 kHz stretch is what is kept
         up = _core.resample(_fill_nan(y), f, 1)  # sample j is at source sample k0*f + j
         x = np.ascontiguousarray(np.clip(up[m * f : m * f + UP_ROWS], 0.0, 1.0).T, dtype=np.float32)
         a.cache.put(key, x)
