@@ -33,7 +33,16 @@ rust-check:
 stubs: build  ## the hand-kept e2t/_core.pyi agrees with the compiled module
 	$(PY) -m mypy.stubtest e2t._core
 
-py-test: build
+# PyTorch (~4 GB with its CUDA wheels) for the DataLoader test only: e2t itself never
+# needs it. Skipped, and the test with it, when the disk has under 12 GB free or pip fails.
+$(VENV)/.torch: $(VENV)/.deps
+	@if df -Pk $(VENV) | awk 'NR == 2 { exit !($$4 > 12 * 1024 * 1024) }'; then \
+	  ($(PY) -m pip install -q "torch>=2.2,<3" && $(PY) -c "import torch") \
+	  || ($(PY) -m pip uninstall -y -q torch; echo "torch could not be installed: the DataLoader test will skip"); \
+	else echo "under 12 GB free: torch not installed, the DataLoader test will skip"; fi
+	touch $@
+
+py-test: build $(VENV)/.torch
 	$(PY) -m pytest -q
 
 test: rust-check stubs py-test  ## everything CI runs

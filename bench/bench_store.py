@@ -218,12 +218,12 @@ def bench_size(args) -> None:
     src = dataset(Path(args.work), args.sessions, args.seconds)
     src_bytes = sum(p.stat().st_size for p in src.glob("*.hdf5"))
     print(f"\n### Size ({args.sessions} synthetic sessions of {args.seconds:g} s, {src_bytes / 1e6:.1f} MB of HDF5)\n")
-    print("| keep_bits | store / source | emg | joint_angles | ik_valid | tendon/ctrl | tendon/act | tendon/joint_angles | tendon/status+valid | metadata |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for keep in (23, 16, 12):
-        dst = Path(args.work) / f"size-{keep}.zarr"
+    print("| layout | keep_bits | store / source | emg | joint_angles | ik_valid | tendon/ctrl | tendon/act | tendon/joint_angles | tendon/status+valid | metadata |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for layout, keep in (("compact", 23), ("compact", 16), ("compact", 12), ("fast", 16)):
+        dst = Path(args.work) / f"size-{layout}-{keep}.zarr"
         shutil.rmtree(dst, ignore_errors=True)
-        rep = convert(src, dst, workers=None, progress=False, keep_bits=keep)
+        rep = convert(src, dst, workers=None, progress=False, keep_bits=keep, layout=layout)
         assert rep.exit_code == 0, rep.table()
         per: dict[str, int] = {}
         total = 0
@@ -240,7 +240,7 @@ def bench_size(args) -> None:
                 key = rel[2]
             per[key] = per.get(key, 0) + p.stat().st_size
         cols = ["emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status+valid", "metadata"]
-        print(f"| {keep} | {total / src_bytes:.3f}x | " + " | ".join(f"{per.get(c, 0) / src_bytes:.3f}" for c in cols) + " |", flush=True)
+        print(f"| {layout} | {keep} | {total / src_bytes:.3f}x | " + " | ".join(f"{per.get(c, 0) / src_bytes:.3f}" for c in cols) + " |", flush=True)
     print("\n(each column: its bytes / the source HDF5 bytes)")
 
 

@@ -109,10 +109,19 @@ def test_picklable_for_spawned_workers(store_dir):
 
 def test_torch_dataloader(store_dir):
     torch = pytest.importorskip("torch")
-    ds = WindowDataset(store_dir, window=500)
-    dl = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=2, multiprocessing_context="spawn")
-    b = next(iter(dl))
-    assert tuple(b["emg"].shape) == (4, 16, 500)
+    ds = WindowDataset(store_dir, window=500, fields=("emg", "joint_angles", "ctrl", "no_ik_failure"))
+    order = torch.randperm(len(ds), generator=torch.Generator().manual_seed(0)).tolist()
+    dl = torch.utils.data.DataLoader(ds, batch_size=4, sampler=order, num_workers=2, multiprocessing_context="spawn")
+    seen = []
+    for k, b in enumerate(dl):  # workers read through __getitems__; the default collate stacks
+        idx = order[4 * k : 4 * k + 4]
+        assert tuple(b["emg"].shape) == (len(idx), 16, 500) and b["emg"].dtype == torch.float32
+        want = collate([ds[i] for i in idx])
+        for f in ("emg", "joint_angles", "ctrl", "no_ik_failure"):
+            np.testing.assert_array_equal(b[f].numpy(), want[f])
+        assert list(b["session"]) == want["session"] and b["start"].tolist() == want["start"]
+        seen += idx
+    assert sorted(seen) == list(range(len(ds)))
 
 
 class _RangeHandler(http.server.SimpleHTTPRequestHandler):

@@ -74,12 +74,12 @@ BLOSC_LEVEL = 3  # zstd level inside Blosc: 5 compresses 0.4-2% better at half t
 BLOSC_BLOCK = 1 << 20  # blosc block size: one block per ~1 MiB chunk compresses better than blosc's default
 LAYOUTS = ("compact", "fast")
 """Array layouts: ``compact`` (Blosc-zstd in 1 MiB blocks: the smallest store) and
-``fast`` (the arrays training reads in Blosc-lz4hc blocks of 8 KiB: a random window
-decodes only the blocks it touches, at about twice zstd's speed; docs/store.md)."""
+``fast`` (EMG and joint angles in Blosc-lz4hc blocks of 8 KiB: a random window decodes
+only the blocks it touches, at about twice zstd's speed; docs/store.md)."""
 DEFAULT_LAYOUT = "compact"
 FAST_CODEC = ("lz4hc", 5)
 FAST_BLOCK = 8192  # bytes: 2,048 samples of one channel
-FAST_ARRAYS = ("emg", "joint_angles", "tendon/ctrl", "tendon/act")
+FAST_ARRAYS = ("emg", "joint_angles")  # ctrl/act windows are resampled: that, not decoding, is their cost
 
 
 class StoreError(E2TError):
