@@ -1191,7 +1191,7 @@ def add_commands(subparsers) -> None:
     tp.add_argument("--preset", choices=sorted(PRESETS), default=DEFAULT_PRESET, help=f"default {DEFAULT_PRESET}")
     for name, typ, default, _ in _param_fields():
         tp.add_argument(f"--{name.replace('_', '-')}", dest=f"p_{name}", type=typ, default=None, metavar=type(default).__name__.upper(), help=f"(the preset's value unless given; track: {getattr(PRESETS[DEFAULT_PRESET], name)!r})")
-    tp.add_argument("--layout", choices=st.LAYOUTS, default=st.DEFAULT_LAYOUT, help="array codecs: compact (default, smallest) or fast (blosc-lz4hc in 8 KiB blocks: random windows read 1.3-1.8x faster when the data exceeds the loader cache, store ~7%% larger; docs/store.md)")
+    tp.add_argument("--layout", choices=st.LAYOUTS, default=st.DEFAULT_LAYOUT, help="array codecs: compact (default, smallest) or fast (blosc-lz4hc in 8 KiB blocks: random windows read 2-3.6x faster when the data exceeds the loader cache; the store is ~7%% larger; docs/store.md)")
     tp.add_argument("--keep-bits", type=int, default=st.DEFAULT_KEEP_BITS, help=f"mantissa bits kept in the float32 tendon outputs, 1..23 (default {st.DEFAULT_KEEP_BITS}; 23 = all)")
     run = c.add_argument_group("run")
     run.add_argument("--workers", type=int, default=None, help="worker processes (default: the cores; 0: in this process)")

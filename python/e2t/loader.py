@@ -107,7 +107,7 @@ class _Files:
     """Read-only memory maps of local shard files (bounded number kept open): chunk
     bytes are sliced out without copying and only the pages decoded are touched."""
 
-    def __init__(self, max_open: int = 512):
+    def __init__(self, max_open: int = 256):  # each map holds a file descriptor
         self.max_open = max_open
         self.maps: OrderedDict = OrderedDict()
 
