@@ -266,3 +266,20 @@ def test_a_corrupt_chunk_names_the_array(fast_store_dir, tmp_path):
         ds[0]
     with pytest.raises(e2t.loader.LoaderError, match=r"emg"):
         WindowDataset(bad, window=1000, fields=("emg",), decode="chunk")[0]
+
+
+def test_the_documented_training_loop_learns(store_dir):
+    """docs/examples/train_emg_to_ctrl.py (shown in docs/loader.md) trains through a real
+    DataLoader: its loss falls well below where it starts."""
+    pytest.importorskip("torch")
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "docs" / "examples" / "train_emg_to_ctrl.py"
+    spec = importlib.util.spec_from_file_location("train_emg_to_ctrl", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    split = open_store(store_dir).manifest["split"][0]
+    losses = mod.main([str(store_dir), "--split", split, "--window", "500", "--epochs", "6", "--batch-size", "8", "--workers", "0", "--lr", "3e-3"])
+    assert len(losses) >= 20 and all(np.isfinite(losses))
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3]), losses
