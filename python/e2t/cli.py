@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     from e2t.plot import add_commands as add_picture_commands
 
     add_picture_commands(sub)
+
+    from e2t.train import add_commands as add_training_commands
+
+    add_training_commands(sub)
     return p
 
 

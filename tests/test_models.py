@@ -1,0 +1,145 @@
+"""Benchmark tasks and metrics (numpy, against direct formulas), the TDS network
+(receptive field against autograd), training and evaluation from a store."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from e2t import tasks
+from e2t.convert import convert
+from e2t.store import open_store
+
+
+def _case(seed=0, n=6, c=20, t=50):
+    rng = np.random.default_rng(seed)
+    pred, target = rng.normal(size=(n, c, t)), rng.normal(size=(n, c, t))
+    mask = rng.random((n, t)) > 0.3
+    mask[0] = False  # a window with nothing valid
+    return pred, target, mask
+
+
+def test_metrics_are_the_direct_formulas():
+    pred, target, mask = _case()
+    users = ["a", "a", "b", "b", "c", "c"]
+    sums = tasks.window_sums("emg2pose", pred, target, mask)
+    err = (pred - target).transpose(0, 2, 1)[mask]  # (valid samples, joints)
+    assert tasks.scores("emg2pose", sums)["angle_mae_deg"] == pytest.approx(np.degrees(np.abs(err).mean()), rel=1e-12)
+    s = tasks.scores("emg2tendon", tasks.window_sums("emg2tendon", pred, target, mask))
+    assert s["rmse"] == pytest.approx(np.sqrt((err**2).mean()), rel=1e-12)
+    assert s["mae"] == pytest.approx(np.abs(err).mean(), rel=1e-12)
+    per_user, summary = tasks.report("emg2pose", users, sums)
+    direct = []
+    for u in ("a", "b", "c"):
+        sel = np.array(users) == u
+        e = (pred[sel] - target[sel]).transpose(0, 2, 1)[mask[sel]]
+        direct.append(np.degrees(np.abs(e).mean()))
+    assert per_user["user"].to_list() == ["a", "b", "c"] and per_user["windows"].to_list() == [2, 2, 2]
+    np.testing.assert_allclose(per_user["angle_mae_deg"].to_numpy(), direct, rtol=1e-12)
+    assert summary["angle_mae_deg"] == pytest.approx(np.mean(direct)) and summary["angle_mae_deg_std"] == pytest.approx(np.std(direct))
+    assert summary["pooled_angle_mae_deg"] == pytest.approx(np.degrees(np.abs(err).mean()))
+    # a constant offset of 0.1 rad everywhere is 5.73 degrees, whatever the mask
+    assert tasks.scores("emg2pose", tasks.window_sums("emg2pose", target + 0.1, target, mask))["angle_mae_deg"] == pytest.approx(np.degrees(0.1))
+    with pytest.raises(ValueError, match="mask"):
+        tasks.window_sums("emg2pose", pred, target, mask[:, :-1])
+    with pytest.raises(ValueError, match="unknown task"):
+        tasks.task("emg2nothing")
+
+
+def test_tasks_name_loader_fields():
+    from e2t.loader import FIELDS
+
+    for t in tasks.TASKS.values():
+        assert {t.input, t.target, t.mask} <= set(FIELDS)
+
+
+# ---------------------------------------------------------------------------
+# the network
+
+
+@pytest.mark.parametrize("which", ["small", "emg2pose"])
+def test_left_context_is_the_receptive_field(which):
+    torch = pytest.importorskip("torch")
+    from e2t.models.tds import TdsConfig, TdsNetwork
+
+    cfg = getattr(TdsConfig, which)()
+    torch.manual_seed(0)
+    net = TdsNetwork(16, cfg).double()
+    length = cfg.left_context + 5 * cfg.stride + 7
+    x = torch.randn(1, 16, length, dtype=torch.float64, requires_grad=True)
+    y = net(x)
+    assert y.shape[-1] == 6  # frames: (length - left_context - 1) // stride + 1
+    for j in (0, 3, 5):
+        (g,) = torch.autograd.grad(y[0, :, j].sum(), x, retain_graph=True)
+        used = np.flatnonzero(g.abs().sum(dim=1)[0].numpy() > 0)
+        # frame j sees exactly the left_context + 1 samples ending at its own sample
+        assert used[0] == j * cfg.stride and used[-1] == j * cfg.stride + cfg.left_context, (j, used[0], used[-1])
+    if which == "emg2pose":
+        assert cfg.left_context == 1790 and cfg.stride == 80 and net.out_features == 64  # emg2pose's figures
+
+
+def test_regressor_shapes_bounds_and_errors():
+    torch = pytest.importorskip("torch")
+    from e2t.models.tds import Regressor, TdsConfig
+
+    r = Regressor(16, 39, TdsConfig.small(), bounded=True)
+    with torch.no_grad():
+        y = r(torch.randn(3, 16, r.left_context + 1234))
+    assert tuple(y.shape) == (3, 39, 1234) and float(y.min()) >= 0 and float(y.max()) <= 1
+    with pytest.raises(ValueError, match="left context"):
+        r(torch.randn(1, 16, r.left_context))
+
+
+# ---------------------------------------------------------------------------
+# training and evaluation from a store
+
+
+@pytest.fixture(scope="module")
+def model_store(synth_dir, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("models") / "store.zarr"
+    assert convert(synth_dir, dst, workers=0, progress=False).failed == 0
+    return dst
+
+
+def test_fit_learns_and_evaluate_scores_per_user(model_store, tmp_path):
+    torch = pytest.importorskip("torch")
+    from e2t import train
+    from e2t.models.tds import Regressor, TdsConfig
+
+    st = open_store(model_store)
+    split = st.manifest["split"].mode()[0]
+    res = train.fit(model_store, "emg2tendon", config=TdsConfig.small(), split=split, window=1000, epochs=40, batch_size=4, lr=3e-3, progress=False)
+    assert len(res.losses) >= 40 and np.isfinite(res.losses).all()
+    assert np.mean(res.losses[-5:]) < 0.5 * np.mean(res.losses[:3])
+    per_user, summary = train.evaluate(res.model, model_store, "emg2tendon", split=split, window=1000)
+    torch.manual_seed(0)
+    untrained = Regressor(16, 39, TdsConfig.small(), bounded=True).eval()
+    _, before = train.evaluate(untrained, model_store, "emg2tendon", split=split, window=1000)
+    assert summary["pooled_rmse"] < 0.7 * before["pooled_rmse"]
+    users = set(st.manifest.filter(st.manifest["split"] == split)["user"])
+    assert set(per_user["user"]) <= users and per_user["windows"].sum() > 0
+    # a checkpoint gives the same model back
+    path = train.save(res, tmp_path / "m.pt")
+    again, name = train.load(path)
+    assert name == "emg2tendon"
+    x = torch.randn(2, 16, again.left_context + 500)
+    with torch.no_grad():
+        np.testing.assert_array_equal(again(x).numpy(), res.model(x).numpy())
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(train.TrainError, match="bad.pt"):
+        train.load(tmp_path / "bad.pt")
+
+
+def test_cli_train_and_evaluate(model_store, tmp_path, capsys):
+    pytest.importorskip("torch")
+    from e2t.cli import main
+
+    split = open_store(model_store).manifest["split"].mode()[0]
+    ck = tmp_path / "pose.pt"
+    assert main(["train", str(model_store), "--task", "tendon2pose", "--network", "tds-small", "--split", split, "--window", "800", "--epochs", "2", "--batch-size", "4", "-o", str(ck), "--quiet"]) == 0
+    assert ck.exists() and "tendon2pose: tds-small" in capsys.readouterr().out
+    assert main(["evaluate", str(model_store), str(ck), "--split", split, "--window", "800"]) == 0
+    out = capsys.readouterr().out
+    assert "angle_mae_deg" in out and f"tendon2pose on {split}" in out
+    assert main(["train", str(model_store), "--split", split, "--window", "100000", "--network", "tds-small", "-o", str(ck), "--quiet"]) == 2
+    assert "no windows" in capsys.readouterr().err
