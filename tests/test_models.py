@@ -101,19 +101,41 @@ def model_store(synth_dir, tmp_path_factory):
     return dst
 
 
-def test_fit_learns_and_evaluate_scores_per_user(model_store, tmp_path):
+def test_neuropose_keeps_the_window_and_pads_channels():
+    torch = pytest.importorskip("torch")
+    from e2t.models.neuropose import NeuroPose, NeuroPoseConfig
+
+    cfg = NeuroPoseConfig.emg2pose()
+    assert (cfg.time_pool, cfg.channel_pool, cfg.channel_gain) == (320, 16, 32)  # emg2pose's figures
+    m = NeuroPose(39, 20, NeuroPoseConfig.small()).eval()  # 39 controls: padded to 48 channels
+    assert m.padded_channels == 48
+    with torch.no_grad():
+        x = torch.randn(2, 39, 1000)  # not a multiple of 320
+        y = m(x)
+        assert tuple(y.shape) == (2, 20, 1000)
+        # the window is zero-padded to 4 x 320 samples and 48 channels, the output cropped
+        padded = torch.zeros(2, 39, 1280)
+        padded[..., :1000] = x
+        torch.testing.assert_close(m(padded)[..., :1000], y)
+        assert not torch.equal(m(x[..., :640])[..., :320], y[..., :320])  # later samples matter
+    with pytest.raises(ValueError, match="input channels"):
+        m(torch.randn(1, 16, 320))
+
+
+@pytest.mark.parametrize("network", ["tds-small", "neuropose-small"])
+def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path):
     torch = pytest.importorskip("torch")
     from e2t import train
-    from e2t.models.tds import Regressor, TdsConfig
+    from e2t.models import build
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
-    res = train.fit(model_store, "emg2tendon", config=TdsConfig.small(), split=split, window=1000, epochs=40, batch_size=4, lr=3e-3, progress=False)
+    res = train.fit(model_store, "emg2tendon", network=network, split=split, window=1000, epochs=40, batch_size=4, lr=3e-3, progress=False)
     assert len(res.losses) >= 40 and np.isfinite(res.losses).all()
     assert np.mean(res.losses[-5:]) < 0.5 * np.mean(res.losses[:3])
     per_user, summary = train.evaluate(res.model, model_store, "emg2tendon", split=split, window=1000)
     torch.manual_seed(0)
-    untrained = Regressor(16, 39, TdsConfig.small(), bounded=True).eval()
+    untrained = build(network, tasks.task("emg2tendon")).eval()
     _, before = train.evaluate(untrained, model_store, "emg2tendon", split=split, window=1000)
     assert summary["pooled_rmse"] < 0.7 * before["pooled_rmse"]
     users = set(st.manifest.filter(st.manifest["split"] == split)["user"])

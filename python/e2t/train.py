@@ -72,7 +72,7 @@ def fit(
     store,
     task_name: str = "emg2tendon",
     *,
-    config=None,
+    network: str = "tds",
     split: str = "train",
     window: int = 4000,
     epochs: int = 10,
@@ -84,8 +84,8 @@ def fit(
     max_steps: int | None = None,
     progress: bool = True,
 ) -> FitResult:
-    """Train a TDS regressor for `task_name` on `split` of `store` (a path, URL or open
-    store). `config`: an `e2t.models.tds.TdsConfig` (default: emg2pose's). Adam at `lr`,
+    """Train a network for `task_name` on `split` of `store` (a path, URL or open
+    store). `network`: a name of `e2t.models.NETWORKS` (default: emg2pose's TDS). Adam at `lr`,
     gradient norm clipped to `grad_clip`, jittered windows of `window` samples (plus
     the network's left context), shuffled each epoch; `workers` DataLoader processes
     (spawn). Returns the trained model and every step's loss."""
@@ -93,11 +93,14 @@ def fit(
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from e2t.models.tds import Regressor
+    from e2t.models import build
 
     t = task(task_name)
     torch.manual_seed(seed)
-    model = Regressor(t.in_channels, t.out_channels, config, bounded=t.bounded)
+    try:
+        model = build(network, t)
+    except ValueError as e:
+        raise TrainError(str(e)) from None
     left = model.left_context
     ds = _dataset(store, t, split, None, window, left, seed, jitter=True)
     gen = torch.Generator().manual_seed(seed)
@@ -169,14 +172,16 @@ def save(result_or_model, path, task_name: str | None = None) -> Path:
     model = getattr(result_or_model, "model", result_or_model)
     name = task_name or result_or_model.task.name
     path = Path(path)
-    torch.save({"format": "e2t-model/1", "task": name, "config": model.net.config.to_dict(), "state": model.state_dict()}, path)
+    from e2t.models import describe
+
+    torch.save({"format": "e2t-model/1", "task": name, "network": describe(model), "state": model.state_dict()}, path)
     return path
 
 
 def load(path):
     """(model, task name) from a checkpoint written by `save`."""
     torch = _torch()
-    from e2t.models.tds import Regressor, TdsConfig
+    from e2t.models import from_description
 
     import pickle
 
@@ -187,8 +192,11 @@ def load(path):
     if not isinstance(ck, dict) or ck.get("format") != "e2t-model/1":
         raise TrainError(f"{path}: not an e2t model checkpoint")
     t = task(ck["task"])
-    model = Regressor(t.in_channels, t.out_channels, TdsConfig.from_dict(ck["config"]), bounded=t.bounded)
-    model.load_state_dict(ck["state"])
+    try:
+        model = from_description(ck["network"])
+        model.load_state_dict(ck["state"])
+    except (KeyError, ValueError, RuntimeError) as e:
+        raise TrainError(f"{path}: the checkpoint does not describe a network e2t builds ({e})") from None
     model.eval()
     return model, t.name
 
@@ -201,11 +209,10 @@ __all__ = ["FitResult", "TrainError", "evaluate", "fit", "load", "save"]
 
 
 def _cmd_train(args) -> int:
-    from e2t.models.tds import TdsConfig, count_parameters
+    from e2t.models.tds import count_parameters
 
-    cfg = TdsConfig.emg2pose() if args.network == "tds" else TdsConfig.small()
     res = fit(
-        args.store, args.task, config=cfg, split=args.split, window=args.window, epochs=args.epochs,
+        args.store, args.task, network=args.network, split=args.split, window=args.window, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, workers=args.workers, seed=args.seed, max_steps=args.max_steps,
         progress=not args.quiet,
     )  # fmt: skip
@@ -236,7 +243,9 @@ def add_commands(sub) -> None:
     tr = sub.add_parser("train", help="train a baseline regressor (TDS) on a store's split (needs PyTorch)")
     tr.add_argument("store")
     tr.add_argument("--task", choices=list(TASKS), default="emg2tendon", help="; ".join(f"{k}: {v.description}" for k, v in TASKS.items()))
-    tr.add_argument("--network", choices=("tds", "tds-small"), default="tds", help="tds: emg2pose's TDS (2.6 M parameters); tds-small: 25 k, for CPU trials")
+    from e2t.models import NETWORKS
+
+    tr.add_argument("--network", choices=list(NETWORKS), default="tds", help="; ".join(f"{k}: {v}" for k, v in NETWORKS.items()))
     tr.add_argument("--split", choices=("train", "val", "test"), default="train")
     tr.add_argument("--window", type=int, default=4000, help="target samples per window (the network's left context is added; default 4000)")
     tr.add_argument("--epochs", type=int, default=10)
