@@ -107,8 +107,11 @@ def test_neuropose_keeps_the_window_and_pads_channels():
 
     cfg = NeuroPoseConfig.emg2pose()
     assert (cfg.time_pool, cfg.channel_pool, cfg.channel_gain) == (320, 16, 32)  # emg2pose's figures
+    torch.manual_seed(0)
     m = NeuroPose(39, 20, NeuroPoseConfig.small()).eval()  # 39 controls: padded to 48 channels
     assert m.padded_channels == 48
+    for bn in (b for b in m.modules() if isinstance(b, torch.nn.BatchNorm2d)):
+        torch.nn.init.constant_(bn.bias, 1.0)  # untrained, the last ReLU may be dead everywhere: wake it
     with torch.no_grad():
         x = torch.randn(2, 39, 1000)  # not a multiple of 320
         y = m(x)
