@@ -168,3 +168,16 @@ def test_cli_train_and_evaluate(model_store, tmp_path, capsys):
     assert "angle_mae_deg" in out and f"tendon2pose on {split}" in out
     assert main(["train", str(model_store), "--split", split, "--window", "100000", "--network", "tds-small", "-o", str(ck), "--quiet"]) == 2
     assert "no windows" in capsys.readouterr().err
+
+
+def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
+    import sys
+
+    from e2t import train
+    from e2t.cli import main
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch now fails, as without it
+    with pytest.raises(train.TrainError, match="PyTorch"):
+        train.fit(model_store, "emg2pose")
+    assert main(["train", str(model_store), "--quiet"]) == 2
+    assert "pip install torch" in capsys.readouterr().err

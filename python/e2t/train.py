@@ -32,7 +32,7 @@ def _torch():
     try:
         import torch
     except ImportError:
-        raise TrainError("training needs PyTorch, which is not installed: pip install torch") from None
+        raise TrainError("training needs PyTorch, which is not installed: pip install torch (or e2t[models])") from None
     return torch
 
 
