@@ -26,8 +26,7 @@ import e2t.synth
 from e2t import tasks, train
 from e2t.convert import convert
 from e2t.loader import WindowDataset
-from e2t.models import build
-from e2t.models.tds import count_parameters
+from e2t.models import build, count_parameters
 
 
 class MeanPredictor(torch.nn.Module):

@@ -181,3 +181,29 @@ def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
         train.fit(model_store, "emg2pose")
     assert main(["train", str(model_store), "--quiet"]) == 2
     assert "pip install torch" in capsys.readouterr().err
+
+
+def test_two_step_regression(model_store, tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    from e2t import train
+    from e2t.cli import main
+    from e2t.loader import WindowDataset
+
+    split = open_store(model_store).manifest["split"].mode()[0]
+    a = train.fit(model_store, "emg2tendon", network="tds-small", split=split, window=800, epochs=3, batch_size=4, progress=False)
+    b = train.fit(model_store, "tendon2pose", network="neuropose-small", split=split, window=800, epochs=3, batch_size=4, progress=False)
+    both = train.two_step(a.model, b.model)
+    assert both.left_context == a.model.left_context + b.model.left_context
+    per_user, summary = train.evaluate(both, model_store, "emg2pose", split=split, window=960)
+    # the same by hand: windows with both contexts, the second network on the first's output
+    ds = WindowDataset(model_store, split, window=960, padding=(both.left_context, 0), fields=("emg", "joint_angles", "no_ik_failure"))
+    b_ = ds.read_batch(range(len(ds)))
+    with torch.no_grad():
+        pred = b.model(a.model(torch.from_numpy(b_["emg"]))).numpy()
+    sums = tasks.window_sums("emg2pose", pred, b_["joint_angles"][..., both.left_context :], b_["no_ik_failure"][..., both.left_context :])
+    assert summary["pooled_angle_mae_deg"] == pytest.approx(tasks.scores("emg2pose", sums)["angle_mae_deg"], rel=1e-6)
+    pa, pb = train.save(a, tmp_path / "a.pt"), train.save(b, tmp_path / "b.pt")
+    assert main(["evaluate", str(model_store), str(pa), str(pb), "--split", split, "--window", "960"]) == 0
+    assert f"emg2pose on {split}" in capsys.readouterr().out
+    assert main(["evaluate", str(model_store), str(pb), str(pa), "--split", split]) == 2
+    assert "emg2tendon model and a tendon2pose model" in capsys.readouterr().err

@@ -201,7 +201,7 @@ def load(path):
     return model, t.name
 
 
-__all__ = ["FitResult", "TrainError", "evaluate", "fit", "load", "save"]
+__all__ = ["FitResult", "TrainError", "evaluate", "fit", "load", "save", "two_step"]
 
 
 # ---------------------------------------------------------------------------
@@ -209,7 +209,7 @@ __all__ = ["FitResult", "TrainError", "evaluate", "fit", "load", "save"]
 
 
 def _cmd_train(args) -> int:
-    from e2t.models.tds import count_parameters
+    from e2t.models import count_parameters
 
     res = fit(
         args.store, args.task, network=args.network, split=args.split, window=args.window, epochs=args.epochs,
@@ -226,8 +226,22 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def two_step(first, second):
+    """The paper's two-step regression: an `emg2tendon` model, then a `tendon2pose`
+    model on its predicted controls; score it as the `emg2pose` task."""
+    _torch()
+    from e2t.models.chain import Chain
+
+    return Chain(first, second)
+
+
 def _cmd_evaluate(args) -> int:
     model, name = load(args.model)
+    if args.then is not None:
+        second, name2 = load(args.then)
+        if (name, name2) != ("emg2tendon", "tendon2pose"):
+            raise TrainError(f"a two-step evaluation chains an emg2tendon model and a tendon2pose model, got {name} then {name2}")
+        model, name = two_step(model, second), "emg2pose"
     per_user, summary = evaluate(model, args.store, name, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size)
     with __import__("polars").Config(tbl_rows=-1, tbl_hide_dataframe_shape=True, float_precision=4):
         print(per_user)
@@ -261,6 +275,7 @@ def add_commands(sub) -> None:
     ev = sub.add_parser("evaluate", help="score a trained model on a split or test group, per user")
     ev.add_argument("store")
     ev.add_argument("model", help="checkpoint written by e2t train")
+    ev.add_argument("then", nargs="?", default=None, help="a second checkpoint fed the first's output: emg2tendon then tendon2pose scores the two-step EMG -> tendon -> pose regression")
     ev.add_argument("--split", choices=("train", "val", "test"), default="test")
     ev.add_argument("--generalization", choices=("user", "stage", "user_stage"), default=None)
     ev.add_argument("--window", type=int, default=10000)

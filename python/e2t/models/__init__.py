@@ -19,6 +19,10 @@ NETWORKS = {
 }
 
 
+def count_parameters(model) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
 def build(name: str, task):
     """A network for `task` (an `e2t.tasks.Task`) by name (see `NETWORKS`)."""
     if name in ("tds", "tds-small"):

@@ -221,8 +221,6 @@ class Regressor(nn.Module):
         return torch.sigmoid(y) if self.bounded else y
 
 
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
+from e2t.models import count_parameters  # noqa: E402  (re-exported)
 
 __all__: Sequence[str] = ["ConvSpec", "Regressor", "StageSpec", "TdsConfig", "TdsNetwork", "count_parameters"]
