@@ -38,6 +38,8 @@ def test_metrics_are_the_direct_formulas():
     np.testing.assert_allclose(per_user["angle_mae_deg"].to_numpy(), direct, rtol=1e-12)
     assert summary["angle_mae_deg"] == pytest.approx(np.mean(direct)) and summary["angle_mae_deg_std"] == pytest.approx(np.std(direct))
     assert summary["pooled_angle_mae_deg"] == pytest.approx(np.degrees(np.abs(err).mean()))
+    nan_outside = np.where(mask[:, None, :], target, np.nan)  # masked-out samples do not count, even NaN
+    assert tasks.scores("emg2pose", tasks.window_sums("emg2pose", pred, nan_outside, mask)) == tasks.scores("emg2pose", sums)
     # a constant offset of 0.1 rad everywhere is 5.73 degrees, whatever the mask
     assert tasks.scores("emg2pose", tasks.window_sums("emg2pose", target + 0.1, target, mask))["angle_mae_deg"] == pytest.approx(np.degrees(0.1))
     with pytest.raises(ValueError, match="mask"):
@@ -123,6 +125,19 @@ def test_neuropose_keeps_the_window_and_pads_channels():
         assert not torch.equal(m(x[..., :640])[..., :320], y[..., :320])  # later samples matter
     with pytest.raises(ValueError, match="input channels"):
         m(torch.randn(1, 16, 320))
+    # its explicitly padded convolution is PyTorch's own padding="same"
+    import warnings
+
+    from e2t.models.neuropose import _SameConv2d
+
+    for kernel in ((3, 2), (3, 3), (4, 2)):
+        mine = _SameConv2d(3, 5, kernel)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # PyTorch warns that it copies for even kernels
+            ref = torch.nn.Conv2d(3, 5, kernel, padding="same")
+            ref.load_state_dict(mine.state_dict())
+            x = torch.randn(2, 3, 17, 8)
+            torch.testing.assert_close(mine(x), ref(x))
 
 
 @pytest.mark.parametrize("network", ["tds-small", "neuropose-small"])

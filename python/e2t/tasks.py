@@ -63,7 +63,7 @@ def window_sums(name: str, pred: np.ndarray, target: np.ndarray, mask: np.ndarra
     pred, target = np.asarray(pred, dtype=np.float64), np.asarray(target, dtype=np.float64)
     mask = np.asarray(mask, dtype=bool)
     _masked(pred, target, mask)  # shape checks
-    d = (pred - target) * mask[:, None, :]
+    d = np.where(mask[:, None, :], pred - target, 0.0)  # NaN targets outside the mask stay out
     n = mask.sum(axis=1).astype(np.float64) * pred.shape[1]
     return {"values": n, "abs": np.abs(d).sum(axis=(1, 2)), "sq": (d**2).sum(axis=(1, 2))}
 

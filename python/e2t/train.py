@@ -62,8 +62,8 @@ def _dataset(store, t: Task, split, generalization, window: int, left: int, seed
 
 
 def _loss(torch, t: Task, pred, target, mask):
-    m = mask[:, None, :].to(pred.dtype)
-    d = (pred - target) * m
+    m = mask[:, None, :].to(torch.bool)
+    d = torch.where(m, pred - target, torch.zeros((), dtype=pred.dtype))  # NaN targets outside the mask stay out
     denom = (m.sum() * pred.shape[1]).clamp(min=1)
     return (d.abs().sum() if not t.bounded else (d**2).sum()) / denom
 

@@ -18,14 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import torch
 from torch import nn
 from torch.nn import functional as F
-
-# "same" padding with the (3, 2) kernel pads unevenly, which PyTorch does by a copy: known
-warnings.filterwarnings("ignore", message="Using padding='same' with even kernel lengths", category=UserWarning)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,8 +70,21 @@ class NeuroPoseConfig:
         )
 
 
+class _SameConv2d(nn.Conv2d):
+    """A convolution whose output has its input's size ("same" padding; for an even
+    kernel the extra zero goes after, as PyTorch's own "same" does), padded explicitly."""
+
+    def __init__(self, cin: int, cout: int, kernel: tuple[int, int]):
+        super().__init__(cin, cout, kernel)
+        (kt, kc) = kernel
+        self.pads = ((kc - 1) // 2, kc - 1 - (kc - 1) // 2, (kt - 1) // 2, kt - 1 - (kt - 1) // 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(F.pad(x, self.pads))
+
+
 def _conv(cin: int, cout: int, kernel: tuple[int, int], dropout: float) -> list[nn.Module]:
-    return [nn.Conv2d(cin, cout, kernel, padding="same"), nn.BatchNorm2d(cout), nn.ReLU(), nn.Dropout(dropout)]
+    return [_SameConv2d(cin, cout, kernel), nn.BatchNorm2d(cout), nn.ReLU(), nn.Dropout(dropout)]
 
 
 class _Residual(nn.Module):
