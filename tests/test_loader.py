@@ -176,6 +176,33 @@ def test_over_http(store_dir):
         server.shutdown()
 
 
+def test_over_http_every_read_path(fast_store_dir):
+    """Remote chunks are fetched once into the cache and decoded in part or whole: the
+    windows equal the local ones."""
+    pytest.importorskip("aiohttp")
+    handler = functools.partial(_RangeHandler, directory=str(fast_store_dir))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}"
+        fields = ("emg", "joint_angles", "ctrl", "no_ik_failure")
+        local = WindowDataset(fast_store_dir, window=700, stride=900, fields=fields, decode="chunk")
+        idx = list(range(len(local)))
+        want = local.read_batch(idx)
+        for decode in ("window", "chunk"):
+            remote = WindowDataset(url, window=700, stride=900, fields=fields, decode=decode, threads=2)
+            got = remote.read_batch(idx)
+            for f in ("emg", "joint_angles", "no_ik_failure"):
+                np.testing.assert_array_equal(got[f], want[f], err_msg=f"{decode} {f}")
+            np.testing.assert_allclose(got["ctrl"], want["ctrl"], atol=2e-6)
+            stats = remote.cache_stats()
+            again = remote.read_batch(idx)  # the compressed chunks come from the cache now
+            np.testing.assert_array_equal(again["emg"], got["emg"])
+            assert remote.cache_stats()["hits"] > stats["hits"]
+    finally:
+        server.shutdown()
+
+
 def test_local_shuffle_yields_every_window_once(store_dir):
     ds = WindowDataset(store_dir, window=500, stride=250)
     got = [(n, s) for b in ds.batches(8, pool_chunks=2, seed=1) for n, s in zip(b["session"], b["start"])]
