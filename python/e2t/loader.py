@@ -571,26 +571,12 @@ class WindowDataset:
                 arrs = [self._array(nm, f) for nm in names]
                 cols = arrs[0].shape[1] if arrs else (16 if f == "emg" else 20)
                 buf = np.empty((nw, cols, length), dtype=np.float32)
-                tasks: list = []
-                need: dict = {}
-                for a, i0 in zip(arrs, i0s):
-                    r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
-                    if r1 > r0:
-                        a.missing(r0, r1, need, whole)
-                _decode_many(need, self.threads)
                 for w, (a, i0) in enumerate(zip(arrs, i0s)):
                     if a.shape[1] != cols:
                         raise LoaderError(f"{self.url}: {names[w]}/{f} has {a.shape[1]} columns, others {cols}")
-                    r0, r1 = max(0, i0), min(a.shape[0], i0 + length)
-                    if r0 > i0 or r1 < i0 + length or r1 <= r0:
+                    if i0 < 0 or i0 + length > a.shape[0]:
                         buf[w] = 0.0  # outside the session (padding at its edges)
-                    if r1 > r0:
-                        a.plan(r0, r1, buf, w, r0 - i0, tasks, whole)
-                if tasks:
-                    try:
-                        _core.blosc_gather(tasks, buf, threads=self.threads)
-                    except ValueError as e:
-                        raise LoaderError(f"{self.url}: {f} of {sorted(set(names))[:3]}: {e}") from None
+                self._fill(arrs, i0s, length, buf, whole, f, names)
                 out[f] = buf
             elif f == "no_ik_failure":
                 v = np.zeros((nw, length), dtype=bool)
@@ -615,10 +601,33 @@ class WindowDataset:
                 out[f] = v
         return out
 
+    def _fill(self, arrs: list[_Array], starts: list[int], n: int, buf: np.ndarray, whole: bool, label: str, names: list[str]) -> None:
+        """Rows ``start .. start + n`` of window w's array into ``buf[w]`` (rows outside
+        the array are left as they are): the batch's whole chunks decoded first (on the
+        dataset's threads), then copies out of decoded chunks, or block decoding."""
+        from e2t import _core
+
+        spans = [(max(0, s0), min(a.shape[0], s0 + n)) for a, s0 in zip(arrs, starts)]
+        need: dict = {}
+        for a, (r0, r1) in zip(arrs, spans):
+            if r1 > r0:
+                a.missing(r0, r1, need, whole)
+        _decode_many(need, self.threads)
+        tasks: list = []
+        for w, (a, s0, (r0, r1)) in enumerate(zip(arrs, starts, spans)):
+            if r1 > r0:
+                a.plan(r0, r1, buf, w, r0 - s0, tasks, whole)
+        if tasks:
+            try:
+                _core.blosc_gather(tasks, buf, threads=self.threads)
+            except ValueError as e:
+                raise LoaderError(f"{self.url}: {label} of {sorted(set(names))[:3]}: {e}") from None
+
     def _tendon(self, names: list[str], name: str, i0s: list[int], length: int, whole: bool) -> np.ndarray:
-        """ctrl or act of each window: the stored 500 Hz frames, brought onto the 2 kHz
-        samples by the Rust resampler (one call for the batch), or the frames the
-        window covers (``tendon_rate="model"``)."""
+        """ctrl or act of each window: the stored 500 Hz frames brought onto the 2 kHz
+        samples by the Rust resampler (per cached stretch of a session when decoding
+        whole chunks, else per window), or the frames the window covers
+        (``tendon_rate="model"``)."""
         from e2t import _core
 
         f = self.factor
@@ -644,22 +653,7 @@ class WindowDataset:
             k0s = [i0 // f - margin for i0 in i0s]
             nf = (length + f - 1) // f + 2 + 2 * margin
             buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
-        tasks: list = []
-        need: dict = {}
-        for a, k0 in zip(arrs, k0s):
-            r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
-            if r1 > r0:
-                a.missing(r0, r1, need, whole)
-        _decode_many(need, self.threads)
-        for w, (a, k0) in enumerate(zip(arrs, k0s)):
-            r0, r1 = max(0, k0), min(a.shape[0], k0 + nf)
-            if r1 > r0:
-                a.plan(r0, r1, buf, w, r0 - k0, tasks, whole)
-        if tasks:
-            try:
-                _core.blosc_gather(tasks, buf, threads=self.threads)
-            except ValueError as e:
-                raise LoaderError(f"{self.url}: tendon/{name} of {sorted(set(names))[:3]}: {e}") from None
+        self._fill(arrs, k0s, nf, buf, whole, f"tendon/{name}", names)
         if self.tendon_rate == "model":
             if nw and len(set(n_each)) > 1:  # windows covering one frame fewer: NaN-padded at the end
                 for w, n in enumerate(n_each):

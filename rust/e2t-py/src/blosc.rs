@@ -25,6 +25,29 @@ struct Out(*mut f32);
 unsafe impl Send for Out {}
 unsafe impl Sync for Out {}
 
+/// `run(0)`, ..., `run(threads - 1)`, each on its own thread (inline for one); the
+/// first error, if any.
+fn on_threads<F>(threads: usize, run: F) -> Result<(), String>
+where
+    F: Fn(usize) -> Result<(), String> + Sync,
+{
+    if threads <= 1 {
+        return run(0);
+    }
+    std::thread::scope(|s| {
+        let run = &run;
+        let handles: Vec<_> = (0..threads).map(|t| s.spawn(move || run(t))).collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err("decode thread panicked".into()))
+            })
+            .collect::<Result<Vec<()>, String>>()
+            .map(|_| ())
+    })
+}
+
 /// Decode window rows from Blosc chunks into `out` (float32, C-contiguous, shape
 /// `(windows, channels, length)`), in place.
 ///
@@ -107,22 +130,7 @@ fn blosc_gather<'py>(
         }
         Ok(())
     };
-    let result: Result<(), String> = py.detach(|| {
-        if threads == 1 {
-            return run(0);
-        }
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads).map(|t| s.spawn(move || run(t))).collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err("decode thread panicked".into()))
-                })
-                .collect::<Result<Vec<()>, String>>()
-                .map(|_| ())
-        })
-    });
+    let result = py.detach(|| on_threads(threads, run));
     drop(bufs);
     result.map_err(value_error)
 }
@@ -187,22 +195,7 @@ fn blosc_decompress_into<'py>(
         }
         Ok(())
     };
-    let result: Result<(), String> = py.detach(|| {
-        if threads == 1 {
-            return run(0);
-        }
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads).map(|t| s.spawn(move || run(t))).collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err("decode thread panicked".into()))
-                })
-                .collect::<Result<Vec<()>, String>>()
-                .map(|_| ())
-        })
-    });
+    let result = py.detach(|| on_threads(threads, run));
     drop(outs);
     drop(bufs);
     result.map_err(value_error)
