@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,6 @@ from PIL import Image  # noqa: E402
 import e2t  # noqa: E402
 from e2t import plot  # noqa: E402
 from e2t.convert import convert  # noqa: E402
-from e2t.errors import E2TError  # noqa: E402
 from e2t.myohand import JOINT_NAMES  # noqa: E402
 from e2t.store import open_store  # noqa: E402
 
@@ -34,18 +32,10 @@ def store(store_path):
 
 
 def cli(argv: list[str]) -> int:
-    """The e2t command line as e2t.cli.main runs it, with only plot and render."""
-    p = argparse.ArgumentParser(prog="e2t")
-    sub = p.add_subparsers(dest="command", required=True)
-    plot.add_commands(sub)
-    args = p.parse_args(argv)
-    try:
-        return args.func(args)
-    except E2TError as e:
-        import sys
+    """The e2t command line, as the console script runs it."""
+    from e2t.cli import main
 
-        print(f"e2t {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    return main(argv)
 
 
 def pixels(path: Path) -> np.ndarray:

@@ -6,8 +6,6 @@ skip, saying why, only when no OSMesa (or MUJOCO_GL's backend) context can be ma
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +15,6 @@ from PIL import Image
 import e2t
 from e2t import render
 from e2t.convert import convert
-from e2t.errors import E2TError
 from e2t.myohand import JOINT_NAMES
 from e2t.store import open_store
 
@@ -56,17 +53,10 @@ def moving_window(session, seconds: float) -> float:
 
 
 def cli(argv: list[str]) -> int:
-    from e2t import plot
+    """The e2t command line, as the console script runs it."""
+    from e2t.cli import main
 
-    p = argparse.ArgumentParser(prog="e2t")
-    sub = p.add_subparsers(dest="command", required=True)
-    plot.add_commands(sub)
-    args = p.parse_args(argv)
-    try:
-        return args.func(args)
-    except E2TError as e:
-        print(f"e2t {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    return main(argv)
 
 
 def gif_frames(path: Path) -> list[np.ndarray]:

@@ -281,7 +281,7 @@ def runs_of(mask: npt.NDArray[np.bool_]) -> tuple[npt.NDArray[np.int64], npt.NDA
 # mmap); every buffer is validated before decoding; a bad one raises ValueError naming
 # the task. The work runs with the GIL released.
 
-__all__ += ["blosc_decompress", "blosc_decompress_into", "blosc_gather"]
+__all__ += ["blosc_decompress_into", "blosc_gather"]
 
 _Bytes = bytes | bytearray | memoryview  # any object with the buffer protocol
 
@@ -301,8 +301,5 @@ def blosc_decompress_into(
     threads: int = 1,
 ) -> None:
     """Whole chunks into float32 arrays of exactly their decompressed size, in place."""
-
-def blosc_decompress(src: _Bytes) -> bytes:
-    """A whole chunk, decompressed."""
 
 # --- blosc (end)

@@ -643,16 +643,14 @@ class WindowDataset:
                     res[w, :, lo - i0 : hi - i0] = x[:, lo - c * UP_ROWS : hi - c * UP_ROWS]
             return res
         if self.tendon_rate == "model":
-            nf = -(-length // f) + 1
             k0s = [-(-i0 // f) for i0 in i0s]
             n_each = [-(-(i0 + length) // f) - k0 for i0, k0 in zip(i0s, k0s)]
-            nf = max(n_each) if n_each else nf
-            buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
+            nf = max(n_each, default=-(-length // f))
         else:
             margin = 32  # frames: more than half the upsampling filter (207 taps at 2 kHz)
             k0s = [i0 // f - margin for i0 in i0s]
             nf = (length + f - 1) // f + 2 + 2 * margin
-            buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
+        buf = np.full((nw, cols, nf), np.nan, dtype=np.float32)
         self._fill(arrs, k0s, nf, buf, whole, f"tendon/{name}", names)
         if self.tendon_rate == "model":
             if nw and len(set(n_each)) > 1:  # windows covering one frame fewer: NaN-padded at the end

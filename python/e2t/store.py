@@ -342,17 +342,22 @@ def location(url: str, storage_options: dict | None = None, read_only: bool = Fa
     return loc
 
 
-def read_root_attrs(loc: Location) -> dict | None:
-    """The root group's e2t attributes, or None if there is no e2t store there."""
-    raw = loc.read_bytes("zarr.json")
+def _e2t_attrs(raw: bytes | None) -> dict | None:
+    """The ``e2t`` attributes of a group's zarr.json, if it has them."""
     if raw is None:
         return None
     try:
         doc = json.loads(raw)
     except ValueError:
         return None
-    e = (doc.get("attributes") or {}).get("e2t")
-    if not isinstance(e, dict) or not str(e.get("format", "")).startswith("e2t-store/"):
+    e = (doc.get("attributes") or {}).get("e2t") if isinstance(doc, dict) else None
+    return e if isinstance(e, dict) else None
+
+
+def read_root_attrs(loc: Location) -> dict | None:
+    """The root group's e2t attributes, or None if there is no e2t store there."""
+    e = _e2t_attrs(loc.read_bytes("zarr.json"))
+    if e is None or not str(e.get("format", "")).startswith("e2t-store/"):
         return None
     return e
 
@@ -612,14 +617,8 @@ def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
 
 def parse_marker(raw: bytes | None) -> dict | None:
     """A session group's e2t attributes from its zarr.json, if it is complete."""
-    if raw is None:
-        return None
-    try:
-        doc = json.loads(raw)
-    except ValueError:
-        return None
-    e = (doc.get("attributes") or {}).get("e2t")
-    if not isinstance(e, dict) or e.get("complete") is not True or e.get("format") != SESSION_FORMAT:
+    e = _e2t_attrs(raw)
+    if e is None or e.get("complete") is not True or e.get("format") != SESSION_FORMAT:
         return None
     return e
 

@@ -95,7 +95,7 @@ def report(name: str, users: list[str], sums: dict[str, np.ndarray]) -> tuple[pl
     for u in sorted(set(users)):
         sel = users_arr == u
         rows.append({"user": u, "windows": int(sel.sum()), **scores(name, {k: v[sel] for k, v in sums.items()})})
-    per_user = pl.DataFrame(rows, schema={"user": pl.String, "windows": pl.Int64, **{m: pl.Float64 for m in t.metrics}}) if rows else pl.DataFrame(schema={"user": pl.String, "windows": pl.Int64, **{m: pl.Float64 for m in t.metrics}})
+    per_user = pl.DataFrame(rows, schema={"user": pl.String, "windows": pl.Int64, **{m: pl.Float64 for m in t.metrics}})
     summary: dict[str, float] = {}
     for m in t.metrics:
         v = per_user[m].drop_nans().to_numpy() if per_user.height else np.zeros(0)

@@ -243,7 +243,9 @@ def _cmd_evaluate(args) -> int:
             raise TrainError(f"a two-step evaluation chains an emg2tendon model and a tendon2pose model, got {name} then {name2}")
         model, name = two_step(model, second), "emg2pose"
     per_user, summary = evaluate(model, args.store, name, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size)
-    with __import__("polars").Config(tbl_rows=-1, tbl_hide_dataframe_shape=True, float_precision=4):
+    import polars as pl
+
+    with pl.Config(tbl_rows=-1, tbl_hide_dataframe_shape=True, float_precision=4):
         print(per_user)
     t = task(name)
     where = args.split + (f"/{args.generalization}" if args.generalization else "")

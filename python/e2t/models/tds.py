@@ -23,6 +23,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from e2t.models import count_parameters  # re-exported
+
 
 @dataclasses.dataclass(frozen=True)
 class ConvSpec:
@@ -220,7 +222,5 @@ class Regressor(nn.Module):
         y = F.interpolate(y, size=n_out, mode="linear", align_corners=True) if y.shape[-1] > 1 else y.expand(-1, -1, n_out)
         return torch.sigmoid(y) if self.bounded else y
 
-
-from e2t.models import count_parameters  # noqa: E402  (re-exported)
 
 __all__: Sequence[str] = ["ConvSpec", "Regressor", "StageSpec", "TdsConfig", "TdsNetwork", "count_parameters"]

@@ -48,7 +48,7 @@ impl std::fmt::Display for TendonError {
 
 impl std::error::Error for TendonError {}
 
-fn err<T>(msg: String) -> Result<T, TendonError> {
+pub(crate) fn err<T>(msg: String) -> Result<T, TendonError> {
     Err(TendonError(msg))
 }
 

@@ -27,11 +27,7 @@
 
 use crate::boxqp::{self, BoxQp, Info, Solver, Status};
 use crate::muscle;
-use crate::tendon::{check_step_params, MuscleParams, TendonError};
-
-fn err<T>(msg: String) -> Result<T, TendonError> {
-    Err(TendonError(msg))
-}
+use crate::tendon::{check_step_params, err, MuscleParams, TendonError};
 
 /// The tracking step with its workspaces and warm start.
 #[derive(Debug, Clone)]

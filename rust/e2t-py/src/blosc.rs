@@ -4,7 +4,6 @@ use e2t_core::blosc::{gather_rows, Chunk};
 use numpy::{PyArray1, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
-use pyo3::types::PyBytes;
 
 use crate::qp::value_error;
 
@@ -201,20 +200,8 @@ fn blosc_decompress_into<'py>(
     result.map_err(value_error)
 }
 
-/// Decompress a whole Blosc buffer (validated first) to bytes.
-#[pyfunction]
-fn blosc_decompress<'py>(py: Python<'py>, src: Bound<'py, PyAny>) -> PyResult<Bound<'py, PyBytes>> {
-    let buf = PyBuffer::<u8>::get(&src)?;
-    let bytes = buf.to_vec(py)?;
-    let out = py
-        .detach(|| Chunk::new(&bytes).and_then(|c| c.decompress()))
-        .map_err(|e| value_error(e.to_string()))?;
-    Ok(PyBytes::new(py, &out))
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(blosc_gather, m)?)?;
-    m.add_function(wrap_pyfunction!(blosc_decompress, m)?)?;
     m.add_function(wrap_pyfunction!(blosc_decompress_into, m)?)?;
     Ok(())
 }

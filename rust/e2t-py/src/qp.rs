@@ -45,6 +45,26 @@ pub(crate) fn check_len(name: &str, got: usize, want: usize) -> PyResult<()> {
     }
 }
 
+/// The per-frame inputs of a stepper: `moment` (nu, nv) with nv the length of `qfrc`,
+/// and `length`, `velocity` of nu entries.
+pub(crate) fn check_frame(
+    moment: &In2<'_>,
+    nv: usize,
+    length: usize,
+    velocity: usize,
+    nu: usize,
+) -> PyResult<()> {
+    let shape = moment.shape();
+    if shape != [nu, nv] {
+        return Err(value_error(format!(
+            "moment: expected shape (nu, nv) = ({nu}, {nv}), got ({}, {})",
+            shape[0], shape[1]
+        )));
+    }
+    check_len("length", length, nu)?;
+    check_len("velocity", velocity, nu)
+}
+
 /// Rows of a `(n, >= K)` array, keeping the first `K` columns.
 pub(crate) fn rows<const K: usize>(
     name: &str,
@@ -279,16 +299,7 @@ impl PyTendonStepper {
         usize,
     )> {
         let nu = self.inner.nu();
-        let nv = qfrc.len();
-        let shape = moment.shape();
-        if shape != [nu, nv] {
-            return Err(value_error(format!(
-                "moment: expected shape (nu, nv) = ({nu}, {nv}), got ({}, {})",
-                shape[0], shape[1]
-            )));
-        }
-        check_len("length", length.len(), nu)?;
-        check_len("velocity", velocity.len(), nu)?;
+        check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
         check_len("act", act.len(), nu)?;
         let (qf, mo, le, ve, ac) = (
             data(&qfrc),

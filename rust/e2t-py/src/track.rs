@@ -8,23 +8,12 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::qp::{check_len, data, muscle_params, solver_of, value_error, In1, In2};
+use crate::qp::{check_frame, check_len, data, muscle_params, solver_of, value_error, In1, In2};
 
 /// The tracking step (see `e2t_core::track`), with its warm start.
 #[pyclass(name = "TrackStepper", module = "e2t._core")]
 struct PyTrackStepper {
     inner: TrackStepper,
-}
-
-fn check_moment(moment: &In2<'_>, nu: usize, nv: usize) -> PyResult<()> {
-    let shape = moment.shape();
-    if shape != [nu, nv] {
-        return Err(value_error(format!(
-            "moment: expected shape (nu, nv) = ({nu}, {nv}), got ({}, {})",
-            shape[0], shape[1]
-        )));
-    }
-    Ok(())
 }
 
 #[pymethods]
@@ -58,9 +47,7 @@ impl PyTrackStepper {
         velocity: In1<'py>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, &'static str, usize)> {
         let nu = self.inner.nu();
-        check_moment(&moment, nu, qfrc.len())?;
-        check_len("length", length.len(), nu)?;
-        check_len("velocity", velocity.len(), nu)?;
+        check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
         let mut act = vec![0.0; nu];
         let info: Info = self
             .inner
@@ -92,9 +79,7 @@ impl PyTrackStepper {
         usize,
     )> {
         let nu = self.inner.nu();
-        check_moment(&moment, nu, qfrc.len())?;
-        check_len("length", length.len(), nu)?;
-        check_len("velocity", velocity.len(), nu)?;
+        check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
         check_len("act", act.len(), nu)?;
         let mut ctrl = vec![0.0; nu];
         let mut act_next = vec![0.0; nu];
