@@ -1,20 +1,35 @@
-"""Training and evaluating the benchmark regressors from an e2t store (PyTorch).
+"""Training and evaluating the benchmark regressors from an e2t store (PyTorch Lightning).
 
-`fit` trains an `e2t.models.tds.Regressor` on a split through `WindowDataset` and a
-`DataLoader`; `evaluate` scores a model on a split or a test generalization group, per
-user (`e2t.tasks`). Windows carry the network's left context as padding, so every
-target sample of a window gets a prediction; loss and metrics count only the task's
-valid samples. The loss is the task's metric made differentiable: L1 for joint angles
-(the angular MAE), mean squared error for controls (the RMSE).
+`fit` trains one of `e2t.models`' networks for a task of `e2t.tasks` with emg2pose's
+recipe (`Recipe`): Adam at 1e-3, batches of 64 windows of the target length plus the
+network's left context, validation windows of 10,000 samples plus context every epoch,
+gradient norm clipped to 1, emg2pose's rotation augmentation of the 16 electrodes
+(train only), the best checkpoint by validation loss and the last one, early stopping
+after 50 epochs without improvement, at most 500 epochs, a learning-rate monitor,
+CSV and TensorBoard logs. The networks stay plain `torch.nn` modules; `LitRegressor`
+(a LightningModule) and `WindowDataModule` (a LightningDataModule over
+`e2t.loader.WindowDataset`) wrap them. Loss and metrics count only the task's valid
+samples (IK-failure and tendon-validity masks): L1 for joint angles (the angular MAE),
+mean squared error for controls (the RMSE).
 
-PyTorch is needed here and nowhere else in e2t (`pip install torch`).
+Windows are sharded by rank (`EpochSampler`), so a multi-GPU or multi-node run is
+Lightning's flags (`devices`, `num_nodes`, `strategy`). Every training step's
+randomness (dropout, the rotation) is seeded by (seed, step, rank) and the window
+order by (seed, epoch), so a run resumed from its last checkpoint repeats an
+uninterrupted one.
+
+`evaluate` scores a model per user on a split or test group (`e2t.tasks.report`);
+`save` / `load` write and read e2t checkpoints (plain dicts, no Lightning needed);
+`load` also reads Lightning's `.ckpt` files written by `fit`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,6 +37,9 @@ import numpy as np
 
 from e2t.errors import E2TError
 from e2t.tasks import Task, report, task, window_sums
+
+FORMAT = "e2t-model/2"  # adds the network's name, the recipe and the validation loss to e2t-model/1
+FORMATS = ("e2t-model/1", FORMAT)
 
 
 class TrainError(E2TError):
@@ -36,14 +54,53 @@ def _torch():
     return torch
 
 
+def _lightning():
+    _torch()
+    try:
+        import lightning
+    except ImportError:
+        raise TrainError("training needs PyTorch Lightning, which is not installed: pip install lightning (or e2t[models])") from None
+    return lightning
+
+
+@dataclasses.dataclass
+class Recipe:
+    """emg2pose's training settings (`config/base.yaml` and its experiments)."""
+
+    window: int = 4000  # target samples of a training window; the network's left context is added
+    val_window: int = 10000  # of validation (and test) windows, plus the left context
+    batch_size: int = 64
+    lr: float = 1e-3
+    grad_clip: float = 1.0  # gradient norm; 0: none
+    rotation: bool = True  # roll the 16 electrodes by -1, 0 or +1 (train only; EMG inputs)
+    epochs: int = 500
+    patience: int = 50  # epochs without a better validation loss before stopping
+    workers: int = 0  # DataLoader processes per device
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
 @dataclasses.dataclass
 class FitResult:
-    model: object  # e2t.models.tds.Regressor
+    model: object  # the best network by validation loss (the last one without validation)
     task: Task
-    losses: list[float]  # every step's
+    losses: list[float]  # every training step's, of this process
     epochs: int
     seconds: float
-    windows: int  # per epoch
+    windows: int  # training windows per epoch (all ranks)
+    network: str = ""
+    recipe: dict = dataclasses.field(default_factory=dict)
+    best_val_loss: float | None = None
+    best_path: str | None = None  # Lightning checkpoints (None when the run directory was temporary)
+    last_path: str | None = None
+    run_dir: str | None = None
+    is_global_zero: bool = True
+
+
+# ---------------------------------------------------------------------------
+# windows
 
 
 def _dataset(store, t: Task, split, generalization, window: int, left: int, seed: int, jitter: bool, storage_options=None):
@@ -61,11 +118,248 @@ def _dataset(store, t: Task, split, generalization, window: int, left: int, seed
     return ds
 
 
+class EpochSampler:
+    """Window indices for one epoch, as (epoch, index) pairs: shuffled by (seed, epoch)
+    when `shuffle`, and this rank's share of them (every `world`-th, the order padded by
+    wrapping so that all ranks take the same number of steps). `set_epoch` (called by
+    Lightning) also moves the dataset's jitter to that epoch."""
+
+    def __init__(self, ds, *, shuffle: bool, seed: int = 0, rank: int = 0, world: int = 1):
+        self.ds, self.shuffle, self.seed, self.rank, self.world = ds, shuffle, int(seed), int(rank), max(1, int(world))
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        if self.ds.jitter and self.ds.epoch != self.epoch:
+            self.ds.set_epoch(self.epoch)
+
+    def _order(self) -> np.ndarray:
+        self.set_epoch(self.epoch)
+        n = len(self.ds)
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(n) if self.shuffle else np.arange(n)
+        per = -(-n // self.world)
+        if per * self.world > n and n:
+            order = np.resize(order, per * self.world)  # wraps around
+        return order[self.rank :: self.world]
+
+    def __iter__(self):
+        return iter([(self.epoch, int(i)) for i in self._order()])
+
+    def __len__(self) -> int:
+        return -(-len(self.ds) // self.world)
+
+
+class _EpochWindows:
+    """A map-style dataset of (epoch, index) keys: the windows of `ds` at that epoch's
+    jitter (worker processes keep their own copy of `ds`, so the epoch travels with the
+    keys)."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitems__(self, keys):
+        epoch = keys[0][0]
+        if self.ds.jitter and self.ds.epoch != epoch:
+            self.ds.set_epoch(epoch)
+        return self.ds.__getitems__([i for _, i in keys])
+
+    def __getitem__(self, key):
+        return self.__getitems__([key])[0]
+
+
+def _loader(ds, batch_size: int, sampler, workers: int, pin: bool = False):
+    from torch.utils.data import DataLoader
+
+    return DataLoader(
+        _EpochWindows(ds), batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin,
+        multiprocessing_context="spawn" if workers else None, persistent_workers=bool(workers),
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------
+# loss, prediction, augmentation
+
+
 def _loss(torch, t: Task, pred, target, mask):
     m = mask[:, None, :].to(torch.bool)
-    d = torch.where(m, pred - target, torch.zeros((), dtype=pred.dtype))  # NaN targets outside the mask stay out
+    d = torch.where(m, pred.float() - target.float(), torch.zeros((), dtype=torch.float32, device=pred.device))  # NaN targets outside the mask stay out
     denom = (m.sum() * pred.shape[1]).clamp(min=1)
     return (d.abs().sum() if not t.bounded else (d**2).sum()) / denom
+
+
+def predict(model, x, target=None):
+    """`model(x)`; a model that starts from the true pose (`needs_initial_pose`) is given
+    the target at its first output sample."""
+    if getattr(model, "needs_initial_pose", False):
+        if target is None:
+            raise TrainError("this model starts from the true initial pose: it needs the target")
+        torch = _torch()
+        return model(x, torch.nan_to_num(target[..., 0].to(x.dtype)))
+    return model(x)
+
+
+def rotate_electrodes(x, generator):
+    """emg2pose's `RotationAugmentation`: each window's channels rolled by a random
+    choice of -1, 0 or +1 positions (the band is a ring)."""
+    torch = _torch()
+    n, c, _ = x.shape
+    shift = torch.randint(-1, 2, (n,), generator=generator).to(x.device)
+    src = (torch.arange(c, device=x.device)[None, :] - shift[:, None]) % c  # out[i] = x[i - shift]
+    return torch.gather(x, 1, src[:, :, None].expand(-1, -1, x.shape[-1]))
+
+
+def _step_seed(seed: int, step: int, rank: int) -> int:
+    return ((int(seed) * 1_000_003 + int(step)) * 1024 + int(rank)) % (2**63 - 1)
+
+
+# ---------------------------------------------------------------------------
+# Lightning
+
+
+def _lit_classes():
+    L = _lightning()
+    torch = _torch()
+
+    class LitRegressor(L.LightningModule):
+        """A `torch.nn` network of `e2t.models` trained for a task: masked loss, Adam,
+        rotation augmentation, test-time scores per user."""
+
+        def __init__(self, model, task_name: str, *, network: str = "", lr: float = 1e-3, rotation: bool = True, seed: int = 0, recipe: dict | None = None):
+            super().__init__()
+            self.model, self.t, self.network, self.lr, self.seed = model, task(task_name), network, lr, seed
+            self.rotation = rotation and self.t.input == "emg" and model.in_channels == 16
+            self.recipe = recipe or {}
+            self.step_losses: list = []
+            self._test: dict = {}
+            self.test_results = None
+            self.user_of: dict = {}
+
+        def forward(self, x, target=None):
+            return predict(self.model, x, target)
+
+        def _split(self, batch):
+            left = self.model.left_context
+            return batch[self.t.input], batch[self.t.target][..., left:], batch[self.t.mask][..., left:]
+
+        def on_train_batch_start(self, batch, batch_idx):
+            torch.manual_seed(_step_seed(self.seed, self.global_step, self.global_rank))  # dropout
+
+        def training_step(self, batch, batch_idx):
+            x, y, m = self._split(batch)
+            if self.rotation:
+                g = torch.Generator().manual_seed(_step_seed(self.seed, self.global_step, self.global_rank))
+                x = rotate_electrodes(x, g)
+            loss = _loss(torch, self.t, self(x, y), y, m)
+            self.log("train_loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=x.shape[0])
+            self.step_losses.append(loss.detach())
+            return loss
+
+        def validation_step(self, batch, batch_idx):
+            x, y, m = self._split(batch)
+            loss = _loss(torch, self.t, self(x, y), y, m)
+            self.log("val_loss", loss, on_epoch=True, prog_bar=True, sync_dist=True, batch_size=x.shape[0])
+
+        def on_test_epoch_start(self):
+            self._test = {"values": [], "abs": [], "sq": [], "users": []}
+
+        def test_step(self, batch, batch_idx):
+            x, y, m = self._split(batch)
+            pred = self(x, y).float().cpu().numpy()
+            s = window_sums(self.t.name, pred, y.float().cpu().numpy(), m.cpu().numpy())
+            for k in ("values", "abs", "sq"):
+                self._test[k].append(s[k])
+            self._test["users"] += [self.user_of[n] for n in batch["session"]]
+
+        def on_test_epoch_end(self):
+            sums = {k: np.concatenate(self._test[k]) for k in ("values", "abs", "sq")}
+            self.test_results = report(self.t.name, self._test["users"], sums)
+
+        def configure_optimizers(self):
+            return torch.optim.Adam(self.model.parameters(), lr=self.lr)
+
+        def on_save_checkpoint(self, checkpoint):
+            from e2t.models import describe
+
+            checkpoint["e2t"] = {"format": FORMAT, "task": self.t.name, "network": describe(self.model), "name": self.network, "recipe": dict(self.recipe)}
+
+    class WindowDataModule(L.LightningDataModule):
+        """Training and validation windows of a store for a task and a network's left
+        context; each rank reads its share."""
+
+        def __init__(self, store, task_name: str, left: int, *, split="train", val_split: str | None = "val", window=4000, val_window=10000, batch_size=64, workers=0, seed=0):
+            super().__init__()
+            self.store, self.t, self.left = store, task(task_name), int(left)
+            self.split, self.val_split, self.window, self.val_window = split, val_split, int(window), int(val_window)
+            self.batch_size, self.workers, self.seed = int(batch_size), int(workers), int(seed)
+            self.train_ds = self.val_ds = None
+
+        def setup(self, stage=None):
+            if self.train_ds is None:
+                self.train_ds = _dataset(self.store, self.t, self.split, None, self.window, self.left, self.seed, jitter=True)
+                if self.val_split is not None:
+                    self.val_ds = _dataset(self.store, self.t, self.val_split, None, self.val_window, self.left, self.seed, jitter=False)
+
+        def _rank(self):
+            tr = self.trainer
+            return (tr.global_rank, tr.world_size) if tr is not None else (0, 1)
+
+        def train_dataloader(self):
+            rank, world = self._rank()
+            s = EpochSampler(self.train_ds, shuffle=True, seed=self.seed, rank=rank, world=world)
+            return _loader(self.train_ds, self.batch_size, s, self.workers, pin=torch.cuda.is_available())
+
+        def val_dataloader(self):
+            rank, world = self._rank()
+            s = EpochSampler(self.val_ds, shuffle=False, rank=rank, world=world)
+            return _loader(self.val_ds, self.batch_size, s, self.workers, pin=torch.cuda.is_available())
+
+    return LitRegressor, WindowDataModule
+
+
+def _precision(precision: str | None, accelerator: str) -> str:
+    torch = _torch()
+    if precision not in (None, "auto"):
+        return str(precision)
+    gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    return "bf16-mixed" if gpu else "32-true"
+
+
+def _trainer(run_dir: Path, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, loggers=True):
+    L = _lightning()
+    from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
+
+    ckpt_dir = run_dir / "checkpoints"
+    if validate:
+        ck = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val_loss", mode="min", save_last=True, save_top_k=1, enable_version_counter=False)
+        callbacks = [ck, EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)]
+    else:
+        ck = ModelCheckpoint(dirpath=ckpt_dir, filename="best", save_last=True, save_top_k=1, enable_version_counter=False)
+        callbacks = [ck]
+    logger: object = False
+    if loggers:
+        from lightning.pytorch.loggers import CSVLogger
+
+        logger = [CSVLogger(run_dir, name="csv")]
+        try:
+            from lightning.pytorch.loggers import TensorBoardLogger
+
+            import tensorboard  # noqa: F401
+
+            logger.append(TensorBoardLogger(run_dir, name="tensorboard"))
+        except ImportError:
+            pass
+        callbacks.append(LearningRateMonitor(logging_interval="epoch"))
+    tr = L.Trainer(
+        max_epochs=epochs, max_steps=-1 if max_steps is None else int(max_steps), gradient_clip_val=grad_clip or None,
+        accelerator=accelerator, devices=devices, precision=_precision(precision, accelerator), strategy=strategy,
+        num_nodes=num_nodes, callbacks=callbacks, logger=logger, use_distributed_sampler=False,
+        enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=1,
+        check_val_every_n_epoch=1, limit_val_batches=None if validate else 0, default_root_dir=run_dir,
+    )  # fmt: skip
+    return tr, ck
 
 
 def fit(
@@ -74,77 +368,123 @@ def fit(
     *,
     network: str = "tds",
     split: str = "train",
-    window: int = 4000,
-    epochs: int = 10,
-    batch_size: int = 32,
-    lr: float = 1e-3,
-    grad_clip: float = 1.0,
-    workers: int = 0,
-    seed: int = 0,
+    val_split: str | None = "val",
+    window: int = Recipe.window,
+    val_window: int = Recipe.val_window,
+    epochs: int = Recipe.epochs,
+    batch_size: int = Recipe.batch_size,
+    lr: float = Recipe.lr,
+    grad_clip: float = Recipe.grad_clip,
+    rotation: bool = Recipe.rotation,
+    patience: int = Recipe.patience,
+    workers: int = Recipe.workers,
+    seed: int = Recipe.seed,
     max_steps: int | None = None,
+    accelerator: str = "auto",
+    devices="auto",
+    precision: str | None = "auto",
+    strategy: str = "auto",
+    num_nodes: int = 1,
+    run_dir=None,
+    resume=None,
     progress: bool = True,
 ) -> FitResult:
-    """Train a network for `task_name` on `split` of `store` (a path, URL or open
-    store). `network`: a name of `e2t.models.NETWORKS` (default: emg2pose's TDS). Adam at `lr`,
-    gradient norm clipped to `grad_clip`, jittered windows of `window` samples (plus
-    the network's left context), shuffled each epoch; `workers` DataLoader processes
-    (spawn). Returns the trained model and every step's loss."""
+    """Train network `network` (a name of `e2t.models.network_names()`) for
+    `task_name` on `split` of `store` (a path, URL or open store) with the recipe's
+    settings (see `Recipe`), validating on `val_split` every epoch (None: no
+    validation, no early stopping; the last weights are the result). `run_dir` keeps
+    the Lightning checkpoints (`checkpoints/best.ckpt`, `last.ckpt`) and the logs
+    (`csv/`, `tensorboard/`); None: a temporary directory, removed. `resume`: a
+    checkpoint of an earlier run to continue. `accelerator`, `devices`, `precision`
+    ("auto": bf16-mixed on GPUs, 32-bit otherwise), `strategy`, `num_nodes`:
+    Lightning's. Returns the best model (by validation loss) and every step's loss."""
     torch = _torch()
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
-    from e2t.models import build
+    L = _lightning()
+    from e2t.models import build, suits
 
     t = task(task_name)
-    torch.manual_seed(seed)
+    if not suits(network, t):
+        raise TrainError(f"network {network!r} predicts poses: tasks emg2pose and tendon2pose, not {t.name}")
+    L.seed_everything(seed, workers=True, verbose=False)
     try:
         model = build(network, t)
     except ValueError as e:
         raise TrainError(str(e)) from None
-    left = model.left_context
-    ds = _dataset(store, t, split, None, window, left, seed, jitter=True)
-    gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    losses: list[float] = []
+    recipe = Recipe(window=window, val_window=val_window, batch_size=batch_size, lr=lr, grad_clip=grad_clip, rotation=rotation, epochs=epochs, patience=patience, workers=workers, seed=seed)
+    LitRegressor, WindowDataModule = _lit_classes()
+    dm = WindowDataModule(store, t.name, model.left_context, split=split, val_split=val_split, window=window, val_window=val_window, batch_size=batch_size, workers=workers, seed=seed)
+    dm.setup()
+    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe=recipe.to_dict())
+    tmp = None
+    if run_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="e2t-train-")
+        run_dir = tmp.name
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    if resume is not None and not Path(resume).is_file():
+        raise TrainError(f"{resume}: no checkpoint to resume from")
+    trainer, ck = _trainer(
+        run, epochs=epochs, max_steps=max_steps, grad_clip=grad_clip, patience=patience, validate=val_split is not None,
+        accelerator=accelerator, devices=devices, precision=precision, strategy=strategy, num_nodes=num_nodes, progress=progress,
+    )  # fmt: skip
     t0 = time.perf_counter()
-    done = 0
-    total = epochs * math.ceil(len(ds) / batch_size)
-    if max_steps is not None:
-        total = min(total, max_steps)
-    bar = tqdm(total=total, unit="step", desc=f"train {t.name}", disable=not progress, dynamic_ncols=True, file=sys.stderr)
-    model.train()
-    for epoch in range(epochs):
-        ds.set_epoch(epoch)
-        loader = DataLoader(
-            ds, batch_size=batch_size, shuffle=True, generator=gen, num_workers=workers,
-            multiprocessing_context="spawn" if workers else None,
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None)
+        seconds = time.perf_counter() - t0
+        best = ck.best_model_path or None
+        best_score = float(ck.best_model_score) if ck.best_model_score is not None else None
+        if val_split is not None and best:
+            state = torch.load(best, map_location="cpu", weights_only=True)["state_dict"]
+            model.load_state_dict({k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")})
+        else:  # no validation ran (or none asked): the last weights; keep a last checkpoint to resume from
+            trainer.save_checkpoint(run / "checkpoints" / "last.ckpt")
+        model = model.cpu().eval()
+        last = run / "checkpoints" / "last.ckpt"
+        res = FitResult(
+            model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
+            seconds=seconds, windows=len(dm.train_ds), network=network, recipe=recipe.to_dict(), best_val_loss=best_score,
+            best_path=None if tmp else best, last_path=None if tmp else (str(last) if last.exists() else None),
+            run_dir=None if tmp else str(run), is_global_zero=trainer.is_global_zero,
         )  # fmt: skip
-        for batch in loader:
-            x = batch[t.input]
-            y, m = batch[t.target][..., left:], batch[t.mask][..., left:]
-            loss = _loss(torch, t, model(x), y, m)
-            opt.zero_grad()
-            loss.backward()
-            if grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
-            opt.step()
-            losses.append(float(loss.item()))
-            done += 1
-            bar.update(1)
-            bar.set_postfix(epoch=epoch, loss=f"{losses[-1]:.4g}")
-            if max_steps is not None and done >= max_steps:
-                break
-        if max_steps is not None and done >= max_steps:
-            break
-    bar.close()
-    model.eval()
-    return FitResult(model=model, task=t, losses=losses, epochs=epoch + 1, seconds=time.perf_counter() - t0, windows=len(ds))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return res
 
 
-def evaluate(model, store, task_name: str, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8):
+def score(checkpoint, store, task_name: str | None = None, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, accelerator: str = "cpu", progress: bool = False):
+    """The scores of a Lightning checkpoint written by `fit`, computed through
+    Lightning (`Trainer.test`): the same `(per_user, summary)` as `evaluate`."""
+    _lightning()
+    import lightning as L
+
+    from e2t.models import from_description
+    from e2t.store import Store, open_store
+
+    ck = _read(checkpoint)
+    if "e2t" not in ck:
+        raise TrainError(f"{checkpoint}: not a Lightning checkpoint written by e2t train")
+    meta = ck["e2t"]
+    name = task_name or meta["task"]
+    LitRegressor, _ = _lit_classes()
+    module = LitRegressor(from_description(meta["network"]), name, network=meta.get("name", ""))
+    st = store if isinstance(store, Store) else open_store(store)
+    module.user_of = dict(zip(st.manifest["filename"].to_list(), st.manifest["user"].to_list()))
+    ds = _dataset(st, task(name), split, generalization, window, module.model.left_context, 0, jitter=False)
+    tr = L.Trainer(accelerator=accelerator, devices=1, logger=False, enable_progress_bar=progress, enable_model_summary=False, enable_checkpointing=False)
+    tr.test(module, dataloaders=_loader(ds, batch_size, EpochSampler(ds, shuffle=False), 0), ckpt_path=str(checkpoint), weights_only=True, verbose=False)
+    return module.test_results
+
+
+# ---------------------------------------------------------------------------
+# evaluation and checkpoints
+
+
+def evaluate(model, store, task_name: str, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, device: str | None = None):
     """Scores of `model` on every window of `window` samples of a split (or test group,
     `generalization`): a per-user Polars frame and the summary (the metrics' mean and
-    std across users, and pooled over all windows)."""
+    std across users, and pooled over all windows). `device`: where to run the model
+    (default: where its weights are)."""
     torch = _torch()
     from e2t.store import Store, open_store
 
@@ -155,75 +495,85 @@ def evaluate(model, store, task_name: str, *, split: str = "test", generalizatio
     left = model.left_context
     sums: dict[str, list] = {"values": [], "abs": [], "sq": []}
     users: list[str] = []
+    if device is not None:
+        model = model.to(device)
+    dev = next(iter(model.parameters())).device if any(True for _ in model.parameters()) else torch.device("cpu")
     model.eval()
     with torch.no_grad():
         for b in ds.batches(batch_size, shuffle=False):
-            pred = model(torch.from_numpy(b[t.input])).numpy()
-            s = window_sums(t.name, pred, b[t.target][..., left:], b[t.mask][..., left:])
+            y = b[t.target][..., left:]
+            pred = predict(model, torch.from_numpy(b[t.input]).to(dev), torch.from_numpy(y).to(dev)).float().cpu().numpy()
+            s = window_sums(t.name, pred, y, b[t.mask][..., left:])
             for k in sums:
                 sums[k].append(s[k])
             users += [user_of[n] for n in b["session"]]
     return report(t.name, users, {k: np.concatenate(v) for k, v in sums.items()})
 
 
-def save(result_or_model, path, task_name: str | None = None) -> Path:
-    """A checkpoint: the weights, the task and the network's configuration."""
+def save(result_or_model, path, task_name: str | None = None, *, network: str | None = None, recipe: dict | None = None, val_loss: float | None = None) -> Path:
+    """A checkpoint (format e2t-model/2): the weights, the task, the network's
+    configuration and name, the recipe and the best validation loss. Written to a
+    temporary file and renamed, so a killed run leaves no partial checkpoint."""
     torch = _torch()
     model = getattr(result_or_model, "model", result_or_model)
     name = task_name or result_or_model.task.name
     path = Path(path)
     from e2t.models import describe
 
-    torch.save({"format": "e2t-model/1", "task": name, "network": describe(model), "state": model.state_dict()}, path)
+    ck = {
+        "format": FORMAT, "task": name, "network": describe(model), "state": model.state_dict(),
+        "name": network or getattr(result_or_model, "network", ""), "recipe": recipe or getattr(result_or_model, "recipe", {}),
+        "val_loss": val_loss if val_loss is not None else getattr(result_or_model, "best_val_loss", None),
+    }  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, path)
     return path
 
 
-def load(path):
-    """(model, task name) from a checkpoint written by `save`."""
+def _read(path) -> dict:
     torch = _torch()
-    from e2t.models import from_description
-
     import pickle
 
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as e:
         raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(ck, dict) or ck.get("format") != "e2t-model/1":
+    if not isinstance(ck, dict):
         raise TrainError(f"{path}: not an e2t model checkpoint")
-    t = task(ck["task"])
+    return ck
+
+
+def load_checkpoint(path) -> tuple[object, dict]:
+    """(model, metadata) from an e2t checkpoint (`save`, formats e2t-model/1 and /2) or
+    a Lightning checkpoint written by `fit`; metadata has the task, the network's name
+    and the recipe when known. Needs no Lightning."""
+    from e2t.models import from_description
+
+    ck = _read(path)
+    if "e2t" in ck and "state_dict" in ck:  # Lightning's, with e2t's description
+        meta = dict(ck["e2t"])
+        state = {k.removeprefix("model."): v for k, v in ck["state_dict"].items() if k.startswith("model.")}
+    elif ck.get("format") in FORMATS:
+        meta = {k: v for k, v in ck.items() if k != "state"}
+        state = ck["state"]
+    else:
+        raise TrainError(f"{path}: not an e2t model checkpoint")
     try:
-        model = from_description(ck["network"])
-        model.load_state_dict(ck["state"])
+        task(meta["task"])
+        model = from_description(meta["network"])
+        model.load_state_dict(state)
     except (KeyError, ValueError, RuntimeError) as e:
         raise TrainError(f"{path}: the checkpoint does not describe a network e2t builds ({e})") from None
     model.eval()
-    return model, t.name
+    return model, meta
 
 
-__all__ = ["FitResult", "TrainError", "evaluate", "fit", "load", "save", "two_step"]
-
-
-# ---------------------------------------------------------------------------
-# the command line
-
-
-def _cmd_train(args) -> int:
-    from e2t.models import count_parameters
-
-    res = fit(
-        args.store, args.task, network=args.network, split=args.split, window=args.window, epochs=args.epochs,
-        batch_size=args.batch_size, lr=args.lr, workers=args.workers, seed=args.seed, max_steps=args.max_steps,
-        progress=not args.quiet,
-    )  # fmt: skip
-    path = save(res, args.output)
-    k = max(1, len(res.losses) // 10)
-    print(
-        f"{res.task.name}: {args.network} ({count_parameters(res.model):,} parameters, left context {res.model.left_context} samples), "
-        f"{len(res.losses)} steps over {res.epochs} epoch(s) of {res.windows} windows in {res.seconds:.0f} s; "
-        f"loss {np.mean(res.losses[:k]):.4g} -> {np.mean(res.losses[-k:]):.4g}; saved {path}"
-    )
-    return 0
+def load(path):
+    """(model, task name) from a checkpoint written by `save` or by `fit` (Lightning)."""
+    model, meta = load_checkpoint(path)
+    return model, meta["task"]
 
 
 def two_step(first, second):
@@ -235,51 +585,188 @@ def two_step(first, second):
     return Chain(first, second)
 
 
+# ---------------------------------------------------------------------------
+# experiments (python/e2t/experiments/*.toml)
+
+
+def experiments() -> dict[str, dict]:
+    """The packaged experiment configurations, by name (`<task>-<network>`)."""
+    import tomllib
+    from importlib import resources
+
+    out = {}
+    for f in sorted(resources.files("e2t.experiments").iterdir(), key=lambda p: p.name):
+        if f.name.endswith(".toml"):
+            with f.open("rb") as fh:
+                out[f.name[: -len(".toml")]] = tomllib.load(fh)
+    return out
+
+
+def experiment(name: str) -> dict:
+    exps = experiments()
+    if name not in exps:
+        raise TrainError(f"unknown experiment {name!r}; e2t train --list shows them: {', '.join(exps)}")
+    return exps[name]
+
+
+RECIPE_KEYS = tuple(f.name for f in dataclasses.fields(Recipe))
+
+
+def train_network(store, task_name: str, network: str, out_dir, *, resume: bool = True, **kwargs) -> FitResult:
+    """Train `network` for `task_name` with its run directory in `out_dir` (resuming from
+    its last checkpoint there when `resume` and one exists). CLDM networks are trained
+    by `e2t.models.cldm.fit_stages` when that exists."""
+    out = Path(out_dir)
+    if network.startswith("cldm"):
+        from e2t.models import cldm_available
+
+        if cldm_available():
+            from e2t.models import cldm
+
+            if hasattr(cldm, "fit_stages"):
+                got = cldm.fit_stages(store, task_name, out, network, **kwargs)
+                if isinstance(got, FitResult):
+                    return got
+                model = getattr(got, "model", got)
+                if isinstance(got, (str, Path)):
+                    model, _ = load(got)
+                return FitResult(model=model, task=task(task_name), losses=list(getattr(got, "losses", [])), epochs=0, seconds=0.0, windows=0, network=network)
+    last = out / "checkpoints" / "last.ckpt"
+    return fit(store, task_name, network=network, run_dir=out, resume=last if (resume and last.is_file()) else None, **kwargs)
+
+
+__all__ = [
+    "EpochSampler", "FitResult", "Recipe", "TrainError", "evaluate", "experiment", "experiments", "fit", "load",
+    "load_checkpoint", "predict", "rotate_electrodes", "save", "score", "train_network", "two_step",
+]  # fmt: skip
+
+
+# ---------------------------------------------------------------------------
+# the command line
+
+
+def _cmd_train(args) -> int:
+    from e2t.models import count_parameters, network_names
+
+    if args.list:
+        for name, e in experiments().items():
+            print(f"{name:32s} {e.get('description', '')}")
+        return 0
+    if args.store is None:
+        raise TrainError("e2t train needs a STORE (or --list)")
+    conf: dict = {}
+    if args.config:
+        conf = dict(experiment(args.config))
+    taskname = args.task or conf.get("task", "emg2tendon")
+    network = args.network or conf.get("network", "tds")
+    if network not in network_names():
+        raise TrainError(f"unknown network {network!r}; networks: {', '.join(network_names())}")
+    rec = Recipe()
+    kw = {k: conf.get(k, getattr(rec, k)) for k in RECIPE_KEYS}
+    for k in RECIPE_KEYS:
+        v = getattr(args, k, None)
+        if v is not None:
+            kw[k] = v
+    out = Path(args.output)
+    run_dir = Path(args.run_dir) if args.run_dir else out.with_name(out.stem + ".run")
+    resume = None
+    if args.resume is not None:
+        resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
+    res = fit(
+        args.store, taskname, network=network, split=args.split, val_split=None if args.no_val else args.val_split,
+        max_steps=args.max_steps, accelerator=args.accelerator, devices=args.devices, precision=args.precision,
+        strategy=args.strategy, num_nodes=args.num_nodes, run_dir=run_dir, resume=resume, progress=not args.quiet, **kw,
+    )  # fmt: skip
+    if not res.is_global_zero:
+        return 0
+    path = save(res, out)
+    k = max(1, len(res.losses) // 10)
+    val = f"; best val loss {res.best_val_loss:.4g}" if res.best_val_loss is not None else ""
+    print(
+        f"{res.task.name}: {network} ({count_parameters(res.model):,} parameters, left context {res.model.left_context} samples), "
+        f"{len(res.losses)} steps over {res.epochs} epoch(s) of {res.windows} windows in {res.seconds:.0f} s; "
+        f"loss {np.mean(res.losses[:k]):.4g} -> {np.mean(res.losses[-k:]):.4g}{val}; saved {path} (run: {run_dir})"
+    )
+    return 0
+
+
 def _cmd_evaluate(args) -> int:
     model, name = load(args.model)
-    if args.then is not None:
-        second, name2 = load(args.then)
-        if (name, name2) != ("emg2tendon", "tendon2pose"):
-            raise TrainError(f"a two-step evaluation chains an emg2tendon model and a tendon2pose model, got {name} then {name2}")
-        model, name = two_step(model, second), "emg2pose"
-    per_user, summary = evaluate(model, args.store, name, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size)
+    if args.simulate:
+        if args.then is not None:
+            raise TrainError("--simulate scores one emg2tendon model (MyoHand makes the pose), not a chain")
+        if name != "emg2tendon":
+            raise TrainError(f"--simulate drives MyoHand with an emg2tendon model's controls; {args.model} is a {name} model")
+        try:
+            from e2t.simulate import evaluate_simulated
+        except ImportError:
+            raise TrainError("--simulate needs e2t.simulate (the two-step simulation), which this e2t does not have") from None
+        per_user, summary = evaluate_simulated(model, args.store, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size)
+        name = "emg2pose"
+    else:
+        if args.then is not None:
+            second, name2 = load(args.then)
+            if (name, name2) != ("emg2tendon", "tendon2pose"):
+                raise TrainError(f"a two-step evaluation chains an emg2tendon model and a tendon2pose model, got {name} then {name2}")
+            model, name = two_step(model, second), "emg2pose"
+        per_user, summary = evaluate(model, args.store, name, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size, device=args.device)
     import polars as pl
 
     with pl.Config(tbl_rows=-1, tbl_hide_dataframe_shape=True, float_precision=4):
         print(per_user)
     t = task(name)
     where = args.split + (f"/{args.generalization}" if args.generalization else "")
-    print(f"{name} on {where}, {per_user.height} users: " + ", ".join(f"{m} {summary[m]:.4g} +- {summary[m + '_std']:.4g} (pooled {summary['pooled_' + m]:.4g})" for m in t.metrics))
+    print(f"{name}{' (simulated)' if args.simulate else ''} on {where}, {per_user.height} users: " + ", ".join(f"{m} {summary[m]:.4g} +- {summary[m + '_std']:.4g} (pooled {summary['pooled_' + m]:.4g})" for m in t.metrics))
     return 0
 
 
+def _devices(v: str):
+    return v if v == "auto" or not v.lstrip("-").isdigit() else int(v)
+
+
 def add_commands(sub) -> None:
+    from e2t.models import network_names
     from e2t.tasks import TASKS
 
-    tr = sub.add_parser("train", help="train a baseline regressor (TDS) on a store's split (needs PyTorch)")
-    tr.add_argument("store")
-    tr.add_argument("--task", choices=list(TASKS), default="emg2tendon", help="; ".join(f"{k}: {v.description}" for k, v in TASKS.items()))
-    from e2t.models import NETWORKS
-
-    tr.add_argument("--network", choices=list(NETWORKS), default="tds", help="; ".join(f"{k}: {v}" for k, v in NETWORKS.items()))
+    tr = sub.add_parser("train", help="train a benchmark network for a task (PyTorch Lightning, emg2pose's recipe)")
+    tr.add_argument("store", nargs="?", default=None)
+    tr.add_argument("--list", action="store_true", help="list the packaged experiments (one per network x task) and exit")
+    tr.add_argument("--config", default=None, help="an experiment of --list: its task, network and settings (flags given override them)")
+    tr.add_argument("--task", choices=list(TASKS), default=None, help="; ".join(f"{k}: {v.description}" for k, v in TASKS.items()) + " (default emg2tendon)")
+    tr.add_argument("--network", default=None, help="; ".join(f"{k}: {v}" for k, v in network_names().items()) + " (default tds)")
     tr.add_argument("--split", choices=("train", "val", "test"), default="train")
-    tr.add_argument("--window", type=int, default=4000, help="target samples per window (the network's left context is added; default 4000)")
-    tr.add_argument("--epochs", type=int, default=10)
-    tr.add_argument("--batch-size", type=int, default=32)
-    tr.add_argument("--lr", type=float, default=1e-3)
-    tr.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--max-steps", type=int, default=None)
-    tr.add_argument("-o", "--output", default="model.pt", help="checkpoint file (default model.pt)")
+    tr.add_argument("--val-split", choices=("train", "val", "test"), default="val", help="validated every epoch (default val)")
+    tr.add_argument("--no-val", action="store_true", help="no validation: no early stopping, the last weights are kept")
+    tr.add_argument("--window", type=int, default=None, help="target samples per training window; the network's left context is added (default 4000)")
+    tr.add_argument("--val-window", dest="val_window", type=int, default=None, help="target samples per validation window (default 10000)")
+    tr.add_argument("--epochs", type=int, default=None, help="at most this many epochs (default 500)")
+    tr.add_argument("--patience", type=int, default=None, help="early stopping after this many epochs without a better val loss (default 50)")
+    tr.add_argument("--batch-size", dest="batch_size", type=int, default=None, help="default 64")
+    tr.add_argument("--lr", type=float, default=None, help="Adam's learning rate (default 1e-3)")
+    tr.add_argument("--grad-clip", dest="grad_clip", type=float, default=None, help="gradient norm clip, 0 for none (default 1)")
+    tr.add_argument("--no-rotation", dest="rotation", action="store_const", const=False, default=None, help="no electrode rotation augmentation")
+    tr.add_argument("--workers", type=int, default=None, help="DataLoader worker processes per device (default 0)")
+    tr.add_argument("--seed", type=int, default=None)
+    tr.add_argument("--max-steps", type=int, default=None, help="stop after this many training steps")
+    tr.add_argument("--accelerator", default="auto", help="Lightning's: auto, cpu, gpu, ... (default auto)")
+    tr.add_argument("--devices", type=_devices, default="auto", help="Lightning's: a count, a list such as 0,1, or auto")
+    tr.add_argument("--precision", default="auto", help="Lightning's (32-true, bf16-mixed, 16-mixed); auto: bf16-mixed on GPUs, else 32-true")
+    tr.add_argument("--strategy", default="auto", help="Lightning's (ddp, ...); auto picks DDP for several devices")
+    tr.add_argument("--num-nodes", dest="num_nodes", type=int, default=1)
+    tr.add_argument("--run-dir", default=None, help="Lightning checkpoints and logs (default: OUTPUT without its suffix + .run)")
+    tr.add_argument("--resume", nargs="?", const="last", default=None, help="continue from a checkpoint (default: the run directory's last.ckpt)")
+    tr.add_argument("-o", "--output", default="model.pt", help="the best model as an e2t checkpoint (default model.pt)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("evaluate", help="score a trained model on a split or test group, per user")
     ev.add_argument("store")
-    ev.add_argument("model", help="checkpoint written by e2t train")
+    ev.add_argument("model", help="checkpoint written by e2t train (.pt, or a Lightning .ckpt of its run)")
     ev.add_argument("then", nargs="?", default=None, help="a second checkpoint fed the first's output: emg2tendon then tendon2pose scores the two-step EMG -> tendon -> pose regression")
+    ev.add_argument("--simulate", action="store_true", help="the two-step simulation: an emg2tendon model's controls drive MyoHand, the simulated pose is scored (needs e2t.simulate)")
     ev.add_argument("--split", choices=("train", "val", "test"), default="test")
     ev.add_argument("--generalization", choices=("user", "stage", "user_stage"), default=None)
     ev.add_argument("--window", type=int, default=10000)
     ev.add_argument("--batch-size", type=int, default=8)
+    ev.add_argument("--device", default=None, help="torch device to run the model on (default cpu)")
     ev.set_defaults(func=_cmd_evaluate)

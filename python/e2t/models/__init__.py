@@ -1,22 +1,67 @@
-"""The paper's baseline networks (PyTorch; imported only when used).
+"""The paper's networks (PyTorch; imported only when used).
 
 - `e2t.models.tds`: the Time-Depth Separable convolutional network (emg2pose's TDS) and
   a `Regressor` for the benchmark tasks of `e2t.tasks`.
 - `e2t.models.neuropose`: NeuroPose, the 2-D convolutional encoder-decoder.
+- `e2t.models.sensingdynamics`: SensingDynamics, 3-D convolutions over the electrode
+  ring and time.
+- `e2t.models.vemg2pose`: emg2pose's stateful decoder (TDS features, an LSTM fed its
+  previous pose), for the pose-output tasks.
+- `e2t.models.cldm` (when present): the conditional latent diffusion model; names
+  starting with ``cldm`` and descriptions of family ``cldm`` are handed to it.
 
-Every network maps (N, in_channels, L) to (N, out_channels, L - left_context).
+Every network maps (N, in_channels, L) to (N, out_channels, L - left_context); one
+with `needs_initial_pose` also takes the true pose at its first output sample.
 `build(name, task)` makes one by name (`NETWORKS`); `describe(model)` and
 `from_description(d)` turn one into a checkpointable description and back.
 """
 
 from __future__ import annotations
 
+import importlib.util
+
 NETWORKS = {
     "tds": "emg2pose's TDS network (2.6 M parameters, left context 1,790 samples)",
     "tds-small": "the TDS design at 25 k parameters, for CPU trials and tests",
     "neuropose": "NeuroPose as emg2pose configures it (6.4 M parameters, no context lost)",
     "neuropose-small": "the NeuroPose design at ~10 k parameters, for CPU trials and tests",
+    "sensingdynamics": "SensingDynamics' 3-D convolutions on the 16-electrode ring (~130 k parameters, left context 166 samples)",
+    "sensingdynamics-small": "the SensingDynamics design at a few thousand parameters, for CPU trials and tests",
+    "vemg2pose": "emg2pose's best pose model: TDS features, a 2x512 LSTM fed its previous pose, velocity from the true initial pose (pose tasks)",
+    "vemg2pose-small": "the vemg2pose design with the small TDS and a 32-unit LSTM (pose tasks)",
+    "vemg2pose-regression": "emg2pose's regression_vemg2pose: no initial pose, positions for 250 ms then velocities (pose tasks)",
 }
+
+POSE_ONLY = ("vemg2pose",)  # families that predict poses only
+
+
+def cldm_available() -> bool:
+    """Whether the conditional latent diffusion model (`e2t.models.cldm`) is installed."""
+    try:
+        return importlib.util.find_spec("e2t.models.cldm") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def network_names() -> dict[str, str]:
+    """`NETWORKS`, plus the CLDM's names when `e2t.models.cldm` is present."""
+    out = dict(NETWORKS)
+    if cldm_available():
+        from e2t.models import cldm
+
+        out.update(getattr(cldm, "NETWORKS", {"cldm": "the conditional latent diffusion model", "cldm-small": "the CLDM at test size"}))
+    return out
+
+
+def family(name: str) -> str:
+    """The family of a network name: tds, neuropose, sensingdynamics, vemg2pose, cldm."""
+    return name.split("-")[0]
+
+
+def suits(name: str, task) -> bool:
+    """Whether network `name` can be trained for `task` (pose-only families need a
+    pose target)."""
+    return not (family(name) in POSE_ONLY and task.bounded)
 
 
 def count_parameters(model) -> int:
@@ -24,7 +69,13 @@ def count_parameters(model) -> int:
 
 
 def build(name: str, task):
-    """A network for `task` (an `e2t.tasks.Task`) by name (see `NETWORKS`)."""
+    """A network for `task` (an `e2t.tasks.Task`) by name (see `network_names()`)."""
+    if name.startswith("cldm"):
+        if not cldm_available():
+            raise ValueError(f"network {name!r} needs e2t.models.cldm, which is not installed")
+        from e2t.models import cldm
+
+        return cldm.build(name, task)
     if name in ("tds", "tds-small"):
         from e2t.models.tds import Regressor, TdsConfig
 
@@ -35,24 +86,63 @@ def build(name: str, task):
 
         cfg = NeuroPoseConfig.emg2pose() if name == "neuropose" else NeuroPoseConfig.small()
         return NeuroPose(task.in_channels, task.out_channels, cfg, bounded=task.bounded)
-    raise ValueError(f"unknown network {name!r}; networks: {', '.join(NETWORKS)}")
+    if name in ("sensingdynamics", "sensingdynamics-small"):
+        from e2t.models.sensingdynamics import SensingDynamics, SensingDynamicsConfig
+
+        cfg = SensingDynamicsConfig.full() if name == "sensingdynamics" else SensingDynamicsConfig.small()
+        return SensingDynamics(task.in_channels, task.out_channels, cfg, bounded=task.bounded)
+    if name in ("vemg2pose", "vemg2pose-small", "vemg2pose-regression"):
+        from e2t.models.vemg2pose import StatefulConfig, StatefulPose
+
+        if task.bounded:
+            raise ValueError(f"{name} predicts poses: tasks emg2pose and tendon2pose, not {task.name}")
+        cfg = {"vemg2pose": StatefulConfig.tracking, "vemg2pose-small": StatefulConfig.small, "vemg2pose-regression": StatefulConfig.regression}[name]()
+        return StatefulPose(task.in_channels, task.out_channels, cfg)
+    raise ValueError(f"unknown network {name!r}; networks: {', '.join(network_names())}")
 
 
 def describe(model) -> dict:
+    """A plain description of `model` from which `from_description` rebuilds it."""
     from e2t.models.neuropose import NeuroPose
+    from e2t.models.sensingdynamics import SensingDynamics
+    from e2t.models.tds import Regressor
+    from e2t.models.vemg2pose import StatefulPose
 
-    family = "neuropose" if isinstance(model, NeuroPose) else "tds"
-    cfg = model.config if family == "neuropose" else model.net.config
-    return {"family": family, "config": cfg.to_dict(), "in_channels": model.in_channels, "out_channels": model.out_channels, "bounded": model.bounded}
+    kinds = ((NeuroPose, "neuropose"), (SensingDynamics, "sensingdynamics"), (StatefulPose, "vemg2pose"), (Regressor, "tds"))
+    fam = next((f for cls, f in kinds if isinstance(model, cls)), None)
+    if fam is None:
+        if type(model).__module__.startswith("e2t.models.cldm") or getattr(model, "family", None) == "cldm":
+            from e2t.models import cldm
+
+            d = cldm.describe(model) if hasattr(cldm, "describe") else model.describe()
+            return {"family": "cldm", **{k: v for k, v in d.items() if k != "family"}}
+        raise ValueError(f"not a network e2t describes: {type(model).__name__}")
+    cfg = model.net.config if fam == "tds" else model.config
+    return {"family": fam, "config": cfg.to_dict(), "in_channels": model.in_channels, "out_channels": model.out_channels, "bounded": model.bounded}
 
 
 def from_description(d: dict):
-    if d["family"] == "neuropose":
+    fam = d["family"]
+    if fam == "cldm":
+        if not cldm_available():
+            raise ValueError("a CLDM checkpoint needs e2t.models.cldm, which is not installed")
+        from e2t.models import cldm
+
+        return cldm.from_description(d)
+    if fam == "neuropose":
         from e2t.models.neuropose import NeuroPose, NeuroPoseConfig
 
         return NeuroPose(d["in_channels"], d["out_channels"], NeuroPoseConfig.from_dict(d["config"]), bounded=d["bounded"])
-    if d["family"] == "tds":
+    if fam == "tds":
         from e2t.models.tds import Regressor, TdsConfig
 
         return Regressor(d["in_channels"], d["out_channels"], TdsConfig.from_dict(d["config"]), bounded=d["bounded"])
-    raise ValueError(f"unknown network family {d['family']!r}")
+    if fam == "sensingdynamics":
+        from e2t.models.sensingdynamics import SensingDynamics, SensingDynamicsConfig
+
+        return SensingDynamics(d["in_channels"], d["out_channels"], SensingDynamicsConfig.from_dict(d["config"]), bounded=d["bounded"])
+    if fam == "vemg2pose":
+        from e2t.models.vemg2pose import StatefulConfig, StatefulPose
+
+        return StatefulPose(d["in_channels"], d["out_channels"], StatefulConfig.from_dict(d["config"]))
+    raise ValueError(f"unknown network family {fam!r}")

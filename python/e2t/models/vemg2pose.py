@@ -1,0 +1,115 @@
+"""emg2pose's stateful pose decoder ("vemg2pose"): TDS features read by an LSTM that
+also sees its own previous pose, rolled out step by step.
+
+Written from emg2pose's description and configuration (`config/experiment/
+tracking_vemg2pose.yaml`, `config/pose_module/decoder/lstm.yaml`,
+`vemg_with_initial_state.yaml`): the TDS network's 64 features are resampled to the
+rollout rate (50 steps a second); at each step a 2-layer LSTM of 512 units reads the
+features and the previous pose (84 inputs), a leaky ReLU and a linear layer give its
+output, scaled by 0.01. In the tracking configuration (`vemg2pose`, emg2pose's best
+model) the rollout starts from the true pose at the first predicted sample (given
+to the model: `needs_initial_pose`) and the output is a velocity added to the previous
+pose. In the regression configuration (`vemg2pose-regression`,
+`VEMG2PoseWithInitialState`) the rollout starts from zeros and the decoder gives a
+position and a velocity: the position for the first `num_position_steps` samples (500,
+250 ms), the previous pose plus the velocity after. The rolled-out poses are
+interpolated linearly back onto every target sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from e2t.models.tds import TdsConfig, TdsNetwork
+
+
+@dataclasses.dataclass(frozen=True)
+class StatefulConfig:
+    tds: TdsConfig
+    hidden: int = 512
+    layers: int = 2
+    scale: float = 0.01
+    rollout_hz: float = 50.0
+    sample_hz: float = 2000.0
+    predict_vel: bool = True
+    provide_initial_pose: bool = True
+    num_position_steps: int = 0  # samples (at sample_hz) predicted as positions before velocities; 0: velocity throughout
+
+    @staticmethod
+    def tracking() -> StatefulConfig:
+        """emg2pose's `tracking_vemg2pose`: initial pose given, velocity predicted."""
+        return StatefulConfig(tds=TdsConfig.emg2pose())
+
+    @staticmethod
+    def regression() -> StatefulConfig:
+        """emg2pose's `regression_vemg2pose` (`VEMG2PoseWithInitialState`)."""
+        return StatefulConfig(tds=TdsConfig.emg2pose(), provide_initial_pose=False, num_position_steps=500)
+
+    @staticmethod
+    def small() -> StatefulConfig:
+        return StatefulConfig(tds=TdsConfig.small(), hidden=32, layers=1)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["tds"] = self.tds.to_dict()
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> StatefulConfig:
+        d = dict(d)
+        d["tds"] = TdsConfig.from_dict(d["tds"])
+        return StatefulConfig(**d)
+
+
+class StatefulPose(nn.Module):
+    """(N, in_channels, L) [+ the initial pose (N, out_channels)] -> (N, out_channels,
+    L - left_context)."""
+
+    def __init__(self, in_channels: int, out_channels: int, config: StatefulConfig | None = None, bounded: bool = False):
+        super().__init__()
+        if bounded:
+            raise ValueError("vemg2pose predicts poses (tasks emg2pose, tendon2pose), not bounded muscle controls")
+        cfg = config or StatefulConfig.tracking()
+        self.config, self.in_channels, self.out_channels, self.bounded = cfg, in_channels, out_channels, False
+        self.net = TdsNetwork(in_channels, cfg.tds)
+        self.lstm = nn.LSTM(self.net.out_features + out_channels, cfg.hidden, cfg.layers, batch_first=True)
+        self.head = nn.Sequential(nn.LeakyReLU(), nn.Linear(cfg.hidden, out_channels * (2 if cfg.num_position_steps else 1)))
+        self.left_context = self.net.left_context
+        self.needs_initial_pose = cfg.provide_initial_pose
+
+    def forward(self, x: torch.Tensor, initial: torch.Tensor | None = None) -> torch.Tensor:
+        cfg = self.config
+        n, _, length = x.shape
+        n_out = length - self.left_context
+        if n_out < 1:
+            raise ValueError(f"input of {length} samples: the network needs more than its left context of {self.left_context}")
+        if cfg.provide_initial_pose:
+            if initial is None:
+                raise ValueError("this vemg2pose model starts from the true initial pose: pass `initial` (N, out_channels)")
+            state = initial.to(x.dtype)
+        else:
+            state = x.new_zeros(n, self.out_channels)
+        feats = self.net(x)
+        steps = max(1, round(n_out / cfg.sample_hz * cfg.rollout_hz))
+        feats = F.interpolate(feats, size=steps, mode="linear", align_corners=True) if feats.shape[-1] > 1 else feats.expand(-1, -1, steps)
+        position_steps = round(cfg.num_position_steps * cfg.rollout_hz / cfg.sample_hz)
+        hidden = None
+        preds = []
+        for t in range(steps):
+            out, hidden = self.lstm(torch.cat([feats[:, :, t], state], dim=-1)[:, None], hidden)
+            o = self.head(out[:, 0]) * cfg.scale
+            if cfg.num_position_steps:
+                pos, vel = o.split(self.out_channels, dim=-1)
+                state = pos if t < position_steps else state + vel
+            else:
+                state = state + o if cfg.predict_vel else o
+            preds.append(state)
+        y = torch.stack(preds, dim=-1)
+        return F.interpolate(y, size=n_out, mode="linear", align_corners=True) if steps > 1 else y.expand(-1, -1, n_out)
+
+
+__all__ = ["StatefulConfig", "StatefulPose"]
