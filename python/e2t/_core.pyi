@@ -243,10 +243,31 @@ class TrackStepper:
         act_next in place and returns ``(status, iterations)``."""
     def reset(self) -> None:
         """Drops the warm start."""
+    def set_weights(self, weights: Sequence[float]) -> None:
+        """Per-joint weights of the force fit (nv values, finite, >= 0; empty: all 1)."""
+    @property
+    def weights(self) -> list[float]: ...
     @property
     def nu(self) -> int: ...
 
 # --- track (end)
+
+# --- condition (begin)
+__all__ += ["hampel", "lowpass_zero_phase", "lowpass_gain", "white_noise_std"]
+
+def hampel(x: _F, half: int, threshold: float, floor: float = 0.0) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint64]]:
+    """Hampel outlier rejection of a (frames, channels) run: ``(cleaned copy, replaced per channel)``."""
+
+def lowpass_zero_phase(x: _F, cutoff_hz: float, rate_hz: float, order: int = 4) -> npt.NDArray[np.float64]:
+    """Zero-phase Butterworth low-pass of a (frames, channels) run (odd-reflected ends, steady start)."""
+
+def lowpass_gain(freqs: Sequence[float], cutoff_hz: float, rate_hz: float, order: int = 4) -> npt.NDArray[np.float64]:
+    """The zero-phase response of `lowpass_zero_phase` at each frequency (Hz)."""
+
+def white_noise_std(x: _F) -> npt.NDArray[np.float64]:
+    """Per channel, the std of white noise on a (frames, channels) run, from second differences."""
+
+# --- condition (end)
 
 # --- window (begin)
 __all__ += ["runs_of", "window_index"]

@@ -23,9 +23,10 @@ activations, the 500 Hz joint trajectory and the initial state (see `write_sessi
 from __future__ import annotations
 
 import csv
+import json
 import os
 import time as _time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -116,10 +117,13 @@ class _Target:
 
     Each joint is a sum of a few sinusoids (0.1-1.0 Hz); PIP flexion follows the
     finger's MCP flexion and DIP follows PIP, as in a real hand (MyoHand's extrinsic
-    finger muscles cannot move DIP independently of PIP). Wrist joints stay at 0.
+    finger muscles cannot move DIP independently of PIP). Wrist joints stay at 0 unless
+    `moving_wrist`: then they move too (at half the fingers' relative amplitude), driven
+    by their own muscles like every other joint, as a real wrist does while emg2pose
+    records no wrist angle.
     """
 
-    def __init__(self, model, rng: np.random.Generator, margin: float = 0.15, k: int = 4):
+    def __init__(self, model, rng: np.random.Generator, margin: float = 0.15, k: int = 4, moving_wrist: bool = False):
         nq = model.nq
         lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
         self.f = 2 * np.pi * rng.uniform(0.1, 1.0, (nq, k))
@@ -129,8 +133,12 @@ class _Target:
         self.mid = (lo + hi) / 2
         self.amp = (0.5 - margin) * (hi - lo)
         wrist = [model.joint(n).qposadr[0] for n in ("pro_sup_r", "deviation_r", "flexion_r")]
-        self.mid[wrist] = 0.0
-        self.amp[wrist] = 0.0
+        if moving_wrist:
+            self.mid[wrist] = np.clip(0.0, lo[wrist] + margin, hi[wrist] - margin)
+            self.amp[wrist] = 0.5 * np.minimum(self.mid[wrist] - lo[wrist], hi[wrist] - self.mid[wrist])
+        else:
+            self.mid[wrist] = 0.0
+            self.amp[wrist] = 0.0
         self.chains = []
         for n in (2, 3, 4, 5):
             mcp, pip, dip = (model.joint(f"{j}{n}_flexion_r").qposadr[0] for j in ("mcp", "pm", "md"))
@@ -150,7 +158,7 @@ class _Target:
         return q, qd, qdd
 
 
-def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: float = 30.0, every: int = 5, reg: float = 1e-4) -> dict:
+def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: float = 30.0, every: int = 5, reg: float = 1e-4, moving_wrist: bool = False) -> dict:
     """Forward-simulate MyoHand for `n_steps` model steps under feedback muscle control.
 
     Every `every` steps: joint forces by inverse dynamics for a desired acceleration
@@ -168,7 +176,7 @@ def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: f
     d, probe = mujoco.MjData(model), mujoco.MjData(model)
     nu, nv = model.nu, model.nv
     dt = model.opt.timestep
-    target = _Target(model, rng)
+    target = _Target(model, rng, moving_wrist=moving_wrist)
     q0, v0, _ = target(0.0)
     d.qpos[:], d.qvel[:] = q0, v0
     d.act[:] = 0.05
@@ -259,31 +267,152 @@ def _ik_failures(rng: np.random.Generator, n: int) -> np.ndarray:
     return fail
 
 
-def make_session(plan: SessionPlan, joint_map: JointMap | None = None) -> dict:
-    """Simulate one session: the 2 kHz file contents and the 500 Hz ground truth."""
+@dataclass(frozen=True)
+class Measurement:
+    """How the written joint angles depart from the hand's true motion, the way measured
+    data does (motion capture, then inverse kinematics). All off by default (clean data).
+    The ground truth beside the dataset is always the clean motion.
+
+    - `noise_deg`: iid Gaussian noise on every 2 kHz sample (degrees, std).
+    - `capture_noise_deg` at `capture_hz`: noise drawn at a motion-capture rate and
+      interpolated (cubic) to 2 kHz, so band-limited to about `capture_hz / 2`.
+    - `spikes` single-sample outliers of `spike_deg` (random joint, sign, time).
+    - `past_range_joint`: this emg2pose joint's reference is pushed `past_range_deg` beyond
+      MyoHand's range for `past_range_seconds` in the middle of the session (a smooth
+      bump), as IK does when the person's hand bends further than MyoHand's.
+    - `ik_gap_seconds`: an extra IK-failure gap (all 20 angles exactly 0) of this length
+      in the middle of the session.
+    - `clock_jitter_ms`: Gaussian jitter (std) on the time column (samples stay uniform).
+    - `dropped_ms`: a run of samples of this length is missing from the file at 40% of
+      the session (a hole in the time column, as a wireless band that loses packets).
+    """
+
+    noise_deg: float = 0.0
+    capture_noise_deg: float = 0.0
+    capture_hz: float = 60.0
+    spikes: int = 0
+    spike_deg: float = 10.0
+    past_range_joint: str | None = None
+    past_range_deg: float = 25.0
+    past_range_seconds: float = 2.0
+    ik_gap_seconds: float = 0.0
+    clock_jitter_ms: float = 0.0
+    dropped_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        for k in ("noise_deg", "capture_noise_deg", "spike_deg", "past_range_deg", "past_range_seconds", "ik_gap_seconds", "clock_jitter_ms", "dropped_ms"):
+            v = getattr(self, k)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"measurement: {k} must be finite and >= 0, got {v!r}")
+        if self.spikes < 0:
+            raise ValueError(f"measurement: spikes must be >= 0, got {self.spikes!r}")
+        if not self.capture_hz > 0:
+            raise ValueError(f"measurement: capture_hz must be > 0, got {self.capture_hz!r}")
+        if self.past_range_joint is not None and self.past_range_joint not in JOINT_NAMES:
+            raise ValueError(f"measurement: past_range_joint must be one of {JOINT_NAMES}, got {self.past_range_joint!r}")
+        if self.clock_jitter_ms >= 0.25:
+            raise ValueError("measurement: clock_jitter_ms must stay below a quarter sample (0.25 ms) so time stays monotonic")
+
+    @property
+    def clean(self) -> bool:
+        return self == Measurement()
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _measure(m: Measurement, angles: np.ndarray, fail: np.ndarray, time: np.ndarray, jm: JointMap, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Apply the measurement model to clean 2 kHz emg2pose angles (float64, IK failures
+    not yet applied). Returns angles, IK-failure mask and time (samples dropped) and a
+    record of what was done."""
+    n = len(angles)
+    x = angles.copy()
+    info: dict = {}
+    if m.noise_deg > 0:
+        x += np.radians(m.noise_deg) * rng.standard_normal(x.shape)
+    if m.capture_noise_deg > 0:
+        from scipy.interpolate import CubicSpline
+
+        tc = np.arange(0.0, n / SAMPLE_RATE + 2.0 / m.capture_hz, 1.0 / m.capture_hz)
+        z = np.radians(m.capture_noise_deg) * rng.standard_normal((len(tc), x.shape[1]))
+        x += CubicSpline(tc, z, axis=0)(np.arange(n) / SAMPLE_RATE)
+    if m.past_range_joint is not None:
+        model = load_model()
+        j = JOINT_NAMES.index(m.past_range_joint)
+        qidx = jm.qpos_index(model)
+        lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+        # a smooth bump in MyoHand coordinates that takes the joint past its upper limit
+        q = jm.to_myohand(x)
+        c, half = n // 2, int(m.past_range_seconds * SAMPLE_RATE / 2)
+        k = np.arange(n)
+        w = np.clip(1 - np.abs(k - c) / max(half, 1), 0, 1)
+        w = np.sin(np.pi / 2 * w) ** 2
+        top = hi[qidx[j]] + np.radians(m.past_range_deg)
+        q[:, j] = (1 - w) * q[:, j] + w * np.maximum(q[:, j], top)
+        x = jm.to_emg2pose(q)
+        info["past_range"] = {"joint": m.past_range_joint, "samples": [int(c - half), int(c + half)], "limit": float(hi[qidx[j]])}
+    if m.spikes > 0:
+        idx = rng.choice(np.arange(int(0.2 * SAMPLE_RATE), n - int(0.2 * SAMPLE_RATE)), size=m.spikes, replace=False)
+        joint = rng.integers(0, x.shape[1], m.spikes)
+        x[idx, joint] += np.radians(m.spike_deg) * rng.choice([-1.0, 1.0], m.spikes)
+        info["spikes"] = {"samples": np.sort(idx).tolist()}
+    fail = fail.copy()
+    if m.ik_gap_seconds > 0:
+        g = int(m.ik_gap_seconds * SAMPLE_RATE)
+        g0 = max(0, n // 2 - g // 2 + int(0.1 * n))
+        fail[g0 : g0 + g] = True
+        info["ik_gap"] = [g0, g0 + g]
+    x[fail] = 0.0
+    t = time.copy()
+    if m.clock_jitter_ms > 0:
+        t += 1e-3 * m.clock_jitter_ms * rng.standard_normal(n)
+    keep = np.ones(n, dtype=bool)
+    if m.dropped_ms > 0:
+        d = max(1, int(round(m.dropped_ms * 1e-3 * SAMPLE_RATE)))
+        d0 = int(0.4 * n)
+        keep[d0 : d0 + d] = False
+        info["dropped"] = [d0, d0 + d]
+    return x[keep], fail[keep], t[keep], info | {"kept": keep}
+
+
+def make_session(plan: SessionPlan, joint_map: JointMap | None = None, *, measurement: Measurement | None = None, moving_wrist: bool = False) -> dict:
+    """Simulate one session: the 2 kHz file contents and the 500 Hz ground truth.
+    `measurement` perturbs the written angles (and time); the truth stays clean.
+    `moving_wrist`: the wrist moves under its own muscles (its angles are not written,
+    as emg2pose records none)."""
     model = load_model()
     jm = joint_map or JointMap.default()
+    m = measurement or Measurement()
     rng = np.random.default_rng(plan.seed)
     dt = model.opt.timestep
     n_src = int(round(plan.seconds * SAMPLE_RATE))
     ratio = int(round(dt * SAMPLE_RATE))  # 2 kHz samples per model step (4)
     n_steps = (n_src - 1) // ratio + 2
-    sim = simulate(n_steps, rng)
+    sim = simulate(n_steps, rng, moving_wrist=moving_wrist)
     t_model = np.arange(n_steps) * dt
     t_src = np.arange(n_src) / SAMPLE_RATE
     qidx = jm.qpos_index(model)
     q2k = hermite(t_model, sim["qpos"][:, qidx], sim["qvel"][:, qidx], t_src)
-    angles = jm.to_emg2pose(q2k).astype(np.float32)
     fail = _ik_failures(rng, n_src)
-    angles[fail] = 0.0
     act2k = np.stack([np.interp(t_src, t_model, a) for a in sim["act"].T], axis=1)
     envelope = 0.02 + act2k @ user_mixing(plan.user, model.nu).T
     emg = (envelope * _bandlimited_noise(rng, n_src, EMG_CHANNELS)).astype(np.float32)
+    time = plan.start + t_src
+    if m.clean:
+        angles = jm.to_emg2pose(q2k).astype(np.float32)
+        angles[fail] = 0.0
+        info: dict = {}
+    else:
+        mrng = np.random.default_rng([plan.seed, 1])  # the clean data stays the same
+        a64, fail, time, info = _measure(m, jm.to_emg2pose(q2k), fail, time, jm, mrng)
+        angles = a64.astype(np.float32)
+        emg = emg[info.pop("kept")]
     return {
-        "time": plan.start + t_src,
+        "time": time,
         "joint_angles": angles,
         "emg": emg,
         "ik_failure": fail,
+        "measurement": {"model": m.to_dict(), "moving_wrist": moving_wrist, **info},
         "truth": {
             "time": plan.start + t_model,
             "ctrl": sim["ctrl"],
@@ -339,6 +468,7 @@ def write_truth(path: Path, data: dict) -> None:
         qvel=t["qvel"],
         joint_angles=t["joint_angles"],
         ik_failure=data["ik_failure"],
+        measurement=np.array(json.dumps(data.get("measurement", {}))),
         qpos_names=np.array([model.joint(i).name for i in range(model.njnt)]),
         muscle_names=np.array([model.actuator(i).name for i in range(model.nu)]),
         joint_names=np.array(JOINT_NAMES),
@@ -352,8 +482,12 @@ METADATA_COLUMNS = (
 )  # fmt: skip
 
 
-def synthesize(out: str | os.PathLike, sessions: int = 6, seconds: float = 10.0, seed: int = 0, progress: bool = True) -> list[SessionPlan]:
-    """Write a synthetic emg2pose-format dataset (and its ground truth) to `out`."""
+def synthesize(
+    out: str | os.PathLike, sessions: int = 6, seconds: float = 10.0, seed: int = 0, progress: bool = True,
+    *, measurement: Measurement | None = None, moving_wrist: bool = False,
+) -> list[SessionPlan]:
+    """Write a synthetic emg2pose-format dataset (and its clean ground truth) to `out`;
+    `measurement` and `moving_wrist` as in `make_session`."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -361,7 +495,7 @@ def synthesize(out: str | os.PathLike, sessions: int = 6, seconds: float = 10.0,
     plans = plan_dataset(sessions, seconds, seed)
     rows = []
     for plan in tqdm(plans, desc="synth", unit="session", disable=not progress):
-        data = make_session(plan)
+        data = make_session(plan, measurement=measurement, moving_wrist=moving_wrist)
         write_session(out / f"{plan.filename}.hdf5", plan, data)
         write_truth(out / GROUND_TRUTH / f"{plan.filename}.npz", data)
         rows.append(

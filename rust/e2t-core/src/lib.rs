@@ -1,5 +1,6 @@
 //! e2t-core: the numeric inner loops of e2t, in plain Rust (no Python).
 //!
+//! - [`condition`]: outlier rejection and zero-phase low-pass of a measured reference, per run.
 //! - [`resample`]: anti-aliased, linear-phase rational resampling, streaming in blocks.
 //! - [`muscle`]: MuJoCo's muscle gain, bias and activation dynamics, vectorised.
 //! - [`boxqp`]: projected-Newton box-constrained QP (Tassa, Mansard, Todorov 2014).
@@ -10,6 +11,7 @@
 
 pub mod blosc;
 pub mod boxqp;
+pub mod condition;
 pub mod muscle;
 pub mod resample;
 pub mod tendon;

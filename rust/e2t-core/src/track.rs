@@ -22,6 +22,11 @@
 //!
 //! `effort > 0` makes the minimiser unique (39 muscles, 23 joints): among the fits, the
 //! least total squared activation.
+//!
+//! Per-joint weights (`set_weights`, default all 1) turn the fit into
+//! `sum_j w_j (AM (gain * a + bias) - qfrc)_j^2`: a joint whose reference cannot be
+//! followed (held at its range limit by MuJoCo's constraint) is given a small weight so
+//! that the muscles shared with other joints are not spent fighting the constraint.
 
 #![allow(clippy::needless_range_loop)] // index arithmetic over muscles and joints reads best as indices
 
@@ -57,6 +62,8 @@ pub struct TrackStepper {
     q: Vec<f64>,
     lb: Vec<f64>,
     ub: Vec<f64>,
+    /// Per-joint weights of the force fit (empty: all 1).
+    weights: Vec<f64>,
 }
 
 /// Tolerance of the activation inversion, absolute on the activation.
@@ -92,11 +99,28 @@ impl TrackStepper {
             q: vec![0.0; nu],
             lb: vec![0.0; nu],
             ub: vec![0.0; nu],
+            weights: Vec::new(),
         })
     }
 
     pub fn nu(&self) -> usize {
         self.params.nu()
+    }
+
+    /// Per-joint weights of the force fit, each finite and >= 0 (an empty slice: all 1).
+    /// They stay until set again; the length must be nv at the next solve.
+    pub fn set_weights(&mut self, weights: &[f64]) -> Result<(), TendonError> {
+        if let Some(w) = weights.iter().find(|w| !(w.is_finite() && **w >= 0.0)) {
+            return err(format!("weights must be finite and >= 0, got {w}"));
+        }
+        self.weights.clear();
+        self.weights.extend_from_slice(weights);
+        Ok(())
+    }
+
+    /// The per-joint weights (empty: all 1).
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
     }
 
     /// Drops the warm start.
@@ -113,6 +137,12 @@ impl TrackStepper {
     ) -> Result<(), TendonError> {
         let nu = self.nu();
         let nv = qfrc.len();
+        if !self.weights.is_empty() && self.weights.len() != nv {
+            return err(format!(
+                "weights have {} entries, expected nv = {nv}",
+                self.weights.len()
+            ));
+        }
         if moment.len() != nu * nv {
             return err(format!(
                 "moment has {} entries, expected nu * nv = {nu} * {nv}",
@@ -164,12 +194,20 @@ impl TrackStepper {
         self.q.fill(0.0);
         for j in 0..nv {
             let row = &self.b[j * nu..(j + 1) * nu];
+            let wj = if self.weights.is_empty() {
+                1.0
+            } else {
+                self.weights[j]
+            };
+            if wj == 0.0 {
+                continue;
+            }
             let rj = self.r[j];
             for &i1 in &self.nz[j] {
-                let b1 = row[i1];
-                self.q[i1] -= 2.0 * b1 * rj;
+                let b1 = 2.0 * wj * row[i1];
+                self.q[i1] -= b1 * rj;
                 for &i2 in &self.nz[j] {
-                    self.p[i1 * nu + i2] += 2.0 * b1 * row[i2];
+                    self.p[i1 * nu + i2] += b1 * row[i2];
                 }
             }
         }
@@ -489,6 +527,36 @@ mod tests {
         )
         .unwrap();
         TrackStepper::new(params, 0.002, solver, effort).unwrap()
+    }
+
+    /// Weights are the fit of rows scaled by their square roots: forming the problem with
+    /// weights equals forming it with each joint's moments and force scaled by sqrt(w).
+    #[test]
+    fn weights_scale_the_rows_of_the_fit() {
+        let (nu, nv) = (6, 3);
+        let moment: Vec<f64> = (0..nu * nv)
+            .map(|k| 0.01 * (((k * 7919) % 13) as f64 - 6.0))
+            .collect();
+        let length = vec![0.25; nu];
+        let velocity = vec![0.1; nu];
+        let qfrc = vec![0.3, -0.2, 0.5];
+        let w = [1.0, 0.0, 0.25];
+        let mut a = stepper(nu, 1e-3, Solver::Newton);
+        a.set_weights(&w).unwrap();
+        a.form(&qfrc, &moment, &length, &velocity);
+        let mut b = stepper(nu, 1e-3, Solver::Newton);
+        let scaled_m: Vec<f64> = (0..nu * nv).map(|k| moment[k] * w[k % nv].sqrt()).collect();
+        let scaled_f: Vec<f64> = (0..nv).map(|j| qfrc[j] * w[j].sqrt()).collect();
+        b.form(&scaled_f, &scaled_m, &length, &velocity);
+        for (x, y) in a.p.iter().zip(&b.p).chain(a.q.iter().zip(&b.q)) {
+            assert!((x - y).abs() < 1e-12 * (1.0 + y.abs()), "{x} vs {y}");
+        }
+        assert!(a.set_weights(&[1.0, -1.0, 1.0]).is_err());
+        a.set_weights(&[1.0, 1.0]).unwrap();
+        let (mut c, mut n) = (vec![0.0; nu], vec![0.0; nu]);
+        assert!(a
+            .step(&qfrc, &moment, &length, &velocity, &[0.3; 6], &mut c, &mut n)
+            .is_err());
     }
 
     /// A reachable force is met exactly: the activations that make it are found, and the

@@ -180,6 +180,18 @@ impl PyTrackStepper {
         self.inner.reset();
     }
 
+    /// Per-joint weights of the force fit (nv values, finite, >= 0; empty: all 1).
+    fn set_weights(&mut self, weights: Vec<f64>) -> PyResult<()> {
+        self.inner
+            .set_weights(&weights)
+            .map_err(|e| value_error(e.0))
+    }
+
+    #[getter]
+    fn weights(&self) -> Vec<f64> {
+        self.inner.weights().to_vec()
+    }
+
     #[getter]
     fn nu(&self) -> usize {
         self.inner.nu()
