@@ -1,17 +1,21 @@
 """The MyoHand model (from myo-sim) and the emg2pose <-> MyoHand joint mapping.
 
 The model is loaded once per process (`load_model`) and copied from there. The joint
-mapping is data (`data/joint_map.json`): per emg2pose joint, the MyoHand joint name, a
-sign and an offset, with ``q_myohand = sign * q_emg2pose + offset``.
+mapping is data (`data/joint_map.json`, calibrated by `e2t calibrate-joints`, see
+docs/joint-map.md): per emg2pose joint, the MyoHand joint name, its coefficients and an
+offset, with ``q_myohand = A q_emg2pose + b``.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
+import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -52,48 +56,180 @@ def model_versions() -> dict[str, str]:
     return {"mujoco": mujoco.__version__, "myo_sim": myo_sim.__version__, "model": "myohand"}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JointMap:
-    """emg2pose joint order -> MyoHand qpos, as data."""
+    """emg2pose joint order -> MyoHand qpos, as data: ``q_myohand = A q_emg2pose + b``.
+
+    `A` is 20 x 20 and block-structured (a joint's MyoHand value depends on its own
+    emg2pose angle and, where the map says so, on others of the same digit, e.g. the
+    thumb's two CMC angles). `to_emg2pose` is the exact inverse. `name` says where the
+    map came from (``calibrated``, ``identity`` or a file); `calibration` holds the
+    provenance and residuals of a calibrated map (see docs/joint-map.md)."""
 
     emg2pose: tuple[str, ...]
     myohand: tuple[str, ...]
-    sign: np.ndarray  # (20,)
-    offset: np.ndarray  # (20,)
+    A: np.ndarray  # (20, 20)
+    b: np.ndarray  # (20,)
     held_at_zero: tuple[str, ...]
+    name: str = "custom"
+    calibration: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self):
+        A = np.array(self.A, dtype=np.float64)
+        b = np.array(self.b, dtype=np.float64)
+        if A.shape != (20, 20) or b.shape != (20,):
+            raise ValueError(f"joint map: A must be 20 x 20 and b of length 20, got {A.shape} and {b.shape}")
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+            raise ValueError("joint map: A and b must be finite")
+        cond = np.linalg.cond(A)
+        if not np.isfinite(cond) or cond > 1e8:
+            raise ValueError(f"joint map: A must be invertible (condition number {cond:.3g})")
+        A.setflags(write=False)
+        b.setflags(write=False)
+        inv = np.linalg.inv(A)
+        inv.setflags(write=False)
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "b", b)
+        object.__setattr__(self, "_inv", inv)
+
+    # -- construction ------------------------------------------------------
 
     @classmethod
     def default(cls) -> JointMap:
+        """The shipped map: the calibrated one (`data/joint_map.json`)."""
         return _default_map()
 
     @classmethod
+    def identity(cls) -> JointMap:
+        """By name, sign +1, offset 0: what the paper's public code does."""
+        base = _default_map()
+        return cls(base.emg2pose, base.myohand, np.eye(20), np.zeros(20), base.held_at_zero, name="identity")
+
+    @classmethod
+    def named(cls, spec: str | os.PathLike | JointMap | None) -> JointMap:
+        """``calibrated`` (the default), ``identity``, or a joint-map JSON file."""
+        if isinstance(spec, JointMap):
+            return spec
+        if spec is None or str(spec) in ("calibrated", "default"):
+            return _default_map()
+        if str(spec) == "identity":
+            return cls.identity()
+        return cls.from_file(spec)
+
+    def record(self) -> dict:
+        """What a conversion stores of the map: its name and content digest."""
+        return {"name": self.name, "digest": self.digest()}
+
+    @classmethod
+    def from_record(cls, record: dict) -> JointMap:
+        """The map a `record` names, checked against its digest."""
+        from e2t.errors import E2TError
+
+        jm = cls.named(record["name"])
+        if jm.digest() != record["digest"]:
+            raise E2TError(f"joint map {record['name']!r}: its content (digest {jm.digest()}) is not the one recorded ({record['digest']})")
+        return jm
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> JointMap:
+        from e2t.errors import E2TError
+
+        p = Path(path)
+        try:
+            doc = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise E2TError(f"{p}: no such joint-map file (use 'calibrated', 'identity' or a JSON file)") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise E2TError(f"{p}: not a readable joint-map JSON file ({e})") from None
+        try:
+            jm = cls.from_dict(doc)
+        except (ValueError, KeyError, TypeError) as e:
+            raise E2TError(f"{p}: not a joint map: {e}") from None
+        if jm.name in ("custom", "calibrated", "identity"):
+            object.__setattr__(jm, "name", str(p.resolve()))
+        return jm
+
+    @classmethod
     def from_dict(cls, doc: dict) -> JointMap:
+        """From `to_dict`'s form (per joint ``coefficients`` {emg2pose joint: a} and
+        ``offset``), or the older form (per joint ``sign`` and ``offset``)."""
+        if not isinstance(doc, dict) or not isinstance(doc.get("joints"), list):
+            raise ValueError("a joint map is a JSON object with a 'joints' list")
         rows = doc["joints"]
         names = tuple(r["emg2pose"] for r in rows)
         if names != JOINT_NAMES:
             raise ValueError(f"joint map must list the 20 emg2pose joints in order {JOINT_NAMES}, got {names}")
-        sign = np.array([float(r.get("sign", 1.0)) for r in rows])
-        if np.any(sign == 0):
-            raise ValueError("joint map: sign must be non-zero")
+        col = {n: i for i, n in enumerate(JOINT_NAMES)}
+        A = np.zeros((20, 20))
+        for i, r in enumerate(rows):
+            if "coefficients" in r:
+                for n, a in r["coefficients"].items():
+                    if n not in col:
+                        raise ValueError(f"joint map: {names[i]}: unknown emg2pose joint {n!r} in coefficients")
+                    A[i, col[n]] = float(a)
+            else:
+                A[i, i] = float(r.get("sign", 1.0))
+            if A[i, i] == 0:
+                raise ValueError(f"joint map: {names[i]}: its own coefficient (sign) must be non-zero")
         return cls(
             emg2pose=names,
             myohand=tuple(r["myohand"] for r in rows),
-            sign=sign,
-            offset=np.array([float(r.get("offset", 0.0)) for r in rows]),
+            A=A,
+            b=np.array([float(r.get("offset", 0.0)) for r in rows]),
             held_at_zero=tuple(doc.get("held_at_zero", ())),
+            name=str(doc.get("name", "custom")),
+            calibration=dict(doc.get("calibration", {})),
         )
 
-    def to_dict(self) -> dict:
-        return {
-            "joints": [
-                {"emg2pose": e, "myohand": m, "sign": float(s), "offset": float(o)}
-                for e, m, s, o in zip(self.emg2pose, self.myohand, self.sign, self.offset)
-            ],
-            "held_at_zero": list(self.held_at_zero),
-        }
+    def to_dict(self, provenance: bool = True) -> dict:
+        """The JSON form; ``provenance=False`` leaves out `calibration` (the numbers only)."""
+        doc: dict = {"name": self.name}
+        doc["joints"] = [
+            {
+                "emg2pose": e,
+                "myohand": m,
+                "coefficients": {JOINT_NAMES[j]: float(self.A[i, j]) for j in np.flatnonzero(self.A[i])},
+                "offset": float(self.b[i]),
+            }
+            for i, (e, m) in enumerate(zip(self.emg2pose, self.myohand))
+        ]
+        doc["held_at_zero"] = list(self.held_at_zero)
+        if provenance and self.calibration:
+            doc["calibration"] = self.calibration
+        return doc
+
+    def digest(self) -> str:
+        """sha256 (16 hex digits) of the map's numbers and names (not its provenance):
+        what decides a conversion's result."""
+        doc = {"emg2pose": list(self.emg2pose), "myohand": list(self.myohand), "A": self.A.tolist(), "b": self.b.tolist(), "held_at_zero": list(self.held_at_zero)}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, JointMap) and self.digest() == other.digest()
+
+    def __hash__(self) -> int:
+        return hash(self.digest())
+
+    # -- use ---------------------------------------------------------------
+
+    @property
+    def sign(self) -> np.ndarray:
+        """The diagonal of A (the per-joint sign and scale)."""
+        return np.diag(self.A).copy()
+
+    @property
+    def offset(self) -> np.ndarray:
+        return self.b.copy()
 
     def qpos_index(self, model) -> np.ndarray:
         """qpos address of each mapped MyoHand joint (by name, never by position)."""
+        return self._qpos_index(model, "jnt_qposadr")
+
+    def joint_ids(self, model) -> np.ndarray:
+        """MuJoCo joint id of each mapped MyoHand joint."""
+        return self._qpos_index(model, None)
+
+    def _qpos_index(self, model, attr: str | None) -> np.ndarray:
         import mujoco
 
         idx = []
@@ -104,16 +240,28 @@ class JointMap:
             jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
             if jid < 0:
                 raise ValueError(f"joint map: MyoHand has no joint named {name!r}")
-            idx.append(model.jnt_qposadr[jid])
+            idx.append(jid if attr is None else getattr(model, attr)[jid])
         return np.asarray(idx, dtype=np.intp)
 
     def to_myohand(self, angles: np.ndarray) -> np.ndarray:
         """(..., 20) emg2pose angles -> (..., 20) MyoHand joint values (same order)."""
-        return np.asarray(angles, dtype=np.float64) * self.sign + self.offset
+        return np.asarray(angles, dtype=np.float64) @ self.A.T + self.b
 
     def to_emg2pose(self, q: np.ndarray) -> np.ndarray:
-        """(..., 20) MyoHand joint values (mapped order) -> emg2pose angles."""
-        return (np.asarray(q, dtype=np.float64) - self.offset) / self.sign
+        """(..., 20) MyoHand joint values (mapped order) -> emg2pose angles (the exact inverse)."""
+        return (np.asarray(q, dtype=np.float64) - self.b) @ self._inv.T
+
+    def out_of_range(self, angles: np.ndarray, ranges: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        """(..., 20) emg2pose angles and (20, 2) MyoHand ranges (mapped order) -> (20,)
+        share of the frames whose mapped value lies more than `tol` outside the range.
+        Frames with a non-finite angle are not counted."""
+        q = self.to_myohand(np.asarray(angles, dtype=np.float64).reshape(-1, 20))
+        ok = np.all(np.isfinite(q), axis=1)
+        q = q[ok]
+        if len(q) == 0:
+            return np.zeros(20)
+        r = np.asarray(ranges, dtype=np.float64)
+        return np.mean((q < r[:, 0] - tol) | (q > r[:, 1] + tol), axis=0)
 
 
 @functools.cache

@@ -1,0 +1,497 @@
+"""Calibrating the emg2pose -> MyoHand joint map from the two hand models' geometry.
+
+Both hands are put through poses and compared where their bones point, each in its own
+palm frame: UmeTrack's (emg2pose's hand model, `e2t.umetrack`, e2t's own forward
+kinematics) and MyoHand's (MuJoCo, `MyoHandKinematics`). The map
+``q_myohand = A q_emg2pose + b`` is fitted so that the bone directions agree:
+
+- Poses are drawn uniformly within MyoHand's joint ranges (what the tendon loop can
+  use: it clips to them); the fit uses those whose emg2pose angles (through the map)
+  also lie within UmeTrack's joint limits, so both models are within their ranges.
+- The palm frames are registered first (the wrist and the four MCP centres, rigid in
+  both palms; UmeTrack's generic hand is a left hand and is mirrored, as UmeTrack itself
+  does for the other hand), then that rotation is refined together with the map.
+- A is block structured: per joint a scale (its sign), and for the thumb's two CMC
+  joints a full 2 x 2 block (``structure="thumb-cmc"``, default), or a full 4 x 4 block
+  per digit (``structure="digit"``), or only the diagonal (``"diagonal"``). b is an
+  offset per joint. Each digit is fitted from every sign pattern (and, for the CMC
+  block, the swapped pairing too) and the best is kept: the losing patterns' errors
+  are the evidence for the signs.
+- Reported per digit: the bone-direction error (deg, median / 90th percentile / max
+  over poses and the digit's three bones) of the identity map, of the fit, and the
+  per-pose floor (for each pose, the MyoHand pose within its ranges closest to the
+  UmeTrack one: what no map, however complex, can beat, since the two models' bones
+  and joint axes differ).
+
+The result is a joint map (`e2t.myohand.JointMap`) whose ``calibration`` records how it
+was obtained; `e2t calibrate-joints --emg2pose PATH -o FILE` writes it.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from e2t.myohand import JOINT_NAMES, JointMap, load_model, model_versions
+from e2t.umetrack import BONES, DIGITS, HAND_MODEL_RELPATH, HandModel, load_hand_model, segment_directions
+
+TIP_SITES: tuple[str, ...] = ("THtip", "IFtip", "MFtip", "RFtip", "LFtip")
+PALM_BODY = "capitate"  # the metacarpals 2-5 are welded to it
+WRIST_BODY = "lunate"  # carries the wrist's deviation and flexion joints
+STRUCTURES: tuple[str, ...] = ("diagonal", "thumb-cmc", "digit")
+DEFAULT_STRUCTURE = "thumb-cmc"
+
+Points = Callable[[np.ndarray], np.ndarray]
+"""(N, 20) joint values -> (N, 5, 4, 3) chain points per digit in the palm frame."""
+
+
+# ---------------------------------------------------------------------------
+# MyoHand's bones, from MuJoCo
+
+
+class MyoHandKinematics:
+    """MyoHand's digit chains in its palm frame (the capitate's body frame), from
+    MuJoCo's own kinematics (`mj_kinematics`), the wrist held at zero.
+
+    Per digit the points are the origins of the bodies its joints move (MyoHand's joints
+    sit at their bodies' origins) and its fingertip site: thumb ``[firstmc,
+    proximal_thumb, distal_thumb, THtip]``, fingers ``[proxph, midph, distph, tip]``."""
+
+    def __init__(self, joint_map: JointMap | None = None):
+        import mujoco
+
+        self.mj = mujoco
+        self.jm = joint_map or JointMap.default()
+        self.model = copy.copy(load_model("right"))
+        m = self.model
+        self.data = mujoco.MjData(m)
+        jid = self.jm.joint_ids(m)
+        self.qidx = m.jnt_qposadr[jid]
+        self.ranges = m.jnt_range[jid].copy()
+        body = m.jnt_bodyid[jid]
+        self.bodies = []
+        for d in range(5):
+            b = body[4 * d : 4 * d + 4]
+            if b[0] != b[1] or len({int(b[1]), int(b[2]), int(b[3])}) != 3:
+                raise ValueError(f"MyoHand digit {DIGITS[d]}: expected joints 1-2 on one body and 3, 4 on the next two, got bodies {b.tolist()}")
+            self.bodies.append([int(b[0]), int(b[2]), int(b[3])])
+        self.bodies = np.array(self.bodies)
+        name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
+        self.tips = np.array([name(mujoco.mjtObj.mjOBJ_SITE, f"{s}_r") for s in TIP_SITES])
+        self.palm = name(mujoco.mjtObj.mjOBJ_BODY, f"{PALM_BODY}_r")
+        self.wrist = name(mujoco.mjtObj.mjOBJ_BODY, f"{WRIST_BODY}_r")
+        if min(self.tips.min(), self.palm, self.wrist) < 0:
+            raise ValueError("MyoHand: fingertip sites, palm or wrist body not found")
+
+    def _pose(self, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        d = self.data
+        d.qpos[:] = 0.0
+        if q is not None:
+            d.qpos[self.qidx] = q
+        self.mj.mj_kinematics(self.model, d)
+        return d.xpos[self.palm].copy(), d.xmat[self.palm].reshape(3, 3).copy()
+
+    def points(self, q: np.ndarray) -> np.ndarray:
+        """(N, 20) MyoHand joint values (mapped order) -> (N, 5, 4, 3), palm frame."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1, 20)
+        out = np.empty((len(q), 5, 4, 3))
+        d = self.data
+        for i in range(len(q)):
+            o, r = self._pose(q[i])
+            pts = np.concatenate([d.xpos[self.bodies], d.site_xpos[self.tips][:, None]], axis=1)
+            out[i] = (pts - o) @ r
+        return out
+
+    def palm_points(self) -> np.ndarray:
+        """(5, 3): the wrist and the index..pinky MCP centres in the palm frame."""
+        o, r = self._pose(None)
+        pts = np.vstack([self.data.xpos[self.wrist], self.data.xpos[self.bodies[1:, 0]]])
+        return (pts - o) @ r
+
+
+# ---------------------------------------------------------------------------
+# the map's parametrisation
+
+
+def structure_mask(structure: str) -> np.ndarray:
+    """(20, 20) boolean: which entries of A are free."""
+    if structure not in STRUCTURES:
+        raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
+    mask = np.eye(20, dtype=bool)
+    if structure == "thumb-cmc":
+        mask[:2, :2] = True
+    elif structure == "digit":
+        for d in range(5):
+            mask[4 * d : 4 * d + 4, 4 * d : 4 * d + 4] = True
+    return mask
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Angles into [-pi, pi): an offset of 2 pi is the same rotation."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _digit_joints(d: int) -> np.ndarray:
+    return np.arange(4 * d, 4 * d + 4)
+
+
+def _angle_deg(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Angle between unit vectors (..., 3), robust at 0 and 180 degrees."""
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), np.sum(u * v, axis=-1)))
+
+
+def _summary(err: np.ndarray) -> dict:
+    """err (N, 3 bones) in degrees -> median / p90 / max over poses and bones, and per bone."""
+    return {
+        "median": round(float(np.median(err)), 3),
+        "p90": round(float(np.percentile(err, 90)), 3),
+        "max": round(float(err.max()), 3),
+        "bone_median": [round(float(x), 3) for x in np.median(err, axis=0)],
+    }
+
+
+@dataclass
+class Calibration:
+    """The fit's result: the inverse map ``q_e = C q_m + d`` (what is optimised, since
+    poses are drawn in MyoHand's space), the palm rotation (source palm -> target palm),
+    the error tables and the per-joint evidence."""
+
+    C: np.ndarray
+    d: np.ndarray
+    rotation: np.ndarray
+    structure: str
+    errors: dict = field(default_factory=dict)
+    evidence: dict = field(default_factory=dict)
+    sampling: dict = field(default_factory=dict)
+    out_of_range: dict = field(default_factory=dict)
+
+    @property
+    def A(self) -> np.ndarray:
+        return np.linalg.inv(self.C)
+
+    @property
+    def b(self) -> np.ndarray:
+        return -np.linalg.solve(self.C, self.d)
+
+    def table(self) -> str:
+        rows = [f"{'bone-direction error (deg)':<28}" + "".join(f"{d:>16}" for d in DIGITS)]
+        rows.append(f"{'median / max':<28}" + "".join(f"{'':>16}" for _ in DIGITS))
+        for key, label in (("identity", "identity map"), ("fit", f"fitted map ({self.structure})"), ("floor", "per-pose floor")):
+            if key in self.errors:
+                e = self.errors[key]
+                rows.append(f"{label:<28}" + "".join(f"{e[d]['median']:>8.2f} / {e[d]['max']:<5.1f}" for d in DIGITS))
+        return "\n".join(rows)
+
+
+class _Problem:
+    """Source (UmeTrack) and target (MyoHand) kinematics and the pose samples."""
+
+    def __init__(self, source: HandModel, target: Points, ranges: np.ndarray, target_palm: np.ndarray, limits: np.ndarray):
+        self.source = source
+        self.target = target
+        self.ranges = np.asarray(ranges, dtype=np.float64)
+        self.limits = np.asarray(limits, dtype=np.float64)
+        self.target_palm = target_palm
+
+    def source_dirs(self, qe: np.ndarray, rot: np.ndarray, digits=(0, 1, 2, 3, 4)) -> np.ndarray:
+        return self.source.bone_directions(qe, digits) @ rot.T
+
+
+def _palm_rotation(source_palm: np.ndarray, target_palm: np.ndarray) -> np.ndarray:
+    """Rotation taking the source's palm points onto the target's (centred, scaled)."""
+    from scipy.spatial.transform import Rotation
+
+    a = source_palm - source_palm.mean(0)
+    b = target_palm - target_palm.mean(0)
+    rot, _ = Rotation.align_vectors(b / np.linalg.norm(b), a / np.linalg.norm(a))
+    return rot.as_matrix()
+
+
+def _digit_params(C: np.ndarray, d: np.ndarray, mask: np.ndarray, dig: int) -> np.ndarray:
+    J = _digit_joints(dig)
+    m = mask[np.ix_(J, J)]
+    return np.concatenate([C[np.ix_(J, J)][m], d[J]])
+
+
+def _set_digit(C: np.ndarray, d: np.ndarray, mask: np.ndarray, dig: int, x: np.ndarray) -> None:
+    J = _digit_joints(dig)
+    m = mask[np.ix_(J, J)]
+    block = C[np.ix_(J, J)].copy()
+    block[m] = x[: m.sum()]
+    C[np.ix_(J, J)] = block
+    d[J] = _wrap(x[m.sum() :])
+
+
+def _starts(mask: np.ndarray, dig: int) -> list[np.ndarray]:
+    """Initial 4x4 blocks: every sign pattern of the diagonal and, where the mask frees
+    an off-diagonal pair, also the swapped pairing."""
+    J = _digit_joints(dig)
+    m = mask[np.ix_(J, J)]
+    perms = [np.eye(4)]
+    for i, j in itertools.combinations(range(4), 2):
+        if m[i, j] and m[j, i] and i + 1 == j and i == 0:  # the CMC pair (or a digit's first pair)
+            p = np.eye(4)
+            p[[i, j]] = p[[j, i]]
+            perms.append(p)
+    out = []
+    for p in perms:
+        for signs in itertools.product((1.0, -1.0), repeat=4):
+            out.append(np.diag(signs) @ p)
+    return out
+
+
+def _fit_digit(prob: _Problem, qm: np.ndarray, target_dirs: np.ndarray, rot: np.ndarray, mask: np.ndarray, dig: int, C: np.ndarray, d: np.ndarray) -> float:
+    """Least squares of one digit's block and offsets from C, d (in place); returns the
+    final cost (mean squared chord per bone)."""
+    from scipy.optimize import least_squares
+
+    def resid(x):
+        Ct, dt = C.copy(), d.copy()
+        _set_digit(Ct, dt, mask, dig, x)
+        qe = qm @ Ct.T + dt
+        return (prob.source_dirs(qe, rot, (dig,))[:, 0] - target_dirs[:, dig]).ravel()
+
+    x0 = _digit_params(C, d, mask, dig)
+    r = least_squares(resid, x0, method="lm", x_scale=1.0)
+    _set_digit(C, d, mask, dig, r.x)
+    return float(np.mean(r.fun**2) * 3)
+
+
+def fit(
+    source: HandModel,
+    target: Points,
+    ranges: np.ndarray,
+    target_palm: np.ndarray,
+    *,
+    structure: str = DEFAULT_STRUCTURE,
+    n_fit: int = 1500,
+    n_eval: int = 500,
+    n_start: int = 150,
+    seed: int = 0,
+    refine_rotation: bool = True,
+    progress: bool = False,
+) -> Calibration:
+    """Fit the map taking `source`'s angles (a right hand: mirror a left one first) to
+    `target`'s joint values, from bone directions. `ranges` (20, 2) are the target's
+    joint ranges; `target_palm` (5, 3) its wrist and MCP centres (`palm_points`)."""
+    from tqdm.auto import tqdm
+
+    mask = structure_mask(structure)
+    ranges = np.asarray(ranges, dtype=np.float64)
+    prob = _Problem(source, target, ranges, target_palm, source.limits)
+    rng = np.random.default_rng(seed)
+    lo, hi = ranges[:, 0], ranges[:, 1]
+    q_fit = lo + (hi - lo) * rng.random((n_fit, 20))
+    q_eval = lo + (hi - lo) * rng.random((n_eval, 20))
+    steps = tqdm(total=5 + 1 + 3, desc="calibrate", disable=not progress, leave=False)
+    t_fit = segment_directions(target(q_fit))
+    steps.update(1)
+    t_eval = segment_directions(target(q_eval))
+    steps.update(1)
+    rot = _palm_rotation(source.palm_points(), target_palm)
+    C, d = np.eye(20), np.zeros(20)
+    evidence: dict = {}
+    sub = slice(0, min(n_start, n_fit))
+    for dig in range(5):
+        J = _digit_joints(dig)
+        best = None
+        tried = []
+        for start in _starts(mask, dig):
+            Ct, dt = C.copy(), d.copy()
+            Ct[np.ix_(J, J)] = start
+            dt[J] = 0.0
+            Ct[np.ix_(J, J)] = np.where(mask[np.ix_(J, J)], Ct[np.ix_(J, J)], 0.0)
+            cost = _fit_digit(prob, q_fit[sub], t_fit[sub], rot, mask, dig, Ct, dt)
+            med = float(np.median(_angle_deg(prob.source_dirs(q_fit[sub] @ Ct.T + dt, rot, (dig,))[:, 0], t_fit[sub, dig])))
+            tried.append((Ct[np.ix_(J, J)].copy(), med))
+            if best is None or cost < best[0]:
+                best = (cost, Ct, dt)
+        C, d = best[1], best[2]
+        # evidence: per joint, the best median error with its coefficient's sign each way
+        for k, j in enumerate(J):
+            row = {}
+            for s, name in ((1.0, "positive"), (-1.0, "negative")):
+                meds = [med for blk, med in tried if np.sign(blk[k, np.argmax(np.abs(blk[k]))]) == s]
+                row[name] = round(min(meds), 2) if meds else None
+            evidence[JOINT_NAMES[j]] = {"median_deg_with_sign": row}
+        if dig == 0 and mask[0, 1]:
+            swapped = [abs(blk[0, 1]) > abs(blk[0, 0]) and abs(blk[1, 0]) > abs(blk[1, 1]) for blk, _ in tried]
+            keep = [med for (_, med), sw in zip(tried, swapped) if not sw]
+            swap = [med for (_, med), sw in zip(tried, swapped) if sw]
+            evidence["THUMB_CMC_pairing"] = {"by_name": round(min(keep), 2) if keep else None, "swapped": round(min(swap), 2) if swap else None}
+        steps.update(1)
+    # refit each digit on the poses inside both models' ranges (twice: the set depends on the map)
+    for _ in range(2):
+        for dig in range(5):
+            J = _digit_joints(dig)
+            qe = q_fit @ C.T + d
+            inside = np.all((qe[:, J] >= prob.limits[J, 0]) & (qe[:, J] <= prob.limits[J, 1]), axis=1)
+            if inside.sum() < 50:  # too few: use them all
+                inside[:] = True
+            _fit_digit(prob, q_fit[inside], t_fit[inside], rot, mask, dig, C, d)
+    steps.update(1)
+    if refine_rotation:
+        rot = _refine_rotation(prob, q_fit, t_fit, rot, mask, C, d)
+    steps.update(1)
+    qe_eval = q_eval @ C.T + d
+    errors = {
+        "identity": _digit_errors(prob.source_dirs(q_eval, rot), t_eval),
+        "fit": _digit_errors(prob.source_dirs(qe_eval, rot), t_eval),
+    }
+    steps.update(1)
+    errors["floor"] = _floor(prob, q_eval, prob.source_dirs(qe_eval, rot))
+    steps.update(1)
+    steps.close()
+    inside = np.mean((qe_eval >= prob.limits[:, 0]) & (qe_eval <= prob.limits[:, 1]), axis=0)
+    sampling = {
+        "poses": "uniform within MyoHand's joint ranges (wrist at 0), numpy default_rng",
+        "seed": seed,
+        "n_fit": n_fit,
+        "n_eval": n_eval,
+        "n_start": min(n_start, n_fit),
+        "fit_poses": "those of the n_fit whose mapped emg2pose angles lie within UmeTrack's joint limits, per digit",
+        "palm": "wrist and MCP 2-5 centres registered (UmeTrack mirrored to a right hand), rotation refined with the map" if refine_rotation else "wrist and MCP 2-5 centres registered (UmeTrack mirrored to a right hand)",
+    }
+    return Calibration(
+        C=C, d=d, rotation=rot, structure=structure, errors=errors, evidence=evidence, sampling=sampling,
+        out_of_range={"share_of_myohand_poses_outside_umetrack_limits": {JOINT_NAMES[j]: round(1 - float(inside[j]), 3) for j in range(20)}},
+    )  # fmt: skip
+
+
+def _digit_errors(src_dirs: np.ndarray, tgt_dirs: np.ndarray) -> dict:
+    err = _angle_deg(src_dirs, tgt_dirs)  # (N, 5, 3)
+    return {DIGITS[d]: _summary(err[:, d]) for d in range(5)}
+
+
+def _refine_rotation(prob: _Problem, qm, tdirs, rot, mask, C, d) -> np.ndarray:
+    """The palm rotation and every digit's block and offsets together."""
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
+
+    sizes = [mask[np.ix_(_digit_joints(g), _digit_joints(g))].sum() + 4 for g in range(5)]
+    x0 = np.concatenate([np.zeros(3)] + [_digit_params(C, d, mask, g) for g in range(5)])
+
+    def unpack(x):
+        Ct, dt = C.copy(), d.copy()
+        o = 3
+        for g in range(5):
+            _set_digit(Ct, dt, mask, g, x[o : o + sizes[g]])
+            o += sizes[g]
+        return Rotation.from_rotvec(x[:3]).as_matrix() @ rot, Ct, dt
+
+    def resid(x):
+        r, Ct, dt = unpack(x)
+        return (prob.source_dirs(qm @ Ct.T + dt, r) - tdirs).ravel()
+
+    n = len(qm)
+    sp = lil_matrix((n * 45, len(x0)), dtype=int)
+    sp[:, :3] = 1
+    o = 3
+    for g in range(5):
+        rows = (np.arange(n)[:, None] * 45 + g * 9 + np.arange(9)).ravel()
+        for c in range(o, o + sizes[g]):
+            sp[rows, c] = 1
+        o += sizes[g]
+    r = least_squares(resid, x0, jac_sparsity=sp, method="trf", x_scale=1.0)
+    rot_new, Cn, dn = unpack(r.x)
+    C[:] = Cn
+    d[:] = dn
+    return rot_new
+
+
+def _floor(prob: _Problem, q0: np.ndarray, src_dirs: np.ndarray) -> dict:
+    """Per pose, the target pose within its ranges whose bones best match the source's."""
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+
+    n = len(q0)
+    lo, hi = prob.ranges[:, 0], prob.ranges[:, 1]
+    x0 = np.clip(q0, lo, hi).ravel()
+
+    def resid(x):
+        return (segment_directions(prob.target(x.reshape(n, 20))) - src_dirs).ravel()
+
+    sp = lil_matrix((n * 45, n * 20), dtype=int)
+    for i in range(n):
+        for g in range(5):
+            sp[i * 45 + g * 9 : i * 45 + g * 9 + 9, i * 20 + 4 * g : i * 20 + 4 * g + 4] = 1
+    r = least_squares(resid, x0, jac_sparsity=sp, bounds=(np.tile(lo, n), np.tile(hi, n)), method="trf", x_scale=1.0, max_nfev=60)
+    best = segment_directions(prob.target(r.x.reshape(n, 20)))
+    return _digit_errors(src_dirs, best)
+
+
+# ---------------------------------------------------------------------------
+# the calibrated joint map
+
+
+def calibrate_joint_map(emg2pose: str, *, structure: str = DEFAULT_STRUCTURE, seed: int = 0, n_fit: int = 1500, n_eval: int = 500, n_start: int = 150, progress: bool = False, command: str | None = None) -> tuple[JointMap, Calibration]:
+    """UmeTrack's hand model from the emg2pose checkout `emg2pose`, MyoHand from MuJoCo:
+    the fitted joint map, with its provenance and residual tables."""
+    hand = load_hand_model(emg2pose)
+    source = hand.mirrored() if hand.handedness() == "left" else hand
+    base = JointMap.identity()
+    mh = MyoHandKinematics(base)
+    cal = fit(source, mh.points, mh.ranges, mh.palm_points(), structure=structure, n_fit=n_fit, n_eval=n_eval, n_start=n_start, seed=seed, progress=progress)
+    A, b = cal.A, cal.b
+    A[np.abs(A) < 1e-12] = 0.0
+    provenance = {
+        "method": "bone-segment directions of UmeTrack's hand model (e2t's forward kinematics) and MyoHand's (MuJoCo), each in its palm frame; least squares per digit over every sign pattern, then the palm rotation and all digits together (e2t.calibrate, docs/joint-map.md)",
+        "command": command or f"e2t calibrate-joints --emg2pose PATH --structure {structure} --seed {seed}",
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
+        "hand_model": {"file": HAND_MODEL_RELPATH, "sha256": hand.sha256, "handedness": hand.handedness(), "mirrored": source is not hand},
+        "myohand": model_versions(),
+        "structure": structure,
+        "sampling": cal.sampling,
+        "palm_rotation": np.round(cal.rotation, 6).tolist(),
+        "residuals_deg": cal.errors,
+        "evidence": cal.evidence,
+        "out_of_range": cal.out_of_range,
+    }
+    jm = JointMap(base.emg2pose, base.myohand, A, b, base.held_at_zero, name="calibrated", calibration=provenance)
+    return jm, cal
+
+
+# ---------------------------------------------------------------------------
+# the command
+
+
+def _cmd_calibrate(args) -> int:
+    import json
+    import sys
+
+    command = "e2t calibrate-joints --emg2pose PATH" + (f" --structure {args.structure}" if args.structure != DEFAULT_STRUCTURE else "") + (f" --seed {args.seed}" if args.seed else "")
+    jm, cal = calibrate_joint_map(args.emg2pose, structure=args.structure, seed=args.seed, progress=not args.quiet, command=command)
+    hm = jm.calibration["hand_model"]
+    print(f"UmeTrack hand model {hm['file']} (sha256 {hm['sha256'][:12]}..., a {hm['handedness']} hand{', mirrored' if hm['mirrored'] else ''}) against MyoHand (MuJoCo)")
+    print(f"{cal.sampling['n_eval']} poses uniform within MyoHand's ranges, seed {args.seed}:")
+    print(cal.table())
+    print()
+    print(f"{'joint':<16}{'myohand':<20}{'q_myohand = ...':<44}")
+    for row in jm.to_dict()["joints"]:
+        terms = " ".join(f"{a:+.3f} {n}" for n, a in row["coefficients"].items())
+        print(f"{row['emg2pose']:<16}{row['myohand']:<20}{terms} {row['offset']:+.3f}")
+    if args.output:
+        with open(args.output, "w") as f:
+            json.dump(jm.to_dict(), f, indent=1)
+            f.write("\n")
+        print(f"wrote {args.output} (digest {jm.digest()}); use it with e2t convert --joint-map {args.output}")
+    else:
+        print("(nothing written: -o FILE writes the map)", file=sys.stderr)
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """Add ``calibrate-joints`` to an argparse subparsers object."""
+    c = subparsers.add_parser("calibrate-joints", help="fit the emg2pose -> MyoHand joint map from the two hand models (needs an emg2pose checkout)")
+    c.add_argument("--emg2pose", required=True, metavar="PATH", help=f"an emg2pose checkout (github.com/facebookresearch/emg2pose): its root, holding {HAND_MODEL_RELPATH}")
+    c.add_argument("-o", "--output", metavar="FILE", help="write the joint map here (JSON)")
+    c.add_argument("--structure", choices=STRUCTURES, default=DEFAULT_STRUCTURE, help=f"free entries of A: diagonal, thumb-cmc (diagonal + the thumb's CMC 2x2 block, default) or digit (4x4 per digit)")
+    c.add_argument("--seed", type=int, default=0, help="pose sampling seed (default 0)")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_calibrate)
