@@ -52,6 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     from e2t.train import add_commands as add_training_commands
 
     add_training_commands(sub)
+
+    from e2t.benchmark import add_commands as add_benchmark_commands
+
+    add_benchmark_commands(sub)
     return p
 
 

@@ -624,7 +624,15 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
             from e2t.models import cldm
 
             if hasattr(cldm, "fit_stages"):
-                got = cldm.fit_stages(store, task_name, out, network, **kwargs)
+                ck = {k: kwargs[k] for k in ("split", "batch_size", "workers", "seed", "progress") if k in kwargs}
+                steps = kwargs.get("max_steps")
+                if steps:
+                    ck["ae_steps"] = ck["diffusion_steps"] = int(steps)
+                trainer_kwargs = {k: kwargs[k] for k in ("accelerator", "devices") if k in kwargs}
+                trainer_kwargs["precision"] = _precision(kwargs.get("precision"), kwargs.get("accelerator", "auto"))
+                if not steps and "epochs" in kwargs:
+                    trainer_kwargs["max_epochs"] = int(kwargs["epochs"])
+                got = cldm.fit_stages(store, task_name, out, network, **ck, **trainer_kwargs)
                 if isinstance(got, FitResult):
                     return got
                 model = getattr(got, "model", got)
