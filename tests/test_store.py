@@ -138,11 +138,12 @@ def test_tendon_outputs_match_compute_tendons(converted):
     s = st.open_store(converted)
     name = s.sessions()[0]
     ss = s.session(name)
-    r = compute_tendons(e2t.read_session(ss.row["source_path"]))
+    keep = ss.attrs["keep_bits"]
+    r = compute_tendons(e2t.read_session(ss.row["source_path"]), ctrl_bits=keep)  # convert applies the stored precision
     valid = ss.tendon.valid[...]
     assert np.array_equal(valid, r.valid)
     assert np.array_equal(ss.tendon.status[...], r.status)
-    keep = ss.attrs["keep_bits"]
+    assert np.array_equal(ss.tendon.ctrl[...][valid], r.ctrl[valid])  # the stored controls are the applied ones
     for k in ("ctrl", "act", "joint_angles"):
         got = ss.tendon.__dict__[k][...]
         want = getattr(r, k)
@@ -267,7 +268,7 @@ assert "e2t" not in sys.modules
 print(n)
 """
     out = subprocess.run([sys.executable, "-c", code, str(converted)], capture_output=True, text=True, check=True)
-    assert int(out.stdout.strip()) == 5 * 8
+    assert int(out.stdout.strip()) == 5 * 12  # 8 arrays and 4 of start states (e2t.simulate) per session
 
 
 def test_store_is_smaller_than_the_sources(converted, synth_dir):

@@ -4,6 +4,7 @@ Reads emg2pose sessions, computes MyoHand muscle (tendon) controls that reproduc
 their hand pose, stores the result and feeds it to training code.
 """
 
+from e2t import simulate  # the module: e2t.simulate.simulate, .simulate_session, .evaluate_simulated
 from e2t._core import __version__
 from e2t.errors import E2TError, SourceError
 from e2t.source import Problem, Session, SessionMeta, Source, open_source, read_session, split_filter
@@ -26,5 +27,6 @@ __all__ = [
     "open_store",
     "open_source",
     "read_session",
+    "simulate",
     "split_filter",
 ]

@@ -61,13 +61,16 @@ def conversion_params(preset: str = "track", overrides: dict | None = None, keep
     array layout (`e2t.store.LAYOUTS`)."""
     from e2t.tendon import Params
 
+    if not 1 <= int(keep_bits) <= 23:
+        raise ConvertError(f"--keep-bits must be in 1..23, got {keep_bits}")
+    overrides = dict(overrides or {})
+    if overrides.setdefault("ctrl_bits", int(keep_bits)) != int(keep_bits):  # the stored controls are the applied ones
+        raise ConvertError(f"ctrl_bits ({overrides['ctrl_bits']}) must equal keep_bits ({keep_bits}): the loop applies the controls as stored")
     try:
-        p = Params.preset_(preset, **(overrides or {}))
+        p = Params.preset_(preset, **overrides)
         p.check()
     except (ValueError, TypeError) as e:
         raise ConvertError(f"tendon parameters: {e}") from None
-    if not 1 <= int(keep_bits) <= 23:
-        raise ConvertError(f"--keep-bits must be in 1..23, got {keep_bits}")
     if layout not in st.LAYOUTS:
         raise ConvertError(f"--layout must be one of {', '.join(st.LAYOUTS)}, got {layout!r}")
     return {**dataclasses.asdict(p), "keep_bits": int(keep_bits), "layout": layout}
@@ -940,6 +943,33 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
             masked = status == QP_STATUS.index("masked")
             if not np.array_equal(masked, ~valid):
                 P(f"{where}/tendon/status: 'masked' frames differ from ~valid ({int(np.sum(masked != ~valid))} frames)")
+        _check_keyframes(data, valid, f"{where}/tendon", P)
+
+
+def _check_keyframes(data: dict, valid: np.ndarray, where: str, P) -> None:
+    """The start states (e2t.simulate), when the session has them: frames inside valid
+    runs, increasing, every run's first frame among them; states finite, one per frame."""
+    kf = data.get("tendon/keyframe")
+    if kf is None:
+        return
+    if np.any(kf < 0) or np.any(kf >= len(valid)):
+        P(f"{where}/keyframe: frames outside 0..{len(valid) - 1}")
+        return
+    if np.any(np.diff(kf) <= 0):
+        P(f"{where}/keyframe: not strictly increasing")
+    if not valid[kf].all():
+        P(f"{where}/keyframe: {int(np.sum(~valid[kf]))} keyframe(s) outside valid runs")
+    starts, _ = st.runs_of(valid)
+    if not np.isin(starts, kf).all():
+        P(f"{where}/keyframe: the first frame of {int(np.sum(~np.isin(starts, kf)))} valid run(s) has no start state")
+    for k in ("tendon/keyframe_qpos", "tendon/keyframe_qvel", "tendon/keyframe_act"):
+        x = data.get(k)
+        if x is None:
+            P(f"{where}: {k.split('/', 1)[1]} missing beside keyframe")
+        elif x.shape[0] != len(kf) or not np.all(np.isfinite(x)):
+            P(f"{where}/{k.split('/', 1)[1]}: {x.shape[0]} rows for {len(kf)} keyframes, or NaN/inf values")
+        elif k.endswith("act") and (x.min() < 0 or x.max() > 1):
+            P(f"{where}/keyframe_act: activations outside [0, 1]")
 
 
 def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None, quick: bool = False, storage_options: dict | None = None) -> ValidationReport:
@@ -1110,7 +1140,7 @@ def _param_fields() -> list[tuple[str, type, Any, str]]:
     out = []
     default = Params()
     for f in dataclasses.fields(Params):
-        if f.name == "preset":
+        if f.name in ("preset", "ctrl_bits"):  # ctrl_bits follows --keep-bits
             continue
         v = getattr(default, f.name)
         typ = _bool if isinstance(v, bool) else type(v) if isinstance(v, (int, float, str)) else str

@@ -442,6 +442,10 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         arrays[f"tendon/{k}"] = y
     arrays["tendon/status"] = np.ascontiguousarray(result.status, dtype=np.uint8)
     arrays["tendon/valid"] = valid
+    from e2t.simulate import keyframe_arrays, keyframe_attrs
+
+    keyframes = keyframe_arrays(result)  # exact start states for simulations (e2t.simulate)
+    arrays.update(keyframes)
     tendon_rate = SAMPLE_RATE / factor
     if t_layout["storage"] == "regular" and np.array_equal(np.asarray(result.time, dtype=np.float64), regular_time({"start": t_layout["start"], "rate_hz": tendon_rate}, 0, n)):
         tt_layout = {"storage": "regular", "start": t_layout["start"], "rate_hz": tendon_rate, "formula": "time[k] = start + k / rate_hz (float64)"}
@@ -487,6 +491,8 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         "report": report,
         "runs": jsonable(result.runs),
     }
+    if keyframes:
+        tendon_attrs["keyframes"] = keyframe_attrs()
     return SessionPayload(name=name, arrays=arrays, attrs=attrs, tendon_attrs=tendon_attrs, layout=layout)
 
 
@@ -523,6 +529,10 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
         "tendon/status": ("frame",),
         "tendon/valid": ("frame",),
         "tendon/time": ("frame",),
+        "tendon/keyframe": ("keyframe",),
+        "tendon/keyframe_qpos": ("keyframe", "qpos"),
+        "tendon/keyframe_qvel": ("keyframe", "qvel"),
+        "tendon/keyframe_act": ("keyframe", "muscle"),
     }.get(path)
     fill = np.nan if x.dtype.kind == "f" and path.startswith("tendon/") else (False if x.dtype == bool else 0)
     return {
@@ -546,6 +556,10 @@ _ARRAY_ATTRS = {
     "tendon/status": lambda p: {"codes": p.tendon_attrs["status_codes"]},
     "tendon/valid": lambda p: {"meaning": "frame simulated (inside a valid run); tendon outputs are NaN elsewhere"},
     "tendon/time": lambda p: {"units": "unix seconds", "rate_hz": p.tendon_attrs["rate_hz"]},
+    "tendon/keyframe": lambda p: {"meaning": "model frames of the stored start states (first frame of every valid run, then every attributes['keyframes']['every'] frames)"},
+    "tendon/keyframe_qpos": lambda p: {"meaning": "exact MyoHand qpos at each keyframe (MuJoCo order)", "units": "rad"},
+    "tendon/keyframe_qvel": lambda p: {"meaning": "exact MyoHand qvel at each keyframe (MuJoCo order)", "units": "rad/s"},
+    "tendon/keyframe_act": lambda p: {"muscles": p.tendon_attrs["muscles"], "meaning": "exact muscle activation at each keyframe", "units": "1"},
 }
 
 
@@ -929,6 +943,20 @@ class StoredSession:
     def runs(self) -> list[dict]:
         """The simulated runs: first frame, frame count, initial qpos/qvel/act."""
         return self.tendon.attrs.get("runs") or []
+
+    def simulate(self, ctrl, start_frame: int = 0, *, threads: int | None = None) -> np.ndarray:
+        """MyoHand driven by `ctrl` ((n, 39) in [0, 1], 500 Hz) from the recorded state at
+        model frame `start_frame`: the (n, 20) emg2pose angles (radians) of frames
+        start_frame.. (NaN past the end of its valid run). See `e2t.simulate`."""
+        from e2t.simulate import simulate_session
+
+        return simulate_session(self, ctrl, int(start_frame), threads=threads)
+
+    def start_state(self, frame: int) -> dict[str, np.ndarray]:
+        """The recorded MyoHand state (qpos, qvel, act) at model frame `frame`."""
+        from e2t.simulate import start_state
+
+        return start_state(self, frame)
 
     @property
     def channel_names(self) -> tuple[str, ...]:

@@ -65,6 +65,14 @@ class Params:
     """track: the desired acceleration is the reference's (finite differences) plus PD
     feedback with natural frequency `bandwidth_hz`, critically damped; 0 means dead-beat
     (land exactly on the next reference frame, like the paper)."""
+    ctrl_bits: int = 52
+    """Mantissa bits of the controls the loop applies: 52 applies them as computed
+    (float64); 1..23 rounds each control, before it acts, to a float32 with this many
+    mantissa bits (`e2t convert` sets it to the store's ``keep_bits``), so that the
+    stored controls are exactly the ones that produced the stored states and pose.
+    MyoHand driven open loop amplifies a perturbation about e-fold every 0.3-0.5 s
+    (docs/tendon.md, "Simulating stored sessions"): without this, the stored, rounded
+    controls would not reproduce the stored motion for more than a second or two."""
 
     @classmethod
     def preset_(cls, name: str, **overrides) -> Params:
@@ -90,6 +98,8 @@ class Params:
             raise ValueError(f"hand must be 'right' or 'left', got {self.hand!r}")
         if self.bandwidth_hz < 0:
             raise ValueError("bandwidth_hz must be >= 0")
+        if not (1 <= self.ctrl_bits <= 23 or self.ctrl_bits == 52):
+            raise ValueError(f"ctrl_bits must be in 1..23 (float32 mantissa bits) or 52 (no rounding), got {self.ctrl_bits}")
 
 
 PRESETS: dict[str, Params] = {
@@ -157,6 +167,25 @@ def engine(params: Params) -> Engine:
     return Engine(params)
 
 
+def quantizer(bits: int):
+    """x -> x rounded to nearest at `bits` mantissa bits (Veltkamp's splitting, in
+    float64), exactly representable as such a float32, so the store's own rounding
+    (`e2t.store.round_mantissa`) leaves it unchanged; values below float32's normal
+    range become 0. None for 52 (no rounding)."""
+    if bits >= 52:
+        return None
+    k = float(2 ** (52 - bits) + 1)
+    tiny = 2.0**-126
+
+    def q(x: np.ndarray) -> np.ndarray:
+        c = x * k
+        h = c - (c - x)
+        h[np.abs(h) < tiny] = 0.0
+        return h
+
+    return q
+
+
 # ---------------------------------------------------------------------------
 # one valid run
 
@@ -180,6 +209,7 @@ def _paper_run(eng: Engine, ref: np.ndarray) -> RunOutput:
     mj, m, d, probe, p = eng.mj, eng.model, eng.data, eng.probe, eng.params
     n, dt = len(ref), eng.dt
     out = _alloc(eng, n)
+    quant = quantizer(p.ctrl_bits)
     mj.mj_resetData(m, d)
     d.qpos[:] = ref[0]
     eng.stepper.reset()
@@ -196,6 +226,8 @@ def _paper_run(eng: Engine, ref: np.ndarray) -> RunOutput:
         mj.mj_fwdPosition(m, probe)
         mj.mj_fwdVelocity(m, probe)
         ctrl, _, status, iters = eng.stepper.step(qfrc, eng.densify(probe), probe.actuator_length, probe.actuator_velocity, d.act)
+        if quant is not None:  # the control that acts is the one stored
+            ctrl = quant(np.asarray(ctrl, dtype=np.float64))
         out.status[t] = _STATUS_CODE.get(status, _STATUS_CODE["failed"])
         out.iterations[t] = iters
         d.ctrl[:] = ctrl
@@ -235,6 +267,7 @@ def _track_run(eng: Engine, ref: np.ndarray) -> RunOutput:
     mass = np.zeros((eng.nv, eng.nv))
     frame, codes, failed = eng.stepper.frame, _STATUS_CODE, _STATUS_CODE["failed"]
     dynprm = np.ascontiguousarray(m.actuator_dynprm[:, :3])
+    quant = quantizer(eng.params.ctrl_bits)
     for t in range(n - 1):
         mj.mj_step2(m, d)  # frame t -> t+1 under act[t] (ctrl[t] only changes act[t+1])
         mj.mj_step1(m, d)  # position and velocity stages of frame t+1
@@ -247,8 +280,11 @@ def _track_run(eng: Engine, ref: np.ndarray) -> RunOutput:
                 d.actuator_length, d.actuator_velocity, out.act[t], out.ctrl[t], out.act[t + 1],
             )  # fmt: skip
             out.status[t], out.iterations[t] = codes.get(status, failed), iters
+            if quant is not None:  # the control that acts is the one stored: act[t+1] from it
+                out.ctrl[t] = quant(out.ctrl[t])
+                out.act[t + 1] = _core.next_activation(out.ctrl[t], out.act[t], dynprm, dt)
         else:  # nothing left to track: hold the control
-            out.ctrl[t] = out.ctrl[t - 1] if t > 0 else out.act[t]
+            out.ctrl[t] = out.ctrl[t - 1] if t > 0 else (out.act[t] if quant is None else quant(out.act[t].copy()))
             out.act[t + 1] = _core.next_activation(out.ctrl[t], out.act[t], dynprm, dt)
             out.status[t] = codes["final"]
         d.act[:] = out.act[t + 1]
@@ -336,6 +372,7 @@ class TendonResult:
     params: Params
     source: dict | None = None  # the same quantities on the source timestamps, on request
     muscle_names: tuple[str, ...] = field(default=())
+    qvel: np.ndarray | None = None  # (n, 23) MyoHand velocities (with qpos and act: the state of each frame)
 
 
 def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = False, joint_map: JointMap | None = None, progress=None, **params) -> TendonResult:
@@ -361,6 +398,7 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
     lo, hi = eng.lo[qidx], eng.hi[qidx]
 
     out_q = np.full((n, eng.nq), np.nan)
+    out_v = np.full((n, eng.nv), np.nan)
     out_ctrl = np.full((n, eng.nu), np.nan)
     out_act = np.full((n, eng.nu), np.nan)
     out_ref = np.full((n, len(JOINT_NAMES)), np.nan)
@@ -379,7 +417,7 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
         ref[:, qidx] = ref20c
         r = simulate_run(eng, ref)
         sl = slice(f0, f0 + count)
-        out_q[sl], out_ctrl[sl], out_act[sl] = r.qpos, r.ctrl, r.act
+        out_q[sl], out_ctrl[sl], out_act[sl], out_v[sl] = r.qpos, r.ctrl, r.act, r.qvel
         out_ref[sl] = jm.to_emg2pose(ref20c)
         status[sl], iters[sl] = r.status, r.iterations
         runs.append({"first_frame": f0, "frames": count, "qpos": r.qpos[0].tolist(), "qvel": r.qvel[0].tolist(), "act": r.act[0].tolist()})
@@ -413,6 +451,7 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
         report=report,
         params=p,
         muscle_names=tuple(eng.model.actuator(i).name for i in range(eng.nu)),
+        qvel=out_v,
     )
     if at_source:
         result.source = to_source(result, time)

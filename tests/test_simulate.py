@@ -1,0 +1,231 @@
+"""The two-step simulation (e2t.simulate): stored start states, batched MyoHand
+rollouts, and the simulated-pose evaluation. One tiny synthetic store (2 sessions of
+14 s) for the module."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+import e2t
+from e2t import simulate as sim
+from e2t import tendon
+from e2t.convert import convert, validate
+from e2t.myohand import JointMap
+from e2t.synth import synthesize
+
+WINDOW = 2500  # model frames: 5 s
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    synthesize(root / "src", sessions=2, seconds=14.0, seed=3, progress=False)
+    convert(root / "src", root / "st.zarr", workers=0, progress=False)
+    return root / "st.zarr"
+
+
+@pytest.fixture(scope="module")
+def store(store_dir):
+    return e2t.open_store(store_dir)
+
+
+@pytest.fixture(scope="module")
+def long_run(store):
+    """(session, first frame, frames) of the longest valid run of the store."""
+    best = max(((store.session(n), r["first_frame"], r["frames"]) for n in store.sessions() for r in store.session(n).runs), key=lambda x: x[2])
+    assert best[2] >= WINDOW + 200, f"the synthetic store has no valid run of {WINDOW + 200} frames"
+    return best
+
+
+def _ctrl(s, k, n):
+    return np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64)
+
+
+def test_stored_controls_from_a_stored_state_give_back_the_stored_pose(long_run):
+    s, f0, n = long_run
+    k = f0 + 137  # not a keyframe: 37 frames replayed from the one before
+    assert k not in set(np.asarray(s.tendon._g["keyframe"][:]).tolist())
+    got = s.simulate(_ctrl(s, k, WINDOW), start_frame=k)
+    assert got.shape == (WINDOW, 20)
+    stored = np.asarray(s.tendon.joint_angles[k : k + WINDOW], dtype=np.float64)
+    rms = np.degrees(np.sqrt(np.mean((got - stored) ** 2)))
+    assert rms < 0.05, rms
+    # the oracle: the loop's own (stock) model stepped by plain mj_step from the run's
+    # first state (e2t.tendon.replay), the same stored controls
+    eng = tendon.engine(tendon.Params(**{k_: v for k_, v in s.params.items() if k_ in tendon.Params.__dataclass_fields__}))
+    run = s.runs[[r["first_frame"] for r in s.runs].index(f0)]
+    q = tendon.replay(eng, run, _ctrl(s, f0, k - f0 + WINDOW))[k - f0 :]
+    jm = JointMap.from_dict(s.report["model"]["joint_map"])
+    want = jm.to_emg2pose(q[:, jm.qpos_index(eng.model)])
+    assert np.max(np.abs(got - want)) < 1e-9
+    # and the state at a frame is that replay's state
+    st = s.start_state(k)
+    np.testing.assert_allclose(st["qpos"], q[0], rtol=0, atol=1e-12)
+
+
+def test_rounding_the_controls_after_the_fact_would_not_do(long_run):
+    """Why the loop applies the stored precision (Params.ctrl_bits): the same state driven
+    by controls 2^-17 away from the applied ones drifts far from the stored motion."""
+    s, f0, n = long_run
+    k = f0 + 100
+    c = _ctrl(s, k, WINDOW)
+    rng = np.random.default_rng(0)
+    nudged = np.clip(c * (1 + rng.choice([-1, 1], c.shape) * 2.0**-17), 0, 1)
+    a, b = s.simulate(c, k), s.simulate(nudged, k)
+    first, last = np.degrees(np.abs(a - b)[:250]).max(), np.degrees(np.abs(a - b)[-500:]).max()
+    assert first < 0.01 and last > 10 * max(first, 1e-6), (first, last)
+
+
+def test_a_changed_control_changes_the_pose_and_only_after_it(long_run):
+    s, f0, n = long_run
+    k = f0 + 250
+    c = _ctrl(s, k, 1000)
+    base = s.simulate(c, k)
+    c2 = c.copy()
+    c2[300:400, :] = np.clip(c2[300:400, :] + 0.4, 0, 1)
+    changed = s.simulate(c2, k)
+    # ctrl[300] acts on activation 301, hence on the pose from frame 302 on
+    assert np.array_equal(base[:302], changed[:302])
+    assert np.degrees(np.abs(changed[302:] - base[302:])).max() > 1.0
+
+
+def test_batched_and_one_window_paths_agree_exactly(long_run, store):
+    s, f0, n = long_run
+    end = f0 + n
+    starts = [f0, f0 + 211, end - 300]  # the last reaches the end of the run
+    ctrls = [_ctrl(s, f0, 400), _ctrl(s, f0 + 211, 600), np.full((700, 39), 0.2)]
+    batch = sim.simulate_session(s, ctrls, starts, threads=2)
+    for k, c, b in zip(starts, ctrls, batch):
+        one = s.simulate(c, start_frame=k, threads=1)
+        assert np.array_equal(one, b, equal_nan=True)
+    last = batch[2]
+    assert np.isfinite(last[:300]).all() and np.isnan(last[300:]).all()  # stopped at the run's end
+    # the low-level simulate: a batch of states equals each alone
+    states = [s.start_state(k) for k in starts[:2]]
+    rng = np.random.default_rng(1)
+    c = rng.uniform(0, 1, (2, 300, 39))
+    both = sim.simulate({k: np.stack([x[k] for x in states]) for k in ("qpos", "qvel", "act")}, c, params=s.params, threads=2)
+    for i in range(2):
+        assert np.array_equal(both[i], sim.simulate(states[i], c[i], params=s.params, threads=1))
+    # 2 kHz on request: frame k is sample 4k (the resampler's passband ripple aside)
+    up = sim.simulate_session(s, ctrls[1], starts[1], at_source=True)
+    assert up.shape == (4 * 600, 20) and np.isnan(up[-3:]).all()
+    assert np.max(np.abs(up[::4][10:-10] - batch[1][10:-10])) < 1e-4
+
+
+def test_the_reduced_model_steps_bitwise_like_the_loops(long_run):
+    """No unused sites, no contact: checked against the stock model in rollouts from a
+    stored state under random controls (which move the hand far from the recording)."""
+    import mujoco
+    from mujoco import rollout
+
+    s, f0, n = long_run
+    sm = sim.sim_model(s.params)
+    assert "contact" in sm.changed and "sites" in sm.changed
+    assert sm.model.nsite < tendon.engine(tendon.Params()).model.nsite
+    st = s.start_state(f0 + 50)
+    ref = tendon.engine(tendon.Params()).model
+    d = mujoco.MjData(ref)
+    d.qpos[:], d.qvel[:], d.act[:] = st["qpos"], st["qvel"], st["act"]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+    s0 = np.empty(mujoco.mj_stateSize(ref, spec))
+    mujoco.mj_getState(ref, d, s0, spec)
+    c = np.random.default_rng(2).uniform(0, 1, (3, 400, 39))
+    want, _ = rollout.rollout(ref, mujoco.MjData(ref), np.tile(s0, (3, 1)), c, initial_warmstart=np.zeros((3, ref.nv)))
+    got = sim.simulate({k: np.tile(v, (3, 1)) for k, v in st.items()}, np.concatenate([c, c[:, -1:]], axis=1), params=s.params)
+    jm = JointMap.default()
+    assert np.array_equal(got[:, 1:], jm.to_emg2pose(want[:, :, 1 : 1 + ref.nq][:, :, jm.qpos_index(ref)]))
+
+
+def test_bad_controls_and_frames_are_errors_naming_the_window(long_run):
+    s, f0, n = long_run
+    c = _ctrl(s, f0, 50)
+    bad = c.copy()
+    bad[10, 3] = np.nan
+    with pytest.raises(sim.SimulateError, match=r"window 1 .*NaN"):
+        sim.simulate_session(s, [c, bad], [f0, f0], threads=1)
+    bad[10, 3] = 1.2
+    with pytest.raises(sim.SimulateError, match=r"outside \[0, 1\].*frame 10, muscle 3"):
+        s.simulate(bad, f0)
+    with pytest.raises(sim.SimulateError, match="not in a valid run"):
+        s.simulate(c, f0 + n)
+    with pytest.raises(sim.SimulateError, match=r"window 0: values outside"):
+        sim.simulate(s.start_state(f0), np.full((5, 39), -0.1), params=s.params)
+
+
+def test_ground_truth_controls_score_the_stored_tracking_error(store):
+    from e2t import _core
+    from e2t.loader import WindowDataset
+
+    window = 2000
+    per_user, summary = sim.evaluate_simulated(None, store, split=None, window=window, batch_size=4, progress=False)
+    assert per_user.height == len(set(store.manifest["user"].to_list()))
+    # the stored achieved pose scored on the same windows, without the simulator
+    ds = WindowDataset(store, None, window=window, fields=("joint_angles", "no_ik_failure", "tendon_valid"))
+    err, cnt = 0.0, 0
+    for i in range(len(ds)):
+        w = ds[i]
+        s = store.session(w["session"])
+        k0 = w["start"] // 4
+        ach = np.asarray(s.tendon.joint_angles[k0 : k0 + window // 4], dtype=np.float64)
+        up = _core.resample(np.ascontiguousarray(ach), 4, 1)[:window].T  # as the loader brings tendon outputs to 2 kHz
+        m = w["no_ik_failure"] & w["tendon_valid"]
+        m[window - 3 :] = False  # past the last frame of the window
+        err += np.abs(up - w["joint_angles"])[:, m].sum()
+        cnt += int(m.sum()) * 20
+    stored_mae = np.degrees(err / cnt)
+    assert abs(summary["pooled_angle_mae_deg"] - stored_mae) < 0.1, (summary, stored_mae)  # the goal
+    assert abs(summary["pooled_angle_mae_deg"] - stored_mae) < 0.005  # what it is: the stored pose's rounding
+
+
+def test_predicted_controls_are_clipped_and_nan_is_an_error(store):
+    torch = pytest.importorskip("torch")
+
+    class Const(torch.nn.Module):
+        left_context = 0
+        out_channels = 39
+
+        def __init__(self, v):
+            super().__init__()
+            self.v = v
+
+        def forward(self, x):
+            return torch.full((x.shape[0], 39, x.shape[2]), self.v)
+
+    kw = dict(split=None, window=2000, batch_size=8, progress=False)
+    _, at1 = sim.evaluate_simulated(Const(1.0), store, **kw)
+    _, above = sim.evaluate_simulated(Const(1.3), store, **kw)
+    assert above["pooled_angle_mae_deg"] == at1["pooled_angle_mae_deg"]
+    _, truth = sim.evaluate_simulated(None, store, **kw)
+    assert at1["pooled_angle_mae_deg"] > truth["pooled_angle_mae_deg"] + 1.0  # full co-contraction is not the motion
+    with pytest.raises(sim.SimulateError, match="NaN"):
+        sim.evaluate_simulated(Const(float("nan")), store, **kw)
+
+
+def test_old_stores_open_and_say_what_is_missing(store_dir, tmp_path):
+    old = tmp_path / "old.zarr"
+    shutil.copytree(store_dir, old)
+    st = e2t.open_store(old)
+    name = st.sessions()[0]
+    for a in sim.KEYFRAME_ARRAYS:
+        shutil.rmtree(old / "sessions" / name / a)
+    s = e2t.open_store(old).session(name)
+    assert s.tendon.frames > 0  # it opens and reads
+    with pytest.raises(sim.SimulateError, match="no stored start states.*Convert it again"):
+        s.simulate(np.full((10, 39), 0.1), s.runs[0]["first_frame"])
+
+
+def test_validate_checks_the_start_states(store_dir, tmp_path):
+    assert validate(store_dir).ok
+    bad = tmp_path / "bad.zarr"
+    shutil.copytree(store_dir, bad)
+    import zarr
+
+    name = e2t.open_store(bad).sessions()[0]
+    a = zarr.open_array(bad / "sessions" / name / "tendon" / "keyframe", mode="r+")
+    a[0] = a[0] + 1  # the first run's first frame loses its state
+    rep = validate(bad)
+    assert any("has no start state" in p for p in rep.problems), rep.problems
