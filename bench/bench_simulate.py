@@ -79,12 +79,13 @@ def speed(args) -> None:
             for threads in (1, 2):
                 with rollout.Rollout(nthread=threads if threads > 1 else 0) as pool:
                     datas = [mujoco.MjData(m) for _ in range(threads)]
-                    best = float("inf")
+                    best = cpu = float("inf")
                     for _ in range(3):
-                        t = time.perf_counter()
+                        t, c0 = time.perf_counter(), time.process_time()
                         pool.rollout(m, datas, s_init, ctrl[:, : n - 1], initial_warmstart=np.zeros((b, m.nv)))
-                        best = min(best, time.perf_counter() - t)
-                print(f"  {label}, {threads} thread(s): {b * (n - 1) / best:,.0f} model steps/s ({best:.2f} s for the batch)")
+                        best, cpu = min(best, time.perf_counter() - t), min(cpu, time.process_time() - c0)
+                steps = b * (n - 1)
+                print(f"  {label}, {threads} thread(s): {steps / best:,.0f} model steps/s ({best:.2f} s for the batch; {cpu / steps * 1e6:.1f} us of CPU a step)")
         # the public paths
         for threads in (1, 2):
             best = float("inf")
@@ -93,14 +94,18 @@ def speed(args) -> None:
                 sim.simulate(dict(zip(("qpos", "qvel", "act"), (np.stack([x[k] for x in states]) for k in ("qpos", "qvel", "act")))), ctrl, params=s0.params, threads=threads)
                 best = min(best, time.perf_counter() - t)
             print(f"  e2t.simulate.simulate, {threads} thread(s): {b * (n - 1) / best:,.0f} model steps/s")
-        times = []
+        times, cpus = [], []
         for s, k in wins[:7]:
             c = np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64)
             s.simulate(c, k)  # keyframes read, pool built
-            t = time.perf_counter()
+            t, c0 = time.perf_counter(), time.process_time()
             s.simulate(c, k)
             times.append(time.perf_counter() - t)
-        print(f"  one 5 s window, StoredSession.simulate (replay from the keyframe included): median {statistics.median(times) * 1e3:.0f} ms, min {min(times) * 1e3:.0f} ms")
+            cpus.append(time.process_time() - c0)
+        print(f"  one 5 s window, StoredSession.simulate (replay from the keyframe included): median {statistics.median(times) * 1e3:.0f} ms, min {min(times) * 1e3:.0f} ms (CPU: median {statistics.median(cpus) * 1e3:.0f} ms)")
+        import os
+
+        print(f"  load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 def size(args) -> None:
