@@ -555,8 +555,8 @@ def evaluate_simulated(model, store, *, split: str = "test", generalization: str
     and pooled).
 
     Every window of `window` 2 kHz samples of the split (or test group) inside a valid
-    tendon run is a test window: the model's controls for it (its output at 2 kHz,
-    resampled to the model's 500 Hz, clipped to [0, 1]) drive MyoHand from the recorded
+    tendon run is a test window: the model's controls for it (its output at 2 kHz
+    clipped to [0, 1], resampled to the model's 500 Hz, clipped again) drive MyoHand from the recorded
     state at the window's first frame; the simulated pose, brought back to 2 kHz, is
     scored against the recorded joint angles where the IK did not fail.
     ``model=None``: the stored (ground-truth) controls instead, which reproduce the
@@ -617,7 +617,8 @@ def evaluate_simulated(model, store, *, split: str = "test", generalization: str
                 if model is None:
                     c = np.asarray(s.tendon.ctrl[k0 : k0 + n], dtype=np.float64)
                 else:
-                    c = np.clip(to_model_rate(pred[w][:, o:].T, f)[:n], 0.0, 1.0)
+                    # clipped to [0, 1], resampled, clipped again (the filter's overshoot)
+                    c = np.clip(to_model_rate(np.clip(pred[w][:, o:], 0.0, 1.0).T, f)[:n], 0.0, 1.0)
                     if not np.all(np.isfinite(c)):
                         raise SimulateError(f"the model's controls for session {nm!r} at sample {starts[w]} have NaN or inf values")
                 k0s.append(k0)
