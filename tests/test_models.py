@@ -140,7 +140,7 @@ def test_neuropose_keeps_the_window_and_pads_channels():
             torch.testing.assert_close(mine(x), ref(x))
 
 
-@pytest.mark.parametrize("network", ["tds-small", "neuropose-small"])
+@pytest.mark.parametrize("network", ["tds-small", "neuropose-small", "sensingdynamics-small"])
 def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path):
     torch = pytest.importorskip("torch")
     from e2t import train

@@ -319,6 +319,38 @@ def _lit_classes():
     return LitRegressor, WindowDataModule
 
 
+_NOISE = (
+    r".*does not have many workers.*", r".*LeafSpec.*", r".*exists and is not empty.*", r".*callbacks used to create the checkpoint.*",
+    r".*You defined a `validation_step` but have no `val_dataloader`.*", r".*is smaller than the logging interval.*",
+)  # fmt: skip
+
+
+def _quiet(progress: bool):
+    """Lightning's known, harmless warnings filtered; its info lines (devices found,
+    tips) only with a progress bar."""
+    import contextlib
+    import logging
+    import warnings
+
+    @contextlib.contextmanager
+    def ctx():
+        loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "lightning")]
+        levels = [lg.level for lg in loggers]
+        with warnings.catch_warnings():
+            for pattern in _NOISE:
+                warnings.filterwarnings("ignore", message=pattern)
+            if not progress:
+                for lg in loggers:
+                    lg.setLevel(logging.WARNING)
+            try:
+                yield
+            finally:
+                for lg, lv in zip(loggers, levels):
+                    lg.setLevel(lv)
+
+    return ctx()
+
+
 def _precision(precision: str | None, accelerator: str) -> str:
     torch = _torch()
     if precision not in (None, "auto"):
@@ -423,13 +455,15 @@ def fit(
     run.mkdir(parents=True, exist_ok=True)
     if resume is not None and not Path(resume).is_file():
         raise TrainError(f"{resume}: no checkpoint to resume from")
-    trainer, ck = _trainer(
-        run, epochs=epochs, max_steps=max_steps, grad_clip=grad_clip, patience=patience, validate=val_split is not None,
-        accelerator=accelerator, devices=devices, precision=precision, strategy=strategy, num_nodes=num_nodes, progress=progress,
-    )  # fmt: skip
+    with _quiet(progress):
+        trainer, ck = _trainer(
+            run, epochs=epochs, max_steps=max_steps, grad_clip=grad_clip, patience=patience, validate=val_split is not None,
+            accelerator=accelerator, devices=devices, precision=precision, strategy=strategy, num_nodes=num_nodes, progress=progress,
+        )  # fmt: skip
     t0 = time.perf_counter()
     try:
-        trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None)
+        with _quiet(progress):
+            trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None)
         seconds = time.perf_counter() - t0
         best = ck.best_model_path or None
         best_score = float(ck.best_model_score) if ck.best_model_score is not None else None
@@ -471,8 +505,10 @@ def score(checkpoint, store, task_name: str | None = None, *, split: str = "test
     st = store if isinstance(store, Store) else open_store(store)
     module.user_of = dict(zip(st.manifest["filename"].to_list(), st.manifest["user"].to_list()))
     ds = _dataset(st, task(name), split, generalization, window, module.model.left_context, 0, jitter=False)
-    tr = L.Trainer(accelerator=accelerator, devices=1, logger=False, enable_progress_bar=progress, enable_model_summary=False, enable_checkpointing=False)
-    tr.test(module, dataloaders=_loader(ds, batch_size, EpochSampler(ds, shuffle=False), 0), ckpt_path=str(checkpoint), weights_only=True, verbose=False)
+    with _quiet(progress):
+        tr = L.Trainer(accelerator=accelerator, devices=1, logger=False, enable_progress_bar=progress, enable_model_summary=False, enable_checkpointing=False)
+    with _quiet(progress):
+        tr.test(module, dataloaders=_loader(ds, batch_size, EpochSampler(ds, shuffle=False), 0), ckpt_path=str(checkpoint), weights_only=True, verbose=False)
     return module.test_results
 
 
