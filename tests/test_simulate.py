@@ -229,3 +229,28 @@ def test_validate_checks_the_start_states(store_dir, tmp_path):
     a[0] = a[0] + 1  # the first run's first frame loses its state
     rep = validate(bad)
     assert any("has no start state" in p for p in rep.problems), rep.problems
+
+
+def _pendulum(length: float, hinge_range: str = "-180 180", box_x: float | None = None):
+    import mujoco
+
+    box = f'<geom name="box" type="box" size="0.1 0.1 0.1" pos="{box_x} 0 1" contype="0" conaffinity="0"/>' if box_x is not None else ""
+    pair = '<contact><pair geom1="box" geom2="rod"/></contact>' if box_x is not None else ""
+    xml = f"""<mujoco><worldbody><geom type="plane" size="5 5 0.1"/>{box}
+      <body pos="0 0 2"><joint name="j" type="hinge" axis="0 1 0" range="{hinge_range}" limited="true"/>
+        <geom name="rod" type="capsule" fromto="0 0 0 0 0 -{length}" size="0.05" contype="1" conaffinity="1"/>
+      </body></worldbody>{pair}</mujoco>"""
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def test_contact_is_only_switched_off_when_no_pose_can_touch():
+    """The bound behind turning contact off in the simulation model, on small models
+    whose answer is known: a rod hinged 2 m above the floor reaches it only if longer
+    than 2 m minus its radius; a box beside it (an explicit pair) only in part of the
+    hinge's range."""
+    assert sim.contact_clearance(_pendulum(1.0)) > 0.5
+    assert sim.contact_clearance(_pendulum(2.5)) <= 0
+    # a box 0.8 m to the side and 1 m below the hinge: a 1.3 m rod reaches it swinging out
+    assert sim.contact_clearance(_pendulum(1.3, "-180 180", box_x=0.8)) <= 0
+    ok = sim.contact_clearance(_pendulum(1.3, "-20 20", box_x=0.8))  # a limited swing never gets there
+    assert ok is not None and 0 < ok < 0.6
