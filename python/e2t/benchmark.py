@@ -86,8 +86,10 @@ def _first_step(network: str) -> str:
 
 
 def _simulator():
+    import importlib
+
     try:
-        from e2t import simulate
+        simulate = importlib.import_module("e2t.simulate")
     except ImportError:
         return None
     return getattr(simulate, "evaluate_simulated", None)
