@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,8 +35,8 @@ CASES: list[tuple[str, Measurement]] = [
     ("120 Hz capture noise 0.5 deg", Measurement(capture_noise_deg=0.5, capture_hz=120)),
     ("20 spikes of 10 deg", Measurement(spikes=20, spike_deg=10)),
     ("100 spikes of 20 deg", Measurement(spikes=100, spike_deg=20)),
-    ("INDEX_PIP_FE 25 deg past range", Measurement(past_range_joint="INDEX_PIP_FE", past_range_deg=25)),
-    ("THUMB_MCP_FE 10 deg past range", Measurement(past_range_joint="THUMB_MCP_FE", past_range_deg=10)),
+    ("MIDDLE_PIP_FE 10 deg past range", Measurement(past_range_joint="MIDDLE_PIP_FE", past_range_deg=10)),
+    ("MIDDLE_PIP_FE 25 deg past range", Measurement(past_range_joint="MIDDLE_PIP_FE", past_range_deg=25)),
     ("IK gap 1.5 s", Measurement(ik_gap_seconds=1.5)),
     ("clock jitter 0.05 ms", Measurement(clock_jitter_ms=0.05)),
     ("20 ms dropped", Measurement(dropped_ms=20)),
@@ -70,6 +70,18 @@ def score(result, truth: dict, exclude: np.ndarray | None = None) -> dict:
         "roughness": float(dc[both].mean()),
         "failed": int(result.report["failed_solves"]),
     }
+
+
+def _pooled(plans, m: Measurement, preset: str, overrides: dict, moving_wrist: bool) -> np.ndarray:
+    """Per-joint RMS against the clean motion, pooled over the sessions."""
+    sq, frames = 0.0, 0
+    for plan in plans:
+        data = make_session(plan, measurement=m, moving_wrist=moving_wrist)
+        r = e2t.compute_tendons(_Session(time=data["time"], joint_angles=data["joint_angles"]), preset, **overrides)
+        sc = score(r, data["truth"])
+        sq = sq + sc["rms"] ** 2 * sc["frames"]
+        frames += sc["frames"]
+    return np.sqrt(sq / frames)
 
 
 def main(argv=None) -> int:
@@ -110,6 +122,12 @@ def main(argv=None) -> int:
             if name == "clean":
                 clean_rms[preset] = rms
             d = rms - clean_rms[preset] if preset in clean_rms else np.full_like(rms, np.nan)
+            if m.past_range_joint is not None:
+                # the motion itself bends the joint to its limit: compare with that motion
+                # written without the excursion; the joint itself cannot follow, the
+                # others must not suffer
+                base = _pooled(plans, replace(m, past_range_deg=0.0), preset, overrides, not args.fixed_wrist)
+                d = np.delete(rms - base, JOINT_NAMES.index(m.past_range_joint))
             worst = int(np.argmax(rms))
             row = {
                 "case": name,
@@ -126,13 +144,13 @@ def main(argv=None) -> int:
             rows.append(row)
             print(
                 f"{name:32s} {preset:6s} median {row['median']:6.3f}  worst {row['worst']:6.3f} ({row['worst_joint']:14s}) "
-                f"vs clean +{row['d_median']:.3f}/+{row['d_worst']:.3f}  roughness {row['roughness']:.4f}  failed {failed}",
+                f"vs clean {row['d_median']:+.3f}/{row['d_worst']:+.3f}  roughness {row['roughness']:.4f}  failed {failed}",
                 flush=True,
             )
     print(f"# {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     if args.md:
         with open(args.md, "w") as f:
-            f.write("| input | preset | median joint RMS (deg) | worst joint (deg) | vs clean: median / worst (deg) | control roughness | failed solves |\n")
+            f.write("| input | preset | median joint RMS (deg) | worst joint (deg) | vs clean: median / worst (deg; past range: the other joints) | control roughness | failed solves |\n")
             f.write("| --- | --- | --- | --- | --- | --- | --- |\n")
             for r in rows:
                 f.write(

@@ -117,12 +117,28 @@ def test_wrong_field_shape_and_dtype(tmp_path):
 
 def test_time_problems(tmp_path):
     t = 1e9 + np.arange(400) / 2000.0
+    # what real recordings do is read, reported and flagged, never an error
     t_back = t.copy()
     t_back[200] = t_back[150]
-    assert "non-monotonic time at sample 200" in _err(write_h5(tmp_path / f"{STEM}.hdf5", time=t_back))
+    s = e2t.read_session(write_h5(tmp_path / f"{STEM}.hdf5", time=t_back))
+    assert any("non-monotonic time at sample 200" in w for w in s.meta.warnings)
+    assert s.time_report["backwards"] == 1 and s.time_report["breaks"] == 2  # back, then a long step forward
     t_dup = t.copy()
     t_dup[300] = t_dup[299]
-    assert "duplicate time at sample 300" in _err(write_h5(tmp_path / f"{STEM}.hdf5", time=t_dup))
+    s = e2t.read_session(write_h5(tmp_path / f"{STEM}.hdf5", time=t_dup))
+    assert any("duplicate time at sample 300" in w for w in s.meta.warnings)
+    assert s.time_report["repeated"] == 1
+    t_hole = np.concatenate([t[:100], t[140:]])  # 40 samples (20 ms) dropped
+    s = e2t.read_session(write_h5(tmp_path / f"{STEM}.hdf5", n=len(t_hole), time=t_hole))
+    rep = s.time_report
+    assert rep["holes"] == 1 and rep["missing_samples"] == 40 and abs(rep["longest_hole_s"] - 0.020) < 1e-6
+    assert any("1 hole(s) in time (40 samples missing, the longest 20.0 ms" in w for w in s.meta.warnings)
+    np.testing.assert_array_equal(e2t.source.time_breaks(s.time), [99])
+    # clock jitter well inside a sample period is not a break
+    rng = np.random.default_rng(0)
+    s = e2t.read_session(write_h5(tmp_path / f"{STEM}.hdf5", time=t + 5e-5 * rng.standard_normal(len(t))))
+    assert s.time_report["breaks"] == 0 and s.meta.warnings == ()
+    assert 3e-5 < s.time_report["jitter_s"] < 1e-4  # steps' std is sqrt(2) x 50 us
     assert "0.5 ms" in _err(write_h5(tmp_path / f"{STEM}.hdf5", time=1e9 + np.arange(400) / 1000.0))
     t_nan = t.copy()
     t_nan[10] = np.nan

@@ -268,7 +268,7 @@ assert "e2t" not in sys.modules
 print(n)
 """
     out = subprocess.run([sys.executable, "-c", code, str(converted)], capture_output=True, text=True, check=True)
-    assert int(out.stdout.strip()) == 5 * 12  # 8 arrays and 4 of start states (e2t.simulate) per session
+    assert int(out.stdout.strip()) == 5 * 13  # 9 arrays (tracking_error among them) and 4 of start states (e2t.simulate) per session
 
 
 def test_store_is_smaller_than_the_sources(converted, synth_dir):
@@ -392,3 +392,37 @@ def test_no_stray_env(converted):
         if doc.get("node_type") == "array":
             assert str(converted) not in json.dumps(doc)
     assert os.path.exists(Path(converted) / st.MANIFEST)
+
+
+def test_tracking_error_is_stored_and_masks_training_frames(converted):
+    """The per-frame worst-joint departure is in the store, the manifest summarises the
+    measured input, and WindowDataset can drop frames whose controls miss the pose."""
+    from e2t.convert import info
+    from e2t.loader import WindowDataset
+
+    store = e2t.open_store(converted)
+    m = store.manifest
+    name = m["filename"][0]
+    s = store.session(name)
+    te = s.tendon.tracking_error[...]
+    valid = s.tendon.valid[...]
+    assert te.shape == valid.shape and np.all(np.isnan(te[~valid])) and np.all(te[valid] >= 0)
+    rep = s.report
+    assert abs(float(np.median(te[valid])) - rep["tracking_error_deg"]["median"]) < 1e-3
+    for col in ("noise_deg_median", "out_of_range_fraction", "tracking_error_deg_p99", "time_breaks"):
+        assert m[col].null_count() == 0, col
+    assert "the measured input (no ground truth needed):" in info(converted)
+    full = WindowDataset(converted, fields=("tendon_valid",), window=1000, skip_invalid=False)
+    thr = float(np.nanmedian(te))
+    masked = WindowDataset(converted, fields=("tendon_valid",), window=1000, skip_invalid=False, max_tracking_error_deg=thr)
+    loose = WindowDataset(converted, fields=("tendon_valid",), window=1000, skip_invalid=False, max_tracking_error_deg=1e9)
+    idx = [i for i in range(len(full)) if full.index_session[i] == full.sessions.index(name)]
+    a, b, c = (d.read_batch(idx)["tendon_valid"] for d in (full, masked, loose))
+    np.testing.assert_array_equal(a, c)
+    assert b.sum() < a.sum() and not np.any(b & ~a)
+    # frame by frame: a 2 kHz sample is kept when its model frame's error is within the threshold
+    for w, i0 in zip(range(len(idx)), masked.read_batch(idx)["window_start"]):
+        k = np.arange(i0, i0 + 1000) // 4
+        np.testing.assert_array_equal(b[w], a[w] & (te[k] <= thr))
+    with pytest.raises(ValueError, match="tendon_valid"):
+        WindowDataset(converted, fields=("emg",), max_tracking_error_deg=1.0)

@@ -386,6 +386,10 @@ class WindowDataset:
     the cache), ``"chunk"`` decodes whole chunks into the cache, ``"auto"`` (default)
     picks ``"chunk"`` when the selection's decoded fields fit in `cache_mb`. `threads`:
     decode threads per process (the GIL is released; keep 1 with DataLoader workers).
+    `max_tracking_error_deg`: frames whose controls do not reproduce the pose (the worst
+    joint's achieved pose further than this from the conditioned reference, the store's
+    ``tendon/tracking_error``) are False in ``tendon_valid``, so a loss masked by it skips
+    them (needs the ``tendon_valid`` field and a store that has the array).
     """
 
     def __init__(
@@ -408,6 +412,7 @@ class WindowDataset:
         decode: str = "auto",
         threads: int = 1,
         storage_options: dict | None = None,
+        max_tracking_error_deg: float | None = None,
     ):
         from e2t.store import Store, open_store
 
@@ -433,6 +438,18 @@ class WindowDataset:
         self.cache_mb = cache_mb
         self.decode, self.threads = decode, int(threads)
         rows = st.select(split, generalization, where=where)
+        self.max_tracking_error_deg = None if max_tracking_error_deg is None else float(max_tracking_error_deg)
+        if self.max_tracking_error_deg is not None:
+            if not self.max_tracking_error_deg >= 0:
+                raise ValueError(f"max_tracking_error_deg must be >= 0, got {max_tracking_error_deg!r}")
+            if "tendon_valid" not in self.fields:
+                raise ValueError("max_tracking_error_deg masks the tendon_valid field: ask for it in fields=")
+            lacking = [r["filename"] for r in rows.select("filename", "arrays").iter_rows(named=True) if "tendon/tracking_error" not in (r["arrays"] or "")]
+            if lacking:
+                raise ValueError(
+                    f"{st.url}: {len(lacking)} session(s) have no per-frame tracking error (e.g. {lacking[0]}): "
+                    "the store was made by an older e2t; convert again to a new store to mask by it"
+                )
         self.sessions = rows["filename"].to_list()
         self.lengths = rows["samples"].cast(pl.Int64).to_numpy() if rows.height else np.zeros(0, np.int64)
         self.frames = rows["frames"].cast(pl.Int64).to_numpy() if rows.height else np.zeros(0, np.int64)
@@ -593,7 +610,11 @@ class WindowDataset:
                 for w, (nm, i0) in enumerate(zip(names, i0s)):
                     a = self._array(nm, "tendon/valid")
                     k0 = max(0, i0) // self.factor
-                    fr = a.read(k0, -(-(i0 + length) // self.factor) + 1)
+                    k1 = -(-(i0 + length) // self.factor) + 1
+                    fr = a.read(k0, k1)
+                    if self.max_tracking_error_deg is not None and len(fr):
+                        te = self._array(nm, "tendon/tracking_error").read(k0, k1)
+                        fr = fr & (te <= self.max_tracking_error_deg)  # NaN (no output) is not <=
                     if len(fr):
                         j = np.arange(i0, i0 + length) // self.factor - k0
                         inside = (j >= 0) & (j < len(fr)) & (np.arange(i0, i0 + length) >= 0)

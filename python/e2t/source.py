@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,7 @@ SPLITS = ("train", "val", "test")
 GENERALIZATIONS = ("user", "stage", "user_stage")
 RATE_TOLERANCE = 0.01  # relative: median sample interval vs. 1/2000 s
 IK_TOLERANCE = 1e-6  # rad: a frame whose 20 angles are all within this of 0 is an IK failure
+TIME_TOLERANCE = 0.5  # of a sample period: a step further from 1/2000 s than this breaks a run
 
 _STEM_RE = re.compile(r"^(?P<session>.+)-recording-(?P<recording>\d+)_(?P<side>left|right)$")
 
@@ -72,6 +73,11 @@ class Session:
     def name(self) -> str:
         return self.meta.filename
 
+    @property
+    def time_report(self) -> dict:
+        """Holes (dropped samples), repeated and backwards timestamps: see `time_report`."""
+        return time_report(self.time)
+
     def __len__(self) -> int:
         return len(self.time)
 
@@ -86,6 +92,39 @@ class Session:
 def ik_valid(joint_angles: np.ndarray, tol: float = IK_TOLERANCE) -> np.ndarray:
     """True where a frame is not an IK failure (not all angles within `tol` of zero)."""
     return np.any(np.abs(joint_angles) > tol, axis=-1)
+
+
+def time_breaks(time: np.ndarray, rate: float = SAMPLE_RATE, tol: float = TIME_TOLERANCE) -> np.ndarray:
+    """Indices i where the step from sample i to i+1 is not one sample period (within
+    `tol` of a period): a hole (dropped samples), a repeated or a backwards timestamp.
+    Samples on either side of a break are not continuous: runs are split there."""
+    steps = np.diff(np.asarray(time, dtype=np.float64)) * rate
+    return np.flatnonzero((steps > 1 + tol) | (steps < 1 - tol))
+
+
+def time_report(time: np.ndarray, rate: float = SAMPLE_RATE, tol: float = TIME_TOLERANCE) -> dict:
+    """What the time column does other than advance one sample period per sample:
+    ``holes`` (steps longer than 1 + tol periods), ``missing_samples`` (the samples the
+    holes lack), ``longest_hole_s`` (the longest missing stretch), ``repeated`` (zero
+    steps), ``backwards`` (negative steps), ``short`` (positive steps under 1 - tol
+    periods), ``breaks`` (all of them: where runs are split), ``jitter_s`` (the robust std
+    of the other steps' departures from one period)."""
+    steps = np.diff(np.asarray(time, dtype=np.float64)) * rate
+    holes = steps > 1 + tol
+    bad = holes | (steps < 1 - tol)
+    missing = steps[holes] - 1
+    ok = steps[~bad] - 1
+    jitter = float(1.4826 * np.median(np.abs(ok - np.median(ok))) / rate) if ok.size else 0.0
+    return {
+        "holes": int(holes.sum()),
+        "missing_samples": int(np.round(missing).sum()),
+        "longest_hole_s": float(missing.max() / rate) if missing.size else 0.0,
+        "repeated": int(np.sum(steps == 0)),
+        "backwards": int(np.sum(steps < 0)),
+        "short": int(np.sum((steps > 0) & (steps < 1 - tol))),
+        "breaks": int(bad.sum()),
+        "jitter_s": jitter,
+    }
 
 
 def parse_stem(stem: str) -> dict[str, str] | None:
@@ -230,25 +269,31 @@ def _meta(path: str, attrs, num_samples: int, row: dict | None) -> SessionMeta:
     )
 
 
-def _check_time(path: str, time: np.ndarray, offset: int) -> None:
+def _check_time(path: str, time: np.ndarray, offset: int) -> list[str]:
+    """Errors for time that cannot be 2 kHz data (non-finite, the wrong rate); warnings
+    for what real recordings do (dropped samples, repeated or backwards timestamps),
+    which the tendon loop handles by splitting runs there (never read as continuous)."""
     if time.size == 0:
-        return
+        return []
     if not np.all(np.isfinite(time)):
         i = int(np.flatnonzero(~np.isfinite(time))[0]) + offset
         raise SourceError(path, f"time is not finite at sample {i}")
     if time.size < 2:
-        return
+        return []
     dt = np.diff(time)
-    bad = np.flatnonzero(dt <= 0)
-    if bad.size:
-        i = int(bad[0]) + offset
-        kind = "duplicate" if dt[bad[0]] == 0 else "non-monotonic"
-        raise SourceError(
-            path, f"{kind} time at sample {i + 1}: {time[bad[0] + 1]!r} after {time[bad[0]]!r} ({bad.size} such samples)"
-        )
     med = float(np.median(dt))
     if abs(med * SAMPLE_RATE - 1.0) > RATE_TOLERANCE:
         raise SourceError(path, f"time advances {med * 1e3:.4f} ms per sample (median); 2 kHz data advances 0.5 ms")
+    warnings = []
+    for kind, bad in (("duplicate", dt == 0), ("non-monotonic", dt < 0)):
+        idx = np.flatnonzero(bad)
+        if idx.size:
+            i = int(idx[0]) + offset
+            warnings.append(f"{kind} time at sample {i + 1}: {time[idx[0] + 1]!r} after {time[idx[0]]!r} ({idx.size} such samples; runs are split there)")
+    rep = time_report(time)
+    if rep["holes"]:
+        warnings.append(f"{rep['holes']} hole(s) in time ({rep['missing_samples']} samples missing, the longest {rep['longest_hole_s'] * 1e3:.1f} ms; runs are split there)")
+    return warnings
 
 
 def _check_finite(path: str, name: str, x: np.ndarray, offset: int) -> None:
@@ -300,7 +345,9 @@ def read_session(
         except OSError as e:
             raise SourceError(path, f"cannot read samples {i0}..{i1} (truncated file?): {e}") from None
     time = np.ascontiguousarray(rec["time"], dtype=np.float64)
-    _check_time(path, time, i0)
+    time_warnings = _check_time(path, time, i0)
+    if time_warnings:
+        meta = replace(meta, warnings=meta.warnings + tuple(time_warnings))
     emg = np.ascontiguousarray(rec["emg"], dtype=np.float32)
     ja = np.ascontiguousarray(rec["joint_angles"], dtype=np.float32)
     del rec

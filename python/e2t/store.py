@@ -442,6 +442,10 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         arrays[f"tendon/{k}"] = y
     arrays["tendon/status"] = np.ascontiguousarray(result.status, dtype=np.uint8)
     arrays["tendon/valid"] = valid
+    if getattr(result, "tracking_error", None) is not None:  # the worst joint's departure per frame (deg)
+        te = np.asarray(result.tracking_error, dtype=np.float32).copy()
+        te[~valid] = np.nan
+        arrays["tendon/tracking_error"] = te
     from e2t.simulate import keyframe_arrays, keyframe_attrs
 
     keyframes = keyframe_arrays(result)  # exact start states for simulations (e2t.simulate)
@@ -528,6 +532,7 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
         "tendon/joint_angles": ("frame", "joint"),
         "tendon/status": ("frame",),
         "tendon/valid": ("frame",),
+        "tendon/tracking_error": ("frame",),
         "tendon/time": ("frame",),
         "tendon/keyframe": ("keyframe",),
         "tendon/keyframe_qpos": ("keyframe", "qpos"),
@@ -556,6 +561,7 @@ _ARRAY_ATTRS = {
     "tendon/status": lambda p: {"codes": p.tendon_attrs["status_codes"]},
     "tendon/valid": lambda p: {"meaning": "frame simulated (inside a valid run); tendon outputs are NaN elsewhere"},
     "tendon/time": lambda p: {"units": "unix seconds", "rate_hz": p.tendon_attrs["rate_hz"]},
+    "tendon/tracking_error": lambda p: {"meaning": "per frame, the largest |achieved - conditioned reference| over the 20 joints", "units": "deg"},
     "tendon/keyframe": lambda p: {"meaning": "model frames of the stored start states (first frame of every valid run, then every attributes['keyframes']['every'] frames)"},
     "tendon/keyframe_qpos": lambda p: {"meaning": "exact MyoHand qpos at each keyframe (MuJoCo order)", "units": "rad"},
     "tendon/keyframe_qvel": lambda p: {"meaning": "exact MyoHand qvel at each keyframe (MuJoCo order)", "units": "rad/s"},
@@ -690,6 +696,21 @@ FIDELITY_COLUMNS: dict[str, type[pl.DataType]] = {
     "mean_iterations": pl.Float64,
 }
 
+MEASUREMENT_COLUMNS: dict[str, type[pl.DataType]] = {
+    "noise_deg_median": pl.Float64,  # the reference's estimated white noise, median over joints
+    "noise_deg_max": pl.Float64,
+    "outliers": pl.Int64,  # samples replaced by the outlier filter
+    "out_of_range_fraction": pl.Float64,  # valid frames with any joint outside MyoHand's range
+    "tracking_error_deg_median": pl.Float64,  # per frame: the worst joint's |achieved - reference|
+    "tracking_error_deg_p99": pl.Float64,
+    "time_holes": pl.Int64,
+    "time_missing_samples": pl.Int64,
+    "time_longest_hole_s": pl.Float64,
+    "time_breaks": pl.Int64,  # holes, repeated and backwards timestamps: where runs were split
+}
+"""Columns from the report's measurement side (docs/tendon.md): None for stores made
+before they existed."""
+
 BASE_COLUMNS: dict[str, Any] = {
     "filename": pl.String,
     "status": pl.String,
@@ -716,6 +737,8 @@ BASE_COLUMNS: dict[str, Any] = {
     "tendon_runs_len": pl.List(pl.Int64),
     **FIDELITY_COLUMNS,
     **{f"rms_deg_{j}": pl.Float64 for j in JOINT_NAMES},
+    **MEASUREMENT_COLUMNS,
+    **{f"out_of_range_{j}": pl.Float64 for j in JOINT_NAMES},
     "source_path": pl.String,
     "source_size": pl.Int64,
     "source_mtime_ns": pl.Int64,
@@ -860,8 +883,30 @@ def manifest_row(meta_row: dict, *, status: str, error: str | None = None, sourc
             r[k] = rep.get(k)
         for j, v in (rep.get("rms_deg") or {}).items():
             r[f"rms_deg_{j}"] = v
+        r.update(measurement_columns(rep))
         r["arrays"] = json.dumps(a["arrays"], sort_keys=True)
         r["converted_at"] = a.get("converted_at")
+    return r
+
+
+def measurement_columns(rep: dict) -> dict:
+    """The manifest's measurement columns from a tendon report (see MEASUREMENT_COLUMNS)."""
+    cond, oor, tm, te = (rep.get(k) or {} for k in ("conditioning", "out_of_range", "time", "tracking_error_deg"))
+    noise = [v for v in (cond.get("noise_deg") or {}).values() if v is not None]
+    r: dict[str, Any] = {
+        "noise_deg_median": float(np.median(noise)) if noise else None,
+        "noise_deg_max": float(np.max(noise)) if noise else None,
+        "outliers": int(sum((cond.get("outliers") or {}).values())) if cond else None,
+        "out_of_range_fraction": oor.get("any_fraction"),
+        "tracking_error_deg_median": te.get("median"),
+        "tracking_error_deg_p99": te.get("p99"),
+        "time_holes": tm.get("holes"),
+        "time_missing_samples": tm.get("missing_samples"),
+        "time_longest_hole_s": tm.get("longest_hole_s"),
+        "time_breaks": tm.get("breaks"),
+    }
+    for j, v in (oor.get("fraction") or {}).items():
+        r[f"out_of_range_{j}"] = v
     return r
 
 
@@ -882,6 +927,10 @@ class TendonArrays:
         self.status = group["status"]
         self.valid = group["valid"]
         self._time = group["time"] if attrs["time"]["storage"] == "array" else None
+        try:  # stores made before it existed have no per-frame tracking error
+            self.tracking_error = group["tracking_error"]
+        except KeyError:
+            self.tracking_error = None
 
     @property
     def frames(self) -> int:

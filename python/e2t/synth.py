@@ -123,6 +123,10 @@ class _Target:
     records no wrist angle.
     """
 
+    push: tuple[int, float, float, float] | None = None
+    """(qpos address, centre time, half width, value): a joint blended to `value` (its
+    upper limit) by a smooth bump, as a person bending it as far as it goes."""
+
     def __init__(self, model, rng: np.random.Generator, margin: float = 0.15, k: int = 4, moving_wrist: bool = False):
         nq = model.nq
         lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
@@ -155,10 +159,27 @@ class _Target:
             qd[pip] = self.amp[pip] * (0.8 * sd[mcp] + 0.3 * sd[pip])
             qdd[pip] = self.amp[pip] * (0.8 * sdd[mcp] + 0.3 * sdd[pip])
             q[dip], qd[dip], qdd[dip] = 0.1 + 0.35 * q[pip], 0.35 * qd[pip], 0.35 * qdd[pip]
+        if self.push is not None:  # one joint blended towards its upper limit and back
+            j, c, h, v = self.push
+            w, w1, w2 = _bump(t, c, h)
+            e, e1, e2 = v - q[j], -qd[j], -qdd[j]
+            q[j], qd[j], qdd[j] = q[j] + w * e, qd[j] + w1 * e + w * e1, qdd[j] + w2 * e + 2 * w1 * e1 + w * e2
         return q, qd, qdd
 
 
-def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: float = 30.0, every: int = 5, reg: float = 1e-4, moving_wrist: bool = False) -> dict:
+def _bump(t: float, c: float, h: float) -> tuple[float, float, float]:
+    """w(t) = sin^2(pi/2 (1 - |t - c| / h)) inside |t - c| < h, else 0; and w', w''."""
+    u = 1.0 - abs(t - c) / h
+    if u <= 0:
+        return 0.0, 0.0, 0.0
+    du = -np.sign(t - c) / h
+    return np.sin(np.pi * u / 2) ** 2, np.pi / 2 * np.sin(np.pi * u) * du, np.pi**2 / 2 * np.cos(np.pi * u) * du * du
+
+
+def simulate(
+    n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: float = 30.0, every: int = 5, reg: float = 1e-4,
+    moving_wrist: bool = False, push: tuple[int, float, float, float] | None = None,
+) -> dict:
     """Forward-simulate MyoHand for `n_steps` model steps under feedback muscle control.
 
     Every `every` steps: joint forces by inverse dynamics for a desired acceleration
@@ -177,6 +198,7 @@ def simulate(n_steps: int, rng: np.random.Generator, *, kp: float = 400.0, kv: f
     nu, nv = model.nu, model.nv
     dt = model.opt.timestep
     target = _Target(model, rng, moving_wrist=moving_wrist)
+    target.push = push
     q0, v0, _ = target(0.0)
     d.qpos[:], d.qvel[:] = q0, v0
     d.act[:] = 0.05
@@ -277,9 +299,11 @@ class Measurement:
     - `capture_noise_deg` at `capture_hz`: noise drawn at a motion-capture rate and
       interpolated (cubic) to 2 kHz, so band-limited to about `capture_hz / 2`.
     - `spikes` single-sample outliers of `spike_deg` (random joint, sign, time).
-    - `past_range_joint`: this emg2pose joint's reference is pushed `past_range_deg` beyond
-      MyoHand's range for `past_range_seconds` in the middle of the session (a smooth
-      bump), as IK does when the person's hand bends further than MyoHand's.
+    - `past_range_joint`: for `past_range_seconds` in the middle of the session the hand
+      bends this emg2pose joint as far as MyoHand's range goes (a smooth bump in the
+      motion itself, so also in the ground truth), and the written angle goes up to
+      `past_range_deg` further while the joint is at the limit, as IK does when the person's hand bends further than
+      MyoHand's (0: the motion without the excursion, the baseline to compare with).
     - `ik_gap_seconds`: an extra IK-failure gap (all 20 angles exactly 0) of this length
       in the middle of the session.
     - `clock_jitter_ms`: Gaussian jitter (std) on the time column (samples stay uniform).
@@ -336,21 +360,16 @@ def _measure(m: Measurement, angles: np.ndarray, fail: np.ndarray, time: np.ndar
         tc = np.arange(0.0, n / SAMPLE_RATE + 2.0 / m.capture_hz, 1.0 / m.capture_hz)
         z = np.radians(m.capture_noise_deg) * rng.standard_normal((len(tc), x.shape[1]))
         x += CubicSpline(tc, z, axis=0)(np.arange(n) / SAMPLE_RATE)
-    if m.past_range_joint is not None:
-        model = load_model()
-        j = JOINT_NAMES.index(m.past_range_joint)
-        qidx = jm.qpos_index(model)
-        lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
-        # a smooth bump in MyoHand coordinates that takes the joint past its upper limit
+    if m.past_range_joint is not None and m.past_range_deg > 0:
+        # the motion took the joint to its upper limit (see `_push`); the written angle
+        # goes up to past_range_deg further while the joint is within PAST_RANGE_ONSET of
+        # the limit (in MyoHand coordinates): IK past the range where the hand is at it
+        j, c, h, top = _push(m, n, jm)
         q = jm.to_myohand(x)
-        c, half = n // 2, int(m.past_range_seconds * SAMPLE_RATE / 2)
-        k = np.arange(n)
-        w = np.clip(1 - np.abs(k - c) / max(half, 1), 0, 1)
-        w = np.sin(np.pi / 2 * w) ** 2
-        top = hi[qidx[j]] + np.radians(m.past_range_deg)
-        q[:, j] = (1 - w) * q[:, j] + w * np.maximum(q[:, j], top)
+        onset = np.radians(PAST_RANGE_ONSET_DEG)
+        q[:, j] += np.radians(m.past_range_deg) * np.clip((q[:, j] - (top - onset)) / onset, 0.0, 1.0)
         x = jm.to_emg2pose(q)
-        info["past_range"] = {"joint": m.past_range_joint, "samples": [int(c - half), int(c + half)], "limit": float(hi[qidx[j]])}
+        info["past_range"] = {"joint": m.past_range_joint, "seconds": [c - h, c + h], "limit": top}
     if m.spikes > 0:
         idx = rng.choice(np.arange(int(0.2 * SAMPLE_RATE), n - int(0.2 * SAMPLE_RATE)), size=m.spikes, replace=False)
         joint = rng.integers(0, x.shape[1], m.spikes)
@@ -375,6 +394,27 @@ def _measure(m: Measurement, angles: np.ndarray, fail: np.ndarray, time: np.ndar
     return x[keep], fail[keep], t[keep], info | {"kept": keep}
 
 
+PAST_RANGE_ONSET_DEG = 1.0
+"""deg: the past-range excursion grows from 0 to `past_range_deg` over the last this much
+of the joint's range."""
+
+
+def _push(m: Measurement, n_src: int, jm: JointMap | None = None) -> tuple[int, float, float, float]:
+    """The past-range joint's bump: (index in the mapped order, centre s, half width s,
+    MyoHand's upper limit of that joint)."""
+    model = load_model()
+    jm = jm or JointMap.default()
+    j = JOINT_NAMES.index(m.past_range_joint)
+    adr = int(jm.qpos_index(model)[j])
+    jid = int(np.flatnonzero(model.jnt_qposadr == adr)[0])
+    return j, 0.5 * n_src / SAMPLE_RATE, 0.5 * m.past_range_seconds, float(model.jnt_range[jid, 1])
+
+
+PUSH_BEYOND_DEG = 10.0
+"""deg: the motion's target for the past-range joint lies this far beyond its limit, so
+the simulated hand presses the joint against the limit (MuJoCo's constraint holds it)."""
+
+
 def make_session(plan: SessionPlan, joint_map: JointMap | None = None, *, measurement: Measurement | None = None, moving_wrist: bool = False) -> dict:
     """Simulate one session: the 2 kHz file contents and the 500 Hz ground truth.
     `measurement` perturbs the written angles (and time); the truth stays clean.
@@ -388,7 +428,11 @@ def make_session(plan: SessionPlan, joint_map: JointMap | None = None, *, measur
     n_src = int(round(plan.seconds * SAMPLE_RATE))
     ratio = int(round(dt * SAMPLE_RATE))  # 2 kHz samples per model step (4)
     n_steps = (n_src - 1) // ratio + 2
-    sim = simulate(n_steps, rng, moving_wrist=moving_wrist)
+    push = None
+    if m.past_range_joint is not None:
+        j, c, h, top = _push(m, n_src, jm)
+        push = (int(jm.qpos_index(model)[j]), c, h, top + np.radians(PUSH_BEYOND_DEG))
+    sim = simulate(n_steps, rng, moving_wrist=moving_wrist, push=push)
     t_model = np.arange(n_steps) * dt
     t_src = np.arange(n_src) / SAMPLE_RATE
     qidx = jm.qpos_index(model)

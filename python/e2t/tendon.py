@@ -29,12 +29,16 @@ import numpy as np
 from e2t import _core
 from e2t.myohand import JOINT_NAMES, SAMPLE_RATE, THUMB_JOINTS, JointMap, load_model, model_versions
 from e2t.resample import ratio, to_model_rate, to_times
+from e2t.source import time_breaks, time_report
 
 QP_STATUS: tuple[str, ...] = ("masked", "converged", "stalled", "max_iterations", "failed", "final")
 """Per-frame status codes (uint8 index into this tuple): the status of the QP solve that
 gave ``ctrl[k]``. ``masked``: not simulated (IK failure or too short a run); ``final``:
 last frame of a run (nothing left to track: its control repeats the previous one)."""
 _STATUS_CODE = {s: i for i, s in enumerate(QP_STATUS)}
+OUT_OF_RANGE_DEG = 1.0
+"""deg: a frame's joint counts as out of MyoHand's range (the report, the manifest, `e2t
+info`) when its conditioned reference lies further than this outside the range."""
 CLIP_TOLERANCE = 1e-4
 """rad: a frame counts as clipped when a joint's reference lies further than this outside
 MyoHand's range (smaller excursions are resampling ripple at a limit)."""
@@ -65,6 +69,37 @@ class Params:
     """track: the desired acceleration is the reference's (finite differences) plus PD
     feedback with natural frequency `bandwidth_hz`, critically damped; 0 means dead-beat
     (land exactly on the next reference frame, like the paper)."""
+    condition: bool = False
+    """Condition the measured reference before tracking it, per valid run (never across
+    an IK gap or a time hole): outlier rejection at 2 kHz (`outlier_*`), then a
+    zero-phase low-pass at the model rate (`smooth_hz`). On for ``track``; off for
+    ``paper`` (the paper's method), where it is an option. See docs/tendon.md."""
+    outlier_window_s: float = 0.005
+    """Hampel filter: half window (s); 0.005 s is 10 samples at 2 kHz, so outliers up to
+    about 10 samples long are replaced by the local median."""
+    outlier_threshold: float = 4.0
+    """Hampel filter: a sample further than this many robust standard deviations from
+    the local median (and further than `outlier_floor_deg`) is an outlier; 0 turns it off."""
+    outlier_floor_deg: float = 0.25
+    """Hampel filter: deviations below this (deg) are never outliers (flat stretches)."""
+    smooth_hz: float = 10.0
+    """Cutoff (-6 dB) of the zero-phase Butterworth low-pass of the reference; 0 turns it
+    off. 10 Hz keeps the bandwidth of voluntary finger motion (gain > 0.98 up to 6 Hz)
+    and removes the noise above it, which the loop would differentiate (docs/tendon.md)."""
+    smooth_order: int = 4
+    """Order of the Butterworth low-pass (run forwards and backwards: twice that)."""
+    limit_margin_deg: float = 0.0
+    """Conditioned references are held this far inside MyoHand's joint ranges (deg)."""
+    limit_weight: float = 1.0
+    """track: weight, in the force fit of the QP, of a joint while its reference lies
+    outside its range (held at the limit by MuJoCo's constraint). Small values let the
+    constraint hold the joint instead of muscles shared with other joints."""
+    wrist_weight: float = 1.0
+    """track: weight of the three wrist joints (not recorded by emg2pose, referenced at
+    0) in the force fit."""
+    time_tolerance: float = 0.5
+    """A time step further than this fraction of a sample period from 1/2000 s (a hole,
+    a repeated or backwards timestamp) splits a valid run."""
     ctrl_bits: int = 52
     """Mantissa bits of the controls the loop applies: 52 applies them as computed
     (float64); 1..23 rounds each control, before it acts, to a float32 with this many
@@ -98,13 +133,21 @@ class Params:
             raise ValueError(f"hand must be 'right' or 'left', got {self.hand!r}")
         if self.bandwidth_hz < 0:
             raise ValueError("bandwidth_hz must be >= 0")
+        for k in ("outlier_window_s", "outlier_threshold", "outlier_floor_deg", "smooth_hz", "limit_margin_deg", "limit_weight", "wrist_weight", "time_tolerance"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be finite and >= 0, got {v!r}")
+        if self.smooth_order < 2 or self.smooth_order % 2 or self.smooth_order > 16:
+            raise ValueError(f"smooth_order must be even, 2..16, got {self.smooth_order!r}")
+        if not 0 < self.time_tolerance < 1:
+            raise ValueError(f"time_tolerance must be in (0, 1) sample periods, got {self.time_tolerance!r}")
         if not (1 <= self.ctrl_bits <= 23 or self.ctrl_bits == 52):
             raise ValueError(f"ctrl_bits must be in 1..23 (float32 mantissa bits) or 52 (no rounding), got {self.ctrl_bits}")
 
 
 PRESETS: dict[str, Params] = {
     "paper": Params(preset="paper", tausmooth=5.0, qfrc_scaler=100.0, qvel_scaler=5.0, effort=1e-7),
-    "track": Params(preset="track", tausmooth=5.0, effort=1e-6, bandwidth_hz=30.0),
+    "track": Params(preset="track", tausmooth=5.0, effort=1e-6, bandwidth_hz=30.0, condition=True, limit_margin_deg=0.5, limit_weight=0.01),
 }
 DEFAULT_PRESET = "track"
 
@@ -237,7 +280,7 @@ def _paper_run(eng: Engine, ref: np.ndarray) -> RunOutput:
     return out
 
 
-def _track_run(eng: Engine, ref: np.ndarray) -> RunOutput:
+def _track_run(eng: Engine, ref: np.ndarray, weights: np.ndarray | None = None) -> RunOutput:
     """e2t's tracking loop. ctrl[t] sets the activation of frame t+1, and so the muscle
     force of the step from t+1 to t+2: it is chosen once the state of frame t+1 is known
     (it does not depend on ctrl[t]), for the force that brings frame t+2 onto the
@@ -251,6 +294,14 @@ def _track_run(eng: Engine, ref: np.ndarray) -> RunOutput:
     d.qpos[:] = ref[0]
     d.qvel[:] = (ref[1] - ref[0]) / dt if n > 1 else 0.0
     eng.stepper.reset()
+    # per-joint weights of the force fit: frame t's QP aims at ref[t + 2]; set on change
+    w_at: dict[int, np.ndarray] = {}  # frame t -> weights[t + 2], where it changes
+    if weights is not None:
+        eng.stepper.set_weights(weights[min(1, n - 1)])  # the initial QP aims at ref[1]
+        for t in np.flatnonzero(np.any(weights[2:] != weights[1:-1], axis=1)):
+            w_at[int(t)] = weights[t + 2]
+    else:
+        eng.stepper.set_weights([])
     mj.mj_step1(m, d)
     # the initial activation: the force that reaches ref[1] from the initial state
     if n > 1:
@@ -273,6 +324,8 @@ def _track_run(eng: Engine, ref: np.ndarray) -> RunOutput:
         mj.mj_step1(m, d)  # position and velocity stages of frame t+1
         out.qpos[t + 1], out.qvel[t + 1] = d.qpos, d.qvel
         if t + 2 < n:
+            if t in w_at:
+                eng.stepper.set_weights(w_at[t])
             mj.mj_fullM(m, d, mass)
             status, iters = frame(
                 c[t], kp, kd, d.qpos, d.qvel, mass, eng.damping, d.qfrc_bias, d.qfrc_passive,
@@ -310,12 +363,66 @@ def _finish(out: RunOutput, n: int) -> None:
     out.status[n - 1] = _STATUS_CODE["final"]
 
 
-def simulate_run(eng: Engine, ref: np.ndarray) -> RunOutput:
-    """Drive MyoHand along `ref` ((n, nq) MyoHand qpos at 500 Hz)."""
+def simulate_run(eng: Engine, ref: np.ndarray, weights: np.ndarray | None = None) -> RunOutput:
+    """Drive MyoHand along `ref` ((n, nq) MyoHand qpos at 500 Hz). `weights` ((n, nv),
+    track only): per frame, each joint's weight in the force fit of the QP aiming at it."""
     ref = np.ascontiguousarray(ref, dtype=np.float64)
     if ref.ndim != 2 or ref.shape[1] != eng.nq or len(ref) < 1:
         raise ValueError(f"reference must be (n >= 1, {eng.nq}), got {ref.shape}")
-    return (_paper_run if eng.params.preset == "paper" else _track_run)(eng, ref)
+    if eng.params.preset == "paper":
+        return _paper_run(eng, ref)
+    if weights is not None:
+        weights = np.ascontiguousarray(weights, dtype=np.float64)
+        if weights.shape != (len(ref), eng.nv):
+            raise ValueError(f"weights must be (n, {eng.nv}) like the reference, got {weights.shape}")
+    return _track_run(eng, ref, weights)
+
+
+@dataclass
+class Conditioned:
+    """One run's reference at the model rate, and what conditioning found."""
+
+    ref: np.ndarray  # (count, 20) MyoHand joint values, conditioned and within range
+    outside: np.ndarray  # (count, 20) bool: the measured reference lay outside MyoHand's range
+    limited: np.ndarray  # (count, 20) bool: held inside the range (margin) by conditioning
+    noise: np.ndarray  # (20,) white-noise std of the 2 kHz input (rad), NaN if too short
+    outliers: np.ndarray  # (20,) samples replaced by the outlier filter
+    removed_sq: np.ndarray  # (20,) sum over frames of (resampled - conditioned)^2, in range
+
+
+def condition_run(x: np.ndarray, count: int, factor: int, p: Params, lo: np.ndarray, hi: np.ndarray) -> Conditioned:
+    """A run's measured MyoHand joint values `x` ((T, 20) at 2 kHz, one valid run) to
+    the model rate, conditioned as `p` says (docs/tendon.md): outliers replaced (Hampel,
+    at 2 kHz, before the resampler can spread them), resampled 4:1, held inside the
+    joint ranges (by `limit_margin_deg`), low-passed without phase (`smooth_hz`), and
+    clipped to the ranges. Nothing outside the run is read."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    noise = _core.white_noise_std(x) if len(x) >= 3 else np.full(x.shape[1], np.nan)
+    outliers = np.zeros(x.shape[1], dtype=np.int64)
+    if p.condition and p.outlier_threshold > 0 and len(x) >= 3:
+        half = max(1, int(round(p.outlier_window_s * SAMPLE_RATE)))
+        x, replaced = _core.hampel(x, half, p.outlier_threshold, np.radians(p.outlier_floor_deg))
+        outliers = replaced.astype(np.int64)
+    ref = to_model_rate(x, factor)[:count]
+    margin = np.radians(p.limit_margin_deg)
+    lo_in, hi_in = np.minimum(lo + margin, (lo + hi) / 2), np.maximum(hi - margin, (lo + hi) / 2)
+    smoothing = p.condition and p.smooth_hz > 0 and count >= 3
+    rate = SAMPLE_RATE / factor
+
+    def lowpass(y):
+        return _core.lowpass_zero_phase(y, min(p.smooth_hz, 0.45 * rate), rate, p.smooth_order) if smoothing else y
+
+    smooth = lowpass(ref)
+    # out of range: judged on the conditioned motion, so that noise at a limit is not,
+    # and by more than OUT_OF_RANGE_DEG, so that contact with a limit is not
+    tol = np.radians(OUT_OF_RANGE_DEG)
+    outside = (smooth < lo - tol) | (smooth > hi + tol)
+    limited = (smooth < lo_in) | (smooth > hi_in)
+    held = smooth
+    if limited.any():  # held inside the range; the kink of the clip smoothed again
+        held = np.clip(lowpass(np.clip(smooth, lo_in, hi_in)), lo_in, hi_in)
+    removed = np.where(outside, 0.0, ref - smooth)
+    return Conditioned(ref=held, outside=outside, limited=limited, noise=noise, outliers=outliers, removed_sq=np.sum(removed**2, axis=0))
 
 
 def replay(eng: Engine, init: dict, ctrl: np.ndarray) -> np.ndarray:
@@ -337,13 +444,24 @@ def replay(eng: Engine, init: dict, ctrl: np.ndarray) -> np.ndarray:
 # a session
 
 
-def valid_runs(valid: np.ndarray, factor: int, min_frames: int) -> list[tuple[int, int]]:
+def valid_runs(valid: np.ndarray, factor: int, min_frames: int, breaks: np.ndarray | None = None) -> list[tuple[int, int]]:
     """Runs of valid source samples, snapped inwards to the model grid (sample indices
-    that are multiples of `factor`): [(first_frame, frame_count)]."""
+    that are multiples of `factor`): [(first_frame, frame_count)]. A run is also split
+    between samples i and i+1 for every i in `breaks` (time holes, repeated or backwards
+    timestamps: samples there are not continuous)."""
     v = np.concatenate([[False], np.asarray(valid, bool), [False]])
     edges = np.flatnonzero(np.diff(v.view(np.int8)))
+    bounds = list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+    if breaks is not None and len(breaks):
+        cut = np.asarray(breaks, dtype=np.int64) + 1  # a new run starts at sample i+1
+        split = []
+        for i0, i1 in bounds:
+            inner = cut[(cut > i0) & (cut < i1)]
+            ends = [i0, *inner.tolist(), i1]
+            split += list(zip(ends[:-1], ends[1:]))
+        bounds = split
     runs = []
-    for i0, i1 in zip(edges[::2], edges[1::2]):
+    for i0, i1 in bounds:
         f0 = -(-int(i0) // factor)
         f1 = (int(i1) - 1) // factor + 1
         if f1 - f0 >= max(2, min_frames):
@@ -373,6 +491,7 @@ class TendonResult:
     source: dict | None = None  # the same quantities on the source timestamps, on request
     muscle_names: tuple[str, ...] = field(default=())
     qvel: np.ndarray | None = None  # (n, 23) MyoHand velocities (with qpos and act: the state of each frame)
+    tracking_error: np.ndarray | None = None  # (n,) float32: the worst joint's |achieved - reference| (deg), NaN outside runs
 
 
 def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = False, joint_map: JointMap | None = None, progress=None, **params) -> TendonResult:
@@ -396,29 +515,48 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
     n = -(-len(time) // factor)
     qidx = jm.qpos_index(eng.model)
     lo, hi = eng.lo[qidx], eng.hi[qidx]
+    nj = len(JOINT_NAMES)
+    breaks = time_breaks(time, SAMPLE_RATE, p.time_tolerance)
+    # per-joint weights of the track QP's force fit (hinge joints: qpos address = dof address)
+    base_w = np.ones(eng.nv)
+    base_w[np.setdiff1d(np.arange(eng.nv), qidx)] = p.wrist_weight
+    weighted = p.preset != "paper" and (p.wrist_weight != 1.0 or p.limit_weight != 1.0)
 
     out_q = np.full((n, eng.nq), np.nan)
     out_v = np.full((n, eng.nv), np.nan)
     out_ctrl = np.full((n, eng.nu), np.nan)
     out_act = np.full((n, eng.nu), np.nan)
-    out_ref = np.full((n, len(JOINT_NAMES)), np.nan)
+    out_ref = np.full((n, nj), np.nan)
     status = np.zeros(n, dtype=np.uint8)
     iters = np.zeros(n, dtype=np.int32)
-    clipped = np.zeros(n, dtype=bool)
+    outside = np.zeros((n, nj), dtype=bool)
+    noise_sq, noise_n = np.zeros(nj), 0
+    outliers, removed_sq = np.zeros(nj, dtype=np.int64), np.zeros(nj)
     runs = []
     min_frames = int(np.ceil(p.min_run_seconds / eng.dt))
-    for f0, count in valid_runs(valid_src, factor, min_frames):
+    for f0, count in valid_runs(valid_src, factor, min_frames, breaks):
         i0 = f0 * factor
         i1 = min(len(time), (f0 + count - 1) * factor + 1)
-        ref20 = to_model_rate(jm.to_myohand(angles[i0:i1]), factor)[:count]
-        ref20c = np.clip(ref20, lo, hi)
-        clipped[f0 : f0 + count] = np.any(np.abs(ref20c - ref20) > CLIP_TOLERANCE, axis=1)
-        ref = np.zeros((count, eng.nq))
-        ref[:, qidx] = ref20c
-        r = simulate_run(eng, ref)
+        c = condition_run(jm.to_myohand(angles[i0:i1]), count, factor, p, lo, hi)
         sl = slice(f0, f0 + count)
+        outside[sl] = c.outside
+        if np.all(np.isfinite(c.noise)):
+            noise_sq += c.noise**2 * (i1 - i0)
+            noise_n += i1 - i0
+        outliers += c.outliers
+        removed_sq += c.removed_sq
+        ref = np.zeros((count, eng.nq))
+        ref[:, qidx] = c.ref
+        weights = None
+        if weighted:
+            weights = np.tile(base_w, (count, 1))
+            if p.limit_weight != 1.0:
+                w = weights[:, qidx]
+                w[c.limited] = p.limit_weight
+                weights[:, qidx] = w
+        r = simulate_run(eng, ref, weights)
         out_q[sl], out_ctrl[sl], out_act[sl], out_v[sl] = r.qpos, r.ctrl, r.act, r.qvel
-        out_ref[sl] = jm.to_emg2pose(ref20c)
+        out_ref[sl] = jm.to_emg2pose(c.ref)
         status[sl], iters[sl] = r.status, r.iterations
         runs.append({"first_frame": f0, "frames": count, "qpos": r.qpos[0].tolist(), "qvel": r.qvel[0].tolist(), "act": r.act[0].tolist()})
         if progress is not None:
@@ -426,10 +564,30 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
     valid = np.zeros(n, dtype=bool)
     for run in runs:
         valid[run["first_frame"] : run["first_frame"] + run["frames"]] = True
-    achieved = np.full((n, len(JOINT_NAMES)), np.nan)
+    achieved = np.full((n, nj), np.nan)
     achieved[valid] = jm.to_emg2pose(out_q[valid][:, qidx])
+    tracking_error = np.full(n, np.nan, dtype=np.float32)
+    tracking_error[valid] = np.degrees(np.max(np.abs(achieved[valid] - out_ref[valid]), axis=1))
     t_model = time[::factor][:n]  # frame k is at source sample k*factor
-    report = fidelity_report(achieved, out_ref, valid, status, clipped, iters)
+    report = fidelity_report(achieved, out_ref, valid, status, outside.any(axis=1), iters)
+    vf = max(int(valid.sum()), 1)
+    report["out_of_range"] = {
+        "fraction": {j: float(outside[valid, k].sum() / vf) for k, j in enumerate(JOINT_NAMES)},
+        "seconds": {j: float(outside[valid, k].sum() * eng.dt) for k, j in enumerate(JOINT_NAMES)},
+        "any_fraction": float(outside[valid].any(axis=1).sum() / vf),
+    }
+    report["conditioning"] = {
+        "on": bool(p.condition),
+        "noise_deg": {j: (float(np.degrees(np.sqrt(noise_sq[k] / noise_n))) if noise_n else None) for k, j in enumerate(JOINT_NAMES)},
+        "outliers": {j: int(outliers[k]) for k, j in enumerate(JOINT_NAMES)},
+        "removed_rms_deg": {j: float(np.degrees(np.sqrt(removed_sq[k] / vf))) for k, j in enumerate(JOINT_NAMES)},
+    }
+    report["time"] = time_report(time, SAMPLE_RATE, p.time_tolerance)
+    report["tracking_error_deg"] = {
+        "median": float(np.median(tracking_error[valid])) if valid.any() else None,
+        "p99": float(np.percentile(tracking_error[valid], 99)) if valid.any() else None,
+        "max": float(np.max(tracking_error[valid])) if valid.any() else None,
+    }
     report["model"] = {
         "versions": model_versions(),
         "platform": platform.platform(),
@@ -452,6 +610,7 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
         params=p,
         muscle_names=tuple(eng.model.actuator(i).name for i in range(eng.nu)),
         qvel=out_v,
+        tracking_error=tracking_error,
     )
     if at_source:
         result.source = to_source(result, time)
