@@ -11,14 +11,18 @@ kinematics) and MyoHand's (MuJoCo, `MyoHandKinematics`). The map
 - The palm frames are registered first (the wrist and the four MCP centres, rigid in
   both palms; UmeTrack's generic hand is a left hand and is mirrored, as UmeTrack itself
   does for the other hand), then that rotation is refined together with the map.
-- A is block structured: per joint a scale (its sign), and for the thumb's two CMC
-  joints a full 2 x 2 block (``structure="thumb-cmc"``, default), or a full 4 x 4 block
-  per digit (``structure="digit"``), or only the diagonal (``"diagonal"``). b is an
-  offset per joint. Each digit is fitted from every sign pattern (and, for the CMC
-  block, the swapped pairing too) and the best is kept: the losing patterns' errors
-  are the evidence for the signs.
+- A is block structured: a full 4 x 4 block per digit (``structure="digit"``, the
+  default: a joint's MyoHand value may mix its digit's four angles, which takes up part
+  of the two models' different axes and composition orders), or the diagonal (a scale
+  and sign per joint) plus the thumb's CMC 2 x 2 block (``"thumb-cmc"``), or only the
+  diagonal (``"diagonal"``). b is an offset per joint. Each digit is first fitted
+  (diagonal + CMC block) from every sign pattern and both CMC pairings, and the best
+  kept; then refitted in full with a robust loss; then the palm rotation and all digits
+  together. The evidence per joint: the error with its sign reversed (and the CMC
+  names swapped), everything else refitted.
 - Reported per digit: the bone-direction error (deg, median / 90th percentile / max
-  over poses and the digit's three bones) of the identity map, of the fit, and the
+  over poses and the digit's three bones) of the identity map (palms registered by
+  their points alone), of the fit, and the
   per-pose floor (for each pose, the MyoHand pose within its ranges closest to the
   UmeTrack one: what no map, however complex, can beat, since the two models' bones
   and joint axes differ).
@@ -44,7 +48,9 @@ TIP_SITES: tuple[str, ...] = ("THtip", "IFtip", "MFtip", "RFtip", "LFtip")
 PALM_BODY = "capitate"  # the metacarpals 2-5 are welded to it
 WRIST_BODY = "lunate"  # carries the wrist's deviation and flexion joints
 STRUCTURES: tuple[str, ...] = ("diagonal", "thumb-cmc", "digit")
-DEFAULT_STRUCTURE = "thumb-cmc"
+LOSS, F_SCALE = "soft_l1", 0.05
+"""The refits' robust loss on the bone-direction chords (0.05: about 3 degrees)."""
+DEFAULT_STRUCTURE = "digit"
 
 Points = Callable[[np.ndarray], np.ndarray]
 """(N, 20) joint values -> (N, 5, 4, 3) chain points per digit in the palm frame."""
@@ -245,7 +251,7 @@ def _starts(mask: np.ndarray, dig: int) -> list[np.ndarray]:
     return out
 
 
-def _fit_digit(prob: _Problem, qm: np.ndarray, target_dirs: np.ndarray, rot: np.ndarray, mask: np.ndarray, dig: int, C: np.ndarray, d: np.ndarray) -> float:
+def _fit_digit(prob: _Problem, qm: np.ndarray, target_dirs: np.ndarray, rot: np.ndarray, mask: np.ndarray, dig: int, C: np.ndarray, d: np.ndarray, robust: bool = False) -> float:
     """Least squares of one digit's block and offsets from C, d (in place); returns the
     final cost (mean squared chord per bone)."""
     from scipy.optimize import least_squares
@@ -257,7 +263,10 @@ def _fit_digit(prob: _Problem, qm: np.ndarray, target_dirs: np.ndarray, rot: np.
         return (prob.source_dirs(qe, rot, (dig,))[:, 0] - target_dirs[:, dig]).ravel()
 
     x0 = _digit_params(C, d, mask, dig)
-    r = least_squares(resid, x0, method="lm", x_scale=1.0)
+    if robust:  # the robust loss aims at the median error rather than the mean square
+        r = least_squares(resid, x0, method="trf", tr_solver="lsmr", loss=LOSS, f_scale=F_SCALE, x_scale=1.0)
+    else:
+        r = least_squares(resid, x0, method="lm", x_scale=1.0)
     _set_digit(C, d, mask, dig, r.x)
     return float(np.mean(r.fun**2) * 3)
 
@@ -273,7 +282,7 @@ def fit(
     n_eval: int = 500,
     n_start: int = 150,
     seed: int = 0,
-    refine_rotation: bool = True,
+    refine_rotation: str = "twist",
     progress: bool = False,
 ) -> Calibration:
     """Fit the map taking `source`'s angles (a right hand: mirror a left one first) to
@@ -282,6 +291,7 @@ def fit(
     from tqdm.auto import tqdm
 
     mask = structure_mask(structure)
+    mask0 = mask & structure_mask("thumb-cmc")  # the multi-start's blocks: signs and the CMC pairing
     ranges = np.asarray(ranges, dtype=np.float64)
     prob = _Problem(source, target, ranges, target_palm, source.limits)
     rng = np.random.default_rng(seed)
@@ -293,37 +303,23 @@ def fit(
     steps.update(1)
     t_eval = segment_directions(target(q_eval))
     steps.update(1)
-    rot = _palm_rotation(source.palm_points(), target_palm)
+    rot0 = rot = _palm_rotation(source.palm_points(), target_palm)
     C, d = np.eye(20), np.zeros(20)
     evidence: dict = {}
     sub = slice(0, min(n_start, n_fit))
     for dig in range(5):
         J = _digit_joints(dig)
         best = None
-        tried = []
-        for start in _starts(mask, dig):
+        for start in _starts(mask0, dig):
             Ct, dt = C.copy(), d.copy()
             Ct[np.ix_(J, J)] = start
             dt[J] = 0.0
-            Ct[np.ix_(J, J)] = np.where(mask[np.ix_(J, J)], Ct[np.ix_(J, J)], 0.0)
-            cost = _fit_digit(prob, q_fit[sub], t_fit[sub], rot, mask, dig, Ct, dt)
-            med = float(np.median(_angle_deg(prob.source_dirs(q_fit[sub] @ Ct.T + dt, rot, (dig,))[:, 0], t_fit[sub, dig])))
-            tried.append((Ct[np.ix_(J, J)].copy(), med))
+            Ct[np.ix_(J, J)] = np.where(mask0[np.ix_(J, J)], Ct[np.ix_(J, J)], 0.0)
+            cost = _fit_digit(prob, q_fit[sub], t_fit[sub], rot, mask0, dig, Ct, dt)
             if best is None or cost < best[0]:
                 best = (cost, Ct, dt)
         C, d = best[1], best[2]
-        # evidence: per joint, the best median error with its coefficient's sign each way
-        for k, j in enumerate(J):
-            row = {}
-            for s, name in ((1.0, "positive"), (-1.0, "negative")):
-                meds = [med for blk, med in tried if np.sign(blk[k, np.argmax(np.abs(blk[k]))]) == s]
-                row[name] = round(min(meds), 2) if meds else None
-            evidence[JOINT_NAMES[j]] = {"median_deg_with_sign": row}
-        if dig == 0 and mask[0, 1]:
-            swapped = [abs(blk[0, 1]) > abs(blk[0, 0]) and abs(blk[1, 0]) > abs(blk[1, 1]) for blk, _ in tried]
-            keep = [med for (_, med), sw in zip(tried, swapped) if not sw]
-            swap = [med for (_, med), sw in zip(tried, swapped) if sw]
-            evidence["THUMB_CMC_pairing"] = {"by_name": round(min(keep), 2) if keep else None, "swapped": round(min(swap), 2) if swap else None}
+        evidence.update(_evidence(prob, q_fit[sub], t_fit[sub], rot, mask0, dig, C, d))
         steps.update(1)
     # refit each digit on the poses inside both models' ranges (twice: the set depends on the map)
     for _ in range(2):
@@ -333,14 +329,16 @@ def fit(
             inside = np.all((qe[:, J] >= prob.limits[J, 0]) & (qe[:, J] <= prob.limits[J, 1]), axis=1)
             if inside.sum() < 50:  # too few: use them all
                 inside[:] = True
-            _fit_digit(prob, q_fit[inside], t_fit[inside], rot, mask, dig, C, d)
+            _fit_digit(prob, q_fit[inside], t_fit[inside], rot, mask, dig, C, d, robust=True)
     steps.update(1)
-    if refine_rotation:
-        rot = _refine_rotation(prob, q_fit, t_fit, rot, mask, C, d)
+    if refine_rotation != "none":
+        qe = q_fit @ C.T + d
+        inside = np.stack([np.all((qe[:, J] >= prob.limits[J, 0]) & (qe[:, J] <= prob.limits[J, 1]), axis=1) for J in map(_digit_joints, range(5))], axis=1)
+        rot = _refine_rotation(prob, q_fit, t_fit, inside, rot, mask, C, d, _rotation_axes(refine_rotation, target_palm))
     steps.update(1)
     qe_eval = q_eval @ C.T + d
     errors = {
-        "identity": _digit_errors(prob.source_dirs(q_eval, rot), t_eval),
+        "identity": _digit_errors(prob.source_dirs(q_eval, rot0), t_eval),  # the palm registration alone
         "fit": _digit_errors(prob.source_dirs(qe_eval, rot), t_eval),
     }
     steps.update(1)
@@ -355,7 +353,8 @@ def fit(
         "n_eval": n_eval,
         "n_start": min(n_start, n_fit),
         "fit_poses": "those of the n_fit whose mapped emg2pose angles lie within UmeTrack's joint limits, per digit",
-        "palm": "wrist and MCP 2-5 centres registered (UmeTrack mirrored to a right hand), rotation refined with the map" if refine_rotation else "wrist and MCP 2-5 centres registered (UmeTrack mirrored to a right hand)",
+        "palm": "wrist and MCP 2-5 centres registered (UmeTrack mirrored to a right hand)" + {"none": "", "twist": ", then the rotation about the palm's long axis refined with the map", "full": ", then the rotation refined with the map"}[refine_rotation],
+        "refine_rotation": refine_rotation,
     }
     return Calibration(
         C=C, d=d, rotation=rot, structure=structure, errors=errors, evidence=evidence, sampling=sampling,
@@ -363,42 +362,91 @@ def fit(
     )  # fmt: skip
 
 
+def _evidence(prob: _Problem, qm, tdirs, rot, mask, dig, C, d) -> dict:
+    """Per joint of the digit: the median bone error (deg) of the fit, and of the best fit
+    with that joint's coefficient reversed (its magnitude kept, the rest refitted); for
+    the thumb's CMC pair also the best fit with the two names swapped."""
+    J = _digit_joints(dig)
+
+    def median(Ct, dt):
+        return round(float(np.median(_angle_deg(prob.source_dirs(qm @ Ct.T + dt, rot, (dig,))[:, 0], tdirs[:, dig]))), 2)
+
+    out = {}
+    for j in J:
+        Ct, dt = C.copy(), d.copy()
+        Ct[j, j] = -Ct[j, j]
+        m = mask.copy()
+        m[j, j] = False
+        _fit_digit(prob, qm, tdirs, rot, m, dig, Ct, dt)
+        out[JOINT_NAMES[j]] = {"fit_sign": "+" if C[j, j] > 0 else "-", "median_deg": median(C, d), "median_deg_sign_reversed": median(Ct, dt)}
+    if dig == 0 and mask[0, 1] and mask[1, 0]:
+        m = mask.copy()
+        m[0, 0] = m[1, 1] = False
+        best = None
+        for s0, s1 in itertools.product((1.0, -1.0), repeat=2):
+            Ct, dt = C.copy(), d.copy()
+            Ct[:2, :2] = [[0.0, s0], [s1, 0.0]]
+            _fit_digit(prob, qm, tdirs, rot, m, dig, Ct, dt)
+            med = median(Ct, dt)
+            best = med if best is None else min(best, med)
+        out["THUMB_CMC_pairing"] = {"by_name_median_deg": median(C, d), "swapped_median_deg": best}
+    return out
+
+
+ROTATIONS: tuple[str, ...] = ("none", "twist", "full")
+
+
+def _rotation_axes(kind: str, target_palm: np.ndarray) -> np.ndarray:
+    """How the palm rotation is refined: ``twist`` about the palm's long axis (wrist to
+    middle MCP) only, ``full`` about any axis."""
+    if kind == "full":
+        return np.eye(3)
+    if kind == "twist":
+        a = target_palm[2] - target_palm[0]
+        return (a / np.linalg.norm(a))[None]
+    raise ValueError(f"refine_rotation must be one of {ROTATIONS}, got {kind!r}")
+
+
 def _digit_errors(src_dirs: np.ndarray, tgt_dirs: np.ndarray) -> dict:
     err = _angle_deg(src_dirs, tgt_dirs)  # (N, 5, 3)
     return {DIGITS[d]: _summary(err[:, d]) for d in range(5)}
 
 
-def _refine_rotation(prob: _Problem, qm, tdirs, rot, mask, C, d) -> np.ndarray:
-    """The palm rotation and every digit's block and offsets together."""
+def _refine_rotation(prob: _Problem, qm, tdirs, inside, rot, mask, C, d, axes: np.ndarray) -> np.ndarray:
+    """The palm rotation (about the unit `axes` (k, 3), target frame) and every digit's
+    block and offsets together (each digit's bones counted on the poses `inside` (N, 5)
+    both models' ranges for it)."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
     from scipy.spatial.transform import Rotation
 
     sizes = [mask[np.ix_(_digit_joints(g), _digit_joints(g))].sum() + 4 for g in range(5)]
-    x0 = np.concatenate([np.zeros(3)] + [_digit_params(C, d, mask, g) for g in range(5)])
+    k = len(axes)
+    x0 = np.concatenate([np.zeros(k)] + [_digit_params(C, d, mask, g) for g in range(5)])
 
     def unpack(x):
         Ct, dt = C.copy(), d.copy()
-        o = 3
+        o = k
         for g in range(5):
             _set_digit(Ct, dt, mask, g, x[o : o + sizes[g]])
             o += sizes[g]
-        return Rotation.from_rotvec(x[:3]).as_matrix() @ rot, Ct, dt
+        return Rotation.from_rotvec(x[:k] @ axes).as_matrix() @ rot, Ct, dt
 
     def resid(x):
         r, Ct, dt = unpack(x)
-        return (prob.source_dirs(qm @ Ct.T + dt, r) - tdirs).ravel()
+        return ((prob.source_dirs(qm @ Ct.T + dt, r) - tdirs) * w).ravel()
 
     n = len(qm)
+    w = inside[:, :, None, None].astype(np.float64)
     sp = lil_matrix((n * 45, len(x0)), dtype=int)
-    sp[:, :3] = 1
-    o = 3
+    sp[:, :k] = 1
+    o = k
     for g in range(5):
         rows = (np.arange(n)[:, None] * 45 + g * 9 + np.arange(9)).ravel()
         for c in range(o, o + sizes[g]):
             sp[rows, c] = 1
         o += sizes[g]
-    r = least_squares(resid, x0, jac_sparsity=sp, method="trf", x_scale=1.0)
+    r = least_squares(resid, x0, jac_sparsity=sp, method="trf", tr_solver="lsmr", loss=LOSS, f_scale=F_SCALE, x_scale=1.0)
     rot_new, Cn, dn = unpack(r.x)
     C[:] = Cn
     d[:] = dn
@@ -430,19 +478,19 @@ def _floor(prob: _Problem, q0: np.ndarray, src_dirs: np.ndarray) -> dict:
 # the calibrated joint map
 
 
-def calibrate_joint_map(emg2pose: str, *, structure: str = DEFAULT_STRUCTURE, seed: int = 0, n_fit: int = 1500, n_eval: int = 500, n_start: int = 150, progress: bool = False, command: str | None = None) -> tuple[JointMap, Calibration]:
+def calibrate_joint_map(emg2pose: str, *, structure: str = DEFAULT_STRUCTURE, seed: int = 0, n_fit: int = 1500, n_eval: int = 500, n_start: int = 150, refine_rotation: str = "twist", progress: bool = False, command: str | None = None) -> tuple[JointMap, Calibration]:
     """UmeTrack's hand model from the emg2pose checkout `emg2pose`, MyoHand from MuJoCo:
     the fitted joint map, with its provenance and residual tables."""
     hand = load_hand_model(emg2pose)
     source = hand.mirrored() if hand.handedness() == "left" else hand
     base = JointMap.identity()
     mh = MyoHandKinematics(base)
-    cal = fit(source, mh.points, mh.ranges, mh.palm_points(), structure=structure, n_fit=n_fit, n_eval=n_eval, n_start=n_start, seed=seed, progress=progress)
+    cal = fit(source, mh.points, mh.ranges, mh.palm_points(), structure=structure, n_fit=n_fit, n_eval=n_eval, n_start=n_start, seed=seed, refine_rotation=refine_rotation, progress=progress)
     A, b = cal.A, cal.b
     A[np.abs(A) < 1e-12] = 0.0
     provenance = {
         "method": "bone-segment directions of UmeTrack's hand model (e2t's forward kinematics) and MyoHand's (MuJoCo), each in its palm frame; least squares per digit over every sign pattern, then the palm rotation and all digits together (e2t.calibrate, docs/joint-map.md)",
-        "command": command or f"e2t calibrate-joints --emg2pose PATH --structure {structure} --seed {seed}",
+        "command": command or f"e2t calibrate-joints --emg2pose PATH --structure {structure} --palm {refine_rotation} --seed {seed}",
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
         "hand_model": {"file": HAND_MODEL_RELPATH, "sha256": hand.sha256, "handedness": hand.handedness(), "mirrored": source is not hand},
         "myohand": model_versions(),
@@ -465,8 +513,8 @@ def _cmd_calibrate(args) -> int:
     import json
     import sys
 
-    command = "e2t calibrate-joints --emg2pose PATH" + (f" --structure {args.structure}" if args.structure != DEFAULT_STRUCTURE else "") + (f" --seed {args.seed}" if args.seed else "")
-    jm, cal = calibrate_joint_map(args.emg2pose, structure=args.structure, seed=args.seed, progress=not args.quiet, command=command)
+    command = "e2t calibrate-joints --emg2pose PATH" + (f" --structure {args.structure}" if args.structure != DEFAULT_STRUCTURE else "") + (f" --palm {args.palm}" if args.palm != "twist" else "") + (f" --seed {args.seed}" if args.seed else "")
+    jm, cal = calibrate_joint_map(args.emg2pose, structure=args.structure, seed=args.seed, refine_rotation=args.palm, progress=not args.quiet, command=command)
     hm = jm.calibration["hand_model"]
     print(f"UmeTrack hand model {hm['file']} (sha256 {hm['sha256'][:12]}..., a {hm['handedness']} hand{', mirrored' if hm['mirrored'] else ''}) against MyoHand (MuJoCo)")
     print(f"{cal.sampling['n_eval']} poses uniform within MyoHand's ranges, seed {args.seed}:")
@@ -491,7 +539,8 @@ def add_commands(subparsers) -> None:
     c = subparsers.add_parser("calibrate-joints", help="fit the emg2pose -> MyoHand joint map from the two hand models (needs an emg2pose checkout)")
     c.add_argument("--emg2pose", required=True, metavar="PATH", help=f"an emg2pose checkout (github.com/facebookresearch/emg2pose): its root, holding {HAND_MODEL_RELPATH}")
     c.add_argument("-o", "--output", metavar="FILE", help="write the joint map here (JSON)")
-    c.add_argument("--structure", choices=STRUCTURES, default=DEFAULT_STRUCTURE, help=f"free entries of A: diagonal, thumb-cmc (diagonal + the thumb's CMC 2x2 block, default) or digit (4x4 per digit)")
+    c.add_argument("--structure", choices=STRUCTURES, default=DEFAULT_STRUCTURE, help="free entries of A: digit (a 4x4 block per digit, default), thumb-cmc (the diagonal and the thumb's CMC 2x2 block) or diagonal")
+    c.add_argument("--palm", choices=ROTATIONS, default="twist", help="after registering the palms by their points, refine their rotation with the map: about the palm's long axis (twist, default), about any axis (full), or not (none)")
     c.add_argument("--seed", type=int, default=0, help="pose sampling seed (default 0)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)

@@ -183,7 +183,10 @@ class JointMap:
 
     def to_dict(self, provenance: bool = True) -> dict:
         """The JSON form; ``provenance=False`` leaves out `calibration` (the numbers only)."""
-        doc: dict = {"name": self.name}
+        doc: dict = {
+            "_doc": "emg2pose joint angles -> MyoHand joint values (radians): q_myohand[i] = sum_j coefficients[j] * q_emg2pose[j] + offset, per row. The MyoHand joints in held_at_zero (the wrist) are not in emg2pose and are held at 0. See docs/joint-map.md.",
+            "name": self.name,
+        }
         doc["joints"] = [
             {
                 "emg2pose": e,
