@@ -56,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     from e2t.benchmark import add_commands as add_benchmark_commands
 
     add_benchmark_commands(sub)
+
+    from e2t.calibrate import add_commands as add_calibration_commands
+
+    add_calibration_commands(sub)
     return p
 
 

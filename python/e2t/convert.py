@@ -55,10 +55,12 @@ class ConvertError(E2TError):
 # parameters
 
 
-def conversion_params(preset: str = "track", overrides: dict | None = None, keep_bits: int = st.DEFAULT_KEEP_BITS, layout: str = st.DEFAULT_LAYOUT) -> dict:
+def conversion_params(preset: str = "track", overrides: dict | None = None, keep_bits: int = st.DEFAULT_KEEP_BITS, layout: str = st.DEFAULT_LAYOUT, joint_map=None) -> dict:
     """Every parameter that decides a converted session's content: the tendon method's
     (`e2t.tendon.Params`, in full), the store's rounding of tendon outputs, and the
-    array layout (`e2t.store.LAYOUTS`)."""
+    array layout (`e2t.store.LAYOUTS`), and the joint map (name and content digest;
+    ``calibrated``, the default, ``identity`` or a file, docs/joint-map.md)."""
+    from e2t.myohand import JointMap
     from e2t.tendon import Params
 
     if not 1 <= int(keep_bits) <= 23:
@@ -73,11 +75,15 @@ def conversion_params(preset: str = "track", overrides: dict | None = None, keep
         raise ConvertError(f"tendon parameters: {e}") from None
     if layout not in st.LAYOUTS:
         raise ConvertError(f"--layout must be one of {', '.join(st.LAYOUTS)}, got {layout!r}")
-    return {**dataclasses.asdict(p), "keep_bits": int(keep_bits), "layout": layout}
+    try:
+        jm = JointMap.named(joint_map)
+    except E2TError as e:
+        raise ConvertError(f"--joint-map: {e}") from None
+    return {**dataclasses.asdict(p), "keep_bits": int(keep_bits), "layout": layout, "joint_map": jm.record()}
 
 
 def _split_params(params: dict) -> tuple[str, dict, int]:
-    tendon = {k: v for k, v in params.items() if k not in ("keep_bits", "preset", "layout")}
+    tendon = {k: v for k, v in params.items() if k not in ("keep_bits", "preset", "layout", "joint_map")}
     return params["preset"], tendon, int(params["keep_bits"])
 
 
@@ -173,6 +179,10 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
             return {"filename": name, "status": "unchanged", "source": source, "seconds": time.perf_counter() - t0, "frames": 0}
         session = read_session(path, row=meta_row)
         preset, tendon_params, keep_bits = _split_params(params)
+        if "joint_map" in params:
+            from e2t.myohand import JointMap
+
+            tendon_params["joint_map"] = JointMap.from_record(params["joint_map"])
         fn = compute or _load(task.get("compute") or DEFAULT_COMPUTE)
         result = fn(session, preset, **tendon_params)
         payload = st.session_payload(session, result, row=meta_row, source=source, params=params, phash=phash, keep_bits=keep_bits, layout=params.get("layout", st.DEFAULT_LAYOUT))
@@ -593,6 +603,7 @@ def convert(
     compute: str | None = None,
     pool: Any = None,
     scheduler: str | None = None,
+    joint_map=None,
 ) -> ConvertReport:
     """Convert an emg2pose dataset folder (or a selection of it) into an e2t store.
 
@@ -606,6 +617,8 @@ def convert(
     ``local`` for a LocalCluster of `workers` processes; see `e2t.distributed`).
     `layout`: ``"compact"`` (default: smallest store) or ``"fast"`` (faster random
     windows when the data does not fit the loader's cache; docs/store.md).
+    `joint_map`: ``"calibrated"`` (default), ``"identity"``, a joint-map file or a
+    `JointMap` (docs/joint-map.md); its name and digest are in the parameters and hash.
     Returns a `ConvertReport`; its `exit_code` is non-zero if any session failed or was
     left unfinished.
     """
@@ -613,7 +626,7 @@ def convert(
 
     t_start = time.perf_counter()
     src, dst = os.fspath(src), os.fspath(dst)
-    cparams = conversion_params(preset, params, keep_bits, layout)
+    cparams = conversion_params(preset, params, keep_bits, layout, joint_map)
     phash = st.params_hash(cparams)
     try:
         source = open_source(src)
@@ -1183,6 +1196,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         progress=not args.quiet,
         scheduler=args.scheduler,
+        joint_map=args.joint_map,
     )
     print(rep.table())
     return rep.exit_code
@@ -1222,6 +1236,7 @@ def add_commands(subparsers) -> None:
     for name, typ, default, _ in _param_fields():
         tp.add_argument(f"--{name.replace('_', '-')}", dest=f"p_{name}", type=typ, default=None, metavar=type(default).__name__.upper(), help=f"(the preset's value unless given; track: {getattr(PRESETS[DEFAULT_PRESET], name)!r})")
     tp.add_argument("--layout", choices=st.LAYOUTS, default=st.DEFAULT_LAYOUT, help="array codecs: compact (default, smallest) or fast (blosc-lz4hc in 8 KiB blocks: random windows read 2-3.6x faster when the data exceeds the loader cache; the store is ~7%% larger; docs/store.md)")
+    tp.add_argument("--joint-map", default="calibrated", metavar="calibrated|identity|FILE", help="emg2pose -> MyoHand joint map: calibrated (default, docs/joint-map.md), identity (the paper's public code) or a JSON file from e2t calibrate-joints")
     tp.add_argument("--keep-bits", type=int, default=st.DEFAULT_KEEP_BITS, help=f"mantissa bits kept in the float32 tendon outputs, 1..23 (default {st.DEFAULT_KEEP_BITS}; 23 = all)")
     run = c.add_argument_group("run")
     run.add_argument("--workers", type=int, default=None, help="worker processes (default: the cores; 0: in this process)")
