@@ -128,12 +128,12 @@ def test_figure_from_a_session_and_its_result_without_a_store(synth_dir, store, 
 def test_summary_figure(store, tmp_path):
     out = plot.plot_store_summary(store, tmp_path / "summary.png")
     img = pixels(out)
-    assert img.shape == (980, 1400, 3)
+    assert img.shape == (1400, 1400, 3)
     fig = plot.summary_figure(store.manifest, title=str(store.url))
     fig.savefig(tmp_path / "again.png", dpi=100)
     img = pixels(tmp_path / "again.png")
-    assert len(fig.axes) == 4
-    for ax in fig.axes:
+    assert len(fig.axes) == 6
+    for ax in fig.axes[:5]:  # the last (out-of-range shares) may be empty: clean synthetic data stays in range
         px = region(img, ax).astype(int)
         # mostly white with a few markers: count the coloured (marker) pixels
         coloured = (px.max(axis=-1) - px.min(axis=-1)) > 40
@@ -163,7 +163,7 @@ def test_cli_plot_and_summary(store_path, store, tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
     assert pixels(tmp_path / "a.png").shape == (570, 600, 3)
     assert cli(["plot", str(store_path), "--summary", "-o", str(tmp_path / "b.png"), "--dpi", "50"]) == 0
-    assert pixels(tmp_path / "b.png").shape == (490, 700, 3)
+    assert pixels(tmp_path / "b.png").shape == (700, 700, 3)
 
 
 @pytest.mark.parametrize(

@@ -384,8 +384,8 @@ def summary_figure(manifest, *, title: str | None = None, width_in: float = 14.0
     def col(name: str) -> list[tuple[str, np.ndarray]]:
         return [(label, rows[name].cast(pl.Float64).fill_null(np.nan).to_numpy() if name in rows.columns else np.full(rows.height, np.nan)) for label, rows in groups]
 
-    fig = Figure(figsize=(width_in, width_in * 0.7), dpi=100, layout="constrained")
-    gs = fig.add_gridspec(2, 2, width_ratios=[1, 1.25])
+    fig = Figure(figsize=(width_in, width_in * 1.0), dpi=100, layout="constrained")
+    gs = fig.add_gridspec(3, 2, width_ratios=[1, 1.25])
     hours = float(np.nansum(ok["duration_s"].cast(pl.Float64).fill_null(0).to_numpy())) / 3600 if "duration_s" in ok.columns else float("nan")
     failed = manifest.filter(pl.col("status") != "ok").height if "status" in manifest.columns else 0
     fsolves = int(ok["failed_solves"].fill_null(0).sum()) if "failed_solves" in ok.columns else 0
@@ -451,6 +451,32 @@ def summary_figure(manifest, *, title: str | None = None, width_in: float = 14.0
     ax.grid(axis="y", color="0.9", lw=0.6)
     ax.tick_params(labelsize=7.5)
     ax.legend(fontsize=7.5, loc="center right")
+
+    # the measured input, readable without ground truth (docs/tendon.md)
+    ax = fig.add_subplot(gs[2, 0])
+    noise, dep = col("noise_deg_median"), col("tracking_error_deg_p99")
+    _strip(ax, noise, colour="#17becf", offset=-0.18, label="reference noise (median joint)")
+    _strip(ax, dep, colour="#e377c2", offset=0.18, marker="D", hollow=True, label="worst-joint departure, p99 of frames")
+    ax.set_xticks(range(len(labels)), labels, fontsize=8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    ax.set_title("the measured input: estimated noise, and how far the achieved pose departs", fontsize=9, loc="left")
+    ax.legend(fontsize=7.5, loc="upper right")
+    deg_axis(ax, noise + dep)
+
+    ax = fig.add_subplot(gs[2, 1])
+    share = []
+    for j in JOINT_NAMES:
+        c = f"out_of_range_{j}"
+        v = ok[c].cast(pl.Float64).fill_null(np.nan).to_numpy() if c in ok.columns else np.full(ok.height, np.nan)
+        share.append(100 * float(np.nanmean(v)) if np.isfinite(v).any() else 0.0)
+    ax.bar(range(len(JOINT_NAMES)), share, color=[colours[j.split("_")[0]] for j in JOINT_NAMES], width=0.7)
+    ax.set_xticks(range(len(JOINT_NAMES)), JOINT_NAMES, rotation=60, ha="right", fontsize=7)
+    ax.set_xlim(-0.7, len(JOINT_NAMES) - 0.3)
+    ax.set_ylim(0, max(1.0, 1.15 * max(share)))
+    ax.set_ylabel("% of valid frames", fontsize=8)
+    ax.set_title("references outside MyoHand's range, per joint (mean over sessions)", fontsize=9, loc="left")
+    ax.grid(axis="y", color="0.9", lw=0.6)
+    ax.tick_params(labelsize=7.5)
     return fig
 
 
