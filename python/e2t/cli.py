@@ -10,10 +10,20 @@ from e2t.errors import E2TError
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from e2t.synth import synthesize
+    from e2t.synth import Measurement, synthesize
 
-    plans = synthesize(args.out, sessions=args.sessions, seconds=args.seconds, seed=args.seed, progress=not args.quiet)
-    print(f"wrote {len(plans)} sessions of {args.seconds:g} s to {args.out} (ground truth in {Path(args.out) / 'ground_truth'})")
+    try:
+        m = Measurement(
+            noise_deg=args.noise_deg, capture_noise_deg=args.capture_noise_deg, capture_hz=args.capture_hz,
+            spikes=args.spikes, spike_deg=args.spike_deg, past_range_joint=args.past_range, past_range_deg=args.past_range_deg,
+            ik_gap_seconds=args.ik_gap, clock_jitter_ms=args.clock_jitter_ms, dropped_ms=args.dropped_ms,
+        )  # fmt: skip
+    except ValueError as e:
+        print(f"e2t synth: error: {e}", file=sys.stderr)
+        return 2
+    plans = synthesize(args.out, sessions=args.sessions, seconds=args.seconds, seed=args.seed, progress=not args.quiet, measurement=m, moving_wrist=args.moving_wrist)
+    what = "clean" if m.clean else "measured (" + ", ".join(f"{k}={v}" for k, v in m.to_dict().items() if v != getattr(Measurement(), k)) + ")"
+    print(f"wrote {len(plans)} sessions of {args.seconds:g} s to {args.out}, angles {what}{', moving wrist' if args.moving_wrist else ''} (clean ground truth in {Path(args.out) / 'ground_truth'})")
     return 0
 
 
@@ -35,6 +45,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=10.0, help="length of each session in seconds (default 10)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = s.add_argument_group("measurement models (the written angles depart from the true motion; default clean)")
+    g.add_argument("--noise-deg", type=float, default=0.0, help="iid Gaussian noise per 2 kHz sample (deg, std)")
+    g.add_argument("--capture-noise-deg", type=float, default=0.0, help="noise drawn at the capture rate and interpolated (deg, std)")
+    g.add_argument("--capture-hz", type=float, default=60.0, help="the motion-capture rate of --capture-noise-deg (default 60)")
+    g.add_argument("--spikes", type=int, default=0, help="single-sample outliers per session")
+    g.add_argument("--spike-deg", type=float, default=10.0, help="size of each outlier (default 10 deg)")
+    g.add_argument("--past-range", metavar="JOINT", default=None, help="push this emg2pose joint past MyoHand's range mid-session")
+    g.add_argument("--past-range-deg", type=float, default=25.0, help="how far past the range (default 25 deg)")
+    g.add_argument("--ik-gap", type=float, default=0.0, metavar="SECONDS", help="an extra IK-failure gap of this length mid-session")
+    g.add_argument("--clock-jitter-ms", type=float, default=0.0, help="Gaussian jitter on the time column (ms, std, < 0.25)")
+    g.add_argument("--dropped-ms", type=float, default=0.0, help="a hole of this length in the time column (dropped samples)")
+    g.add_argument("--moving-wrist", action="store_true", help="the wrist moves under its own muscles (not written, as in emg2pose)")
     s.set_defaults(func=_cmd_synth)
 
     i = sub.add_parser("inspect", help="summarise an emg2pose dataset folder or one session file")

@@ -40,7 +40,7 @@ import polars as pl
 
 from e2t import store as st
 from e2t.errors import E2TError, SourceError
-from e2t.myohand import SAMPLE_RATE
+from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
 
 DEFAULT_COMPUTE = "e2t.tendon:compute_tendons"
 MANIFEST_EVERY_S = 10.0  # rewrite the manifest at most this often during a run
@@ -1070,6 +1070,41 @@ def _quantiles(x: pl.Series, qs=(0.05, 0.5, 0.95)) -> list[float | None]:
     return [float(x.quantile(q, interpolation="linear")) for q in qs] + [float(x.max())]
 
 
+def _measurement_lines(ok: pl.DataFrame) -> list[str]:
+    """What the measured input did (noise, ranges, time): readable without ground truth."""
+    if "noise_deg_median" not in ok.columns or ok["noise_deg_median"].is_null().all():
+        return []
+    lines = ["", "the measured input (no ground truth needed):"]
+    rows = []
+    for col, label in (
+        ("noise_deg_median", "reference noise, median joint (deg)"),
+        ("noise_deg_max", "reference noise, worst joint (deg)"),
+        ("tracking_error_deg_median", "per-frame worst-joint departure, median (deg)"),
+        ("tracking_error_deg_p99", "per-frame worst-joint departure, p99 (deg)"),
+        ("out_of_range_fraction", "frames with a joint outside MyoHand's range"),
+    ):
+        if col in ok.columns and not ok[col].is_null().all():
+            rows.append([label, *_quantiles(ok[col])])
+    lines.append(_fmt_table(["figure", "p5", "median", "p95", "max"], rows, left=1))
+    oor = {j: ok[f"out_of_range_{j}"].mean() for j in JOINT_NAMES if f"out_of_range_{j}" in ok.columns}
+    top = sorted(((v, j) for j, v in oor.items() if v), reverse=True)[:5]
+    if top:
+        lines.append("joints most often outside MyoHand's range (share of valid frames): " + ", ".join(f"{j} {v:.1%}" for v, j in top))
+    if "time_breaks" in ok.columns:
+        holes = int(ok["time_holes"].sum() or 0)
+        breaks = int(ok["time_breaks"].sum() or 0)
+        if breaks:
+            longest = float(ok["time_longest_hole_s"].max() or 0.0)
+            missing = int(ok["time_missing_samples"].sum() or 0)
+            n_sess = int((ok["time_breaks"] > 0).sum())
+            lines.append(f"time: {holes} hole(s) ({missing:,} samples missing, the longest {longest * 1e3:.1f} ms) and {breaks - holes} repeated/backwards step(s) in {n_sess} session(s); runs were split there")
+        else:
+            lines.append("time: no holes, repeated or backwards timestamps")
+    outl = int(ok["outliers"].sum() or 0) if "outliers" in ok.columns else 0
+    lines.append(f"outlier samples replaced by the conditioning: {outl:,}")
+    return lines
+
+
 def info(url: str | os.PathLike, *, storage_options: dict | None = None, failures: int = 20) -> str:
     """What a person wants to see first: sessions and hours by split and generalization
     group, failures, the fidelity distribution, the parameters."""
@@ -1111,6 +1146,7 @@ def info(url: str | os.PathLike, *, storage_options: dict | None = None, failure
         fs = int(ok["failed_solves"].sum() or 0) if "failed_solves" in ok.columns else 0
         sv = int(ok["solves"].sum() or 0) if "solves" in ok.columns else 0
         lines.append(f"QP solves: {sv:,}, failed: {fs:,}")
+        lines.extend(_measurement_lines(ok))
         worst = ok.sort("rms_deg_max", descending=True, nulls_last=True).head(3)
         if worst.height and worst["rms_deg_max"][0] is not None:
             lines.append("worst sessions (worst joint RMS): " + ", ".join(f"{r['filename']} ({r['rms_deg_max']:.2f})" for r in worst.iter_rows(named=True) if r["rms_deg_max"] is not None))
