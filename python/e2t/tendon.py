@@ -592,7 +592,7 @@ def compute_tendons(session, preset: str = DEFAULT_PRESET, *, at_source: bool = 
         "versions": model_versions(),
         "platform": platform.platform(),
         "changed": eng.changed,
-        "joint_map": jm.to_dict(),
+        "joint_map": {**jm.to_dict(provenance=False), "digest": jm.digest()},
         "timestep": eng.dt,
         "factor": factor,
     }
