@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from e2t.myohand import JOINT_NAMES, JointMap, load_model, model_versions
-from e2t.umetrack import BONES, DIGITS, HAND_MODEL_RELPATH, HandModel, load_hand_model, segment_directions
+from e2t.umetrack import DIGITS, HAND_MODEL_RELPATH, HandModel, load_hand_model, segment_directions
 
 TIP_SITES: tuple[str, ...] = ("THtip", "IFtip", "MFtip", "RFtip", "LFtip")
 PALM_BODY = "capitate"  # the metacarpals 2-5 are welded to it
