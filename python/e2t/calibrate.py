@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from e2t.errors import E2TError
 from e2t.myohand import JOINT_NAMES, JointMap, load_model, model_versions
 from e2t.umetrack import DIGITS, HAND_MODEL_RELPATH, HandModel, load_hand_model, segment_directions
 
@@ -481,6 +482,10 @@ def _floor(prob: _Problem, q0: np.ndarray, src_dirs: np.ndarray) -> dict:
 def calibrate_joint_map(emg2pose: str, *, structure: str = DEFAULT_STRUCTURE, seed: int = 0, n_fit: int = 1500, n_eval: int = 500, n_start: int = 150, refine_rotation: str = "twist", progress: bool = False, command: str | None = None) -> tuple[JointMap, Calibration]:
     """UmeTrack's hand model from the emg2pose checkout `emg2pose`, MyoHand from MuJoCo:
     the fitted joint map, with its provenance and residual tables."""
+    try:
+        import scipy.optimize  # noqa: F401
+    except ImportError:
+        raise E2TError("e2t calibrate-joints needs SciPy: pip install 'e2t[calibrate]'") from None
     hand = load_hand_model(emg2pose)
     source = hand.mirrored() if hand.handedness() == "left" else hand
     base = JointMap.identity()
