@@ -2,9 +2,15 @@
 
     .venv/bin/python bench/bench_train.py --data /tmp/tbench [--sessions 24] [--seconds 30]
         [--networks tds-small,neuropose-small,tds] [--steps 300] [--tasks emg2tendon,emg2pose,tendon2pose]
+        [--lightning --workers 2 --lightning-steps 30] [--check --accelerator gpu --precision bf16-mixed]
 
 1. Throughput: training steps/s and windows/s of each network (batches of 16 windows of
    4,000 target samples plus the network's left context), after two warm-up steps.
+   `--lightning`: the same networks trained by `e2t.train.fit` (Lightning, the store's
+   windows through `WindowDataset` and `--workers` DataLoader processes) for
+   `--lightning-steps` steps: steps/s, windows/s and the share of each step spent
+   waiting for the loader (`StepTimer`). `--check` runs only that, for every network on
+   every task it suits, and exits non-zero on any failure (bench/gpu_check.sh).
 2. Learning: each network trained `--steps` steps on the train split of an `e2t synth`
    dataset (converted here if missing), then scored on val and on each test group, per
    user (mean +- std across users), beside the constant predictor (the train split's
@@ -74,6 +80,94 @@ def throughput(store, networks, batch=16, window=4000):
         print(f"| {name} | {count_parameters(model):,} | {model.left_context} | {1 / dt:.2f} | {batch / dt:.1f} |", flush=True)
 
 
+class StepTimer:
+    """Per training step: the time spent waiting for the batch (from the end of the
+    previous step to the start of this one: the loader's share) and the time of the step
+    itself (forward, backward, optimizer; synchronised on GPUs)."""
+
+    def __new__(cls, *a, **k):
+        import lightning as L
+
+        class _Timer(L.Callback):
+            def __init__(self, sync: bool):
+                self.sync, self.wait, self.work, self._end, self._start = sync, [], [], None, None
+
+            def on_train_batch_start(self, trainer, module, batch, batch_idx):
+                now = time.perf_counter()
+                if self._end is not None:
+                    self.wait.append(now - self._end)
+                    self._start = now
+                else:
+                    self._start = None  # the first step: the loader's start-up
+
+            def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+                if self.sync:
+                    torch.cuda.synchronize()
+                now = time.perf_counter()
+                if self._start is not None:
+                    self.work.append(now - self._start)
+                self._end = now
+
+            def on_validation_start(self, trainer, module):
+                self._end = None  # validation is not the loader's wait
+
+            def summary(self, skip: int = 2):
+                skip = min(skip, max(0, min(len(self.wait), len(self.work)) - 1))  # keep one step at least
+                w, k = np.array(self.wait[skip:]), np.array(self.work[skip:])
+                n = min(len(w), len(k))
+                w, k = w[:n], k[:n]
+                total = float((w + k).sum())
+                return {"steps": n, "seconds": total, "data_share": float(w.sum() / total) if total else float("nan")}
+
+        return _Timer(*a, **k)
+
+
+def lightning_throughput(store, networks, task_names, steps, *, batch=16, window=4000, workers=2, accelerator="cpu", precision="32-true", fail_fast=False) -> int:
+    """Train each network on each task it suits for `steps` steps through e2t.train.fit;
+    print steps/s, windows/s and the loader's share. Returns the number of failures."""
+    import traceback
+
+    from e2t.models import suits
+
+    print(f"\nLightning training, {accelerator} {precision}, batches of {batch} windows of {window} samples plus context, {workers} DataLoader workers, {steps} steps")
+    print("\n| task | network | steps/s | windows/s | loader share of a step |\n| --- | --- | --- | --- | --- |")
+    failures = 0
+    for name in task_names:
+        t = tasks.task(name)
+        for net in networks:
+            if not suits(net, t):
+                continue
+            timer = StepTimer(sync=accelerator in ("gpu", "cuda"))
+            if net.startswith("cldm"):  # trained in stages by e2t.models.cldm: timed whole
+                import tempfile
+
+                try:
+                    with tempfile.TemporaryDirectory() as d:
+                        t0 = time.perf_counter()
+                        train.train_network(store, name, net, d, max_steps=steps, batch_size=batch, workers=workers, accelerator=accelerator, devices=1, precision=precision, progress=False)
+                        dt = time.perf_counter() - t0
+                    print(f"| {name} | {net} | {steps / dt:.2f} (each stage, with set-up) | {batch * steps / dt:.1f} | n/a (staged) |", flush=True)
+                except Exception as e:  # noqa: BLE001
+                    failures += 1
+                    print(f"| {name} | {net} | FAILED: {type(e).__name__}: {e} | | |", flush=True)
+                    traceback.print_exc()
+                continue
+            try:
+                train.fit(
+                    store, name, network=net, val_split=None, window=window, batch_size=batch, epochs=10**6, max_steps=steps,
+                    workers=workers, accelerator=accelerator, devices=1, precision=precision, progress=False, callbacks=[timer],
+                )  # fmt: skip
+                s = timer.summary()
+                print(f"| {name} | {net} | {s['steps'] / s['seconds']:.2f} | {batch * s['steps'] / s['seconds']:.1f} | {100 * s['data_share']:.1f}% |", flush=True)
+            except Exception as e:  # noqa: BLE001 - a check reports every failure
+                failures += 1
+                print(f"| {name} | {net} | FAILED: {type(e).__name__}: {e} | | |", flush=True)
+                traceback.print_exc()
+                if fail_fast:
+                    return failures
+    return failures
+
+
 def learning(store, networks, task_names, steps, batch=16, window=2000):
     from e2t.store import open_store
 
@@ -106,18 +200,39 @@ def main() -> None:
     ap.add_argument("--tasks", default="emg2tendon,emg2pose,tendon2pose")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--skip-learning", action="store_true")
+    ap.add_argument("--lightning", action="store_true", help="also time training through e2t.train.fit with the store's windows")
+    ap.add_argument("--check", action="store_true", help="only the Lightning timing, every network on every task; exit 1 on any failure")
+    ap.add_argument("--lightning-steps", type=int, default=30)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--window", type=int, default=4000)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--accelerator", default="cpu")
+    ap.add_argument("--precision", default="32-true")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ap.add_argument("--convert-workers", type=int, default=None)
     args = ap.parse_args()
     src, store = args.data / "src", args.data / "store.zarr"
     if not (src / "metadata.csv").exists():
         e2t.synth.synthesize(src, sessions=args.sessions, seconds=args.seconds, seed=3, progress=False)
     if not (store / "manifest.parquet").exists():
-        convert(src, store, progress=False)
-    torch.set_num_threads(2)
+        res = convert(src, store, progress=False, **({} if args.convert_workers is None else {"workers": args.convert_workers}))
+        if res.failed:
+            raise SystemExit(f"bench_train: {res.failed} session(s) failed to convert into {store}")
+    torch.set_num_threads(args.threads)
     nets = args.networks.split(",")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    dev = torch.cuda.get_device_name(0) if args.accelerator in ("gpu", "cuda") and torch.cuda.is_available() else "CPU"
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {dev}")
+    if args.check:
+        failures = lightning_throughput(store, nets, args.tasks.split(","), args.lightning_steps, batch=args.batch_size, window=args.window, workers=args.workers, accelerator=args.accelerator, precision=args.precision)
+        print(f"\n{failures} failure(s)")
+        raise SystemExit(1 if failures else 0)
     if not args.skip_throughput:
         throughput(store, nets)
-    learning(store, nets, args.tasks.split(","), args.steps)
+    if args.lightning:
+        lightning_throughput(store, nets, args.tasks.split(","), args.lightning_steps, batch=args.batch_size, window=args.window, workers=args.workers, accelerator=args.accelerator, precision=args.precision)
+    if not args.skip_learning:
+        learning(store, nets, args.tasks.split(","), args.steps)
 
 
 if __name__ == "__main__":

@@ -254,3 +254,22 @@ def test_evaluate_simulate_needs_the_simulation(store, tmp_path, monkeypatch, ca
     pose = train.save(build("tds-small", tasks.task("emg2pose")), tmp_path / "pose.pt", "emg2pose")
     assert main(["evaluate", str(store), str(pose), "--simulate"]) == 2
     assert "emg2tendon model" in capsys.readouterr().err
+
+
+def test_gpu_check_runs_on_the_cpu(tmp_path):
+    import os
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "bench" / "gpu_check.sh"
+    env = {**os.environ, "PYTHON": sys.executable, "DATA": str(tmp_path / "data"), "NETWORKS": "tds-small,vemg2pose-small", "STEPS": "3"}
+    r = subprocess.run(["bash", str(script), "--cpu"], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| emg2") or line.startswith("| tendon2")]
+    got = {(c[1].strip(), c[2].strip()) for c in rows}
+    assert got == {(t, n) for t in ("emg2pose", "emg2tendon", "tendon2pose") for n in ("tds-small", "vemg2pose-small")} - {("emg2tendon", "vemg2pose-small")}
+    for c in rows:
+        assert float(c[3]) > 0 and float(c[4]) > 0 and 0 <= float(c[5].strip().rstrip("%")) <= 100  # steps/s, windows/s, loader share
+    env["NETWORKS"] = "no-such-network"
+    r = subprocess.run(["bash", str(script), "--cpu"], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "FAILED" in r.stdout

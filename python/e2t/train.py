@@ -359,7 +359,7 @@ def _precision(precision: str | None, accelerator: str) -> str:
     return "bf16-mixed" if gpu else "32-true"
 
 
-def _trainer(run_dir: Path, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, loggers=True):
+def _trainer(run_dir: Path, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, loggers=True, extra=()):
     L = _lightning()
     from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
 
@@ -370,6 +370,7 @@ def _trainer(run_dir: Path, *, epochs, max_steps, grad_clip, patience, validate,
     else:
         ck = ModelCheckpoint(dirpath=ckpt_dir, filename="best", save_last=True, save_top_k=1, enable_version_counter=False)
         callbacks = [ck]
+    callbacks += list(extra)
     logger: object = False
     if loggers:
         from lightning.pytorch.loggers import CSVLogger
@@ -420,6 +421,7 @@ def fit(
     run_dir=None,
     resume=None,
     progress: bool = True,
+    callbacks=(),
 ) -> FitResult:
     """Train network `network` (a name of `e2t.models.network_names()`) for
     `task_name` on `split` of `store` (a path, URL or open store) with the recipe's
@@ -429,7 +431,8 @@ def fit(
     (`csv/`, `tensorboard/`); None: a temporary directory, removed. `resume`: a
     checkpoint of an earlier run to continue. `accelerator`, `devices`, `precision`
     ("auto": bf16-mixed on GPUs, 32-bit otherwise), `strategy`, `num_nodes`:
-    Lightning's. Returns the best model (by validation loss) and every step's loss."""
+    Lightning's; `callbacks`: more Lightning callbacks. Returns the best model (by
+    validation loss) and every step's loss."""
     torch = _torch()
     L = _lightning()
     from e2t.models import build, suits
@@ -459,6 +462,7 @@ def fit(
         trainer, ck = _trainer(
             run, epochs=epochs, max_steps=max_steps, grad_clip=grad_clip, patience=patience, validate=val_split is not None,
             accelerator=accelerator, devices=devices, precision=precision, strategy=strategy, num_nodes=num_nodes, progress=progress,
+            extra=callbacks,
         )  # fmt: skip
     t0 = time.perf_counter()
     try:
@@ -471,7 +475,7 @@ def fit(
             state = torch.load(best, map_location="cpu", weights_only=True)["state_dict"]
             model.load_state_dict({k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")})
         else:  # no validation ran (or none asked): the last weights; keep a last checkpoint to resume from
-            trainer.save_checkpoint(run / "checkpoints" / "last.ckpt")
+            trainer.save_checkpoint(run / "checkpoints" / "last.ckpt", weights_only=False)
         model = model.cpu().eval()
         last = run / "checkpoints" / "last.ckpt"
         res = FitResult(
