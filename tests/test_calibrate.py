@@ -202,3 +202,23 @@ def test_calibration_reproduces_the_shipped_map():
     for key in ("identity", "fit"):
         for digit, e in shipped.calibration["residuals_deg"][key].items():
             assert abs(cal.errors[key][digit]["median"] - e["median"]) < 0.01
+
+
+def test_synth_writes_emg2pose_convention(synth_dir):
+    """e2t synth writes MyoHand's motion through the inverse of the default map: mapped
+    back, the written angles are the ground-truth MyoHand pose (the thumb reversed)."""
+    import e2t
+    from e2t.myohand import load_model
+    from e2t.synth import GROUND_TRUTH
+
+    jm = JointMap.default()
+    name = e2t.open_source(synth_dir).metadata["filename"][0]
+    truth = np.load(synth_dir / GROUND_TRUTH / f"{name}.npz")
+    q = truth["qpos"][:, jm.qpos_index(load_model())]
+    s = e2t.read_session(synth_dir / f"{name}.hdf5")
+    n = min(len(q), (len(s.joint_angles) + 3) // 4)
+    written = s.joint_angles[: 4 * n : 4].astype(np.float64)[:n]
+    ok = np.all(written != 0, axis=1)  # IK-failure frames are zeros
+    np.testing.assert_allclose(jm.to_myohand(written[ok]), q[:n][ok], atol=3e-3)
+    # in emg2pose's convention the thumb flexes positive: the written angles are not MyoHand's
+    assert np.abs(written[ok, :4] - q[:n][ok, :4]).max() > 0.3
