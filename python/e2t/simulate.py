@@ -245,7 +245,7 @@ def _sim_model(hand: str, tausmooth: float) -> SimModel:
     clearance = contact_clearance(m)
     if clearance is not None and clearance > 0:
         m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT.value
-        changed["contact"] = f"disabled: no geom that may collide can reach another in any pose (clearance >= {clearance:.3f} m)"
+        changed["contact"] = "disabled: " + (f"no geom that may collide can reach another in any pose (clearance >= {clearance:.3f} m)" if math.isfinite(clearance) else "no two geoms may collide")
     full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
     return SimModel(
         model=m, dt=float(m.opt.timestep), nq=m.nq, nv=m.nv, na=m.na, nu=m.nu, changed=changed,
