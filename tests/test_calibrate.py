@@ -61,7 +61,8 @@ def synthetic_model(path: Path, seed: int = 3) -> Path:
     return f
 
 
-def test_fit_recovers_a_known_map(tmp_path):
+@pytest.mark.parametrize("structure", ["thumb-cmc", "digit"])
+def test_fit_recovers_a_known_map(tmp_path, structure):
     synthetic_model(tmp_path)
     src = load_hand_model(tmp_path)
     # the "target hand" is the source seen through q_src = C q_tgt + d and a palm rotation
@@ -75,11 +76,11 @@ def test_fit_recovers_a_known_map(tmp_path):
     R = _rot([0.3, -0.2, 0.5])
     target = lambda q: src.points(np.asarray(q) @ C.T + d) @ R.T  # noqa: E731
     ranges = np.tile([-0.3, 1.0], (20, 1))
-    cal = fit(src, target, ranges, src.palm_points() @ R.T, structure="thumb-cmc", n_fit=80, n_eval=30, n_start=20, seed=1)
+    cal = fit(src, target, ranges, src.palm_points() @ R.T, structure=structure, n_fit=80, n_eval=30, n_start=20, seed=1)
     np.testing.assert_allclose(cal.C, C, atol=1e-5)
     np.testing.assert_allclose(cal.d, d, atol=1e-5)
     np.testing.assert_allclose(cal.rotation, R, atol=1e-6)
-    assert np.all(cal.A[~structure_mask("thumb-cmc")] == 0)
+    assert np.all(cal.A[~structure_mask(structure)] == 0)
     for d_ in ("THUMB", "INDEX", "PINKY"):
         assert cal.errors["fit"][d_]["max"] < 1e-3
         assert cal.errors["floor"][d_]["max"] < 1e-2

@@ -10,7 +10,8 @@ kinematics) and MyoHand's (MuJoCo, `MyoHandKinematics`). The map
   also lie within UmeTrack's joint limits, so both models are within their ranges.
 - The palm frames are registered first (the wrist and the four MCP centres, rigid in
   both palms; UmeTrack's generic hand is a left hand and is mirrored, as UmeTrack itself
-  does for the other hand), then that rotation is refined together with the map.
+  does for the other hand), then that rotation is refined together with the map (about
+  the palm's long axis by default: a twist no offset can imitate).
 - A is block structured: a full 4 x 4 block per digit (``structure="digit"``, the
   default: a joint's MyoHand value may mix its digit's four angles, which takes up part
   of the two models' different axes and composition orders), or the diagonal (a scale
@@ -236,15 +237,12 @@ def _set_digit(C: np.ndarray, d: np.ndarray, mask: np.ndarray, dig: int, x: np.n
 
 def _starts(mask: np.ndarray, dig: int) -> list[np.ndarray]:
     """Initial 4x4 blocks: every sign pattern of the diagonal and, where the mask frees
-    an off-diagonal pair, also the swapped pairing."""
+    the first two joints' cross terms (the thumb's CMC pair), also their swapped pairing."""
     J = _digit_joints(dig)
     m = mask[np.ix_(J, J)]
     perms = [np.eye(4)]
-    for i, j in itertools.combinations(range(4), 2):
-        if m[i, j] and m[j, i] and i + 1 == j and i == 0:  # the CMC pair (or a digit's first pair)
-            p = np.eye(4)
-            p[[i, j]] = p[[j, i]]
-            perms.append(p)
+    if m[0, 1] and m[1, 0]:
+        perms.append(np.eye(4)[[1, 0, 2, 3]])
     out = []
     for p in perms:
         for signs in itertools.product((1.0, -1.0), repeat=4):
