@@ -107,3 +107,23 @@ def test_deterministic_for_a_seed(tmp_path):
     assert (a / "metadata.csv").read_text() == (b / "metadata.csv").read_text()
     sc = e2t.read_session(sorted(c.glob("*.hdf5"))[0])
     assert not np.array_equal(sa.emg, sc.emg)
+
+
+def test_cli_prints_no_mujoco_spec_warning_and_has_a_version(tmp_path):
+    """MuJoCo's C-level "Attaching a spec with an empty prefix" warning (printed on the
+    process's stdout while myo-sim builds MyoHand) does not reach the user; the rest of
+    the output does."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("e2t")
+    out = subprocess.run([str(exe), "synth", str(tmp_path / "d"), "--sessions", "1", "--seconds", "1", "--quiet"], capture_output=True, text=True, check=True)
+    assert "Attaching a spec" not in out.stdout + out.stderr
+    assert "wrote 1 sessions of 1 s" in out.stdout
+    code = "from e2t.myohand import load_model; load_model('left'); load_model('right'); print('loaded')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout == "loaded\n" and "Attaching" not in out.stderr
+    v = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=True)
+    assert v.stdout.strip() == f"e2t {e2t.__version__}"
+    assert e2t.WindowDataset is e2t.loader.WindowDataset

@@ -7,6 +7,7 @@ their hand pose, stores the result and feeds it to training code.
 from e2t import simulate  # the module: e2t.simulate.simulate, .simulate_session, .evaluate_simulated
 from e2t._core import __version__
 from e2t.errors import E2TError, SourceError
+from e2t.loader import WindowDataset
 from e2t.source import Problem, Session, SessionMeta, Source, open_source, read_session, split_filter
 from e2t.store import Store, open_store
 from e2t.tendon import PRESETS, Params, TendonResult, compute_tendons
@@ -22,6 +23,7 @@ __all__ = [
     "SourceError",
     "Store",
     "TendonResult",
+    "WindowDataset",
     "__version__",
     "compute_tendons",
     "open_store",

@@ -37,6 +37,9 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="e2t", description="emg2tendon: MyoHand muscle controls from emg2pose data.")
+    from e2t._core import __version__
+
+    p.add_argument("--version", action="version", version=f"e2t {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("synth", help="write a synthetic emg2pose-format dataset with ground truth")

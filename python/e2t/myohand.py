@@ -39,13 +39,97 @@ def load_model(hand: str = "right"):  # -> mujoco.MjModel
 
     if hand not in ("right", "left"):
         raise ValueError(f"hand must be 'right' or 'left', got {hand!r}")
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _without_c_warning(_SPEC_WARNING):
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
         if hand == "right":
             model, _ = myo_sim.load("myohand")
         else:
             model = myo_sim.FRAGMENT_SPEC_BUILDERS["myohand_l"]().compile()
     return model
+
+
+_SPEC_WARNING = "WARNING: Attaching a spec with an empty prefix"
+"""MuJoCo's own C-level warning when myo-sim assembles MyoHand: harmless for e2t (it never
+saves the model), printed by MuJoCo's C code on the process's stdout or stderr, where it breaks
+progress bars. A Python warnings filter cannot catch it."""
+
+
+def _c_fflush() -> None:
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to flush: nothing buffered there
+        pass
+
+
+def _c_stdout_unbuffered() -> None:
+    """C's stdout unbuffered, so that what MuJoCo prints reaches file descriptor 1 at
+    once (while it is held), not at the process's exit."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        stdout = ctypes.c_void_p.in_dll(libc, "stdout")
+        libc.setvbuf(stdout, None, 2, 0)  # _IONBF
+    except (OSError, AttributeError, ValueError):
+        pass
+
+
+class _without_c_warning:
+    """Hold file descriptors 1 and 2 while MuJoCo's C code runs, then write back what it
+    printed on each except the lines starting with `prefix` (and the blank line after
+    each). MuJoCo's default handler prints on stdout or stderr depending on the build."""
+
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+
+    def __enter__(self):
+        import sys
+        import tempfile
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        _c_fflush()
+        _c_stdout_unbuffered()
+        self.held = []
+        for fd in (1, 2):
+            tmp = tempfile.TemporaryFile()
+            saved = os.dup(fd)
+            os.dup2(tmp.fileno(), fd)
+            self.held.append((fd, saved, tmp))
+        return self
+
+    def __exit__(self, *exc):
+        import sys
+
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            _c_fflush()  # C's stdio buffers hold what MuJoCo printed until flushed
+        finally:
+            for fd, saved, _ in self.held:
+                os.dup2(saved, fd)
+                os.close(saved)
+        for fd, _, tmp in self.held:
+            tmp.seek(0)
+            lines = tmp.read().decode(errors="replace").splitlines(keepends=True)
+            tmp.close()
+            kept, skip_blank = [], False
+            for line in lines:
+                if line.startswith(self.prefix):
+                    skip_blank = True
+                    continue
+                if skip_blank and not line.strip():
+                    skip_blank = False
+                    continue
+                skip_blank = False
+                kept.append(line)
+            if kept:
+                stream = sys.stdout if fd == 1 else sys.stderr
+                stream.write("".join(kept))
+                stream.flush()
+        return False
 
 
 def model_versions() -> dict[str, str]:

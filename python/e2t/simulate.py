@@ -95,7 +95,9 @@ def _spec(hand: str):
     """The uncompiled MjSpec of the MyoHand `e2t.myohand.load_model` compiles."""
     import myo_sim
 
-    with warnings.catch_warnings():
+    from e2t.myohand import _SPEC_WARNING, _without_c_warning
+
+    with warnings.catch_warnings(), _without_c_warning(_SPEC_WARNING):
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
         if hand == "right":
             name = "myohand"
