@@ -7,6 +7,7 @@ import h5py
 import mujoco
 import numpy as np
 import polars as pl
+import pytest
 
 import e2t
 from e2t.myohand import JointMap, load_model
@@ -127,3 +128,57 @@ def test_cli_prints_no_mujoco_spec_warning_and_has_a_version(tmp_path):
     v = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=True)
     assert v.stdout.strip() == f"e2t {e2t.__version__}"
     assert e2t.WindowDataset is e2t.loader.WindowDataset
+
+
+def test_measurement_models_perturb_only_the_written_angles():
+    """Each measurement model does what it says to the written angles or time, and the
+    ground truth (the motion) stays the clean one."""
+    from e2t.synth import Measurement, make_session, plan_dataset
+
+    plan = plan_dataset(1, 3.0, seed=5)[0]
+    clean = make_session(plan)
+    q0 = clean["joint_angles"].astype(np.float64)
+    ok = ~clean["ik_failure"]
+
+    def written(**kw):
+        d = make_session(plan, measurement=Measurement(**kw))
+        np.testing.assert_array_equal(d["truth"]["joint_angles"], clean["truth"]["joint_angles"])
+        return d
+
+    d = written(noise_deg=0.5)
+    dx = np.degrees(d["joint_angles"].astype(np.float64) - q0)[ok]
+    assert abs(dx.std() - 0.5) < 0.02 and abs(dx.mean()) < 0.02
+    d = written(capture_noise_deg=0.5, capture_hz=60)
+    dx = np.degrees(d["joint_angles"].astype(np.float64) - q0)[ok]
+    assert 0.3 < dx.std() < 0.7
+    # band-limited: consecutive 2 kHz samples of capture noise are nearly equal, iid ones are not
+    assert np.degrees(np.diff(d["joint_angles"].astype(np.float64) - q0, axis=0))[ok[1:]].std() < 0.05
+    d = written(spikes=7, spike_deg=10)
+    big = np.abs(np.degrees(d["joint_angles"].astype(np.float64) - q0)) > 5
+    at = [i for i in d["measurement"]["spikes"]["samples"] if ok[i]]  # IK failures stay all zero
+    assert big.sum() == len(at) > 0 and set(np.flatnonzero(big.any(axis=1))) == set(at)
+    d = written(ik_gap_seconds=0.5)
+    g0, g1 = d["measurement"]["ik_gap"]
+    assert g1 - g0 == 1000 and np.all(d["joint_angles"][g0:g1] == 0) and np.all(d["ik_failure"][g0:g1])
+    d = written(dropped_ms=20)
+    steps = np.diff(d["time"])
+    assert len(d["time"]) == len(clean["time"]) - 40 and np.sum(steps > 1e-3) == 1
+    assert abs(steps.max() - 0.0205) < 1e-6 and len(d["emg"]) == len(d["time"]) == len(d["joint_angles"])
+    d = written(clock_jitter_ms=0.05)
+    assert 4e-5 < np.std(d["time"] - clean["time"]) < 6e-5 and np.all(np.diff(d["time"]) > 0)
+    with pytest.raises(ValueError, match="past_range_joint"):
+        Measurement(past_range_joint="WRIST")
+    with pytest.raises(ValueError, match="noise_deg"):
+        Measurement(noise_deg=-1)
+
+
+def test_moving_wrist_moves_the_wrist_and_writes_only_the_20_angles():
+    from e2t.synth import make_session, plan_dataset
+
+    plan = plan_dataset(1, 3.0, seed=5)[0]
+    model = load_model()
+    wrist = [model.joint(n).qposadr[0] for n in ("pro_sup_r", "deviation_r", "flexion_r")]
+    still = make_session(plan)["truth"]["qpos"][:, wrist]
+    moving = make_session(plan, moving_wrist=True)
+    assert np.abs(still).max() < np.radians(2) and np.degrees(np.ptp(moving["truth"]["qpos"][:, wrist], axis=0)).min() > 5
+    assert moving["joint_angles"].shape[1] == 20
