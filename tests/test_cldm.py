@@ -1,0 +1,246 @@
+"""The CLDM (e2t.models.cldm, e2t.models.autoencoder): shapes, the joining of pieces,
+and a toy CLDM trained on synthetic windows (CPU, tiny configuration)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("diffusers")
+pytest.importorskip("lightning")
+
+from e2t.models import cldm as C  # noqa: E402
+from e2t.models.autoencoder import Autoencoder1d, AutoencoderConfig  # noqa: E402
+from e2t.tasks import TASKS, Task  # noqa: E402
+
+TOY = Task("emg2pose", "emg", "joint_angles", "no_ik_failure", 3, 2, False, ("angle_mae_deg",), "toy")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # two threads on a loaded 2-core machine spin against each other (10x slower)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def toy(n: int, length: int = 64, seed: int = 0):
+    """Windows of a 2-channel smooth target (offset + half and whole sine cycles of
+    random amplitude and phase) and a 3-channel input mixing it, with noise."""
+    g = np.random.default_rng(seed)
+    t = np.arange(length) / length
+    y = np.zeros((n, 2, length))
+    for c in range(2):
+        for k in (0.5, 1.0):
+            y[:, c] += g.normal(size=(n, 1)) * np.sin(2 * np.pi * (k * t[None] + g.random((n, 1))))
+    w = np.array([[1.0, 0.5], [-0.7, 1.0], [0.3, -1.2]])
+    x = np.einsum("ij,njl->nil", w, y) + 0.05 * g.normal(size=(n, 3, length))
+    mask = np.ones((n, length), dtype=bool)
+    mask[: n // 4, : length // 3] = False  # IK failures: left out
+    y[: n // 4, :, : length // 3] = np.nan  # NaN where invalid, as the loader may give
+    return torch.tensor(x, dtype=torch.float32), torch.tensor(y, dtype=torch.float32), torch.tensor(mask)
+
+
+class _Windows(torch.utils.data.Dataset):
+    def __init__(self, x, y, m):
+        self.x, self.y, self.m = x, y, m
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return {"emg": self.x[i], "joint_angles": self.y[i], "no_ik_failure": self.m[i]}
+
+
+def _loader(n=1024, seed=0):
+    return torch.utils.data.DataLoader(_Windows(*toy(n, seed=seed)), batch_size=32, shuffle=True, generator=torch.Generator().manual_seed(seed))
+
+
+def _masked_mse(pred, y, m):
+    mm = m[:, None, :].expand_as(y)
+    return float(((pred - y)[mm] ** 2).mean())
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    model = C.Cldm(3, 2, C.CldmConfig.small())
+    out = tmp_path_factory.mktemp("cldm")
+    losses = C.fit_loaders(model, TOY, _loader(), out, network="cldm-small", lr=3e-3, ae_steps=300, diffusion_steps=300, progress=False, log=lambda m: None)
+    return model, losses, out
+
+
+# ---------------------------------------------------------------------------
+# shapes and joining
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_every_shape(name):
+    t = TASKS[name]
+    torch.manual_seed(0)
+    m = C.build("cldm-small", t).eval()
+    m.set_sampler("ddim", 2)
+    p = m.cfg.sample_size
+    assert (m.left_context, m.in_channels, m.out_channels, m.bounded) == (0, t.in_channels, t.out_channels, t.bounded)
+    for length in (p // 2 + 3, p, 3 * p + 17):  # shorter (padded), exact, several pieces
+        y = m(torch.randn(2, t.in_channels, length))
+        assert tuple(y.shape) == (2, t.out_channels, length) and torch.isfinite(y).all()
+        if t.bounded:
+            assert y.min() >= 0 and y.max() <= 1
+    z = m.input_ae.encode(torch.randn(2, t.in_channels, p))
+    assert tuple(z.shape) == (2, m.cfg.input_ae.latent, p // m.cfg.input_ae.factor)
+    assert tuple(m.output_ae.decode(torch.randn(2, m.cfg.output_ae.latent, p // m.cfg.output_ae.factor)).shape) == (2, t.out_channels, p)
+    with pytest.raises(ValueError, match=f"\\(N, {t.in_channels}, L\\)"):
+        m(torch.randn(1, t.in_channels + 1, p))
+    with pytest.raises(ValueError, match="multiple of"):
+        m.input_ae.encode(torch.randn(1, t.in_channels, p + 1))
+    with pytest.raises(ValueError, match="unknown CLDM"):
+        C.build("cldm-huge", t)
+    with pytest.raises(ValueError, match="sampler"):
+        m.set_sampler("euler")
+
+
+def test_paper_configuration_shapes():
+    cfg = C.CldmConfig.paper()
+    assert (cfg.sample_size, cfg.unet_channels, cfg.timesteps, cfg.beta_start, cfg.beta_end) == (4000, (32, 64, 128, 256), 1000, 1e-4, 0.02)
+    assert cfg.input_ae.channels == (32, 64, 64, 64) and cfg.input_ae.latent == 16 and cfg.input_ae.factor == 8
+    torch.manual_seed(0)
+    m = C.build("cldm", TASKS["emg2tendon"])
+    u = m.unet.config
+    assert (u.sample_size, u.in_channels, u.extra_in_channels, tuple(u.block_out_channels)) == (4000, 16, 16, (32, 64, 128, 256))
+    sched = m.scheduler.config
+    assert (sched.num_train_timesteps, sched.beta_start, sched.beta_end, sched.beta_schedule) == (1000, 1e-4, 0.02, "linear")
+    with torch.no_grad():
+        z = m.input_ae.encode(torch.randn(1, 16, 4000))
+        assert tuple(z.shape) == (1, 16, 500)
+        eps = m.unet(torch.cat([m._pad(torch.randn(1, 16, 500)), m._pad(z)], dim=1), torch.tensor([999])).sample
+        assert tuple(eps.shape) == (1, 16, 504)  # 500 latent positions padded to a multiple of 8
+        assert tuple(m.output_ae.decode(torch.randn(1, 16, 500)).shape) == (1, 39, 4000)
+
+
+def test_pieces_overlap_and_join_without_seams():
+    for length, size, ov in ((4001, 4000, 1000), (7100, 4000, 1000), (10000, 4000, 1000), (300, 64, 16), (65, 64, 16)):
+        s = C.piece_starts(length, size, ov)
+        assert s[0] == 0 and s[-1] + size == length
+        assert all(b - a <= size - ov for a, b in zip(s, s[1:]))  # overlaps of at least `ov`
+        w = C.piece_weights(s, size)
+        total = torch.zeros(length, dtype=torch.float64)
+        for k, a in enumerate(s):
+            total[a : a + size] += w[k]
+        assert total.min() > 0.4  # every sample is covered
+    # pieces that give back their own input join into exactly the input
+    torch.manual_seed(0)
+    m = C.Cldm(3, 3, C.CldmConfig.small()).eval()
+    m.sample_pieces = lambda x, generator=None: x
+    x = torch.cumsum(torch.randn(2, 3, 1000), dim=-1)
+    torch.testing.assert_close(m(x), x)
+    torch.testing.assert_close(m(x[..., :50]), x[..., :50])
+    # pieces that disagree (an offset per piece) still join continuously: no step
+    # between neighbouring samples larger than the offsets' difference over the overlap
+    calls = []
+
+    def offset(x, generator=None):
+        calls.append(len(x))
+        return torch.zeros_like(x) + torch.arange(len(x), dtype=x.dtype)[:, None, None]
+
+    m.sample_pieces = offset
+    y = m(torch.zeros(1, 3, 1000))
+    size, ov = m.cfg.sample_size, m.cfg.overlap
+    k = len(C.piece_starts(1000, size, ov))
+    assert calls == [k] and float(y.diff(dim=-1).abs().max()) <= 1.0 / ov + 1e-6
+    assert float(y[0, 0, 0]) == 0 and float(y[0, 0, -1]) == k - 1
+
+
+# ---------------------------------------------------------------------------
+# the toy CLDM
+
+
+def test_autoencoder_reconstructs_within_a_tenth_of_the_std(trained):
+    model, losses, _ = trained
+    x, y, m = toy(64, seed=1)
+    with torch.no_grad():  # held-out windows, valid samples
+        rec = model.output_ae.decode(model.output_ae.encode(y, m))
+    mm = m[:, None, :].expand_as(y)
+    err = float(((rec - y)[mm] ** 2).mean().sqrt())
+    assert err < 0.1 * float(y[mm].std()), (err, float(y[mm].std()))
+    assert np.mean(losses["ae-joint_angles"][-20:]) < 0.1 * np.mean(losses["ae-joint_angles"][:5])
+
+
+def test_diffusion_loss_falls_and_beats_the_mean(trained):
+    model, losses, _ = trained
+    d = losses["diffusion"]
+    assert np.isfinite(d).all() and np.mean(d[-50:]) < 0.5 * np.mean(d[:10])
+    xtr, ytr, mtr = toy(1024, seed=0)
+    x, y, m = toy(64, seed=1)  # held out
+    mean = torch.nanmean(ytr.transpose(0, 1).reshape(2, -1), dim=1)[None, :, None]
+    const = _masked_mse(mean.expand_as(y), y, m)
+    model.set_sampler("ddim", 10, seed=0)
+    pred = model(x)
+    assert _masked_mse(pred, y, m) < 0.7 * const
+
+
+def test_same_seed_same_sample_and_checkpoint_round_trip(trained, tmp_path):
+    model, _, out = trained
+    x, _, _ = toy(3, seed=2)
+    model.set_sampler("ddim", 5, seed=7)
+    a, b = model(x), model(x)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.equal(model.set_sampler(seed=8)(x), a)  # the noise matters
+    ddpm = model.set_sampler("ddpm", seed=7)(x[:1, :, :40])  # the full chain of 1000 steps
+    torch.testing.assert_close(ddpm, model(x[:1, :, :40]), rtol=0, atol=0)
+    model.set_sampler("ddim", 5, seed=7)
+    again = C.from_description(C.describe(model))
+    again.load_state_dict(model.state_dict())
+    again.eval()
+    assert (again.sampler, again.steps, again.seed) == ("ddim", 5, 7)
+    torch.testing.assert_close(again(x), a, rtol=0, atol=0)
+    # through e2t's checkpoints, when the model dispatch knows the CLDM
+    from e2t import train
+    from e2t.models import describe
+
+    try:
+        describe(model)
+    except (ValueError, AttributeError, KeyError):
+        pytest.skip("e2t.models.describe does not dispatch the CLDM yet")
+    path = train.save(model, tmp_path / "cldm.pt", task_name="emg2pose")
+    loaded, name = train.load(path)
+    assert name == "emg2pose"
+    torch.testing.assert_close(loaded(x), a, rtol=0, atol=0)
+
+
+def test_stages_resume_from_out_dir(trained):
+    model, _, out = trained
+    assert sorted(p.name for p in out.iterdir()) == ["ae-emg-cldm-small.pt", "ae-joint_angles-cldm-small.pt", "cldm-small-emg2pose.pt"]
+    torch.manual_seed(1)
+    fresh = C.Cldm(3, 2, C.CldmConfig.small())
+    said = []
+    losses = C.fit_loaders(fresh, TOY, _loader(32), out, network="cldm-small", ae_steps=1, diffusion_steps=1, progress=False, log=said.append)
+    assert losses == {} and all("reusing" in s for s in said) and len(said) == 3  # every stage reused, none trained
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(fresh.state_dict()[k], v, rtol=0, atol=0)
+    # a stage file of another configuration is refused, by name
+    from e2t.train import TrainError
+
+    other = C.Cldm(3, 2, C.CldmConfig(sample_size=64, overlap=16, unet_channels=(16, 32), input_ae=AutoencoderConfig(channels=(8, 16), latent=4, groups=4),
+                                      output_ae=AutoencoderConfig.small()))  # fmt: skip
+    with pytest.raises(TrainError, match="ae-emg-cldm-small.pt"):
+        C.fit_loaders(other, TOY, _loader(32), out, network="cldm-small", ae_steps=1, diffusion_steps=1, progress=False, log=lambda m: None)
+
+
+def test_autoencoder_ignores_samples_outside_the_mask():
+    torch.manual_seed(0)
+    ae = Autoencoder1d(2, AutoencoderConfig.small())
+    x, y, m = toy(8, seed=3)
+    ae.fit_statistics([{"x": y, "m": m}], "m")
+    valid = y.transpose(0, 1)[:, m]  # (2, valid samples)
+    torch.testing.assert_close(ae.shift, valid.mean(dim=1))
+    torch.testing.assert_close(ae.scale, valid.std(dim=1, unbiased=False))
+    torch.manual_seed(1)
+    a = ae.loss(y, m)[1]
+    y2 = y.clone()
+    y2[~m[:, None, :].expand_as(y2)] = 1e6  # whatever lies outside the mask
+    torch.manual_seed(1)
+    torch.testing.assert_close(ae.loss(y2, m)[1], a)
