@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import os
 import shutil
@@ -482,3 +483,44 @@ def test_cli(broken, tmp_path, capsys):
     assert main_for_tests(["info", str(tmp_path / "nowhere")]) == 2
     assert main_for_tests(["convert", str(broken), str(dst), "--quiet", "--tausmooth", "-1"]) == 2
     assert "tausmooth" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("err", [errno.ENOSPC, errno.EROFS])
+def test_a_full_or_read_only_destination_stops_the_run_and_fails_no_session(dataset, tmp_path, monkeypatch, capsys, err):
+    """The destination's fault is said once, the run stops, the sessions not converted
+    stay pending (not failed), and a rerun with space finishes them."""
+    import e2t.store as st_mod
+
+    dst = tmp_path / "store.zarr"
+    real = st_mod.write_session
+    calls = {"n": 0}
+
+    def full_after_one(loc, payload):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            raise OSError(err, os.strerror(err), str(dst / "sessions" / payload.name / "emg" / "c" / "0"))
+        return real(loc, payload)
+
+    monkeypatch.setattr(st_mod, "write_session", full_after_one)
+    rep = convert(dataset, dst, workers=0, progress=False)
+    assert rep.failed == 0 and rep.converted == 1 and rep.pending == 4 and rep.exit_code == 1
+    assert ("is full" if err == errno.ENOSPC else "is read-only") in rep.stopped and str(dst) in rep.stopped
+    assert calls["n"] == 2  # stopped at the first fault, not tried session after session
+    m = st.open_store(dst).manifest
+    assert sorted(m["status"].to_list()) == ["ok"] + ["pending"] * 4
+    assert "stopped: the destination" in rep.table()
+    monkeypatch.setattr(st_mod, "write_session", real)
+    again = convert(dataset, dst, workers=0, progress=False)
+    assert again.exit_code == 0 and again.converted == 4 and again.up_to_date == 1
+
+
+def test_free_space_is_compared_with_the_selection_before_converting(dataset, tmp_path, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**6, 10**6 - 1000, 1000))
+    rep = convert(dataset, tmp_path / "store.zarr", workers=0, progress=False, limit=1)
+    assert rep.exit_code == 0
+    err = capsys.readouterr().err
+    assert "need about" in err and "GB free" in err and "the run will stop when the disk is full" in err

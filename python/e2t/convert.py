@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import errno
 import importlib
 import json
 import math
@@ -152,6 +153,32 @@ def _error_message(path: str, e: BaseException) -> str:
     return f"{path}: {type(e).__name__}: {msg}{where}"
 
 
+DESTINATION_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG})
+"""Errors of writing that are the destination's fault, not the session's: a full disk,
+an exhausted quota, a read-only or forbidden destination, a file too large for it."""
+
+
+def destination_error(e: BaseException) -> OSError | None:
+    """The OSError of the destination that `e` is or was caused by (through exception
+    chains and groups), or None."""
+    seen: set[int] = set()
+    todo = [e]
+    while todo:
+        x = todo.pop()
+        if x is None or id(x) in seen:
+            continue
+        seen.add(id(x))
+        if isinstance(x, OSError) and x.errno in DESTINATION_ERRNOS:
+            return x
+        todo += [x.__cause__, x.__context__, *getattr(x, "exceptions", ())]
+    return None
+
+
+def _destination_message(loc: st.Location, e: OSError) -> str:
+    what = {errno.ENOSPC: "is full", errno.EDQUOT: "is over its quota", errno.EROFS: "is read-only", errno.EFBIG: "cannot hold a file this large"}.get(e.errno, "cannot be written")
+    return f"the destination {loc.url} {what} ({e.strerror or e}): the run stopped; the sessions not converted are pending; free space (or fix the permissions) and run the same command again"
+
+
 def run_task(task: dict, compute: Callable | None = None, loc: st.Location | None = None) -> dict:
     """Convert one session (in a worker, or inline). Never raises for a bad session:
     returns ``{"status": "ok" | "failed" | "unchanged", ...}``."""
@@ -191,7 +218,15 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
         payload.attrs["row"] = st.jsonable(row)
         frames = int(payload.attrs["frames"])
         if write_here:
-            st.write_session(loc, payload)
+            try:
+                st.write_session(loc, payload)
+            except Exception as e:
+                dest = destination_error(e)
+                if dest is None:
+                    raise
+                with contextlib.suppress(Exception):
+                    st.invalidate_session(loc, name)
+                return {"filename": name, "status": "destination", "error": _destination_message(loc, dest), "frames": 0, "seconds": time.perf_counter() - t0}
             row["stored_bytes"] = payload.attrs.get("stored_bytes")
             return {"filename": name, "status": "ok", "row": row, "frames": frames, "seconds": time.perf_counter() - t0}
         return {"filename": name, "status": "ok", "row": row, "frames": frames, "payload": payload, "seconds": time.perf_counter() - t0}
@@ -724,18 +759,67 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
         prow.update(status="pending", error=None)
         rows[t["filename"]] = _refresh_meta(prow, t["row"]) if orow else st.manifest_row(t["row"], status="pending")
     manifest = st.merge_manifest(old, list(rows.values()))
-    st.write_manifest(loc, manifest)
+    _write_manifest(loc, manifest)
+    _check_free_space(loc, tasks, old)
 
     report.workers = 0
     tasks.sort(key=lambda t: -t["estimate"])  # longest first: the last ones to finish are short
     if tasks:
         report.workers = _run(loc, tasks, rows, report, old, pool, strict, progress)
         manifest = st.merge_manifest(old, list(rows.values()))
-        st.write_manifest(loc, manifest)
+        _write_manifest(loc, manifest)
     report.manifest = manifest
     report.pending = sum(1 for n in names if rows.get(n, {}).get("status") == "pending")
     report.seconds = time.perf_counter() - t_start
     return report
+
+
+def _write_manifest(loc: st.Location, manifest: pl.DataFrame) -> None:
+    try:
+        st.write_manifest(loc, manifest)
+    except Exception as e:
+        dest = destination_error(e)
+        if dest is None:
+            raise
+        raise ConvertError(f"cannot write the manifest: {_destination_message(loc, dest)}") from None
+
+
+STORE_RATIO_GUESS = 0.85
+"""Stored bytes per source byte assumed before a store has converted sessions (measured
+0.76-0.84, docs/store.md)."""
+
+
+def _check_free_space(loc: st.Location, tasks: list[dict], old: pl.DataFrame) -> int | None:
+    """Before converting: compare the destination's free space with the bytes the
+    selection will need (its source sizes times the store's measured ratio, or
+    `STORE_RATIO_GUESS`); warn when it will not fit. Returns the estimate (bytes)."""
+    import shutil
+
+    if not loc.local or not tasks:
+        return None
+    sizes = 0
+    for t in tasks:
+        with contextlib.suppress(OSError):
+            sizes += os.stat(t["path"]).st_size
+    ratio = STORE_RATIO_GUESS
+    ok = old.filter(pl.col("status") == "ok") if old.height else old
+    if ok.height and "stored_bytes" in ok.columns:
+        sb, ss = ok["stored_bytes"].sum() or 0, ok["source_size"].sum() or 0
+        if sb and ss:
+            ratio = float(sb) / float(ss)
+    need = int(sizes * ratio)
+    try:
+        free = shutil.disk_usage(loc.root).free
+    except OSError:
+        return need
+    if need > free:
+        print(
+            f"e2t convert: warning: the {len(tasks)} session(s) to convert need about {need / 1e9:,.2f} GB "
+            f"({sizes / 1e9:,.2f} GB of source x {ratio:.2f}), and {loc.url} has {free / 1e9:,.2f} GB free: "
+            "the run will stop when the disk is full (what is converted by then is kept)",
+            file=sys.stderr,
+        )
+    return need
 
 
 def _pool_size(pool) -> int:
@@ -772,11 +856,20 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress) -> int:
                 st.write_session(loc, res["payload"])
                 res["row"]["stored_bytes"] = res["payload"].attrs.get("stored_bytes")
             except Exception as e:
-                msg = f"{t['path']}: writing the session failed: {type(e).__name__}: {e}"
                 with contextlib.suppress(Exception):
                     st.invalidate_session(loc, name)
-                res = {"filename": name, "status": "failed", "error": msg, "row": st.manifest_row(t["row"], status="failed", error=msg, params=t["params"], phash=t["params_hash"]), "frames": 0}
-                status = "failed"
+                dest = destination_error(e)
+                if dest is not None:
+                    res, status = {"filename": name, "status": "destination", "error": _destination_message(loc, dest), "frames": 0}, "destination"
+                else:
+                    msg = f"{t['path']}: writing the session failed: {type(e).__name__}: {e}"
+                    res = {"filename": name, "status": "failed", "error": msg, "row": st.manifest_row(t["row"], status="failed", error=msg, params=t["params"], phash=t["params_hash"]), "frames": 0}
+                    status = "failed"
+        if status == "destination":  # not the session's fault: it stays pending, the run stops
+            if stop["why"] is None:
+                stop["why"] = res["error"]
+            bar.update(t["estimate"])
+            return
         if status == "failed" and res.get("invalidate"):
             with contextlib.suppress(Exception):
                 st.invalidate_session(loc, name)
@@ -803,7 +896,7 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress) -> int:
         bar.update(actual)
         bar.set_postfix_str(f"sessions {done}/{len(tasks)}" + (f", {report.failed} failed" if report.failed else ""), refresh=False)
         if time.monotonic() - last_write > MANIFEST_EVERY_S:
-            st.write_manifest(loc, st.merge_manifest(old, list(rows.values())))
+            _write_manifest(loc, st.merge_manifest(old, list(rows.values())))
             last_write = time.monotonic()
 
     try:
