@@ -33,13 +33,16 @@ rust-check:
 stubs: build  ## the hand-kept e2t/_core.pyi agrees with the compiled module
 	$(PY) -m mypy.stubtest e2t._core
 
-# PyTorch (~4 GB with its CUDA wheels) for the DataLoader test only: e2t itself never
-# needs it. Skipped, and the test with it, when the disk has under 12 GB free or pip fails.
-$(VENV)/.torch: $(VENV)/.deps
+# The `models` extra (PyTorch, ~4 GB with its CUDA wheels, Lightning, diffusers) for the
+# DataLoader, training, benchmark and CLDM tests: e2t's data side never needs it. The
+# packages are read from pyproject.toml's extra (one list). Skipped, and those tests
+# with it, when the disk has under 12 GB free or pip fails.
+MODELS_EXTRA = $(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['models']))"
+$(VENV)/.torch: $(VENV)/.deps pyproject.toml
 	@if df -Pk $(VENV) | awk 'NR == 2 { exit !($$4 > 12 * 1024 * 1024) }'; then \
-	  ($(PY) -m pip install -q "torch>=2.2,<3" && $(PY) -c "import torch") \
-	  || ($(PY) -m pip uninstall -y -q torch; echo "torch could not be installed: the DataLoader test will skip"); \
-	else echo "under 12 GB free: torch not installed, the DataLoader test will skip"; fi
+	  ($(PY) -m pip install -q $$($(MODELS_EXTRA)) && $(PY) -c "import torch, lightning, diffusers") \
+	  || (echo "the models extra could not be installed: the model tests will skip"); \
+	else echo "under 12 GB free: the models extra not installed, the model tests will skip"; fi
 	touch $@
 
 py-test: build $(VENV)/.torch
