@@ -74,8 +74,65 @@ fn median(v: &mut [f64]) -> f64 {
 /// Robust scale of the normal distribution from the median absolute deviation.
 pub const MAD_TO_STD: f64 = 1.482_602_218_505_602;
 
+/// The k-th smallest (0-based) of `|s[i] - m|` over a sorted slice `s` whose median is
+/// `m` (at index `mid`): the deviations left and right of the median are each sorted, so
+/// a merge of the two finds it in O(k).
+fn kth_deviation(s: &[f64], mid: usize, m: f64, k: usize) -> f64 {
+    // left candidates: s[mid - 1 - a] (a = 0..), right: s[mid + b] (b = 0..), both increasing
+    let (mut a, mut b) = (0usize, 0usize);
+    let mut last = 0.0;
+    for _ in 0..=k {
+        let l = if a < mid {
+            Some(m - s[mid - 1 - a])
+        } else {
+            None
+        };
+        let r = if mid + b < s.len() {
+            Some(s[mid + b] - m)
+        } else {
+            None
+        };
+        match (l, r) {
+            (Some(x), Some(y)) if x <= y => {
+                last = x.abs();
+                a += 1;
+            }
+            (_, Some(y)) => {
+                last = y.abs();
+                b += 1;
+            }
+            (Some(x), None) => {
+                last = x.abs();
+                a += 1;
+            }
+            (None, None) => break,
+        }
+    }
+    last
+}
+
+/// Median and median absolute deviation of a sorted, non-empty slice (as `np.median`:
+/// the mean of the two middle values for an even count).
+fn median_mad(s: &[f64]) -> (f64, f64) {
+    let n = s.len();
+    let med = if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        0.5 * (s[n / 2 - 1] + s[n / 2])
+    };
+    // split point: the first index whose value is >= med
+    let mid = s.partition_point(|v| *v < med);
+    let mad = if n % 2 == 1 {
+        kth_deviation(s, mid, med, n / 2)
+    } else {
+        0.5 * (kth_deviation(s, mid, med, n / 2 - 1) + kth_deviation(s, mid, med, n / 2))
+    };
+    (med, mad)
+}
+
 /// Hampel outlier rejection in place on a `(frames, channels)` row-major block (one run).
-/// Returns the number of samples replaced per channel.
+/// Returns the number of samples replaced per channel. The window slides over a sorted
+/// copy (one removal and one insertion per sample), so a sample costs O(window).
 pub fn hampel(
     x: &mut [f64],
     frames: usize,
@@ -94,27 +151,46 @@ pub fn hampel(
     let mut replaced = vec![0usize; channels];
     let mut col = vec![0.0; frames];
     let mut out = vec![0.0; frames];
-    let mut win = Vec::with_capacity(2 * half + 1);
+    let mut win: Vec<f64> = Vec::with_capacity(2 * half + 2);
     for c in 0..channels {
         for (i, v) in col.iter_mut().enumerate() {
             *v = x[i * channels + c];
         }
+        win.clear();
+        for &v in &col[..(half + 1).min(frames)] {
+            let at = win.partition_point(|w| w.total_cmp(&v).is_lt());
+            win.insert(at, v);
+        }
         for i in 0..frames {
-            let lo = i.saturating_sub(half);
-            let hi = (i + half + 1).min(frames);
-            win.clear();
-            win.extend_from_slice(&col[lo..hi]);
-            let med = median(&mut win);
-            for w in win.iter_mut() {
-                *w = (*w - med).abs();
+            // the window of sample i is [i - half, i + half] within the run
+            if i > 0 {
+                if i + half < frames {
+                    let v = col[i + half];
+                    let at = win.partition_point(|w| w.total_cmp(&v).is_lt());
+                    win.insert(at, v);
+                }
+                if i > half {
+                    let v = col[i - half - 1];
+                    let at = win.partition_point(|w| w.total_cmp(&v).is_lt());
+                    win.remove(at);
+                }
             }
-            let mad = median(&mut win);
-            let dev = (col[i] - med).abs();
-            if dev > floor && dev > threshold * MAD_TO_STD * mad {
-                out[i] = med;
-                replaced[c] += 1;
-            } else {
-                out[i] = col[i];
+            let dev = (col[i] - {
+                let n = win.len();
+                if n % 2 == 1 {
+                    win[n / 2]
+                } else {
+                    0.5 * (win[n / 2 - 1] + win[n / 2])
+                }
+            })
+            .abs();
+            out[i] = col[i];
+            if dev > floor {
+                let (med, mad) = median_mad(&win);
+                if dev > threshold * MAD_TO_STD * mad {
+                    out[i] = med;
+                    replaced[c] += 1;
+                }
             }
         }
         for (i, v) in out.iter().enumerate() {
@@ -410,6 +486,39 @@ mod tests {
             .map(|i| (x[i] - clean[i]).abs())
             .fold(0.0, f64::max);
         assert!(worst < 0.02);
+    }
+
+    /// The sliding sorted window gives what sorting every window from scratch gives,
+    /// ties and truncated (even) windows included.
+    #[test]
+    fn hampel_equals_the_naive_definition() {
+        fn naive(x: &[f64], half: usize, k: f64, floor: f64) -> Vec<f64> {
+            let n = x.len();
+            (0..n)
+                .map(|i| {
+                    let mut w: Vec<f64> = x[i.saturating_sub(half)..(i + half + 1).min(n)].to_vec();
+                    let med = median(&mut w);
+                    let mut d: Vec<f64> = w.iter().map(|v| (v - med).abs()).collect();
+                    let mad = median(&mut d);
+                    let dev = (x[i] - med).abs();
+                    if dev > floor && dev > k * MAD_TO_STD * mad {
+                        med
+                    } else {
+                        x[i]
+                    }
+                })
+                .collect()
+        }
+        let mut s = 5u64;
+        for (n, half) in [(1, 3), (2, 1), (7, 3), (50, 4), (300, 10)] {
+            // rounded values make ties
+            let x: Vec<f64> = (0..n)
+                .map(|_| (gauss(&mut s) * 4.0).round() / 4.0)
+                .collect();
+            let mut y = x.clone();
+            hampel(&mut y, n, 1, half, 2.0, 0.1).unwrap();
+            assert_eq!(y, naive(&x, half, 2.0, 0.1), "n {n} half {half}");
+        }
     }
 
     #[test]
