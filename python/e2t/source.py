@@ -32,7 +32,7 @@ SPLITS = ("train", "val", "test")
 GENERALIZATIONS = ("user", "stage", "user_stage")
 RATE_TOLERANCE = 0.01  # relative: median sample interval vs. 1/2000 s
 IK_TOLERANCE = 1e-6  # rad: a frame whose 20 angles are all within this of 0 is an IK failure
-TIME_TOLERANCE = 0.5  # of a sample period: a step further from 1/2000 s than this breaks a run
+TIME_TOLERANCE = 0.75  # of a sample period: a step further from 1/2000 s than this breaks a run (a missing sample makes it 1; jitter stays well below)
 
 _STEM_RE = re.compile(r"^(?P<session>.+)-recording-(?P<recording>\d+)_(?P<side>left|right)$")
 

@@ -97,9 +97,10 @@ class Params:
     wrist_weight: float = 1.0
     """track: weight of the three wrist joints (not recorded by emg2pose, referenced at
     0) in the force fit."""
-    time_tolerance: float = 0.5
+    time_tolerance: float = 0.75
     """A time step further than this fraction of a sample period from 1/2000 s (a hole,
-    a repeated or backwards timestamp) splits a valid run."""
+    a repeated or backwards timestamp) splits a valid run. One missing sample makes a
+    step one period too long; clock jitter of real bands stays far below 0.75."""
     ctrl_bits: int = 52
     """Mantissa bits of the controls the loop applies: 52 applies them as computed
     (float64); 1..23 rounds each control, before it acts, to a float32 with this many
