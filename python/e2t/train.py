@@ -300,7 +300,10 @@ def _lit_classes():
             if self.train_ds is None:
                 self.train_ds = _dataset(self.store, self.t, self.split, None, self.window, self.left, self.seed, jitter=True)
                 if self.val_split is not None:
-                    self.val_ds = _dataset(self.store, self.t, self.val_split, None, self.val_window, self.left, self.seed, jitter=False)
+                    try:
+                        self.val_ds = _dataset(self.store, self.t, self.val_split, None, self.val_window, self.left, self.seed, jitter=False)
+                    except TrainError as e:
+                        raise TrainError(f"validation: {e} (shorter validation windows: --val-window / val_window; none: --no-val / val_split=None)") from None
 
         def _rank(self):
             tr = self.trainer
