@@ -13,9 +13,14 @@ e2t is measured in two regimes:
 - warm: its chunk cache (default 256 MB) holds the selection's decoded arrays, as the
   page cache holds the HDF5 files for emg2pose; each chunk was decoded once, in the
   first pass;
-- cache below the data (`cache_mb=32`): random windows decode on every read, either
-  only the Blosc blocks they touch (`decode="window"`, the `fast` layout) or whole
-  chunks; and the chunk-local shuffle `batches(pool_chunks=8)`.
+- cache a third of the data (`cache_mb` = a third of the selection's decoded EMG and
+  joint angles): random windows decode on every read: whole chunks (compact), only the
+  Blosc blocks they touch (the earlier lz4hc `fast` layout, "blocks": a copy of the
+  compact store with EMG and joint angles re-encoded so), or nothing (`fast`:
+  uncompressed, a copy out of the page cache); and the chunk-local shuffle
+  `batches(pool_chunks=8)`.
+Both readers are also measured through torch's DataLoader with 2 spawned workers
+(batches of 32, the default collate), best of 3 passes after a warm one.
 """
 
 from __future__ import annotations
@@ -36,22 +41,28 @@ from e2t.loader import WindowDataset
 
 class Emg2poseStyle:
     def __init__(self, paths, window):
-        self.files = [h5py.File(p, "r") for p in paths]
-        self.ds = [f["emg2pose/timeseries"] for f in self.files]
+        self.paths = list(paths)
         self.index = []
-        for k, d in enumerate(self.ds):
-            ja = d.fields("joint_angles")[:]
+        for k, p in enumerate(self.paths):
+            with h5py.File(p, "r") as f:
+                ja = f["emg2pose/timeseries"].fields("joint_angles")[:]
             valid = np.any(ja != 0, axis=1)
             edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.view(np.int8), [0]])))
             for a, b in zip(edges[::2], edges[1::2]):
                 for t in range(a, b - window + 1, window):
                     self.index.append((k, t))
         self.window = window
+        self.ds = None
+
+    def __getstate__(self):
+        return {**self.__dict__, "ds": None}  # h5py files are opened in each process
 
     def __len__(self):
         return len(self.index)
 
     def __getitem__(self, i):
+        if self.ds is None:  # every file opened at start-up, as emg2pose's loader does
+            self.ds = [h5py.File(p, "r")["emg2pose/timeseries"] for p in self.paths]
         k, t = self.index[i]
         rec = self.ds[k][t : t + self.window]
         return {"emg": rec["emg"].T, "joint_angles": rec["joint_angles"].T}
@@ -99,6 +110,52 @@ def local_rate(ds, reads, passes=4, seed=0):
     return best
 
 
+def loader_rate(ds, reads, workers=2, batch=32, passes=4, seed=0):
+    """Best windows/s (and MB/s) through torch's DataLoader (spawned workers kept between
+    passes, the default collate) over passes 2.. of the same random windows."""
+    import torch
+
+    idx = np.random.default_rng(seed).integers(0, len(ds), reads).tolist()
+    dl = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=idx, num_workers=workers, multiprocessing_context="spawn", persistent_workers=True)
+    best = (0.0, 0.0)
+    for k in range(passes):
+        t = time.perf_counter()
+        n = nbytes = 0
+        for b in dl:
+            n += len(b["emg"])
+            nbytes += sum(v.numel() * v.element_size() for f, v in b.items() if f in ("emg", "joint_angles", "ctrl", "act"))
+        dt = time.perf_counter() - t
+        if k and n / dt > best[0]:
+            best = (n / dt, nbytes / dt / 1e6)
+    del dl
+    return best
+
+
+def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
+    """A copy of store `src` whose EMG and joint angles are re-encoded as `fast` would
+    write them with FAST_CODEC = `codec` (values, attributes and checksums unchanged)."""
+    import shutil
+
+    import zarr
+
+    import e2t.store as st
+
+    shutil.copytree(src, dst)
+    old = st.FAST_CODEC
+    st.FAST_CODEC = codec
+    try:
+        for g in sorted(p for p in (dst / "sessions").iterdir() if p.is_dir()):
+            grp = zarr.open_group(g, mode="r+")
+            for name in st.FAST_ARRAYS:
+                a = grp[name]
+                x, attrs, dims = a[...], dict(a.attrs), a.metadata.dimension_names
+                del grp[name]
+                b = grp.create_array(name, shape=x.shape, dtype=x.dtype, attributes=attrs, dimension_names=dims, **{k: v for k, v in st._array_spec(name, x, "fast").items() if k != "dimension_names"})
+                b[...] = x
+    finally:
+        st.FAST_CODEC = old
+
+
 def construct(store: str, count: int = 25_000) -> None:
     """Dataset construction over `count` sessions: a store whose manifest has `count`
     rows (copies of the given store's rows under new names; construction reads only the
@@ -129,6 +186,8 @@ def main() -> None:
     ap.add_argument("--reads", type=int, default=1000)
     ap.add_argument("--data", type=Path, default=None, help="reuse a folder with src/ (e2t synth), store.zarr and store-fast.zarr")
     ap.add_argument("--construct", default=None, help="only time dataset construction over this store")
+    ap.add_argument("--workers", type=int, default=2, help="DataLoader workers for the DataLoader rows (0: none)")
+    ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rows")
     args = ap.parse_args()
     if args.construct:
         construct(args.construct)
@@ -142,33 +201,51 @@ def main() -> None:
         for layout, store in stores.items():
             if not (store / "manifest.parquet").exists():
                 convert(src, store, workers=2, progress=False, layout=layout)
+        stores["blocks"] = root / "store-blocks.zarr"
+        if not (stores["blocks"] / "manifest.parquet").exists():
+            recode(stores["compact"], stores["blocks"], ("lz4hc", 5))
         paths = e2t.open_source(src).metadata["path"].to_list()
         seconds = sum(h5py.File(p, "r")["emg2pose/timeseries"].shape[0] for p in paths) / 2000
-        print(f"{len(paths)} sessions, {seconds:.0f} s in all; {args.reads} random windows per row, one process, best of 3 warm passes")
-        print(f"| {'reader':<52} | {'window':>6} | {'windows/s':>9} | {'MB/s':>6} | {'vs emg2pose':>11} |")
-        print(f"|{'-' * 54}|{'-' * 8}|{'-' * 11}|{'-' * 8}|{'-' * 13}|")
+        third = WindowDataset(stores["compact"], window=2000, fields=("emg", "joint_angles")).decoded_bytes / 3 / 2**20
+        print(f"{len(paths)} sessions, {seconds:.0f} s in all; {args.reads} random windows per row, best of 3 passes after a first; cache a third: cache_mb={third:.1f}")
+        print(f"| {'reader':<58} | {'window':>6} | {'windows/s':>9} | {'MB/s':>6} | {'vs emg2pose':>11} |")
+        print(f"|{'-' * 60}|{'-' * 8}|{'-' * 11}|{'-' * 8}|{'-' * 13}|")
         ej, ejc = ("emg", "joint_angles"), ("emg", "joint_angles", "ctrl")
         for window in (2000, 10000):
-            base, base_mb = rate(Emg2poseStyle(paths, window), args.reads)
+            h5 = Emg2poseStyle(paths, window)
+            base = {"one": rate(h5, args.reads)}
 
-            def row(label, r, mb):
-                print(f"| {label:<52} | {window:>6} | {r:>9.0f} | {mb:>6.0f} | {r / base:>10.2f}x |", flush=True)
+            def row(label, r, mb, against="one"):
+                print(f"| {label:<58} | {window:>6} | {r:>9.0f} | {mb:>6.0f} | {r / base[against][0]:>10.2f}x |", flush=True)
 
-            row("emg2pose-style h5py slices (emg + joint_angles)", base, base_mb)
-            for layout in ("compact", "fast"):
+            row("emg2pose-style h5py slices (emg + joint_angles)", *base["one"])
+            if not args.no_warm:
+                for layout in ("compact", "fast"):
+                    st = stores[layout]
+                    row(f"e2t warm, {layout}: emg + joint_angles, ds[i]", *rate(WindowDataset(st, window=window, fields=ej), args.reads))
+                    row(f"e2t warm, {layout}: emg + joint_angles, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ej), args.reads, batch=32))
+                    row(f"e2t warm, {layout}: + ctrl at 2 kHz, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ejc), args.reads, batch=32))
+            for layout in ("compact", "blocks", "fast"):
                 st = stores[layout]
-                row(f"e2t warm, {layout}: emg + joint_angles, ds[i]", *rate(WindowDataset(st, window=window, fields=ej), args.reads))
-                row(f"e2t warm, {layout}: emg + joint_angles, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ej), args.reads, batch=32))
-                row(f"e2t warm, {layout}: + ctrl at 2 kHz, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ejc), args.reads, batch=32))
-            for layout in ("compact", "fast"):
-                st = stores[layout]
-                for threads in (1, 2):
-                    ds = WindowDataset(st, window=window, fields=ej, cache_mb=32, decode="window", threads=threads)
-                    how = "blocks" if layout == "fast" else "chunks"
-                    row(f"e2t cache < data, {layout}: random, decode {how}, {threads} thr", *rate(ds, args.reads, batch=32))
-                row(f"e2t cache < data, {layout}: batches(pool_chunks=8)", *local_rate(WindowDataset(st, window=window, fields=ej, cache_mb=32), args.reads))
-            ds = WindowDataset(stores["fast"], window=window, fields=ejc, cache_mb=32, decode="window")
-            row("e2t cache < data, fast: + ctrl at 2 kHz, random", *rate(ds, max(100, args.reads // 4), batch=32))
+                how = {"compact": "decode chunks", "blocks": "decode blocks", "fast": "no decoding"}[layout]
+                ds = WindowDataset(st, window=window, fields=ej, cache_mb=third, decode="window")
+                if layout == "fast":
+                    row(f"e2t cache 1/3, {layout}: {how}, ds[i]", *rate(ds, args.reads))
+                for threads in (1, 2) if layout != "fast" else (1,):
+                    ds = WindowDataset(st, window=window, fields=ej, cache_mb=third, decode="window", threads=threads)
+                    row(f"e2t cache 1/3, {layout}: {how}, read_batch(32), {threads} thr", *rate(ds, args.reads, batch=32))
+                row(f"e2t cache 1/3, {layout}: batches(pool_chunks=8)", *local_rate(WindowDataset(st, window=window, fields=ej, cache_mb=third), args.reads))
+            for f in ("ctrl", "act"):
+                ds = WindowDataset(stores["fast"], window=window, fields=(*ej, f), cache_mb=third, decode="window")
+                row(f"e2t cache 1/3, fast: + {f} at 2 kHz, read_batch(32)", *rate(ds, max(100, args.reads // 4), batch=32))
+            if args.workers:
+                base["dl"] = loader_rate(h5, args.reads, workers=args.workers)
+                row(f"emg2pose-style h5py, DataLoader {args.workers} workers", *base["dl"], against="dl")
+                for layout in ("compact", "fast"):
+                    ds = WindowDataset(stores[layout], window=window, fields=ej, cache_mb=third, decode="window")
+                    row(f"e2t cache 1/3, {layout}, DataLoader {args.workers} workers", *loader_rate(ds, args.reads, workers=args.workers), against="dl")
+                ds = WindowDataset(stores["fast"], window=window, fields=ejc, cache_mb=third, decode="window")
+                row(f"e2t cache 1/3, fast: + ctrl, DataLoader {args.workers} workers", *loader_rate(ds, max(128, args.reads // 4), workers=args.workers), against="dl")
 
 
 if __name__ == "__main__":

@@ -176,10 +176,12 @@ def test_over_http(store_dir):
         server.shutdown()
 
 
-def test_over_http_every_read_path(fast_store_dir):
-    """Remote chunks are fetched once into the cache and decoded in part or whole: the
-    windows equal the local ones."""
+@pytest.mark.parametrize("layout", ["fast", "blocks"])
+def test_over_http_every_read_path(layout, fast_store_dir, blocks_store_dir):
+    """Remote chunks are fetched once into the cache and decoded in part or whole (or,
+    uncompressed, used as they come): the windows equal the local ones."""
     pytest.importorskip("aiohttp")
+    fast_store_dir = fast_store_dir if layout == "fast" else blocks_store_dir
     handler = functools.partial(_RangeHandler, directory=str(fast_store_dir))
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
@@ -225,7 +227,21 @@ def fast_store_dir(synth_dir, tmp_path_factory):
     return dst
 
 
-def test_fast_layout_is_plain_zarr_and_recorded(fast_store_dir, synth_dir):
+@pytest.fixture(scope="module")
+def blocks_store_dir(synth_dir, tmp_path_factory):
+    """The earlier `fast` layout (EMG and joint angles in Blosc-lz4hc blocks of 8 KiB),
+    which stores written before the uncompressed one still have: read in part."""
+    import e2t.store
+
+    dst = tmp_path_factory.mktemp("loader-blocks") / "store.zarr"
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(e2t.store, "FAST_CODEC", ("lz4hc", 5))
+        rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
+    assert rep.failed == 0
+    return dst
+
+
+def test_fast_layout_is_plain_zarr_and_recorded(fast_store_dir, blocks_store_dir, synth_dir):
     import json
 
     import zarr
@@ -233,16 +249,24 @@ def test_fast_layout_is_plain_zarr_and_recorded(fast_store_dir, synth_dir):
     st = open_store(fast_store_dir)
     assert set(st.manifest["param_layout"]) == {"fast"}
     name = st.sessions()[0]
-    meta = json.loads((fast_store_dir / "sessions" / name / "emg" / "zarr.json").read_text())
+    src = e2t.open_source(synth_dir).read(name)
+    for f, n_ch in (("emg", 16), ("joint_angles", 20)):
+        meta = json.loads((fast_store_dir / "sessions" / name / f / "zarr.json").read_text())
+        inner = meta["codecs"][0]["configuration"]["codecs"]
+        assert [c["name"] for c in inner] == ["transpose", "bytes"]  # uncompressed, channel-major
+        shard = fast_store_dir / "sessions" / name / f / "c" / "0" / "0"
+        chunks = -(-src.emg.shape[0] // meta["codecs"][0]["configuration"]["chunk_shape"][0])
+        assert shard.stat().st_size == chunks * meta["codecs"][0]["configuration"]["chunk_shape"][0] * n_ch * 4 + 16 * chunks + 4
+    np.testing.assert_array_equal(zarr.open_group(fast_store_dir / "sessions" / name, mode="r")["emg"][:], src.emg)
+    np.testing.assert_array_equal(zarr.open_group(fast_store_dir / "sessions" / name, mode="r")["joint_angles"][:], src.joint_angles)
+    meta = json.loads((blocks_store_dir / "sessions" / name / "emg" / "zarr.json").read_text())
     blosc = meta["codecs"][0]["configuration"]["codecs"][-1]["configuration"]
     assert blosc["cname"] == "lz4hc" and blosc["blocksize"] == 8192
-    src = e2t.open_source(synth_dir).read(name)
-    np.testing.assert_array_equal(zarr.open_group(fast_store_dir / "sessions" / name, mode="r")["emg"][:], src.emg)
 
 
-@pytest.mark.parametrize("layout", ["compact", "fast"])
-def test_every_read_path_gives_the_same_windows(layout, store_dir, fast_store_dir, synth_dir):
-    path = store_dir if layout == "compact" else fast_store_dir
+@pytest.mark.parametrize("layout", ["compact", "fast", "blocks"])
+def test_every_read_path_gives_the_same_windows(layout, store_dir, fast_store_dir, blocks_store_dir, synth_dir):
+    path = {"compact": store_dir, "fast": fast_store_dir, "blocks": blocks_store_dir}[layout]
     fields = ("emg", "joint_angles", "no_ik_failure", "act")
     ref = WindowDataset(path, window=3000, stride=1100, fields=fields, decode="chunk")
     assert ref.whole_chunks
@@ -278,11 +302,11 @@ def test_auto_decoding_follows_the_cache_size(store_dir):
     assert tiny.decoded_bytes == big.decoded_bytes > 0
 
 
-def test_a_corrupt_chunk_names_the_array(fast_store_dir, tmp_path):
+def test_a_corrupt_chunk_names_the_array(blocks_store_dir, tmp_path):
     import shutil
 
     bad = tmp_path / "bad.zarr"
-    shutil.copytree(fast_store_dir, bad)
+    shutil.copytree(blocks_store_dir, bad)
     ds = WindowDataset(bad, window=1000, fields=("emg",), decode="window")
     name = ds.sessions[int(ds.index_session[0])]
     shard = bad / "sessions" / name / "emg" / "c" / "0" / "0"
@@ -310,3 +334,43 @@ def test_the_documented_training_loop_learns(store_dir):
     losses = mod.main([str(store_dir), "--split", split, "--window", "500", "--epochs", "6", "--batch-size", "8", "--workers", "0", "--lr", "3e-3"])
     assert len(losses) >= 20 and all(np.isfinite(losses))
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3]), losses
+
+
+def test_output_buffers_are_reused_only_when_released(fast_store_dir, synth_dir):
+    """Batches are written into buffers handed out again once released: a window, a
+    view of it or a batch still held is never overwritten by later reads."""
+    ds = WindowDataset(fast_store_dir, window=1000, stride=700, fields=("emg", "joint_angles"))
+    src = e2t.open_source(synth_dir)
+    held = ds[0]
+    view = ds.read_batch([1, 2])["joint_angles"][1]  # a view keeps its whole batch alive
+    batch = ds.read_batch([3, 4])
+    for _ in range(3):
+        for i in range(5, len(ds), 3):
+            ds.read_batch([i, i - 1])
+            ds[i]
+    for w, (i, f) in ((held, (0, "emg")), ({"x": view}, (2, "joint_angles")), ({"x": batch["emg"][0]}, (3, "emg"))):
+        s = src.read(ds.sessions[int(ds.index_session[i])])
+        t = int(ds.index_start[i])
+        want = getattr(s, f)[t : t + 1000].T
+        np.testing.assert_array_equal(w.get(f, w.get("x")), want)
+    first = ds.read_batch([0, 1])["emg"]
+    addr = first.__array_interface__["data"][0]
+    del first
+    assert ds.read_batch([2, 3])["emg"].__array_interface__["data"][0] == addr  # released: reused
+
+
+def test_an_uncompressed_chunk_of_the_wrong_size_names_the_array(fast_store_dir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad.zarr"
+    shutil.copytree(fast_store_dir, bad)
+    ds = WindowDataset(bad, window=1000, fields=("emg",))
+    name = ds.sessions[int(ds.index_session[0])]
+    shard = bad / "sessions" / name / "emg" / "c" / "0" / "0"
+    raw = bytearray(shard.read_bytes())
+    idx = np.frombuffer(raw[-20:-4], dtype="<u8").copy()
+    idx[1] -= 4  # the index says the first chunk is 4 bytes short (crc32c not checked by the loader)
+    raw[-20:-4] = idx.tobytes()
+    shard.write_bytes(bytes(raw))
+    with pytest.raises(e2t.loader.LoaderError, match=r"emg.*chunk 0 holds"):
+        ds[0]

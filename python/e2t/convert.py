@@ -1364,7 +1364,7 @@ def add_commands(subparsers) -> None:
     tp.add_argument("--preset", choices=sorted(PRESETS), default=DEFAULT_PRESET, help=f"default {DEFAULT_PRESET}")
     for name, typ, default, _ in _param_fields():
         tp.add_argument(f"--{name.replace('_', '-')}", dest=f"p_{name}", type=typ, default=None, metavar=type(default).__name__.upper(), help=f"(the preset's value unless given; track: {getattr(PRESETS[DEFAULT_PRESET], name)!r})")
-    tp.add_argument("--layout", choices=st.LAYOUTS, default=st.DEFAULT_LAYOUT, help="array codecs: compact (default, smallest) or fast (blosc-lz4hc in 8 KiB blocks: random windows read 2-3.6x faster when the data exceeds the loader cache; the store is ~7%% larger; docs/store.md)")
+    tp.add_argument("--layout", choices=st.LAYOUTS, default=st.DEFAULT_LAYOUT, help="array codecs: compact (default, smallest) or fast (EMG and joint angles uncompressed: random windows need no decoding, fastest when the data exceeds the loader cache; the store is ~1.5x larger; docs/store.md)")
     tp.add_argument("--joint-map", default="calibrated", metavar="calibrated|identity|FILE", help="emg2pose -> MyoHand joint map: calibrated (default, docs/joint-map.md), identity (the paper's public code) or a JSON file from e2t calibrate-joints")
     tp.add_argument("--keep-bits", type=int, default=st.DEFAULT_KEEP_BITS, help=f"mantissa bits kept in the float32 tendon outputs, 1..23 (default {st.DEFAULT_KEEP_BITS}; 23 = all)")
     run = c.add_argument_group("run")

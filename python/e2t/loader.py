@@ -103,6 +103,32 @@ class _LRU:
                 del old
 
 
+class _Outputs:
+    """Output buffers handed out again once nothing refers to them any more: a batch of
+    windows is megabytes of fresh memory otherwise, and first touches of fresh pages
+    (page faults) cost as much as the copy itself. A buffer is reused only when its
+    reference count says no array, view, tensor or memoryview of it is alive."""
+
+    KEEP = 4  # buffers kept per shape
+
+    def __init__(self) -> None:
+        self.free: dict[tuple, list[np.ndarray]] = {}
+        self.lock = threading.Lock()
+
+    def get(self, shape: tuple, dtype=np.float32) -> np.ndarray:
+        key = (tuple(shape), np.dtype(dtype).str)
+        with self.lock:  # (threads reading batches at once must not get one buffer)
+            pool = self.free.setdefault(key, [])
+            for b in pool:
+                # referenced by the pool's list, `b` and getrefcount's argument only: unused
+                if sys.getrefcount(b) <= 3:
+                    return b
+            b = np.empty(shape, dtype=dtype)
+            if len(pool) < self.KEEP:
+                pool.append(b)
+            return b
+
+
 class _Files:
     """Read-only memory maps of local shard files (bounded number kept open): chunk
     bytes are sliced out without copying and only the pages decoded are touched."""
@@ -173,7 +199,7 @@ class _Array:
         sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         self.sep = sep
         self._zarr = None
-        self.partial = self.blosc_f32 = False
+        self.partial = self.blosc_f32 = self.raw_f32 = False
         self.sharded = len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed" and codecs[0]["configuration"].get("index_location", "end") == "end"
         if self.sharded:
             cfg = codecs[0]["configuration"]
@@ -195,6 +221,13 @@ class _Array:
                     and self.dtype == np.float32 and len(self.shape) == 2 and self.inner[1] == self.shape[1]
                 )  # fmt: skip
                 self.partial = self.blosc_f32 and 0 < block <= PARTIAL_MAX_BLOCK
+                # uncompressed channel-major float32 in local shards (`--layout fast`): a
+                # window's rows are copied straight out of the memory-mapped shard
+                self.raw_f32 = (
+                    names == ["transpose", "bytes"] and order == (1, 0) and endian == "little"
+                    and self.dtype == np.float32 and len(self.shape) == 2 and self.inner[1] == self.shape[1]
+                    and files is not None
+                )  # fmt: skip
         if not self.sharded:
             self.inner = outer
             self.outer = outer
@@ -327,6 +360,15 @@ class _Array:
         for c in range(c0, c1 + 1):
             a, b = max(r0, c * self.rows) - c * self.rows, min(r1, (c + 1) * self.rows) - c * self.rows
             o = at + c * self.rows + a - r0
+            if self.raw_f32:  # uncompressed: a copy out of the mapped shard, nothing cached
+                raw = self._raw(c)
+                if raw is None:
+                    out[w, :, o : o + b - a] = self.fill
+                    continue
+                if len(raw) != 4 * self.rows * self.shape[1]:
+                    raise LoaderError(f"{self.path}: chunk {c} holds {len(raw)} bytes, expected {self.rows} x {self.shape[1]} float32")
+                out[w, :, o : o + b - a] = np.frombuffer(raw, dtype="<f4").reshape(self.shape[1], self.rows)[:, a:b]
+                continue
             x = self.cache.get((self.path, c)) if (whole or not self.partial) else None
             if x is None and self.partial and not whole:
                 raw = self._raw(c)
@@ -528,7 +570,7 @@ class WindowDataset:
 
             fs, root = fsspec.core.url_to_fs(self.url, **(self.storage_options or {}))
             local = "file" in (fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,))
-            self._state = {"fs": fs, "root": root.rstrip("/"), "cache": _LRU(int(self.cache_mb * 2**20)), "arrays": {}, "files": _Files() if local else None}
+            self._state = {"fs": fs, "root": root.rstrip("/"), "cache": _LRU(int(self.cache_mb * 2**20)), "arrays": {}, "files": _Files() if local else None, "outputs": _Outputs()}
         return self._state
 
     def _array(self, session: str, name: str) -> _Array:
@@ -587,7 +629,7 @@ class WindowDataset:
             if f in ("emg", "joint_angles"):
                 arrs = [self._array(nm, f) for nm in names]
                 cols = arrs[0].shape[1] if arrs else (16 if f == "emg" else 20)
-                buf = np.empty((nw, cols, length), dtype=np.float32)
+                buf = self._open()["outputs"].get((nw, cols, length))
                 for w, (a, i0) in enumerate(zip(arrs, i0s)):
                     if a.shape[1] != cols:
                         raise LoaderError(f"{self.url}: {names[w]}/{f} has {a.shape[1]} columns, others {cols}")
@@ -656,7 +698,7 @@ class WindowDataset:
         cols = arrs[0].shape[1] if arrs else 39
         nw = len(names)
         if self.tendon_rate == "source" and whole:
-            res = np.empty((nw, cols, length), dtype=np.float32)
+            res = self._open()["outputs"].get((nw, cols, length))
             for w, (a, i0) in enumerate(zip(arrs, i0s)):
                 for c in range(i0 // UP_ROWS, (i0 + length - 1) // UP_ROWS + 1):
                     x = self._upsampled(a, c)
@@ -678,7 +720,7 @@ class WindowDataset:
                 for w, n in enumerate(n_each):
                     buf[w, :, n:] = np.nan
             return buf
-        res = np.empty((nw, cols, length), dtype=np.float32)
+        res = self._open()["outputs"].get((nw, cols, length))
         for w, (i0, k0) in enumerate(zip(i0s, k0s)):
             # NaN frames (outside valid runs) held from the nearest valid frame
             y = _fill_nan(buf[w].T.astype(np.float64))

@@ -74,11 +74,14 @@ BLOSC_LEVEL = 3  # zstd level inside Blosc: 5 compresses 0.4-2% better at half t
 BLOSC_BLOCK = 1 << 20  # blosc block size: one block per ~1 MiB chunk compresses better than blosc's default
 LAYOUTS = ("compact", "fast")
 """Array layouts: ``compact`` (Blosc-zstd in 1 MiB blocks: the smallest store) and
-``fast`` (EMG and joint angles in Blosc-lz4hc blocks of 8 KiB: a random window decodes
-only the blocks it touches, at about twice zstd's speed; docs/store.md)."""
+``fast`` (EMG and joint angles uncompressed, channel-major: a random window is a copy
+out of the page cache, no decoding; docs/store.md)."""
 DEFAULT_LAYOUT = "compact"
-FAST_CODEC = ("lz4hc", 5)
-FAST_BLOCK = 8192  # bytes: 2,048 samples of one channel
+FAST_CODEC: tuple[str, int] | None = None
+"""``fast``'s codec for FAST_ARRAYS: None = uncompressed (the measured winner for random
+windows); ``("lz4hc", 5)`` is the earlier fast layout (Blosc
+blocks of FAST_BLOCK bytes), which the loader still reads in part."""
+FAST_BLOCK = 8192  # bytes: 2,048 samples of one channel (only with a FAST_CODEC)
 FAST_ARRAYS = ("emg", "joint_angles")  # ctrl/act windows are resampled: that, not decoding, is their cost
 
 
@@ -509,7 +512,7 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
         target = CHUNK_SAMPLES if not path.startswith("tendon/") else CHUNK_FRAMES
         filters = [TransposeCodec(order=(1, 0))]
         if layout == "fast" and path in FAST_ARRAYS:
-            compressors = [BloscCodec(cname=FAST_CODEC[0], clevel=FAST_CODEC[1], shuffle="shuffle", typesize=4, blocksize=FAST_BLOCK)]
+            compressors = None if FAST_CODEC is None else [BloscCodec(cname=FAST_CODEC[0], clevel=FAST_CODEC[1], shuffle="shuffle", typesize=4, blocksize=FAST_BLOCK)]
         else:
             compressors = [BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle="shuffle", typesize=4, blocksize=BLOSC_BLOCK)]
     elif x.dtype == np.float64:
