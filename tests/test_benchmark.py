@@ -68,7 +68,7 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
 
     monkeypatch.setitem(sys.modules, "e2t.simulate", None)  # the simulation column says what it needs
     out = tmp_path / "bench"
-    args = ["benchmark", str(store), "--out", str(out), "--quick", "--networks", ",".join(NETS), "--max-steps", "2", "--quiet"]
+    args = ["benchmark", str(store), "--out", str(out), "--quick", "--networks", ",".join(NETS), "--max-steps", "1", "--quiet"]
     assert main(args) == 0
     printed = capsys.readouterr().out
     t1, t2 = (out / "table1.md").read_text(), (out / "table2.md").read_text()

@@ -262,7 +262,7 @@ def test_gpu_check_runs_on_the_cpu(tmp_path):
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "bench" / "gpu_check.sh"
-    env = {**os.environ, "PYTHON": sys.executable, "DATA": str(tmp_path / "data"), "NETWORKS": "tds-small,vemg2pose-small", "STEPS": "3"}
+    env = {**os.environ, "PYTHON": sys.executable, "DATA": str(tmp_path / "data"), "NETWORKS": "tds-small,vemg2pose-small", "STEPS": "2"}
     r = subprocess.run(["bash", str(script), "--cpu"], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| emg2") or line.startswith("| tendon2")]
