@@ -11,7 +11,9 @@ codecs: compression ratio and encode/decode speed of candidate codec chains per 
 layout: one shard per array per session vs plain chunks, and chunk sizes: objects per
         session, bytes, write time, time to read random training windows.
 size:   a real `e2t convert` of the dataset; store bytes / source HDF5 bytes, per array,
-        for several --keep-bits.
+        for several --keep-bits and layouts; then every float32 array of the default
+        store re-encoded with other codec options (zstd level, byte or bit shuffle,
+        chunk and Blosc block length), bytes / source bytes and encoding speed.
 open:   a store of --count tiny sessions (written directly, two processes); time of
         open_store + manifest listing + selecting a split + opening one session.
 """
@@ -36,13 +38,13 @@ import numpy as np
 warnings.filterwarnings("ignore")
 
 
-def dataset(work: Path, sessions: int, seconds: float) -> Path:
+def dataset(work: Path, sessions: int, seconds: float, moving_wrist: bool = False) -> Path:
     from e2t.synth import synthesize
 
-    src = work / f"src-{sessions}x{seconds:g}s"
+    src = work / f"src-{sessions}x{seconds:g}s{'-moving-wrist' if moving_wrist else ''}"
     if not (src / "metadata.csv").exists():
         t = time.perf_counter()
-        synthesize(src, sessions=sessions, seconds=seconds, seed=3, progress=False)
+        synthesize(src, sessions=sessions, seconds=seconds, seed=3, progress=False, moving_wrist=moving_wrist)
         print(f"synthesised {sessions} x {seconds:g} s in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     return src
 
@@ -129,7 +131,7 @@ def _measure(xs: list[np.ndarray], kw: dict, chunk_rows: int, repeat: int = 3) -
 def bench_codecs(args) -> None:
     from e2t.store import round_mantissa
 
-    src = dataset(Path(args.work), args.sessions, args.seconds)
+    src = dataset(Path(args.work), args.sessions, args.seconds, args.moving_wrist)
     data = tendon_arrays(src)
     print(f"\n### Codecs ({len(data)} synthetic sessions of {args.seconds:g} s; T = transpose to channel-major inside the chunk)\n")
     print("| array | codec chain | ratio | encode MB/s | decode MB/s |")
@@ -159,7 +161,7 @@ def bench_layout(args) -> None:
     import zarr
     from zarr.codecs import BloscCodec, TransposeCodec
 
-    src = dataset(Path(args.work), args.sessions, args.seconds)
+    src = dataset(Path(args.work), args.sessions, args.seconds, args.moving_wrist)
     data = tendon_arrays(src)
     rng = np.random.default_rng(0)
     print(f"\n### Layout ({len(data)} sessions of {args.seconds:g} s, EMG + joint angles; a window = EMG and joint angles of one random time range)\n")
@@ -215,12 +217,13 @@ def bench_layout(args) -> None:
 def bench_size(args) -> None:
     from e2t.convert import convert
 
-    src = dataset(Path(args.work), args.sessions, args.seconds)
+    src = dataset(Path(args.work), args.sessions, args.seconds, args.moving_wrist)
     src_bytes = sum(p.stat().st_size for p in src.glob("*.hdf5"))
     print(f"\n### Size ({args.sessions} synthetic sessions of {args.seconds:g} s, {src_bytes / 1e6:.1f} MB of HDF5)\n")
     print("| layout | keep_bits | store / source | emg | joint_angles | ik_valid | tendon/ctrl | tendon/act | tendon/joint_angles | tendon/status+valid | metadata |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for layout, keep in (("compact", 23), ("compact", 16), ("compact", 12), ("fast", 16)):
+    default = None
+    for layout, keep in ((a, int(b)) for a, b in (x.split(":") for x in args.layouts.split(","))):
         dst = Path(args.work) / f"size-{layout}-{keep}.zarr"
         shutil.rmtree(dst, ignore_errors=True)
         rep = convert(src, dst, workers=None, progress=False, keep_bits=keep, layout=layout)
@@ -241,7 +244,49 @@ def bench_size(args) -> None:
             per[key] = per.get(key, 0) + p.stat().st_size
         cols = ["emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status+valid", "metadata"]
         print(f"| {layout} | {keep} | {total / src_bytes:.3f}x | " + " | ".join(f"{per.get(c, 0) / src_bytes:.3f}" for c in cols) + " |", flush=True)
+        if (layout, keep) == ("compact", 16):
+            default = dst
     print("\n(each column: its bytes / the source HDF5 bytes)")
+    if default is not None:
+        size_options(default, src_bytes)
+
+
+def size_options(store: Path, src_bytes: int) -> None:
+    """Each float32 array of `store` re-encoded with other options; bytes / source bytes."""
+    import zarr
+    from zarr.codecs import BloscCodec, TransposeCodec, ZstdCodec
+
+    import e2t.store as st
+
+    groups = [zarr.open_group(g, mode="r") for g in sorted(p for p in (store / "sessions").iterdir() if p.is_dir())]
+    print("\n### Per-array options (the compact store's arrays re-encoded; bytes / source HDF5 bytes)\n")
+    print("| array | zstd level | shuffle | chunk (rows) | bytes / source | encode MB/s |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name in ("emg", "joint_angles", "tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/tracking_error"):
+        if name not in groups[0]:
+            continue
+        xs = [np.asarray(g[name][...]) for g in groups]
+        base = st.CHUNK_FRAMES if name.startswith("tendon/") else st.CHUNK_SAMPLES
+        for mul in (1, st.LONG):
+            for level, shuffle in ((3, "shuffle"), (3, "bitshuffle"), (5, "shuffle"), (9, "shuffle")):
+                filters = [TransposeCodec(order=(1, 0))] if xs[0].ndim == 2 else []
+                rows = base * mul if xs[0].ndim == 2 else base * 4
+                comp = [BloscCodec(cname="zstd", clevel=level, shuffle=shuffle, typesize=4, blocksize=st.BLOSC_BLOCK * (mul if xs[0].ndim == 2 else 1))]
+                g = zarr.group(zarr.storage.MemoryStore())
+                t = time.perf_counter()
+                for i, x in enumerate(xs):
+                    a = g.create_array(str(i), shape=x.shape, dtype=x.dtype, chunks=(min(rows, len(x)), *x.shape[1:]), filters=filters, compressors=comp)
+                    a[...] = x
+                dt = time.perf_counter() - t
+                nb = sum(len(v) for k, v in g.store._store_dict.items() if not k.endswith("zarr.json"))
+                print(f"| {name} | {level} | {shuffle} | {rows:,} | {nb / src_bytes:.4f} | {sum(x.nbytes for x in xs) / dt / 1e6:.0f} |", flush=True)
+            if xs[0].ndim == 1:  # one chunk length; and zstd alone, the earlier choice
+                g = zarr.group(zarr.storage.MemoryStore())
+                for i, x in enumerate(xs):
+                    g.create_array(str(i), shape=x.shape, dtype=x.dtype, chunks=(min(base * 16, len(x)),), compressors=[ZstdCodec(level=3)])[...] = x
+                nb = sum(len(v) for k, v in g.store._store_dict.items() if not k.endswith("zarr.json"))
+                print(f"| {name} | 3 (zstd, no Blosc) | none | {base * 16:,} | {nb / src_bytes:.4f} | |", flush=True)
+                break
 
 
 # ---------------------------------------------------------------------------
@@ -332,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sessions", type=int, default=4)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--count", type=int, default=25000)
+    ap.add_argument("--moving-wrist", action="store_true", help="synthetic motion with the moving wrist (e2t synth --moving-wrist)")
+    ap.add_argument("--layouts", default="compact:23,compact:16,compact:12,fast:16", help="size: the conversions measured, LAYOUT:KEEP_BITS,...")
     ap.add_argument("--work", default=None, help="folder kept between runs (default: a temporary one)")
     args = ap.parse_args(argv)
     tmp = None

@@ -72,6 +72,10 @@ CHUNK_SAMPLES = 16384  # rows per chunk of the 2 kHz 2-D arrays: 1 MiB of EMG, 1
 CHUNK_FRAMES = 8192  # rows per chunk of the 500 Hz 2-D arrays: 1.25 MiB of ctrl or act
 BLOSC_LEVEL = 3  # zstd level inside Blosc: 5 compresses 0.4-2% better at half the speed (docs/store.md)
 BLOSC_BLOCK = 1 << 20  # blosc block size: one block per ~1 MiB chunk compresses better than blosc's default
+LONG = 4
+"""``compact``: LONG_ARRAYS in chunks and Blosc blocks LONG times as long (65,536 samples,
+32,768 frames: ~5 MiB): zstd's longer context takes 4-12% off them (docs/store.md)."""
+LONG_ARRAYS = ("joint_angles", "tendon/ctrl", "tendon/act", "tendon/joint_angles")
 LAYOUTS = ("compact", "fast")
 """Array layouts: ``compact`` (Blosc-zstd in 1 MiB blocks: the smallest store) and
 ``fast`` (EMG and joint angles uncompressed, channel-major: a random window is a copy
@@ -509,12 +513,17 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
 
     rows = x.shape[0]
     if x.dtype == np.float32 and x.ndim == 2:
-        target = CHUNK_SAMPLES if not path.startswith("tendon/") else CHUNK_FRAMES
+        long = LONG if (layout != "fast" and path in LONG_ARRAYS) else 1
+        target = (CHUNK_SAMPLES if not path.startswith("tendon/") else CHUNK_FRAMES) * long
         filters = [TransposeCodec(order=(1, 0))]
         if layout == "fast" and path in FAST_ARRAYS:
             compressors = None if FAST_CODEC is None else [BloscCodec(cname=FAST_CODEC[0], clevel=FAST_CODEC[1], shuffle="shuffle", typesize=4, blocksize=FAST_BLOCK)]
         else:
-            compressors = [BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle="shuffle", typesize=4, blocksize=BLOSC_BLOCK)]
+            compressors = [BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle="shuffle", typesize=4, blocksize=BLOSC_BLOCK * long)]
+    elif x.dtype == np.float32:  # 1-D (tendon/tracking_error): byte shuffle halves what zstd alone leaves
+        target = CHUNK_SAMPLES * 4 if not path.startswith("tendon/") else CHUNK_FRAMES * 4
+        filters = []
+        compressors = [BloscCodec(cname="zstd", clevel=BLOSC_LEVEL, shuffle="shuffle", typesize=4, blocksize=BLOSC_BLOCK)]
     elif x.dtype == np.float64:
         target = CHUNK_SAMPLES * 4 if not path.startswith("tendon/") else CHUNK_FRAMES * 4
         filters = []
