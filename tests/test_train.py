@@ -256,12 +256,15 @@ def test_evaluate_simulate_needs_the_simulation(store, tmp_path, monkeypatch, ca
     assert "emg2tendon model" in capsys.readouterr().err
 
 
-def test_gpu_check_runs_on_the_cpu(tmp_path):
+def test_gpu_check_runs_on_the_cpu(store, synth_dir, tmp_path):
     import os
+    import shutil
     import subprocess
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "bench" / "gpu_check.sh"
+    shutil.copytree(synth_dir, tmp_path / "data" / "src")  # the store it would make, made already
+    shutil.copytree(store, tmp_path / "data" / "store.zarr")
     env = {**os.environ, "PYTHON": sys.executable, "DATA": str(tmp_path / "data"), "NETWORKS": "tds-small,vemg2pose-small", "STEPS": "2"}
     r = subprocess.run(["bash", str(script), "--cpu"], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
