@@ -27,8 +27,8 @@ def one_thread():
 
 
 def toy(n: int, length: int = 64, seed: int = 0):
-    """Windows of a 2-channel smooth target (offset + half and whole sine cycles of
-    random amplitude and phase) and a 3-channel input mixing it, with noise."""
+    """Windows of a 2-channel smooth target (half and whole sine cycles of random
+    amplitude and phase) and a 3-channel input mixing it, with noise."""
     g = np.random.default_rng(seed)
     t = np.arange(length) / length
     y = np.zeros((n, 2, length))
@@ -69,7 +69,7 @@ def trained(tmp_path_factory):
     torch.manual_seed(0)
     model = C.Cldm(3, 2, C.CldmConfig.small())
     out = tmp_path_factory.mktemp("cldm")
-    losses = C.fit_loaders(model, TOY, _loader(), out, network="cldm-small", lr=3e-3, ae_steps=300, diffusion_steps=300, progress=False, log=lambda m: None)
+    losses = C.fit_loaders(model, TOY, _loader(), out, network="cldm-small", lr=3e-3, ae_steps={"emg": 100, "joint_angles": 500}, diffusion_steps=250, progress=False, log=lambda m: None)
     return model, losses, out
 
 
@@ -189,8 +189,6 @@ def test_same_seed_same_sample_and_checkpoint_round_trip(trained, tmp_path):
     a, b = model(x), model(x)
     torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert not torch.equal(model.set_sampler(seed=8)(x), a)  # the noise matters
-    ddpm = model.set_sampler("ddpm", seed=7)(x[:1, :, :40])  # the full chain of 1000 steps
-    torch.testing.assert_close(ddpm, model(x[:1, :, :40]), rtol=0, atol=0)
     model.set_sampler("ddim", 5, seed=7)
     again = C.from_description(C.describe(model))
     again.load_state_dict(model.state_dict())
@@ -209,6 +207,23 @@ def test_same_seed_same_sample_and_checkpoint_round_trip(trained, tmp_path):
     loaded, name = train.load(path)
     assert name == "emg2pose"
     torch.testing.assert_close(loaded(x), a, rtol=0, atol=0)
+
+
+def test_ddpm_chain_is_seeded():
+    # the full chain, with fresh noise at every step, on a model of 50 timesteps (untrained)
+    import dataclasses
+
+    torch.manual_seed(0)
+    m = C.Cldm(3, 2, dataclasses.replace(C.CldmConfig.small(), timesteps=50)).eval()
+    x = toy(2, seed=4)[0]
+    m.set_sampler("ddpm", seed=3)
+    calls = []
+    m.unet.register_forward_hook(lambda *a: calls.append(1))
+    a = m(x)
+    assert len(calls) == 50  # every timestep
+    torch.testing.assert_close(m(x), a, rtol=0, atol=0)
+    assert not torch.equal(m.set_sampler("ddpm", seed=4)(x), a)
+    assert not torch.equal(m.set_sampler("ddim", 50, seed=3)(x), a)  # DDIM (eta 0) is another sampler
 
 
 def test_stages_resume_from_out_dir(trained):

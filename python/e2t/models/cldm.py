@@ -157,7 +157,7 @@ class Cldm(nn.Module):
         self.unet_factor = 2 ** (n - 1)
         self.scheduler = _ddpm(cfg)
         self.set_sampler(cfg.sampler, cfg.steps, cfg.seed)
-        self.piece_batch = 32  # pieces denoised at once
+        self.piece_batch = max(8, 128_000 // cfg.sample_size)  # pieces denoised at once (32 of 4,000 samples)
 
     # -- settings
 
@@ -362,9 +362,19 @@ def _trainer(progress: bool, steps: int | None, **kw):
 
 
 def _fit(module, loader, progress, steps, trainer_kwargs):
+    import logging
+
+    lg = logging.getLogger("lightning.pytorch")
+    level = lg.level
+    if not progress:  # quiet: no "GPU available" and tips either
+        lg.setLevel(logging.WARNING)
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*(num_workers|does not have many workers|GPU available|TPU available|LeafSpec).*")
-        _trainer(progress, steps, **trainer_kwargs).fit(module, loader)
+        # the frozen autoencoders stay in eval mode while the UNet trains
+        warnings.filterwarnings("ignore", message=".*(num_workers|does not have many workers|modules? in eval mode|LeafSpec).*")
+        try:
+            _trainer(progress, steps, **trainer_kwargs).fit(module, loader)
+        finally:
+            lg.setLevel(level)
 
 
 def _first(loader, n: int = 32):
@@ -427,13 +437,14 @@ def _load_stage(path: Path, what: dict, module: nn.Module) -> bool:
     return True
 
 
-def fit_loaders(model: Cldm, task, loader, out_dir=None, *, network: str = "cldm", lr: float = 1e-4, ae_steps: int | None = None,
+def fit_loaders(model: Cldm, task, loader, out_dir=None, *, network: str = "cldm", lr: float = 1e-4, ae_steps: int | dict | None = None,
                 diffusion_steps: int | None = None, progress: bool = True, log=None, **trainer_kwargs) -> dict:  # fmt: skip
     """The stages in order on `loader` (dict batches of the task's fields, windows of
     `sample_size` samples): the input's and the output's autoencoders, then the
     diffusion model. With `out_dir`, each finished stage is saved there
     (``ae-<field>-<network>.pt``, ``<network>-<task>.pt``) and reused by a later run
-    (an autoencoder is shared by the tasks of its signal). Returns the stages' losses."""
+    (an autoencoder is shared by the tasks of its signal). `ae_steps`: a cap on each
+    autoencoder's steps, or a dict of caps by field. Returns the stages' losses."""
     say = log or (lambda m: print(m, file=sys.stderr))
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
@@ -446,7 +457,8 @@ def fit_loaders(model: Cldm, task, loader, out_dir=None, *, network: str = "cldm
             say(f"cldm: autoencoder of {field}: reusing {path}")
             continue
         say(f"cldm: training the autoencoder of {field}")
-        losses[f"ae-{field}"] = train_autoencoder(ae, loader, field, MASK_OF.get(field), lr=lr, steps=ae_steps, progress=progress, **trainer_kwargs)
+        steps = ae_steps.get(field) if isinstance(ae_steps, dict) else ae_steps
+        losses[f"ae-{field}"] = train_autoencoder(ae, loader, field, MASK_OF.get(field), lr=lr, steps=steps, progress=progress, **trainer_kwargs)
         if path is not None:
             _save_stage(path, what, ae)
     what = {"stage": "diffusion", "task": task.name, "in_channels": model.in_channels, "out_channels": model.out_channels, "config": model.cfg.to_dict()}
