@@ -20,7 +20,8 @@ import pytest
 
 from conftest import write_h5
 from e2t import store as st
-from e2t.convert import ConvertError, convert, info, main_for_tests, validate
+from e2t.cli import main as main_for_tests
+from e2t.convert import ConvertError, convert, info, validate
 
 BAD_TRUNC = "2023-01-01-1672531200-aaaaa-cv-emg-pose-train@2-recording-0_left"
 BAD_GARBAGE = "2023-01-01-1672531200-aaaaa-cv-emg-pose-train@2-recording-1_right"
@@ -302,7 +303,7 @@ def _session_members(sid: int) -> list[int]:
 
 def _start(src: Path, dst: Path) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "e2t.convert", "convert", str(src), str(dst), "--workers", "2", "--quiet"],
+        [sys.executable, "-m", "e2t.cli", "convert", str(src), str(dst), "--workers", "2", "--quiet"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )
 

@@ -42,14 +42,14 @@ def _task(task: dict) -> dict:
     import warnings
 
     warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-    from e2t.convert import _load, run_task
+    from e2t.session_task import _load, run_task
 
     compute = _load(task["compute"]) if task.get("compute") else None
     return run_task(task, compute=compute)
 
 
 class DaskPool:
-    """The interface of `e2t.convert.Pool` (run / pending / close) over a Dask client.
+    """The interface of `e2t.pool.Pool` (run / pending / close) over a Dask client.
 
     `scheduler`: ``tcp://host:port`` of a running scheduler, or ``local`` to start a
     `LocalCluster` of `workers` single-threaded worker processes on this machine.

@@ -25,6 +25,7 @@ import numpy as np
 
 from e2t.errors import E2TError
 from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.session_window import check_window, resolve_session
 
 FINGERS: tuple[str, ...] = ("THUMB", "INDEX", "MIDDLE", "RING", "PINKY")
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
@@ -489,41 +490,6 @@ def plot_summary(manifest, out: str | os.PathLike, *, dpi: int = 100, **kw) -> P
 # stores
 
 
-def resolve_session(store, name: str) -> str:
-    """A converted session of `store` by name (file stem), or by a part of its name that
-    only one converted session has. Errors name the store and list some candidates."""
-    from e2t.store import StoreError
-
-    names = store.sessions()
-    if name in names:
-        return name
-    if name in store.manifest["filename"].to_list():
-        store.session(name)  # raises the store's own error: failed, pending, incomplete
-    hits = [n for n in names if name in n]
-    if len(hits) == 1:
-        return hits[0]
-    if not names:
-        raise StoreError(store.url, f"no session {name!r}: the store has no converted sessions")
-    if hits:
-        more = ", ..." if len(hits) > 4 else ""
-        raise StoreError(store.url, f"session {name!r} is ambiguous: {len(hits)} sessions match ({', '.join(hits[:4])}{more})")
-    more = ", ..." if len(names) > 3 else ""
-    raise StoreError(store.url, f"no session {name!r} (it has {len(names)}: {', '.join(names[:3])}{more}; `e2t info` summarises them)")
-
-
-def check_window(session, start: float, seconds: float | None, error: type[E2TError] = PlotError) -> tuple[float, float]:
-    """[start, end) seconds of a stored session, checked against its length."""
-    dur = float(session.duration)
-    where = f"{session.store.url}: session {session.name!r}"
-    if not math.isfinite(start) or start < 0:
-        raise error(where, f"--start must be >= 0, got {start:g}")
-    if start >= dur:
-        raise error(where, f"--start {start:g} s is past its end (it is {dur:.2f} s long)")
-    if seconds is not None and (not math.isfinite(seconds) or seconds <= 0):
-        raise error(where, f"--seconds must be > 0, got {seconds:g}")
-    return start, dur if seconds is None else min(dur, start + seconds)
-
-
 def plot_stored_session(store, name: str, out: str | os.PathLike, *, start: float = 0.0, seconds: float | None = 10.0, dpi: int = 100, **kw) -> Path:
     """The figure of a stored session's window [start, start + seconds) written to `out`.
     `store`: an `e2t.store.Store` or its URL."""
@@ -533,7 +499,7 @@ def plot_stored_session(store, name: str, out: str | os.PathLike, *, start: floa
         store = open_store(store)
     name = resolve_session(store, name)
     s = store.session(name)
-    start, end = check_window(s, start, seconds)
+    start, end = check_window(s, start, seconds, PlotError)
     data = s.read(start, end)
     muscles = s.tendon.muscle_names or None
     return plot_session(data, out, dpi=dpi, report=s.report, info=s.row, channel_names=s.channel_names, muscle_names=muscles, **kw)

@@ -669,7 +669,7 @@ def render_session(store, name: str, out: str | os.PathLike, *, start: float = 0
     """Render a stored session's window [start, start + seconds) (seconds from its first
     sample) to `out`. `store`: an `e2t.store.Store` or its URL; `name`: a session name
     or a part of one that only one session has."""
-    from e2t.plot import check_window, resolve_session
+    from e2t.session_window import check_window, resolve_session
     from e2t.store import open_store
 
     if isinstance(store, (str, os.PathLike)):

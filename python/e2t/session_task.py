@@ -1,0 +1,136 @@
+"""One session's conversion, as a worker runs it: read the source file, compute the
+tendon outputs, write the session's group (or hand it back to the driver to write).
+
+A bad session never raises out of `run_task`: it comes back ``failed`` with a message
+naming its file. A fault of the destination (full, read-only) comes back
+``destination``: not the session's fault, so the driver stops the run and leaves the
+sessions pending. Used by the local worker pool (`e2t.pool`), the Dask pool
+(`e2t.distributed`) and the driver itself when converting in-process (`e2t.convert`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import importlib
+import os
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from e2t import store as st
+from e2t.errors import E2TError, SourceError
+
+DEFAULT_COMPUTE = "e2t.tendon:compute_tendons"
+
+
+def _split_params(params: dict) -> tuple[str, dict, int]:
+    tendon = {k: v for k, v in params.items() if k not in ("keep_bits", "preset", "layout", "joint_map")}
+    return params["preset"], tendon, int(params["keep_bits"])
+
+
+def _load(ref: str) -> Callable:
+    mod, _, fn = ref.partition(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def _error_message(path: str, e: BaseException) -> str:
+    """A one-line error naming the file; for unexpected exceptions, where it came from."""
+    if isinstance(e, SourceError):
+        return str(e)
+    if isinstance(e, E2TError):
+        return f"{path}: {e}"
+    tb = traceback.extract_tb(e.__traceback__)
+    where = ""
+    if tb:
+        fr = tb[-1]
+        where = f" (at {Path(fr.filename).name}:{fr.lineno} in {fr.name})"
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{path}: {type(e).__name__}: {msg}{where}"
+
+
+DESTINATION_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG})
+"""Errors of writing that are the destination's fault, not the session's: a full disk,
+an exhausted quota, a read-only or forbidden destination, a file too large for it."""
+
+
+def destination_error(e: BaseException) -> OSError | None:
+    """The OSError of the destination that `e` is or was caused by (through exception
+    chains and groups), or None."""
+    seen: set[int] = set()
+    todo = [e]
+    while todo:
+        x = todo.pop()
+        if x is None or id(x) in seen:
+            continue
+        seen.add(id(x))
+        if isinstance(x, OSError) and x.errno in DESTINATION_ERRNOS:
+            return x
+        todo += [x.__cause__, x.__context__, *getattr(x, "exceptions", ())]
+    return None
+
+
+def _destination_message(loc: st.Location, e: OSError) -> str:
+    what = {errno.ENOSPC: "is full", errno.EDQUOT: "is over its quota", errno.EROFS: "is read-only", errno.EFBIG: "cannot hold a file this large"}.get(e.errno, "cannot be written")
+    return f"the destination {loc.url} {what} ({e.strerror or e}): the run stopped; the sessions not converted are pending; free space (or fix the permissions) and run the same command again"
+
+
+def run_task(task: dict, compute: Callable | None = None, loc: st.Location | None = None) -> dict:
+    """Convert one session (in a worker, or inline). Never raises for a bad session:
+    returns ``{"status": "ok" | "failed" | "unchanged", ...}``."""
+    from e2t.source import read_session
+
+    t0 = time.perf_counter()
+    name, path = task["filename"], task["path"]
+    meta_row = task["row"]
+    params, phash = task["params"], task["params_hash"]
+    write_here = task["write_in_worker"]
+    if loc is None and write_here:
+        loc = st.location(*task["store"])
+    source: dict[str, Any] = {"path": path}
+    try:
+        try:
+            stat = os.stat(path)
+        except OSError as e:
+            raise SourceError(path, f"cannot stat the file: {e.strerror or e}") from None
+        source.update(size=int(stat.st_size), mtime_ns=int(stat.st_mtime_ns))
+        try:
+            source["sha256"] = st.file_sha256(path)
+        except OSError as e:
+            raise SourceError(path, f"cannot read the file: {e.strerror or e}") from None
+        if task.get("verify_sha256") and task["verify_sha256"] == source["sha256"]:
+            return {"filename": name, "status": "unchanged", "source": source, "seconds": time.perf_counter() - t0, "frames": 0}
+        session = read_session(path, row=meta_row)
+        preset, tendon_params, keep_bits = _split_params(params)
+        if "joint_map" in params:
+            from e2t.myohand import JointMap
+
+            tendon_params["joint_map"] = JointMap.from_record(params["joint_map"])
+        fn = compute or _load(task.get("compute") or DEFAULT_COMPUTE)
+        result = fn(session, preset, **tendon_params)
+        payload = st.session_payload(session, result, row=meta_row, source=source, params=params, phash=phash, keep_bits=keep_bits, layout=params.get("layout", st.DEFAULT_LAYOUT))
+        row = st.manifest_row(meta_row, status="ok", source=source, params=params, phash=phash, payload=payload)
+        row["convert_seconds"] = time.perf_counter() - t0
+        payload.attrs["row"] = st.jsonable(row)
+        frames = int(payload.attrs["frames"])
+        if write_here:
+            try:
+                st.write_session(loc, payload)
+            except Exception as e:
+                dest = destination_error(e)
+                if dest is None:
+                    raise
+                with contextlib.suppress(Exception):
+                    st.invalidate_session(loc, name)
+                return {"filename": name, "status": "destination", "error": _destination_message(loc, dest), "frames": 0, "seconds": time.perf_counter() - t0}
+            row["stored_bytes"] = payload.attrs.get("stored_bytes")
+            return {"filename": name, "status": "ok", "row": row, "frames": frames, "seconds": time.perf_counter() - t0}
+        return {"filename": name, "status": "ok", "row": row, "frames": frames, "payload": payload, "seconds": time.perf_counter() - t0}
+    except Exception as e:  # a bad session must not stop the others
+        msg = _error_message(path, e)
+        if write_here and loc is not None:
+            with contextlib.suppress(Exception):
+                st.invalidate_session(loc, name)
+        row = st.manifest_row(meta_row, status="failed", error=msg, source=source, params=params, phash=phash)
+        return {"filename": name, "status": "failed", "row": row, "error": msg, "frames": 0, "seconds": time.perf_counter() - t0, "invalidate": not write_here}
