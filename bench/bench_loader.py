@@ -69,7 +69,7 @@ class Emg2poseStyle:
 
 
 def _nbytes(b) -> int:
-    return sum(v.nbytes for k, v in b.items() if isinstance(v, np.ndarray) and k in ("emg", "joint_angles", "ctrl"))
+    return sum(v.nbytes for k, v in b.items() if isinstance(v, np.ndarray) and k in ("emg", "joint_angles", "ctrl", "act"))
 
 
 def rate(ds, reads, batch=0, passes=4, seed=0):
@@ -187,7 +187,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="reuse a folder with src/ (e2t synth), store.zarr and store-fast.zarr")
     ap.add_argument("--construct", default=None, help="only time dataset construction over this store")
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers for the DataLoader rows (0: none)")
-    ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rows")
+    ap.add_argument("--rows", default="warm,cache,dataloader", help="which groups of rows: warm, cache (a third of the data), dataloader")
     args = ap.parse_args()
     if args.construct:
         construct(args.construct)
@@ -219,13 +219,14 @@ def main() -> None:
                 print(f"| {label:<58} | {window:>6} | {r:>9.0f} | {mb:>6.0f} | {r / base[against][0]:>10.2f}x |", flush=True)
 
             row("emg2pose-style h5py slices (emg + joint_angles)", *base["one"])
-            if not args.no_warm:
+            rows = set(args.rows.split(","))
+            if "warm" in rows:
                 for layout in ("compact", "fast"):
                     st = stores[layout]
                     row(f"e2t warm, {layout}: emg + joint_angles, ds[i]", *rate(WindowDataset(st, window=window, fields=ej), args.reads))
                     row(f"e2t warm, {layout}: emg + joint_angles, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ej), args.reads, batch=32))
                     row(f"e2t warm, {layout}: + ctrl at 2 kHz, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ejc), args.reads, batch=32))
-            for layout in ("compact", "blocks", "fast"):
+            for layout in ("compact", "blocks", "fast") if "cache" in rows else ():
                 st = stores[layout]
                 how = {"compact": "decode chunks", "blocks": "decode blocks", "fast": "no decoding"}[layout]
                 ds = WindowDataset(st, window=window, fields=ej, cache_mb=third, decode="window")
@@ -235,10 +236,10 @@ def main() -> None:
                     ds = WindowDataset(st, window=window, fields=ej, cache_mb=third, decode="window", threads=threads)
                     row(f"e2t cache 1/3, {layout}: {how}, read_batch(32), {threads} thr", *rate(ds, args.reads, batch=32))
                 row(f"e2t cache 1/3, {layout}: batches(pool_chunks=8)", *local_rate(WindowDataset(st, window=window, fields=ej, cache_mb=third), args.reads))
-            for f in ("ctrl", "act"):
+            for f in ("ctrl", "act") if "cache" in rows else ():
                 ds = WindowDataset(stores["fast"], window=window, fields=(*ej, f), cache_mb=third, decode="window")
                 row(f"e2t cache 1/3, fast: + {f} at 2 kHz, read_batch(32)", *rate(ds, max(100, args.reads // 4), batch=32))
-            if args.workers:
+            if args.workers and "dataloader" in rows:
                 base["dl"] = loader_rate(h5, args.reads, workers=args.workers)
                 row(f"emg2pose-style h5py, DataLoader {args.workers} workers", *base["dl"], against="dl")
                 for layout in ("compact", "fast"):

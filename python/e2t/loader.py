@@ -768,8 +768,9 @@ class WindowDataset:
         order, and the windows of `pool_chunks` groups at a time are shuffled together
         (a shuffle buffer), so each chunk is decoded whole about once per pass and
         every window is cut from decoded chunks. Keep the cache (`cache_mb`) larger than
-        `pool_chunks` + 1 chunks of every field read (a chunk: 16,384 samples, 1 MiB of
-        EMG and 1.25 MiB of joint angles)."""
+        `pool_chunks` + 1 chunks of every field read (in the default layout: 16,384
+        samples = 1 MiB of EMG, 65,536 samples = 5 MiB of joint angles, 32,768 frames =
+        5 MiB of ctrl or act; the `fast` layout's EMG and joint angles are not cached)."""
         rng = np.random.default_rng(self.seed + self.epoch if seed is None else seed)
         order = self._local_order(rng, pool_chunks) if (shuffle and pool_chunks > 0) else np.arange(len(self))
         if shuffle and pool_chunks <= 0:
