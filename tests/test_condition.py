@@ -102,7 +102,7 @@ def test_filters_reject_bad_input():
 
 
 def test_preset_defaults():
-    assert PRESETS["track"].condition and PRESETS["track"].smooth_hz == 10.0 and PRESETS["track"].limit_margin_deg > 0
+    assert PRESETS["track"].condition and PRESETS["track"].smooth_hz == 10.0 and PRESETS["track"].limit_margin_deg > 0 and PRESETS["track"].limit_weight < 1
     assert not PRESETS["paper"].condition  # the paper's method unless asked
     assert Params.preset_("paper", condition=True).condition
     with pytest.raises(ValueError, match="smooth_order"):
@@ -178,9 +178,9 @@ def test_a_joint_past_its_range_disturbs_only_itself(plan):
     r = e2t.compute_tendons(_S(d["time"], d["joint_angles"]))
     others = np.delete(_truth_rms(r, d["truth"]) - _truth_rms(r0, d0["truth"]), j)
     assert np.all(others < 0.2), others
-    # the held joint weighted down in the QP (the constraint holds it) is as good
-    rw = e2t.compute_tendons(_S(d["time"], d["joint_angles"]), limit_weight=0.01)
-    rw0 = e2t.compute_tendons(_S(d0["time"], d0["joint_angles"]), limit_weight=0.01)
+    # and with the held joint at full weight in the QP
+    rw = e2t.compute_tendons(_S(d["time"], d["joint_angles"]), limit_weight=1.0)
+    rw0 = e2t.compute_tendons(_S(d0["time"], d0["joint_angles"]), limit_weight=1.0)
     assert np.all(np.delete(_truth_rms(rw, d["truth"]) - _truth_rms(rw0, d0["truth"]), j) < 0.2)
     oor = r.report["out_of_range"]["fraction"]
     oor0 = r0.report["out_of_range"]["fraction"]

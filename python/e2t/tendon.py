@@ -92,11 +92,9 @@ class Params:
     """Conditioned references are held this far inside MyoHand's joint ranges (deg)."""
     limit_weight: float = 1.0
     """track: weight, in the force fit of the QP, of a joint while its reference is held
-    inside its range by conditioning. Below 1, MuJoCo's constraint rather than the
-    muscles shared with other joints holds the joint there. 1 (off) by default: with the
-    reference held `limit_margin_deg` inside the range the loop does not push against
-    the constraint, and 0.01 measured no better on the other joints (docs/tendon.md)
-    while costing ~10% of the loop's speed."""
+    inside its range by conditioning (0.01 for ``track``): MuJoCo's constraint rather
+    than the muscles it shares with other joints holds it there. Measured: median joint
+    error 0.126 deg against 0.188 with 1 (docs/tendon.md), for ~10% of the loop's speed."""
     wrist_weight: float = 1.0
     """track: weight of the three wrist joints (not recorded by emg2pose, referenced at
     0) in the force fit."""
@@ -151,7 +149,7 @@ class Params:
 
 PRESETS: dict[str, Params] = {
     "paper": Params(preset="paper", tausmooth=5.0, qfrc_scaler=100.0, qvel_scaler=5.0, effort=1e-7),
-    "track": Params(preset="track", tausmooth=5.0, effort=1e-6, bandwidth_hz=30.0, condition=True, limit_margin_deg=0.5),
+    "track": Params(preset="track", tausmooth=5.0, effort=1e-6, bandwidth_hz=30.0, condition=True, limit_margin_deg=0.5, limit_weight=0.01),
 }
 DEFAULT_PRESET = "track"
 
