@@ -220,7 +220,7 @@ def bench_size(args) -> None:
     src = dataset(Path(args.work), args.sessions, args.seconds, args.moving_wrist)
     src_bytes = sum(p.stat().st_size for p in src.glob("*.hdf5"))
     print(f"\n### Size ({args.sessions} synthetic sessions of {args.seconds:g} s, {src_bytes / 1e6:.1f} MB of HDF5)\n")
-    print("| layout | keep_bits | store / source | emg | joint_angles | ik_valid | tendon/ctrl | tendon/act | tendon/joint_angles | tendon/status+valid | metadata |")
+    print("| layout | keep_bits | store / source | emg | joint_angles | ik_valid | tendon/ctrl | tendon/act | tendon/joint_angles | tendon/other (status, valid, tracking error, keyframes) | metadata |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     default = None
     for layout, keep in ((a, int(b)) for a, b in (x.split(":") for x in args.layouts.split(","))):
@@ -238,11 +238,11 @@ def bench_size(args) -> None:
             if p.name == "zarr.json" or len(rel) < 3 or rel[0] != "sessions":
                 key = "metadata"
             elif rel[2] == "tendon":
-                key = "tendon/" + rel[3] if rel[3] in ("ctrl", "act", "joint_angles") else "tendon/status+valid"
+                key = "tendon/" + rel[3] if rel[3] in ("ctrl", "act", "joint_angles") else "tendon/other"
             else:
                 key = rel[2]
             per[key] = per.get(key, 0) + p.stat().st_size
-        cols = ["emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status+valid", "metadata"]
+        cols = ["emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/other", "metadata"]
         print(f"| {layout} | {keep} | {total / src_bytes:.3f}x | " + " | ".join(f"{per.get(c, 0) / src_bytes:.3f}" for c in cols) + " |", flush=True)
         if (layout, keep) == ("compact", 16):
             default = dst

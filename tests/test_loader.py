@@ -221,10 +221,28 @@ def test_local_shuffle_yields_every_window_once(store_dir):
 
 @pytest.fixture(scope="module")
 def fast_store_dir(synth_dir, tmp_path_factory):
+    """The `fast` layout, in chunks of about 1,000 samples (6 per 3 s session), so that
+    windows cross chunks."""
+    import e2t.store
+
     dst = tmp_path_factory.mktemp("loader-fast") / "store.zarr"
-    rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(e2t.store, "CHUNK_SAMPLES", 1024)
+        rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
     assert rep.failed == 0
     return dst
+
+
+def test_fast_chunks_are_equal_and_barely_padded():
+    from e2t.store import CHUNK_SAMPLES, _array_spec
+
+    for rows in (1, 5000, CHUNK_SAMPLES, CHUNK_SAMPLES + 1, 120_000, 1_000_003):
+        spec = _array_spec("emg", np.zeros((rows, 16), np.float32), "fast")
+        chunk, shard = spec["chunks"][0], spec["shards"][0]
+        n = -(-rows // chunk)
+        assert chunk <= CHUNK_SAMPLES and n == -(-rows // CHUNK_SAMPLES)  # as many chunks as before
+        assert shard == n * chunk and shard - rows < n  # padding: less than a row per chunk
+        assert spec["compressors"] is None
 
 
 @pytest.fixture(scope="module")
@@ -367,10 +385,15 @@ def test_an_uncompressed_chunk_of_the_wrong_size_names_the_array(fast_store_dir,
     ds = WindowDataset(bad, window=1000, fields=("emg",))
     name = ds.sessions[int(ds.index_session[0])]
     shard = bad / "sessions" / name / "emg" / "c" / "0" / "0"
+    import json
+
+    meta = json.loads((bad / "sessions" / name / "emg" / "zarr.json").read_text())
+    n = -(-meta["shape"][0] // meta["codecs"][0]["configuration"]["chunk_shape"][0])
     raw = bytearray(shard.read_bytes())
-    idx = np.frombuffer(raw[-20:-4], dtype="<u8").copy()
+    at = len(raw) - 16 * n - 4  # the shard index: (offset, nbytes) per chunk, then a crc32c
+    idx = np.frombuffer(raw[at : at + 16], dtype="<u8").copy()
     idx[1] -= 4  # the index says the first chunk is 4 bytes short (crc32c not checked by the loader)
-    raw[-20:-4] = idx.tobytes()
+    raw[at : at + 16] = idx.tobytes()
     shard.write_bytes(bytes(raw))
     with pytest.raises(e2t.loader.LoaderError, match=r"emg.*chunk 0 holds"):
         ds[0]
