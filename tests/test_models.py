@@ -148,7 +148,7 @@ def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path)
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
-    res = train.fit(model_store, "emg2tendon", network=network, split=split, window=1000, val_window=1000, epochs=40, batch_size=4, lr=3e-3, progress=False)
+    res = train.fit(model_store, "emg2tendon", network=network, split=split, window=1000, val_split=None, epochs=40, batch_size=4, lr=3e-3, progress=False)
     assert len(res.losses) >= 40 and np.isfinite(res.losses).all()
     assert np.mean(res.losses[-5:]) < 0.5 * np.mean(res.losses[:3])
     per_user, summary = train.evaluate(res.model, model_store, "emg2tendon", split=split, window=1000)
@@ -205,8 +205,8 @@ def test_two_step_regression(model_store, tmp_path, capsys):
     from e2t.loader import WindowDataset
 
     split = open_store(model_store).manifest["split"].mode()[0]
-    a = train.fit(model_store, "emg2tendon", network="tds-small", split=split, window=800, val_window=800, epochs=3, batch_size=4, progress=False)
-    b = train.fit(model_store, "tendon2pose", network="neuropose-small", split=split, window=800, val_window=800, epochs=3, batch_size=4, progress=False)
+    a = train.fit(model_store, "emg2tendon", network="tds-small", split=split, window=800, val_split=None, epochs=3, batch_size=4, progress=False)
+    b = train.fit(model_store, "tendon2pose", network="neuropose-small", split=split, window=800, val_split=None, epochs=3, batch_size=4, progress=False)
     both = train.two_step(a.model, b.model)
     assert both.left_context == a.model.left_context + b.model.left_context
     per_user, summary = train.evaluate(both, model_store, "emg2pose", split=split, window=960)

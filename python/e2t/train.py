@@ -29,7 +29,6 @@ import dataclasses
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -362,20 +361,44 @@ def _precision(precision: str | None, accelerator: str) -> str:
     return "bf16-mixed" if gpu else "32-true"
 
 
-def _trainer(run_dir: Path, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, loggers=True, extra=()):
+def _best_in_memory():
+    """A callback keeping the weights of the lowest validation loss in memory (runs
+    without a run directory write no checkpoints)."""
+    L = _lightning()
+
+    class BestState(L.Callback):
+        def __init__(self):
+            self.best_model_score, self.state, self.best_model_path = None, None, ""
+
+        def on_validation_end(self, trainer, module):
+            v = trainer.callback_metrics.get("val_loss")
+            if v is None or trainer.sanity_checking:
+                return
+            if self.best_model_score is None or float(v) < self.best_model_score:
+                self.best_model_score = float(v)
+                self.state = {k: t.detach().cpu().clone() for k, t in module.model.state_dict().items()}
+
+    return BestState()
+
+
+def _trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, extra=()):
+    """A Trainer with the recipe's callbacks; `run_dir` None: no files (no checkpoints,
+    no logs), the best weights kept in memory."""
     L = _lightning()
     from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
 
-    ckpt_dir = run_dir / "checkpoints"
-    if validate:
-        ck = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val_loss", mode="min", save_last=True, save_top_k=1, enable_version_counter=False)
+    if run_dir is None:
+        ck = _best_in_memory()
+        callbacks = [ck] + ([EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)] if validate else [])
+    elif validate:
+        ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_last=True, save_top_k=1, enable_version_counter=False)
         callbacks = [ck, EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)]
     else:
-        ck = ModelCheckpoint(dirpath=ckpt_dir, filename="best", save_last=True, save_top_k=1, enable_version_counter=False)
+        ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", save_last=True, save_top_k=1, enable_version_counter=False)
         callbacks = [ck]
     callbacks += list(extra)
     logger: object = False
-    if loggers:
+    if run_dir is not None:
         from lightning.pytorch.loggers import CSVLogger
 
         logger = [CSVLogger(run_dir, name="csv")]
@@ -394,6 +417,7 @@ def _trainer(run_dir: Path, *, epochs, max_steps, grad_clip, patience, validate,
         num_nodes=num_nodes, callbacks=callbacks, logger=logger, use_distributed_sampler=False,
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=1,
         check_val_every_n_epoch=1, limit_val_batches=None if validate else 0, default_root_dir=run_dir,
+        enable_checkpointing=run_dir is not None,
     )  # fmt: skip
     return tr, ck
 
@@ -431,7 +455,8 @@ def fit(
     settings (see `Recipe`), validating on `val_split` every epoch (None: no
     validation, no early stopping; the last weights are the result). `run_dir` keeps
     the Lightning checkpoints (`checkpoints/best.ckpt`, `last.ckpt`) and the logs
-    (`csv/`, `tensorboard/`); None: a temporary directory, removed. `resume`: a
+    (`csv/`, `tensorboard/`); None: no files (the best weights are kept in memory; a
+    multi-process DDP run needs a run directory). `resume`: a
     checkpoint of an earlier run to continue. `accelerator`, `devices`, `precision`
     ("auto": bf16-mixed on GPUs, 32-bit otherwise), `strategy`, `num_nodes`:
     Lightning's; `callbacks`: more Lightning callbacks. Returns the best model (by
@@ -453,12 +478,9 @@ def fit(
     dm = WindowDataModule(store, t.name, model.left_context, split=split, val_split=val_split, window=window, val_window=val_window, batch_size=batch_size, workers=workers, seed=seed)
     dm.setup()
     module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe=recipe.to_dict())
-    tmp = None
-    if run_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="e2t-train-")
-        run_dir = tmp.name
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
+    run = Path(run_dir) if run_dir is not None else None
+    if run is not None:
+        run.mkdir(parents=True, exist_ok=True)
     if resume is not None and not Path(resume).is_file():
         raise TrainError(f"{resume}: no checkpoint to resume from")
     with _quiet(progress):
@@ -468,29 +490,27 @@ def fit(
             extra=callbacks,
         )  # fmt: skip
     t0 = time.perf_counter()
-    try:
-        with _quiet(progress):
-            trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None)
-        seconds = time.perf_counter() - t0
-        best = ck.best_model_path or None
-        best_score = float(ck.best_model_score) if ck.best_model_score is not None else None
-        if val_split is not None and best:
-            state = torch.load(best, map_location="cpu", weights_only=True)["state_dict"]
-            model.load_state_dict({k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")})
-        else:  # no validation ran (or none asked): the last weights; keep a last checkpoint to resume from
-            trainer.save_checkpoint(run / "checkpoints" / "last.ckpt", weights_only=False)
-        model = model.cpu().eval()
-        last = run / "checkpoints" / "last.ckpt"
-        res = FitResult(
-            model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
-            seconds=seconds, windows=len(dm.train_ds), network=network, recipe=recipe.to_dict(), best_val_loss=best_score,
-            best_path=None if tmp else best, last_path=None if tmp else (str(last) if last.exists() else None),
-            run_dir=None if tmp else str(run), is_global_zero=trainer.is_global_zero,
-        )  # fmt: skip
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
-    return res
+    with _quiet(progress):
+        trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None)
+    seconds = time.perf_counter() - t0
+    best = ck.best_model_path or None
+    best_score = float(ck.best_model_score) if ck.best_model_score is not None else None
+    if run is None:
+        if val_split is not None and ck.state is not None:
+            model.load_state_dict(ck.state)
+    elif val_split is not None and best:
+        state = torch.load(best, map_location="cpu", weights_only=True)["state_dict"]
+        model.load_state_dict({k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")})
+    else:  # no validation ran (or none asked): the last weights; keep a last checkpoint to resume from
+        trainer.save_checkpoint(run / "checkpoints" / "last.ckpt", weights_only=False)
+    model = model.cpu().eval()
+    last = run / "checkpoints" / "last.ckpt" if run is not None else None
+    return FitResult(
+        model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
+        seconds=seconds, windows=len(dm.train_ds), network=network, recipe=recipe.to_dict(), best_val_loss=best_score,
+        best_path=best if run is not None else None, last_path=str(last) if last is not None and last.exists() else None,
+        run_dir=str(run) if run is not None else None, is_global_zero=trainer.is_global_zero,
+    )  # fmt: skip
 
 
 def score(checkpoint, store, task_name: str | None = None, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, accelerator: str = "cpu", progress: bool = False):
