@@ -143,6 +143,7 @@ def test_neuropose_keeps_the_window_and_pads_channels():
 @pytest.mark.parametrize("network", ["tds-small", "neuropose-small", "sensingdynamics-small"])
 def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path):
     torch = pytest.importorskip("torch")
+    pytest.importorskip("lightning")
     from e2t import train
     from e2t.models import build
 
@@ -172,6 +173,7 @@ def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path)
 
 def test_cli_train_and_evaluate(model_store, tmp_path, capsys):
     pytest.importorskip("torch")
+    pytest.importorskip("lightning")
     from e2t.cli import main
 
     split = open_store(model_store).manifest["split"].mode()[0]
@@ -200,6 +202,7 @@ def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
 
 def test_two_step_regression(model_store, tmp_path, capsys):
     torch = pytest.importorskip("torch")
+    pytest.importorskip("lightning")
     from e2t import train
     from e2t.cli import main
     from e2t.loader import WindowDataset
