@@ -6,10 +6,12 @@ emg2pose's loader gives, plus tendon controls. It is a valid
 (spawn or forkserver), and `batches()` yields ready batches for other frameworks.
 
 Reading is built for random access: the window index comes from the manifest alone
-(valid runs are stored there; the index is computed in Rust), arrays are read a whole
-inner chunk at a time straight from the Zarr v3 shards (the shard index, then one byte
-range per chunk, decoded with numcodecs; zarr-python is the fallback for layouts this
-reader does not know), and decoded chunks are kept in a bounded per-process LRU cache.
+(valid runs are stored there; the index is computed in Rust), and arrays are read
+straight from the Zarr v3 shards (the shard index, then one byte range per chunk;
+zarr-python is the fallback for layouts this reader does not know). Uncompressed arrays
+(``--layout fast``) are copied out of the memory-mapped shards; Blosc chunks are decoded
+in Rust, whole into a bounded per-process LRU cache or only the blocks a window needs.
+Output buffers are reused once nothing refers to them.
 Any fsspec URL works: a local path, ``file://``, ``http(s)://`` (a plain static server),
 object storage.
 """
