@@ -64,9 +64,10 @@ def shapes(model) -> list[tuple[str, str]]:
 
 
 def speed(model, sampler: str, steps: int, windows: int, device: str) -> float:
-    model.set_sampler(sampler, steps, seed=0)
     x = torch.randn(windows, model.in_channels, model.cfg.sample_size, device=device)
-    model(x[:1])  # warm-up
+    model.set_sampler("ddim", 1, seed=0)
+    model(x[:1])  # warm-up: the same kernels, one step
+    model.set_sampler(sampler, steps, seed=0)
     if device == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
@@ -84,6 +85,8 @@ def main() -> None:
     ap.add_argument("--ddim-windows", type=int, default=4)
     ap.add_argument("--ddpm-windows", type=int, default=1)
     ap.add_argument("--no-ddpm", action="store_true", help="skip the (slow) full DDPM chain")
+    ap.add_argument("--no-ddim", action="store_true", help="time only the full DDPM chain")
+    ap.add_argument("--no-tables", action="store_true", help="skip the parameter and shape tables")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = ap.parse_args()
@@ -91,24 +94,25 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.device}\n")
-    print("| task | input autoencoder | output autoencoder | UNet | total |")
-    print("| --- | --- | --- | --- | --- |")
-    for name, t in TASKS.items():
-        m = cldm.build(args.network, t)
-        a, b, u = count(m.input_ae), count(m.output_ae), count(m.unet)
-        print(f"| {name} ({t.input} -> {t.target}) | {a:,} | {b:,} | {u:,} | {a + b + u:,} |")
     t = TASKS[args.task]
     m = cldm.build(args.network, t).eval()
-    print(f"\n{args.task}: one window of {m.cfg.sample_size} samples, shapes (channels x length) after each stage\n")
-    print("| stage | output |")
-    print("| --- | --- |")
-    for stage, shp in shapes(m):
-        print(f"| {stage} | {shp} |")
+    if not args.no_tables:
+        print("| task | input autoencoder | output autoencoder | UNet | total |")
+        print("| --- | --- | --- | --- | --- |")
+        for name, tk in TASKS.items():
+            mk = cldm.build(args.network, tk)
+            a, b, u = count(mk.input_ae), count(mk.output_ae), count(mk.unet)
+            print(f"| {name} ({tk.input} -> {tk.target}) | {a:,} | {b:,} | {u:,} | {a + b + u:,} |")
+        print(f"\n{args.task}: one window of {m.cfg.sample_size} samples, shapes (channels x length) after each stage\n")
+        print("| stage | output |")
+        print("| --- | --- |")
+        for stage, shp in shapes(m):
+            print(f"| {stage} | {shp} |")
     m = m.to(args.device)
     print(f"\n{args.task}: windows of {m.cfg.sample_size} samples per second\n")
     print("| sampler | steps | windows timed | windows/s | s/window |")
     print("| --- | --- | --- | --- | --- |")
-    runs = [("ddim", args.ddim_steps, args.ddim_windows)] + ([] if args.no_ddpm else [("ddpm", m.cfg.timesteps, args.ddpm_windows)])
+    runs = ([] if args.no_ddim else [("ddim", args.ddim_steps, args.ddim_windows)]) + ([] if args.no_ddpm else [("ddpm", m.cfg.timesteps, args.ddpm_windows)])
     for sampler, steps, n in runs:
         w = speed(m, sampler, steps, n, args.device)
         print(f"| {sampler.upper()} | {steps} | {n} | {w:.3g} | {1 / w:.3g} |", flush=True)

@@ -184,8 +184,9 @@ class Cldm(nn.Module):
         return F.pad(z, (0, extra)) if extra else z
 
     def diffusion_loss(self, x, y, mask=None):
-        """The DDPM objective on a batch of pieces: the mean squared error of the
-        predicted noise over the latent positions that cover valid target samples."""
+        """The DDPM objective on a batch of pieces: the mean squared error of the UNet's
+        prediction (of the noise, v or the clean latent: `prediction`) over the latent
+        positions that cover valid target samples."""
         with torch.no_grad():
             c = self._pad(self.input_ae.encode(x))
             z0 = self.output_ae.encode(y, mask)
@@ -506,7 +507,9 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
         ds, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(seed), num_workers=workers,
         multiprocessing_context="spawn" if workers else None, drop_last=len(ds) > batch_size,
     )  # fmt: skip
-    fit_loaders(model, t, loader, out_dir, network=network, lr=lr, ae_steps=ae_steps, diffusion_steps=diffusion_steps, progress=progress, **trainer_kwargs)
+    stage_losses = fit_loaders(model, t, loader, out_dir, network=network, lr=lr, ae_steps=ae_steps, diffusion_steps=diffusion_steps, progress=progress, **trainer_kwargs)
+    model.stage_losses = stage_losses  # every step's loss of the stages trained in this run
+    model.losses = stage_losses.get("diffusion", [])
     return model
 
 
