@@ -245,6 +245,8 @@ def main() -> None:
                 for layout in ("compact", "fast"):
                     ds = WindowDataset(stores[layout], window=window, fields=ej, cache_mb=third, decode="window")
                     row(f"e2t cache 1/3, {layout}, DataLoader {args.workers} workers", *loader_rate(ds, args.reads, workers=args.workers), against="dl")
+                ds = WindowDataset(stores["fast"], window=window, fields=ej, cache_mb=third, decode="window", window_info=False)
+                row(f"e2t cache 1/3, fast, window_info=False, DataLoader {args.workers} w.", *loader_rate(ds, args.reads, workers=args.workers), against="dl")
                 ds = WindowDataset(stores["fast"], window=window, fields=ejc, cache_mb=third, decode="window")
                 row(f"e2t cache 1/3, fast: + ctrl, DataLoader {args.workers} workers", *loader_rate(ds, max(128, args.reads // 4), workers=args.workers), against="dl")
 

@@ -397,3 +397,15 @@ def test_an_uncompressed_chunk_of_the_wrong_size_names_the_array(fast_store_dir,
     shard.write_bytes(bytes(raw))
     with pytest.raises(e2t.loader.LoaderError, match=r"emg.*chunk 0 holds"):
         ds[0]
+
+
+def test_window_info_can_be_left_out(fast_store_dir):
+    fields = ("emg", "joint_angles", "no_ik_failure")
+    full = WindowDataset(fast_store_dir, window=800, fields=fields)
+    bare = WindowDataset(fast_store_dir, window=800, fields=fields, window_info=False)
+    assert set(bare[0]) == set(fields) and {"session", "start", "window_start", "window_end"} <= set(full[0])
+    idx = [0, len(full) - 1, 1]
+    a, b = full.read_batch(idx), bare.read_batch(idx)
+    for f in fields:
+        np.testing.assert_array_equal(a[f], b[f])
+    assert [set(w) for w in bare.__getitems__(idx)] == [set(fields)] * 3

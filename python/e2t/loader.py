@@ -434,6 +434,9 @@ class WindowDataset:
     joint's achieved pose further than this from the conditioned reference, the store's
     ``tendon/tracking_error``) are False in ``tendon_valid``, so a loss masked by it skips
     them (needs the ``tendon_valid`` field and a store that has the array).
+    `window_info`: every window carries ``session``, ``start``, ``window_start`` and
+    ``window_end`` (default); False leaves only the fields, which torch's DataLoader
+    workers then pass faster (each collated key is one more shared-memory tensor).
     """
 
     def __init__(
@@ -457,6 +460,7 @@ class WindowDataset:
         threads: int = 1,
         storage_options: dict | None = None,
         max_tracking_error_deg: float | None = None,
+        window_info: bool = True,
     ):
         from e2t.store import Store, open_store
 
@@ -481,6 +485,7 @@ class WindowDataset:
         self.seed, self.epoch = int(seed), int(epoch)
         self.cache_mb = cache_mb
         self.decode, self.threads = decode, int(threads)
+        self.window_info = bool(window_info)
         rows = st.select(split, generalization, where=where)
         self.max_tracking_error_deg = None if max_tracking_error_deg is None else float(max_tracking_error_deg)
         if self.max_tracking_error_deg is not None:
@@ -625,7 +630,7 @@ class WindowDataset:
         names = [self.sessions[k] for k in sess]
         length = self.window + self.padding[0] + self.padding[1]
         i0s = [t - self.padding[0] for t in starts]
-        out: dict = {"session": names, "start": starts, "window_start": i0s, "window_end": [a + length for a in i0s]}
+        out: dict = {"session": names, "start": starts, "window_start": i0s, "window_end": [a + length for a in i0s]} if self.window_info else {}
         nw = len(idx)
         for f in self.fields:
             if f in ("emg", "joint_angles"):
