@@ -371,7 +371,7 @@ def _fit(module, loader, progress, steps, trainer_kwargs):
         lg.setLevel(logging.WARNING)
     with warnings.catch_warnings():
         # the frozen autoencoders stay in eval mode while the UNet trains
-        warnings.filterwarnings("ignore", message=".*(num_workers|does not have many workers|modules? in eval mode|LeafSpec).*")
+        warnings.filterwarnings("ignore", message=".*(num_workers|does not have many workers|in eval mode at the start of training|LeafSpec).*")
         try:
             _trainer(progress, steps, **trainer_kwargs).fit(module, loader)
         finally:
