@@ -102,13 +102,15 @@ class FitResult:
 # windows
 
 
-def _dataset(store, t: Task, split, generalization, window: int, left: int, seed: int, jitter: bool, storage_options=None):
+def _dataset(store, t: Task, split, generalization, window: int, left: int, seed: int, jitter: bool, storage_options=None, info: bool = True):
+    """The windows of a task; `info=False`: without their session names and offsets
+    (training needs none; fewer objects through DataLoader workers)."""
     from e2t.loader import WindowDataset
 
     try:
         ds = WindowDataset(
             store, split, generalization, window=window, padding=(left, 0), jitter=jitter, seed=seed,
-            fields=(t.input, t.target, t.mask), storage_options=storage_options,
+            fields=(t.input, t.target, t.mask), storage_options=storage_options, window_info=info,
         )  # fmt: skip
     except ValueError as e:
         raise TrainError(str(e)) from None
@@ -297,10 +299,10 @@ def _lit_classes():
 
         def setup(self, stage=None):
             if self.train_ds is None:
-                self.train_ds = _dataset(self.store, self.t, self.split, None, self.window, self.left, self.seed, jitter=True)
+                self.train_ds = _dataset(self.store, self.t, self.split, None, self.window, self.left, self.seed, jitter=True, info=False)
                 if self.val_split is not None:
                     try:
-                        self.val_ds = _dataset(self.store, self.t, self.val_split, None, self.val_window, self.left, self.seed, jitter=False)
+                        self.val_ds = _dataset(self.store, self.t, self.val_split, None, self.val_window, self.left, self.seed, jitter=False, info=False)
                     except TrainError as e:
                         raise TrainError(f"validation: {e} (shorter validation windows: --val-window / val_window; none: --no-val / val_split=None)") from None
 
