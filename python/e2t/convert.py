@@ -470,15 +470,16 @@ def _write_manifest(loc: st.Location, manifest: pl.DataFrame) -> None:
         raise ConvertError(f"cannot write the manifest: {_destination_message(loc, dest)}") from None
 
 
-STORE_RATIO_GUESS = 0.85
-"""Stored bytes per source byte assumed before a store has converted sessions (measured
-0.76-0.84, docs/store.md)."""
+STORE_RATIO_GUESS = {"compact": 0.80, "fast": 1.20}
+"""Stored bytes per source byte assumed, per layout, before a store has converted
+sessions of its own (measured 0.73-0.76 compact, 1.14 fast: docs/store.md), a little
+above the measurements so the warning comes early rather than late."""
 
 
 def _check_free_space(loc: st.Location, tasks: list[dict], old: pl.DataFrame) -> int | None:
     """Before converting: compare the destination's free space with the bytes the
-    selection will need (its source sizes times the store's measured ratio, or
-    `STORE_RATIO_GUESS`); warn when it will not fit. Returns the estimate (bytes)."""
+    selection will need (its source sizes times the store's measured ratio, or the
+    layout's `STORE_RATIO_GUESS`); warn when it will not fit. Returns the estimate (bytes)."""
     import shutil
 
     if not loc.local or not tasks:
@@ -487,7 +488,7 @@ def _check_free_space(loc: st.Location, tasks: list[dict], old: pl.DataFrame) ->
     for t in tasks:
         with contextlib.suppress(OSError):
             sizes += os.stat(t["path"]).st_size
-    ratio = STORE_RATIO_GUESS
+    ratio = STORE_RATIO_GUESS.get(tasks[0]["params"].get("layout", st.DEFAULT_LAYOUT), max(STORE_RATIO_GUESS.values()))
     ok = old.filter(pl.col("status") == "ok") if old.height else old
     if ok.height and "stored_bytes" in ok.columns:
         sb, ss = ok["stored_bytes"].sum() or 0, ok["source_size"].sum() or 0
