@@ -745,11 +745,18 @@ def _cmd_train(args) -> int:
     resume = None
     if args.resume is not None:
         resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
-    res = fit(
-        args.store, taskname, network=network, split=args.split, val_split=None if args.no_val else args.val_split,
-        max_steps=args.max_steps, accelerator=args.accelerator, devices=args.devices, precision=args.precision,
-        strategy=args.strategy, num_nodes=args.num_nodes, run_dir=run_dir, resume=resume, progress=not args.quiet, **kw,
-    )  # fmt: skip
+    if network.startswith("cldm"):  # the stages in order (autoencoders, then diffusion), each resumed from run_dir
+        res = train_network(
+            args.store, taskname, network, run_dir, split=args.split, max_steps=args.max_steps, accelerator=args.accelerator,
+            devices=args.devices, precision=args.precision, progress=not args.quiet,
+            **{k: kw[k] for k in ("batch_size", "workers", "seed", "epochs") if k in kw},
+        )  # fmt: skip
+    else:
+        res = fit(
+            args.store, taskname, network=network, split=args.split, val_split=None if args.no_val else args.val_split,
+            max_steps=args.max_steps, accelerator=args.accelerator, devices=args.devices, precision=args.precision,
+            strategy=args.strategy, num_nodes=args.num_nodes, run_dir=run_dir, resume=resume, progress=not args.quiet, **kw,
+        )  # fmt: skip
     if not res.is_global_zero:
         return 0
     path = save(res, out)
