@@ -66,7 +66,7 @@ def test_grid_includes_the_cldm_when_present(monkeypatch):
 def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, capsys):
     from e2t.cli import main
 
-    monkeypatch.setitem(sys.modules, "e2t.simulate", None)  # the simulation column says what it needs
+    monkeypatch.setitem(sys.modules, "e2t.sim_eval", None)  # the simulation column says what it needs
     out = tmp_path / "bench"
     args = ["benchmark", str(store), "--out", str(out), "--quick", "--networks", ",".join(NETS), "--max-steps", "1", "--quiet"]
     assert main(args) == 0

@@ -11,6 +11,7 @@ import pytest
 
 import e2t
 from e2t import simulate as sim
+from e2t.sim_eval import evaluate_simulated
 from e2t import tendon
 from e2t.convert import convert, validate
 from e2t.myohand import JointMap
@@ -161,7 +162,7 @@ def test_ground_truth_controls_score_the_stored_tracking_error(store):
     from e2t.loader import WindowDataset
 
     window = 2000
-    per_user, summary = sim.evaluate_simulated(None, store, split=None, window=window, batch_size=4, progress=False)
+    per_user, summary = evaluate_simulated(None, store, split=None, window=window, batch_size=4, progress=False)
     assert per_user.height == len(set(store.manifest["user"].to_list()))
     # the stored achieved pose scored on the same windows, without the simulator
     ds = WindowDataset(store, None, window=window, fields=("joint_angles", "no_ik_failure", "tendon_valid"))
@@ -196,13 +197,13 @@ def test_predicted_controls_are_clipped_and_nan_is_an_error(store):
             return torch.full((x.shape[0], 39, x.shape[2]), self.v)
 
     kw = dict(split=None, window=2000, batch_size=8, progress=False)
-    _, at1 = sim.evaluate_simulated(Const(1.0), store, **kw)
-    _, above = sim.evaluate_simulated(Const(1.3), store, **kw)
+    _, at1 = evaluate_simulated(Const(1.0), store, **kw)
+    _, above = evaluate_simulated(Const(1.3), store, **kw)
     assert above["pooled_angle_mae_deg"] == at1["pooled_angle_mae_deg"]
-    _, truth = sim.evaluate_simulated(None, store, **kw)
+    _, truth = evaluate_simulated(None, store, **kw)
     assert at1["pooled_angle_mae_deg"] > truth["pooled_angle_mae_deg"] + 1.0  # full co-contraction is not the motion
     with pytest.raises(sim.SimulateError, match="NaN"):
-        sim.evaluate_simulated(Const(float("nan")), store, **kw)
+        evaluate_simulated(Const(float("nan")), store, **kw)
 
 
 def test_old_stores_open_and_say_what_is_missing(store_dir, tmp_path):

@@ -248,7 +248,7 @@ def test_evaluate_simulate_needs_the_simulation(store, tmp_path, monkeypatch, ca
 
     m = build("tds-small", tasks.task("emg2tendon"))
     pt = train.save(m, tmp_path / "e2t.pt", "emg2tendon")
-    monkeypatch.setitem(sys.modules, "e2t.simulate", None)  # as without it
+    monkeypatch.setitem(sys.modules, "e2t.sim_eval", None)  # as without it
     assert main(["evaluate", str(store), str(pt), "--simulate", "--window", "1000"]) == 2
     assert "needs e2t.simulate" in capsys.readouterr().err
     pose = train.save(build("tds-small", tasks.task("emg2pose")), tmp_path / "pose.pt", "emg2pose")

@@ -4,7 +4,7 @@ Reads emg2pose sessions, computes MyoHand muscle (tendon) controls that reproduc
 their hand pose, stores the result and feeds it to training code.
 """
 
-from e2t import simulate  # the module: e2t.simulate.simulate, .simulate_session, .evaluate_simulated
+from e2t import simulate  # the module: e2t.simulate.simulate, .simulate_session (scores: e2t.sim_eval)
 from e2t._core import __version__
 from e2t.errors import E2TError, SourceError
 from e2t.loader import WindowDataset

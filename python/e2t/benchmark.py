@@ -89,7 +89,7 @@ def _simulator():
     import importlib
 
     try:
-        simulate = importlib.import_module("e2t.simulate")
+        simulate = importlib.import_module("e2t.sim_eval")
     except ImportError:
         return None
     return getattr(simulate, "evaluate_simulated", None)
@@ -148,7 +148,8 @@ def _scores(plan: Plan, setting: str, network: str, group: str, compute):
     except TrainError as e:
         if "no windows" not in str(e):
             raise
-        _write_atomic(empty, lambda p: Path(p).write_text(str(e)))
+        why = str(e)
+        _write_atomic(empty, lambda p: Path(p).write_text(why))
         return None
     _write_atomic(path, lambda p: per_user.write_parquet(p))
     return per_user

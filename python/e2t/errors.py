@@ -16,3 +16,7 @@ class SourceError(E2TError):
         self.path = str(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
+
+
+class TrainError(E2TError):
+    """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""

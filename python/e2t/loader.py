@@ -622,7 +622,6 @@ class WindowDataset:
         return self._read(idx)
 
     def _read(self, idx: list[int], whole: bool | None = None) -> dict:
-        from e2t import _core
 
         whole = self.whole_chunks if whole is None else whole
         sess = [int(self.index_session[i]) for i in idx]

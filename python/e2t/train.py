@@ -26,23 +26,17 @@ uninterrupted one.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from e2t.errors import E2TError
+from e2t.errors import TrainError
 from e2t.tasks import Task, report, task, window_sums
 
 FORMAT = "e2t-model/2"  # adds the network's name, the recipe and the validation loss to e2t-model/1
 FORMATS = ("e2t-model/1", FORMAT)
-
-
-class TrainError(E2TError):
-    """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
 
 
 def _torch():
@@ -778,7 +772,7 @@ def _cmd_evaluate(args) -> int:
         if name != "emg2tendon":
             raise TrainError(f"--simulate drives MyoHand with an emg2tendon model's controls; {args.model} is a {name} model")
         try:
-            from e2t.simulate import evaluate_simulated
+            from e2t.sim_eval import evaluate_simulated
         except ImportError:
             raise TrainError("--simulate needs e2t.simulate (the two-step simulation), which this e2t does not have") from None
         per_user, summary = evaluate_simulated(model, args.store, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size)

@@ -296,7 +296,7 @@ def _lightning():
     try:
         import lightning.pytorch as pl
     except ImportError:
-        from e2t.train import TrainError
+        from e2t.errors import TrainError
 
         raise TrainError("training the CLDM needs Lightning and diffusers: pip install 'e2t[models]'") from None
     return pl
@@ -426,7 +426,7 @@ def _load_stage(path: Path, what: dict, module: nn.Module) -> bool:
     """Load a finished stage into `module` if `path` holds one of the same description."""
     if not path.exists():
         return False
-    from e2t.train import TrainError
+    from e2t.errors import TrainError
 
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
@@ -488,7 +488,7 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
 
     from e2t.loader import WindowDataset
     from e2t.tasks import task
-    from e2t.train import TrainError
+    from e2t.errors import TrainError
 
     t = task(task_name)
     torch.manual_seed(seed)
