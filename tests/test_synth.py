@@ -182,3 +182,19 @@ def test_moving_wrist_moves_the_wrist_and_writes_only_the_20_angles():
     moving = make_session(plan, moving_wrist=True)
     assert np.abs(still).max() < np.radians(2) and np.degrees(np.ptp(moving["truth"]["qpos"][:, wrist], axis=0)).min() > 5
     assert moving["joint_angles"].shape[1] == 20
+
+
+def test_the_command_line_works_without_pytorch():
+    """The data side (synth, convert, info, ...) needs no PyTorch: the command line
+    builds, and lists the baselines, with torch absent."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['torch'] = None; sys.modules['diffusers'] = None\n"
+        "from e2t.cli import build_parser; from e2t.models import network_names, cldm_available\n"
+        "build_parser().parse_args(['info', 'x']); assert not cldm_available(); assert 'tds' in network_names()\n"
+        "assert 'cldm' not in network_names(); print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -36,9 +36,10 @@ POSE_ONLY = ("vemg2pose",)  # families that predict poses only
 
 
 def cldm_available() -> bool:
-    """Whether the conditional latent diffusion model (`e2t.models.cldm`) is installed."""
+    """Whether the conditional latent diffusion model (`e2t.models.cldm`) and what it
+    needs (torch, diffusers) are installed; nothing is imported to tell."""
     try:
-        return importlib.util.find_spec("e2t.models.cldm") is not None
+        return all(importlib.util.find_spec(m) is not None for m in ("e2t.models.cldm", "torch", "diffusers"))
     except (ImportError, ValueError):
         return False
 
@@ -47,8 +48,10 @@ def network_names() -> dict[str, str]:
     """`NETWORKS`, plus the CLDM's names when `e2t.models.cldm` is present."""
     out = dict(NETWORKS)
     if cldm_available():
-        from e2t.models import cldm
-
+        try:
+            from e2t.models import cldm
+        except ImportError:  # a broken torch or diffusers: the baselines still work
+            return out
         out.update(getattr(cldm, "NETWORKS", {"cldm": "the conditional latent diffusion model", "cldm-small": "the CLDM at test size"}))
     return out
 
