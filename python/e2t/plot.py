@@ -411,15 +411,18 @@ def summary_figure(manifest, *, title: str | None = None, width_in: float = 14.0
     ax.set_title("median over joints of the per-joint RMS error, per session", fontsize=9, loc="left")
     deg_axis(ax, med)
 
-    ax = fig.add_subplot(gs[1, 0])
-    worst, thumb = col("rms_deg_max"), col("thumb_rms_deg_max")
-    _strip(ax, worst, colour="#d62728", offset=-0.18, label="worst joint")
-    _strip(ax, thumb, colour="#9467bd", offset=0.18, marker="D", hollow=True, label="worst thumb joint")
-    ax.set_xticks(range(len(labels)), labels, fontsize=8)
-    ax.set_xlim(-0.6, len(labels) - 0.4)
-    ax.set_title("worst joint RMS error per session", fontsize=9, loc="left")
-    ax.legend(fontsize=7.5, loc="upper right")
-    deg_axis(ax, worst + thumb)
+    def paired(ax, first, second, title):
+        """Two strips per group (filled circles left, hollow diamonds right), in degrees."""
+        (a, a_label, a_colour), (b, b_label, b_colour) = first, second
+        _strip(ax, a, colour=a_colour, offset=-0.18, label=a_label)
+        _strip(ax, b, colour=b_colour, offset=0.18, marker="D", hollow=True, label=b_label)
+        ax.set_xticks(range(len(labels)), labels, fontsize=8)
+        ax.set_xlim(-0.6, len(labels) - 0.4)
+        ax.set_title(title, fontsize=9, loc="left")
+        ax.legend(fontsize=7.5, loc="upper right")
+        deg_axis(ax, a + b)
+
+    paired(fig.add_subplot(gs[1, 0]), (col("rms_deg_max"), "worst joint", "#d62728"), (col("thumb_rms_deg_max"), "worst thumb joint", "#9467bd"), "worst joint RMS error per session")
 
     ax = fig.add_subplot(gs[0, 1])
     per_joint = []
@@ -454,15 +457,11 @@ def summary_figure(manifest, *, title: str | None = None, width_in: float = 14.0
     ax.legend(fontsize=7.5, loc="center right")
 
     # the measured input, readable without ground truth (docs/tendon.md)
-    ax = fig.add_subplot(gs[2, 0])
-    noise, dep = col("noise_deg_median"), col("tracking_error_deg_p99")
-    _strip(ax, noise, colour="#17becf", offset=-0.18, label="reference noise (median joint)")
-    _strip(ax, dep, colour="#e377c2", offset=0.18, marker="D", hollow=True, label="worst-joint departure, p99 of frames")
-    ax.set_xticks(range(len(labels)), labels, fontsize=8)
-    ax.set_xlim(-0.6, len(labels) - 0.4)
-    ax.set_title("the measured input: estimated noise, and how far the achieved pose departs", fontsize=9, loc="left")
-    ax.legend(fontsize=7.5, loc="upper right")
-    deg_axis(ax, noise + dep)
+    paired(
+        fig.add_subplot(gs[2, 0]), (col("noise_deg_median"), "reference noise (median joint)", "#17becf"),
+        (col("tracking_error_deg_p99"), "worst-joint departure, p99 of frames", "#e377c2"),
+        "the measured input: estimated noise, and how far the achieved pose departs",
+    )  # fmt: skip
 
     ax = fig.add_subplot(gs[2, 1])
     share = []
