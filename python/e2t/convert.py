@@ -47,6 +47,7 @@ from e2t.session_task import (
     _load,
     destination_error,
     run_task,
+    write_payload,
 )
 from e2t.validate import ValidationReport, validate
 
@@ -527,18 +528,16 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress) -> int:
         status = res["status"]
         if status == "ok" and "payload" in res:
             try:
-                st.write_session(loc, res["payload"])
-                res["row"]["stored_bytes"] = res["payload"].attrs.get("stored_bytes")
+                fault = write_payload(loc, res["payload"])
             except Exception as e:
-                with contextlib.suppress(Exception):
-                    st.invalidate_session(loc, name)
-                dest = destination_error(e)
-                if dest is not None:
-                    res, status = {"filename": name, "status": "destination", "error": _destination_message(loc, dest), "frames": 0}, "destination"
+                msg = f"{t['path']}: writing the session failed: {type(e).__name__}: {e}"
+                res = {"filename": name, "status": "failed", "error": msg, "row": st.manifest_row(t["row"], status="failed", error=msg, params=t["params"], phash=t["params_hash"]), "frames": 0}
+                status = "failed"
+            else:
+                if fault is not None:
+                    res, status = {"filename": name, "status": "destination", "error": fault, "frames": 0}, "destination"
                 else:
-                    msg = f"{t['path']}: writing the session failed: {type(e).__name__}: {e}"
-                    res = {"filename": name, "status": "failed", "error": msg, "row": st.manifest_row(t["row"], status="failed", error=msg, params=t["params"], phash=t["params_hash"]), "frames": 0}
-                    status = "failed"
+                    res["row"]["stored_bytes"] = res["payload"].attrs.get("stored_bytes")
         if status == "destination":  # not the session's fault: it stays pending, the run stops
             if stop["why"] is None:
                 stop["why"] = res["error"]

@@ -76,6 +76,22 @@ def _destination_message(loc: st.Location, e: OSError) -> str:
     return f"the destination {loc.url} {what} ({e.strerror or e}): the run stopped; the sessions not converted are pending; free space (or fix the permissions) and run the same command again"
 
 
+def write_payload(loc: st.Location, payload) -> str | None:
+    """Write a session's group (`e2t.store.write_session`). On any error what was written
+    is removed; a fault of the destination (`destination_error`) is returned as its
+    message (the session is not at fault), any other error is raised."""
+    try:
+        st.write_session(loc, payload)
+    except Exception as e:
+        with contextlib.suppress(Exception):
+            st.invalidate_session(loc, payload.name)
+        dest = destination_error(e)
+        if dest is None:
+            raise
+        return _destination_message(loc, dest)
+    return None
+
+
 def run_task(task: dict, compute: Callable | None = None, loc: st.Location | None = None) -> dict:
     """Convert one session (in a worker, or inline). Never raises for a bad session:
     returns ``{"status": "ok" | "failed" | "unchanged", ...}``."""
@@ -115,15 +131,9 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
         payload.attrs["row"] = st.jsonable(row)
         frames = int(payload.attrs["frames"])
         if write_here:
-            try:
-                st.write_session(loc, payload)
-            except Exception as e:
-                dest = destination_error(e)
-                if dest is None:
-                    raise
-                with contextlib.suppress(Exception):
-                    st.invalidate_session(loc, name)
-                return {"filename": name, "status": "destination", "error": _destination_message(loc, dest), "frames": 0, "seconds": time.perf_counter() - t0}
+            fault = write_payload(loc, payload)
+            if fault is not None:
+                return {"filename": name, "status": "destination", "error": fault, "frames": 0, "seconds": time.perf_counter() - t0}
             row["stored_bytes"] = payload.attrs.get("stored_bytes")
             return {"filename": name, "status": "ok", "row": row, "frames": frames, "seconds": time.perf_counter() - t0}
         return {"filename": name, "status": "ok", "row": row, "frames": frames, "payload": payload, "seconds": time.perf_counter() - t0}

@@ -111,23 +111,27 @@ fn kth_deviation(s: &[f64], mid: usize, m: f64, k: usize) -> f64 {
     last
 }
 
-/// Median and median absolute deviation of a sorted, non-empty slice (as `np.median`:
-/// the mean of the two middle values for an even count).
-fn median_mad(s: &[f64]) -> (f64, f64) {
+/// Median of a sorted, non-empty slice (as `np.median`: the mean of the two middle
+/// values for an even count).
+fn sorted_median(s: &[f64]) -> f64 {
     let n = s.len();
-    let med = if n % 2 == 1 {
+    if n % 2 == 1 {
         s[n / 2]
     } else {
         0.5 * (s[n / 2 - 1] + s[n / 2])
-    };
+    }
+}
+
+/// Median absolute deviation of a sorted, non-empty slice whose median is `med`.
+fn sorted_mad(s: &[f64], med: f64) -> f64 {
+    let n = s.len();
     // split point: the first index whose value is >= med
     let mid = s.partition_point(|v| *v < med);
-    let mad = if n % 2 == 1 {
+    if n % 2 == 1 {
         kth_deviation(s, mid, med, n / 2)
     } else {
         0.5 * (kth_deviation(s, mid, med, n / 2 - 1) + kth_deviation(s, mid, med, n / 2))
-    };
-    (med, mad)
+    }
 }
 
 /// Hampel outlier rejection in place on a `(frames, channels)` row-major block (one run).
@@ -175,18 +179,11 @@ pub fn hampel(
                     win.remove(at);
                 }
             }
-            let dev = (col[i] - {
-                let n = win.len();
-                if n % 2 == 1 {
-                    win[n / 2]
-                } else {
-                    0.5 * (win[n / 2 - 1] + win[n / 2])
-                }
-            })
-            .abs();
+            let med = sorted_median(&win);
+            let dev = (col[i] - med).abs();
             out[i] = col[i];
             if dev > floor {
-                let (med, mad) = median_mad(&win);
+                let mad = sorted_mad(&win, med);
                 if dev > threshold * MAD_TO_STD * mad {
                     out[i] = med;
                     replaced[c] += 1;

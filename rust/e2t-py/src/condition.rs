@@ -15,6 +15,12 @@ fn block(x: &In2<'_>) -> (Vec<f64>, usize, usize) {
     (data(x).into_owned(), s[0], s[1])
 }
 
+/// A processed run back as a `(frames, channels)` array.
+fn to_array(py: Python<'_>, v: Vec<f64>, n: usize, c: usize) -> PyResult<Bound<'_, PyArray2<f64>>> {
+    let out = Array2::from_shape_vec((n, c), v).map_err(|e| value_error(e.to_string()))?;
+    Ok(out.into_pyarray(py))
+}
+
 type Cleaned<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<u64>>);
 
 /// Hampel outlier rejection of a `(frames, channels)` run: returns the cleaned copy and
@@ -32,9 +38,8 @@ fn hampel<'py>(
     let replaced = py
         .detach(|| core::hampel(&mut v, n, c, half, threshold, floor))
         .map_err(|e| value_error(e.0))?;
-    let out = Array2::from_shape_vec((n, c), v).map_err(|e| value_error(e.to_string()))?;
     let counts: Vec<u64> = replaced.into_iter().map(|r| r as u64).collect();
-    Ok((out.into_pyarray(py), counts.into_pyarray(py)))
+    Ok((to_array(py, v, n, c)?, counts.into_pyarray(py)))
 }
 
 /// Zero-phase Butterworth low-pass (forwards and backwards, odd-reflected ends, steady
@@ -52,8 +57,7 @@ fn lowpass_zero_phase<'py>(
     let (mut v, n, c) = block(&x);
     py.detach(|| core::filtfilt(&filter, &mut v, n, c))
         .map_err(|e| value_error(e.0))?;
-    let out = Array2::from_shape_vec((n, c), v).map_err(|e| value_error(e.to_string()))?;
-    Ok(out.into_pyarray(py))
+    to_array(py, v, n, c)
 }
 
 /// The zero-phase response `1 / (1 + (f_a / fc)^(2 order))` of `lowpass_zero_phase` at
