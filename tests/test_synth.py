@@ -123,8 +123,9 @@ def test_cli_prints_no_mujoco_spec_warning_and_has_a_version(tmp_path):
     assert "Attaching a spec" not in out.stdout + out.stderr
     assert "wrote 1 sessions of 1 s" in out.stdout
     code = "from e2t.myohand import load_model; load_model('left'); load_model('right'); print('loaded')"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert out.stdout == "loaded\n" and "Attaching" not in out.stderr
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's log file is not written into the working directory
     v = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=True)
     assert v.stdout.strip() == f"e2t {e2t.__version__}"
     assert e2t.WindowDataset is e2t.loader.WindowDataset

@@ -76,6 +76,32 @@ def _c_stdout_unbuffered() -> None:
         pass
 
 
+def _mujoco_log_file_off():
+    """MuJoCo's default handler appends every warning to MUJOCO_LOG.TXT in the working
+    directory (and prints it); while myo-sim builds MyoHand, its known warning goes to no
+    file (the console copy is held back by `_without_c_warning`). Returns the function
+    that restores MuJoCo's setting."""
+    import mujoco
+
+    if hasattr(mujoco, "MjLogConfig"):  # newer MuJoCo: the default handler's configuration
+        cfg = mujoco.MjLogConfig.get()
+        before = bool(cfg.logto_file)
+        cfg.logto_file = False
+        cfg.set()
+
+        def restore():
+            cfg = mujoco.MjLogConfig.get()
+            cfg.logto_file = before
+            cfg.set()
+
+        return restore
+    import sys
+
+    prev = mujoco.get_mju_user_warning()  # older: a user handler replaces the file and the print
+    mujoco.set_mju_user_warning(lambda msg: print(f"WARNING: {msg}", file=sys.stderr, flush=True))
+    return lambda: mujoco.set_mju_user_warning(prev)
+
+
 class _without_c_warning:
     """Hold file descriptors 1 and 2 while MuJoCo's C code runs, then write back what it
     printed on each except the lines starting with `prefix` (and the blank line after
@@ -98,12 +124,14 @@ class _without_c_warning:
             saved = os.dup(fd)
             os.dup2(tmp.fileno(), fd)
             self.held.append((fd, saved, tmp))
+        self.restore_log = _mujoco_log_file_off()
         return self
 
     def __exit__(self, *exc):
         import sys
 
         try:
+            self.restore_log()
             sys.stdout.flush()
             sys.stderr.flush()
             _c_fflush()  # C's stdio buffers hold what MuJoCo printed until flushed
