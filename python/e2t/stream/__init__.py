@@ -1,0 +1,16 @@
+"""Live decoding: sEMG in, muscle controls (or the pose) out, as it arrives.
+
+- `e2t.stream.decoder`: `Decoder` (a chunk of any length in, the outputs it completes
+  out, equal to the offline model's), the exportable per-stride steps, `offline_outputs`.
+- `e2t.stream.export`: the step as ONNX (state in, state out), run by onnxruntime.
+- `e2t.stream.lsl`: Lab Streaming Layer in and out, replay of a stored session, the
+  stream log; `e2t stream` and `e2t export` (`e2t.stream.commands`).
+
+See docs/stream.md. Needs PyTorch (the models extra); ONNX and LSL the stream extra.
+"""
+
+from __future__ import annotations
+
+from e2t.stream.decoder import Decoder, Output, StreamError, offline_outputs
+
+__all__ = ["Decoder", "Output", "StreamError", "offline_outputs"]
