@@ -225,3 +225,201 @@ def test_two_step_regression(model_store, tmp_path, capsys):
     assert f"emg2pose on {split}" in capsys.readouterr().out
     assert main(["evaluate", str(model_store), str(pb), str(pa), "--split", split]) == 2
     assert "emg2tendon model and a tendon2pose model" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# the paper's rows: emg2pose's experiments, counted from emg2pose's own definitions
+
+
+def _emg2pose_tds_count() -> int:
+    """emg2pose's TdsNetwork (`config/network/tds.yaml`, `emg2pose/networks.py`), counted
+    layer by layer from its definition: Conv1dBlock = Conv1d + LayerNorm; TdsStage = a
+    Conv1dBlock, per block a TDSConv2dBlock (Conv2d (c, c, (1, k)) + LayerNorm(c w)) and a
+    TDSFullyConnectedBlock (two Linear(C, C) + LayerNorm(C)), then an optional Linear."""
+
+    def conv1d_block(cin, cout, k):
+        return cin * cout * k + cout + 2 * cout
+
+    total = conv1d_block(16, 256, 11) + conv1d_block(256, 256, 5)
+    for k_in, blocks, c, w, k, out in ((17, 2, 16, 16, 9, None), (9, 2, 16, 16, 5, 64)):
+        C = c * w
+        total += conv1d_block(256, C, k_in)
+        total += blocks * ((c * c * k + c + 2 * C) + (2 * (C * C + C) + 2 * C))
+        if out is not None:
+            total += C * out + out
+    return total
+
+
+def _mlp(sizes, layer_norm):
+    n = 0
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        n += a * b + b
+    if layer_norm:
+        n += sum(2 * h for h in sizes[1:-1])
+    return n
+
+
+def _lstm(n_in, hidden, layers, n_out):
+    n = sum(4 * ((n_in if i == 0 else hidden) * hidden + hidden * hidden + 2 * hidden) for i in range(layers))  # weights and both biases
+    return n + hidden * n_out + n_out  # SequentialLSTM's mlp_out
+
+
+def _emg2pose_neuropose_count() -> int:
+    """emg2pose's NeuroPose (`config/network/neuropose.yaml`): Conv2d (kernel 3 x 2) +
+    BatchNorm2d per encoder, residual and decoder convolution, then Linear(32, 20)."""
+
+    def conv(cin, cout):
+        return cin * cout * 3 * 2 + cout + 2 * cout
+
+    enc = conv(1, 32) + conv(32, 128) + conv(128, 256)
+    res = 5 * 3 * conv(256, 256)
+    dec = conv(256, 128) + conv(128, 32) + conv(32, 1)
+    return enc + res + dec + 32 * 20 + 20
+
+
+def test_rows_build_from_emg2pose_configs_with_its_parameter_counts():
+    pytest.importorskip("torch")
+    from e2t.models import build, count_parameters, emg2pose_config, needs_initial_pose
+
+    pose = tasks.task("emg2pose")
+    tds = _emg2pose_tds_count()
+    expected = {
+        "tds": ("regression_emg2pose", tds + _mlp((84, 512, 512, 20), True)),
+        "tds-tracking": ("tracking_emg2pose", tds + _mlp((84, 512, 512, 20), True)),
+        "vemg2pose-regression": ("regression_vemg2pose", tds + _lstm(84, 512, 2, 40)),
+        "vemg2pose": ("tracking_vemg2pose", tds + _lstm(84, 512, 2, 20)),
+        "neuropose": ("regression_neuropose", _emg2pose_neuropose_count()),
+    }
+    for name, (config, count) in expected.items():
+        m = build(name, pose)
+        assert emg2pose_config(name) == config and count_parameters(m) == count, (name, count_parameters(m), count)
+        assert bool(getattr(m, "needs_initial_pose", False)) == needs_initial_pose(name) == config.startswith("tracking")
+    assert build("tds", pose).left_context == build("vemg2pose-regression", pose).left_context == 1790
+    assert emg2pose_config("sensingdynamics") is None and emg2pose_config("tds-small") == "regression_emg2pose"
+
+
+def test_regression_emg2pose_decoder_is_fed_its_previous_output():
+    torch = pytest.importorskip("torch")
+    from e2t.models import build
+
+    torch.manual_seed(0)
+    m = build("tds-small", tasks.task("emg2pose")).eval()
+    assert not m.needs_initial_pose and m.config.decoder == "mlp" and not m.config.predict_vel
+    x = torch.randn(2, 16, m.left_context + 2000)  # 1 s: 50 rollout steps
+    last = m.head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.arange(20, dtype=torch.float32))
+        # a constant decoder output is a constant pose: 0.01 x the bias (positions, not velocities)
+        torch.testing.assert_close(m(x), (0.01 * torch.arange(20.0))[None, :, None].expand(2, -1, 2000))
+        # the previous pose is an input: changing how the decoder reads it changes the rollout
+        last.weight.normal_()
+        a = m(x)
+        first = m.head[0]
+        first.weight[:, -20:] += 1.0  # the state's columns of the first layer
+        assert not torch.allclose(m(x)[..., 100:], a[..., 100:])
+    c = build("tds-small", tasks.task("emg2tendon")).eval()  # controls: through a sigmoid, fed back
+    with torch.no_grad():
+        y = c(torch.randn(1, 16, c.left_context + 500))
+    assert tuple(y.shape) == (1, 39, 500) and float(y.min()) > 0 and float(y.max()) < 1
+
+
+def _fake_hand(tmp_path, seed=0):
+    """A hand-model JSON in an emg2pose-checkout layout, with random geometry."""
+    import json
+
+    from e2t.umetrack import HAND_MODEL_RELPATH
+
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(20, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    doc = {"joint_rotation_axes": axes.tolist(), "joint_rest_positions": (rng.normal(size=(20, 3)) * 30).tolist(), "landmark_rest_positions": (rng.normal(size=(21, 3)) * 60).tolist()}
+    path = tmp_path / "emg2pose" / HAND_MODEL_RELPATH
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(doc))
+    return tmp_path / "emg2pose"
+
+
+def test_torch_fingertips_are_umetracks_forward_kinematics(tmp_path):
+    torch = pytest.importorskip("torch")
+    from e2t.umetrack import fingertips_torch, load_hand_model
+
+    hand = load_hand_model(_fake_hand(tmp_path))
+    q = np.random.default_rng(1).uniform(-1.5, 1.5, (7, 20))
+    want = hand.points(q)[:, :, 3]  # e2t's numpy forward kinematics: (N, digit, xyz)
+    qt = torch.tensor(q, requires_grad=True)
+    got = fingertips_torch(hand, qt)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-10, atol=1e-9)
+    got.sum().backward()  # differentiable
+    assert qt.grad is not None and float(qt.grad.abs().sum()) > 0
+    q3 = torch.tensor(q.reshape(7, 1, 20).repeat(2, axis=1))  # any leading shape
+    assert tuple(fingertips_torch(hand, q3).shape) == (7, 2, 5, 3)
+
+
+@pytest.mark.skipif(not __import__("os").environ.get("E2T_EMG2POSE"), reason="E2T_EMG2POSE is not set: needs an emg2pose checkout (github.com/facebookresearch/emg2pose), whose UmeTrack hand model e2t does not ship (CC BY-NC)")
+def test_torch_fingertips_on_umetracks_own_hand():
+    import os
+
+    torch = pytest.importorskip("torch")
+    from e2t.umetrack import fingertips_torch, load_hand_model
+
+    hand = load_hand_model(os.environ["E2T_EMG2POSE"])
+    q = np.random.default_rng(2).uniform(-0.5, 1.2, (11, 20))
+    np.testing.assert_allclose(fingertips_torch(hand, torch.tensor(q)).numpy(), hand.points(q)[:, :, 3], rtol=1e-9, atol=1e-7)
+    rest = fingertips_torch(hand, torch.zeros(1, 20, dtype=torch.float64))[0].numpy()
+    np.testing.assert_allclose(rest, hand.tips, atol=1e-9)  # at rest the tips are the model's landmarks (mm)
+
+
+def test_losses_as_emg2pose(tmp_path, monkeypatch):
+    torch = pytest.importorskip("torch")
+    from e2t import train
+    from e2t.umetrack import load_hand_model
+
+    monkeypatch.delenv("E2T_EMG2POSE", raising=False)
+    pose, ctrl = tasks.task("emg2pose"), tasks.task("emg2tendon")
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.randn(3, 20, 200, generator=g, dtype=torch.float64), torch.randn(3, 20, 200, generator=g, dtype=torch.float64)
+    mask = torch.rand(3, 200, generator=g) > 0.2
+    m = mask[:, None, :].expand(-1, 20, -1)
+    l1 = (pred - target).abs()[m].mean()
+    alone = train.loss_for(pose)  # no checkout: L1 alone, and it says so
+    assert alone.hand is None and "L1 alone" in alone.note and "E2T_EMG2POSE" in alone.note
+    torch.testing.assert_close(train._loss(torch, pose, pred, target, mask, alone).double(), l1)
+    fake = _fake_hand(tmp_path)
+    full = train.loss_for(pose, emg2pose=str(fake))
+    hand = load_hand_model(fake)
+    # the oracle: numpy forward kinematics on every 40th sample the mask keeps
+    sl = slice(None, None, 40)
+    keep = mask[:, sl].numpy()
+    p = pred[:, :, sl].numpy().transpose(0, 2, 1)[keep]
+    y = target[:, :, sl].numpy().transpose(0, 2, 1)[keep]
+    fd = np.linalg.norm(hand.points(p)[:, :, 3] - hand.points(y)[:, :, 3], axis=-1).mean()
+    got = float(train._loss(torch, pose, pred, target, mask, full))
+    assert got == pytest.approx(float(l1) + 0.01 * fd, rel=1e-5) and fd > 1.0
+    monkeypatch.setenv("E2T_EMG2POSE", str(fake))  # the environment names the checkout
+    assert train.loss_for(pose).hand is not None and train.loss_for(pose, fingertip_weight=0).hand is None
+    # controls: L1 by default, MSE on request
+    c_pred, c_target = torch.rand(2, 39, 50, generator=g), torch.rand(2, 39, 50, generator=g)
+    cm = torch.ones(2, 50, dtype=torch.bool)
+    torch.testing.assert_close(train._loss(torch, ctrl, c_pred, c_target, cm, train.loss_for(ctrl)), (c_pred - c_target).abs().mean())
+    torch.testing.assert_close(train._loss(torch, ctrl, c_pred, c_target, cm, train.loss_for(ctrl, control_loss="mse")), ((c_pred - c_target) ** 2).mean())
+    with pytest.raises(train.TrainError, match="control_loss"):
+        train.loss_for(ctrl, control_loss="huber")
+    with pytest.raises(train.TrainError, match="hand model"):
+        train.loss_for(pose, emg2pose=str(tmp_path / "nothing"))
+
+
+def test_windows_span_only_valid_samples_context_included(model_store):
+    pytest.importorskip("torch")
+    from e2t import train
+
+    st = open_store(model_store)
+    split = st.manifest["split"].mode()[0]
+    left, window = 700, 900
+    ds = train._dataset(st, tasks.task("emg2pose"), split, None, window, left, 0, jitter=False)
+    for i in range(len(ds)):
+        w = ds[i]
+        s = st.session(w["session"])
+        a = int(w["start"])
+        assert w["emg"].shape[-1] == left + window
+        assert np.asarray(s.ik_valid[a : a + left + window]).all()  # the whole span, context included

@@ -52,7 +52,7 @@ def test_sensingdynamics_ring_and_receptive_field():
         y = net(x)
     assert tuple(y.shape) == (1, 20, length - cfg.left_context)
     full = SensingDynamicsConfig.full()
-    assert full.left_context == 30 + 17 * 8  # the event search (31 samples) and 18 frames of 8 samples
+    assert full.left_context == 62 + 54 * 32 == 1790  # the event search (63 samples) and 55 frames of 32 samples: TDS's context
     with pytest.raises(ValueError, match="left context"):
         net(torch.randn(1, 16, cfg.left_context, dtype=torch.float64))
 

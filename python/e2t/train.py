@@ -9,8 +9,14 @@ after 50 epochs without improvement, at most 500 epochs, a learning-rate monitor
 CSV and TensorBoard logs. The networks stay plain `torch.nn` modules; `LitRegressor`
 (a LightningModule) and `WindowDataModule` (a LightningDataModule over
 `e2t.loader.WindowDataset`) wrap them. Loss and metrics count only the task's valid
-samples (IK-failure and tendon-validity masks): L1 for joint angles (the angular MAE),
-mean squared error for controls (the RMSE).
+samples (IK-failure and tendon-validity masks), as emg2pose's (`config/base.yaml`
+`loss_weights`): for joint angles L1 (the angular MAE, rad) + 0.01 x the mean fingertip
+distance (mm) of UmeTrack's hand (`e2t.umetrack.fingertips_torch`, from the user's
+emg2pose checkout: `emg2pose=` / ``E2T_EMG2POSE``; without one, L1 alone, and the run
+says so); for controls L1 (`control_loss="mse"`: mean squared error). The same loss is
+`val_loss`, which picks the best checkpoint and stops early. A window, training or
+validation, is emg2pose's: its whole span, the network's left context included, lies
+in one run of valid frames (IK-valid; for tendon tasks tendon-valid).
 
 Windows are sharded by rank (`EpochSampler`), so a multi-GPU or multi-node run is
 Lightning's flags (`devices`, `num_nodes`, `strategy`). Every training step's
@@ -70,6 +76,9 @@ class Recipe:
     patience: int = 50  # epochs without a better validation loss before stopping
     workers: int = 0  # DataLoader processes per device
     seed: int = 0
+    control_loss: str = "l1"  # for muscle controls: "l1" (emg2pose's mae) or "mse"
+    fingertip_weight: float = 0.01  # emg2pose's fingertip_distance weight (mm) for joint angles; 0: L1 alone
+    emg2pose: str | None = None  # an emg2pose checkout for UmeTrack's hand (default: $E2T_EMG2POSE)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -97,19 +106,22 @@ class FitResult:
 
 
 def _dataset(store, t: Task, split, generalization, window: int, left: int, seed: int, jitter: bool, storage_options=None, info: bool = True):
-    """The windows of a task; `info=False`: without their session names and offsets
-    (training needs none; fewer objects through DataLoader workers)."""
+    """The windows of a task, as emg2pose cuts them: `left + window` samples whose whole
+    span (context included) lies in one valid run; the first `left` are the network's
+    context. `info=False`: without their session names and offsets (training needs
+    none; fewer objects through DataLoader workers). A window's ``start`` is its span's
+    first sample."""
     from e2t.loader import WindowDataset
 
     try:
         ds = WindowDataset(
-            store, split, generalization, window=window, padding=(left, 0), jitter=jitter, seed=seed,
+            store, split, generalization, window=window + left, padding=(0, 0), jitter=jitter, seed=seed,
             fields=(t.input, t.target, t.mask), storage_options=storage_options, window_info=info,
         )  # fmt: skip
     except ValueError as e:
         raise TrainError(str(e)) from None
     if len(ds) == 0:
-        raise TrainError(f"{ds.url}: no windows of {window} samples (+{left} of context) in split {split!r}" + (f", group {generalization!r}" if generalization else ""))
+        raise TrainError(f"{ds.url}: no windows of {window} samples (+{left} of context) inside valid runs in split {split!r}" + (f", group {generalization!r}" if generalization else ""))
     return ds
 
 
@@ -122,6 +134,13 @@ class EpochSampler:
     def __init__(self, ds, *, shuffle: bool, seed: int = 0, rank: int = 0, world: int = 1):
         self.ds, self.shuffle, self.seed, self.rank, self.world = ds, shuffle, int(seed), int(rank), max(1, int(world))
         self.epoch = 0
+        self._resume: tuple[int, int] | None = None  # (epoch, windows of this rank's share already trained on)
+
+    def resume_at(self, epoch: int, skip: int) -> None:
+        """The next pass over epoch `epoch` leaves out the first `skip` windows of this
+        rank's order (a run resumed mid-epoch continues where it stopped)."""
+        self.set_epoch(epoch)
+        self._resume = (int(epoch), int(skip)) if skip > 0 else None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -138,7 +157,10 @@ class EpochSampler:
         return order[self.rank :: self.world]
 
     def __iter__(self):
-        return iter([(self.epoch, int(i)) for i in self._order()])
+        order = self._order()
+        if self._resume is not None and self._resume[0] == self.epoch:
+            order, self._resume = order[self._resume[1] :], None
+        return iter([(self.epoch, int(i)) for i in order])
 
     def __len__(self) -> int:
         return -(-len(self.ds) // self.world)
@@ -165,24 +187,100 @@ class _EpochWindows:
         return self.__getitems__([key])[0]
 
 
-def _loader(ds, batch_size: int, sampler, workers: int, pin: bool = False):
+def _loader(ds, batch_size: int, sampler, workers: int, pin: bool = False, progress=None):
+    """A DataLoader of `ds` in `sampler`'s order; with `progress` (a function giving the
+    batches trained so far, all epochs), one Lightning saves and restores in its
+    checkpoints (`state_dict` / `load_state_dict`), so a run resumed mid-epoch goes on
+    with the windows it had not trained on."""
     from torch.utils.data import DataLoader
 
-    return DataLoader(
-        _EpochWindows(ds), batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin,
-        multiprocessing_context="spawn" if workers else None, persistent_workers=bool(workers),
-    )  # fmt: skip
+    kw = dict(batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin, multiprocessing_context="spawn" if workers else None, persistent_workers=bool(workers))
+    if progress is None:
+        return DataLoader(_EpochWindows(ds), **kw)
+
+    class ResumableLoader(DataLoader):
+        def state_dict(self) -> dict:
+            return {"batches": int(progress()), "batches_per_epoch": len(self), "batch_size": batch_size}
+
+        def load_state_dict(self, state: dict) -> None:
+            done, per = int(state["batches"]), len(self)
+            if per and (state.get("batches_per_epoch"), state.get("batch_size")) == (per, batch_size):
+                sampler.resume_at(done // per, (done % per) * batch_size)
+
+    return ResumableLoader(_EpochWindows(ds), **kw)
 
 
 # ---------------------------------------------------------------------------
 # loss, prediction, augmentation
 
 
-def _loss(torch, t: Task, pred, target, mask):
+FINGERTIP_STRIDE = 40  # emg2pose computes the fingertips on every 40th sample (LandmarkDistances)
+
+
+@dataclasses.dataclass
+class Loss:
+    """What a task is trained on: `control` ("l1" or "mse") for muscle controls; for
+    joint angles L1 + `fingertip_weight` x the mean fingertip distance of `hand` (a
+    `e2t.umetrack.HandModel`; None: L1 alone). `note` says which, for the run's log."""
+
+    control: str = "l1"
+    fingertip_weight: float = 0.0
+    hand: object = None
+    note: str = ""
+    cache: dict = dataclasses.field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"control": self.control, "fingertip_weight": self.fingertip_weight if self.hand is not None else 0.0, "note": self.note}
+
+
+def loss_for(t: Task, *, control_loss: str = "l1", fingertip_weight: float = 0.01, emg2pose: str | None = None) -> Loss:
+    """The loss of task `t` as emg2pose trains it; the hand model read from `emg2pose`
+    (a checkout; default ``$E2T_EMG2POSE``) when the target is joint angles."""
+    if control_loss not in ("l1", "mse"):
+        raise TrainError(f"control_loss must be 'l1' or 'mse', got {control_loss!r}")
+    if t.bounded:
+        return Loss(control=control_loss, note=f"controls: {'L1' if control_loss == 'l1' else 'mean squared error'}")
+    if not fingertip_weight:
+        return Loss(control=control_loss, note="joint angles: L1 (fingertip term off)")
+    from e2t.umetrack import HandModelError, default_checkout, load_hand_model
+
+    path = emg2pose or default_checkout()
+    if path is None:
+        return Loss(control=control_loss, note="joint angles: L1 alone (no emg2pose checkout for UmeTrack's hand: pass emg2pose= / --emg2pose or set E2T_EMG2POSE for emg2pose's + 0.01 x fingertip distance)")
+    try:
+        hand = load_hand_model(path)
+    except HandModelError as e:
+        raise TrainError(f"the fingertip loss needs UmeTrack's hand model: {e}") from None
+    return Loss(control=control_loss, fingertip_weight=float(fingertip_weight), hand=hand, note=f"joint angles: L1 + {fingertip_weight:g} x fingertip distance (mm, UmeTrack's hand from {hand.path})")
+
+
+def _fingertip_distance(torch, loss: Loss, pred, target, mask):
+    """emg2pose's `fingertip_distance`: the mean Euclidean distance (mm) between the
+    fingertips of the predicted and the true angles, on every 40th sample that the mask
+    keeps."""
+    from e2t.umetrack import fingertips_torch
+
+    sl = slice(None, None, FINGERTIP_STRIDE)
+    m = mask[:, sl].to(torch.bool)
+    if not bool(m.any()):
+        return pred.new_zeros(())
+    p = pred[:, :, sl].float().transpose(1, 2)[m]  # (frames, 20)
+    y = torch.nan_to_num(target[:, :, sl].float()).transpose(1, 2)[m]
+    d = fingertips_torch(loss.hand, p, cache=loss.cache) - fingertips_torch(loss.hand, y, cache=loss.cache)
+    return torch.linalg.norm(d, dim=-1).mean()
+
+
+def _loss(torch, t: Task, pred, target, mask, loss: Loss | None = None):
+    loss = loss or Loss()
     m = mask[:, None, :].to(torch.bool)
     d = torch.where(m, pred.float() - target.float(), torch.zeros((), dtype=torch.float32, device=pred.device))  # NaN targets outside the mask stay out
     denom = (m.sum() * pred.shape[1]).clamp(min=1)
-    return (d.abs().sum() if not t.bounded else (d**2).sum()) / denom
+    if t.bounded:
+        return ((d**2).sum() if loss.control == "mse" else d.abs().sum()) / denom
+    out = d.abs().sum() / denom
+    if loss.hand is not None and loss.fingertip_weight:
+        out = out + loss.fingertip_weight * _fingertip_distance(torch, loss, pred, target, mask)
+    return out
 
 
 def predict(model, x, target=None):
@@ -222,9 +320,10 @@ def _lit_classes():
         """A `torch.nn` network of `e2t.models` trained for a task: masked loss, Adam,
         rotation augmentation, test-time scores per user."""
 
-        def __init__(self, model, task_name: str, *, network: str = "", lr: float = 1e-3, rotation: bool = True, seed: int = 0, recipe: dict | None = None):
+        def __init__(self, model, task_name: str, *, network: str = "", lr: float = 1e-3, rotation: bool = True, seed: int = 0, recipe: dict | None = None, loss: Loss | None = None):
             super().__init__()
             self.model, self.t, self.network, self.lr, self.seed = model, task(task_name), network, lr, seed
+            self.loss = loss or Loss()
             self.rotation = rotation and self.t.input == "emg" and model.in_channels == 16
             self.recipe = recipe or {}
             self.step_losses: list = []
@@ -247,14 +346,14 @@ def _lit_classes():
             if self.rotation:
                 g = torch.Generator().manual_seed(_step_seed(self.seed, self.global_step, self.global_rank))
                 x = rotate_electrodes(x, g)
-            loss = _loss(torch, self.t, self(x, y), y, m)
+            loss = _loss(torch, self.t, self(x, y), y, m, self.loss)
             self.log("train_loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=x.shape[0])
             self.step_losses.append(loss.detach())
             return loss
 
         def validation_step(self, batch, batch_idx):
             x, y, m = self._split(batch)
-            loss = _loss(torch, self.t, self(x, y), y, m)
+            loss = _loss(torch, self.t, self(x, y), y, m, self.loss)
             self.log("val_loss", loss, on_epoch=True, prog_bar=True, sync_dist=True, batch_size=x.shape[0])
 
         def on_test_epoch_start(self):
@@ -307,7 +406,12 @@ def _lit_classes():
         def train_dataloader(self):
             rank, world = self._rank()
             s = EpochSampler(self.train_ds, shuffle=True, seed=self.seed, rank=rank, world=world)
-            return _loader(self.train_ds, self.batch_size, s, self.workers, pin=torch.cuda.is_available())
+            return _loader(self.train_ds, self.batch_size, s, self.workers, pin=torch.cuda.is_available(), progress=self._batches_done)
+
+        def _batches_done(self) -> int:
+            """Training batches done, all epochs (what a checkpoint's loader position is)."""
+            tr = self.trainer
+            return tr.fit_loop.epoch_loop.batch_progress.total.processed if tr is not None else 0
 
         def val_dataloader(self):
             rank, world = self._rank()
@@ -377,6 +481,22 @@ def _best_in_memory():
     return BestState()
 
 
+def _last_checkpoint(path: Path):
+    """A callback writing `path` (the run's ``last.ckpt``) when training ends, however it
+    ends (--max-steps mid-epoch, the last epoch, early stopping): the last step's model,
+    optimizer, loop and loader position. ModelCheckpoint(save_last=True) writes it only
+    at the end of each epoch (after validation), so a run stopped mid-epoch resumed from
+    the epoch before. The step's randomness needs no saved state: it is seeded by (seed,
+    step, rank), the window order and jitter by (seed, epoch)."""
+    L = _lightning()
+
+    class LastCheckpoint(L.Callback):
+        def on_train_end(self, trainer, module):
+            trainer.save_checkpoint(path, weights_only=False)
+
+    return LastCheckpoint()
+
+
 def _trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, extra=()):
     """A Trainer with the recipe's callbacks; `run_dir` None: no files (no checkpoints,
     no logs), the best weights kept in memory."""
@@ -392,6 +512,8 @@ def _trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, va
     else:
         ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", save_last=True, save_top_k=1, enable_version_counter=False)
         callbacks = [ck]
+    if run_dir is not None:
+        callbacks.append(_last_checkpoint(run_dir / "checkpoints" / "last.ckpt"))
     callbacks += list(extra)
     logger: object = False
     if run_dir is not None:
@@ -435,6 +557,9 @@ def fit(
     patience: int = Recipe.patience,
     workers: int = Recipe.workers,
     seed: int = Recipe.seed,
+    control_loss: str = Recipe.control_loss,
+    fingertip_weight: float = Recipe.fingertip_weight,
+    emg2pose: str | None = Recipe.emg2pose,
     max_steps: int | None = None,
     accelerator: str = "auto",
     devices="auto",
@@ -455,8 +580,10 @@ def fit(
     multi-process DDP run needs a run directory). `resume`: a
     checkpoint of an earlier run to continue. `accelerator`, `devices`, `precision`
     ("auto": bf16-mixed on GPUs, 32-bit otherwise), `strategy`, `num_nodes`:
-    Lightning's; `callbacks`: more Lightning callbacks. Returns the best model (by
-    validation loss) and every step's loss."""
+    Lightning's; `callbacks`: more Lightning callbacks. `control_loss`,
+    `fingertip_weight`, `emg2pose`: the loss (`loss_for`; what it is goes into the
+    recipe's ``loss`` and, without a progress bar hidden, onto stderr). Returns the best
+    model (by validation loss) and every step's loss."""
     torch = _torch()
     L = _lightning()
     from e2t.models import build, suits
@@ -469,11 +596,19 @@ def fit(
         model = build(network, t)
     except ValueError as e:
         raise TrainError(str(e)) from None
-    recipe = Recipe(window=window, val_window=val_window, batch_size=batch_size, lr=lr, grad_clip=grad_clip, rotation=rotation, epochs=epochs, patience=patience, workers=workers, seed=seed)
+    recipe = Recipe(
+        window=window, val_window=val_window, batch_size=batch_size, lr=lr, grad_clip=grad_clip, rotation=rotation, epochs=epochs,
+        patience=patience, workers=workers, seed=seed, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose,
+    )  # fmt: skip
+    loss = loss_for(t, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose)
+    if progress:
+        import sys
+
+        print(f"{t.name} {network}: loss {loss.note}", file=sys.stderr)
     LitRegressor, WindowDataModule = _lit_classes()
     dm = WindowDataModule(store, t.name, model.left_context, split=split, val_split=val_split, window=window, val_window=val_window, batch_size=batch_size, workers=workers, seed=seed)
     dm.setup()
-    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe=recipe.to_dict())
+    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe={**recipe.to_dict(), "loss": loss.to_dict()}, loss=loss)
     run = Path(run_dir) if run_dir is not None else None
     if run is not None:
         run.mkdir(parents=True, exist_ok=True)
@@ -497,13 +632,12 @@ def fit(
     elif val_split is not None and best:
         state = torch.load(best, map_location="cpu", weights_only=True)["state_dict"]
         model.load_state_dict({k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")})
-    else:  # no validation ran (or none asked): the last weights; keep a last checkpoint to resume from
-        trainer.save_checkpoint(run / "checkpoints" / "last.ckpt", weights_only=False)
+    # else no validation ran (or none was asked for): the last weights
     model = model.cpu().eval()
     last = run / "checkpoints" / "last.ckpt" if run is not None else None
     return FitResult(
         model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
-        seconds=seconds, windows=len(dm.train_ds), network=network, recipe=recipe.to_dict(), best_val_loss=best_score,
+        seconds=seconds, windows=len(dm.train_ds), network=network, recipe={**recipe.to_dict(), "loss": loss.to_dict()}, best_val_loss=best_score,
         best_path=best if run is not None else None, last_path=str(last) if last is not None and last.exists() else None,
         run_dir=str(run) if run is not None else None, is_global_zero=trainer.is_global_zero,
     )  # fmt: skip
@@ -821,6 +955,9 @@ def add_commands(sub) -> None:
     tr.add_argument("--no-rotation", dest="rotation", action="store_const", const=False, default=None, help="no electrode rotation augmentation")
     tr.add_argument("--workers", type=int, default=None, help="DataLoader worker processes per device (default 0)")
     tr.add_argument("--seed", type=int, default=None)
+    tr.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's mae)")
+    tr.add_argument("--fingertip-weight", dest="fingertip_weight", type=float, default=None, help="weight of the fingertip distance (mm) added to L1 on joint angles (default 0.01, emg2pose's; 0: L1 alone)")
+    tr.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout, for UmeTrack's hand in the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone)")
     tr.add_argument("--max-steps", type=int, default=None, help="stop after this many training steps")
     tr.add_argument("--accelerator", default="auto", help="Lightning's: auto, cpu, gpu, ... (default auto)")
     tr.add_argument("--devices", type=_devices, default="auto", help="Lightning's: a count, a list such as 0,1, or auto")

@@ -190,3 +190,49 @@ def load_hand_model(checkout: str | Path) -> HandModel:
         path=str(path),
         sha256=hashlib.sha256(raw).hexdigest(),
     )
+
+
+def fingertips_torch(hand: HandModel, angles, *, cache: dict | None = None):
+    """UmeTrack's forward kinematics in PyTorch (differentiable, batched): angles
+    (..., 20) in emg2pose's order (rad) -> (..., 5, 3) fingertip positions in the wrist
+    frame, in the model's units (millimetres), the same as `HandModel.points(...)[:, :, 3]`.
+    emg2pose's `fingertip_distance` loss term is the mean distance between the predicted
+    and the true fingertips. `cache`: a dict in which the model's tensors are kept per
+    device and dtype."""
+    import torch
+
+    key = (angles.device, angles.dtype)
+    got = cache.get(key) if cache is not None else None
+    if got is None:
+        got = tuple(torch.as_tensor(a, dtype=angles.dtype, device=angles.device) for a in (hand.axes, hand.centres, hand.tips))
+        if cache is not None:
+            cache[key] = got
+    axes, centres, tips = got
+    if angles.shape[-1] != _NJ:
+        raise ValueError(f"angles must be (..., 20), got {tuple(angles.shape)}")
+    lead = angles.shape[:-1]
+    q = angles.reshape(-1, 5, 4)  # (B, digit, joint)
+    b = q.shape[0]
+    eye = torch.eye(3, dtype=angles.dtype, device=angles.device)
+    rot = eye.expand(b, 5, 3, 3)
+    trans = angles.new_zeros(b, 5, 3)
+    ax, cs = axes.reshape(5, 4, 3), centres.reshape(5, 4, 3)
+    for k in range(4):
+        a, c = ax[:, k], cs[:, k]  # (5, 3)
+        x, y, z = a[:, 0], a[:, 1], a[:, 2]
+        zero = torch.zeros_like(x)
+        kk = torch.stack([torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1), torch.stack([-y, x, zero], -1)], -2)  # (5, 3, 3)
+        s, co = torch.sin(q[:, :, k])[..., None, None], torch.cos(q[:, :, k])[..., None, None]
+        r = eye + s * kk + (1.0 - co) * (kk @ kk)  # (B, 5, 3, 3)
+        t_j = c - (r @ c[..., None])[..., 0]  # T_j x = r x + (c - r c)
+        trans = trans + (rot @ t_j[..., None])[..., 0]
+        rot = rot @ r
+    out = trans + (rot @ tips[..., None])[..., 0]
+    return out.reshape(*lead, 5, 3)
+
+
+def default_checkout() -> str | None:
+    """The emg2pose checkout named by the environment (``E2T_EMG2POSE``), if any."""
+    import os
+
+    return os.environ.get("E2T_EMG2POSE") or None

@@ -1,12 +1,14 @@
 """The paper's networks (PyTorch; imported only when used).
 
 - `e2t.models.tds`: the Time-Depth Separable convolutional network (emg2pose's TDS) and
-  a `Regressor` for the benchmark tasks of `e2t.tasks`.
+  a stateless linear `Regressor` on it ("tds-linear").
 - `e2t.models.neuropose`: NeuroPose, the 2-D convolutional encoder-decoder.
 - `e2t.models.sensingdynamics`: SensingDynamics, 3-D convolutions over the electrode
   ring and time.
-- `e2t.models.vemg2pose`: emg2pose's stateful decoder (TDS features, an LSTM fed its
-  previous pose), for the pose-output tasks.
+- `e2t.models.vemg2pose`: emg2pose's stateful decoders on TDS features, fed their
+  previous output: the MLP of `regression_emg2pose` ("tds", every task) and the LSTM of
+  `regression_vemg2pose` / `tracking_vemg2pose` ("vemg2pose-regression", "vemg2pose",
+  pose tasks). `EMG2POSE_CONFIG` names the emg2pose experiment of each network.
 - `e2t.models.cldm` (when present): the conditional latent diffusion model; names
   starting with ``cldm`` and descriptions of family ``cldm`` are handed to it.
 
@@ -21,16 +23,32 @@ from __future__ import annotations
 import importlib.util
 
 NETWORKS = {
-    "tds": "emg2pose's TDS network (2.6 M parameters, left context 1,790 samples)",
-    "tds-small": "the TDS design at 25 k parameters, for CPU trials and tests",
-    "neuropose": "NeuroPose as emg2pose configures it (6.4 M parameters, no context lost)",
+    "tds": "emg2pose's regression_emg2pose: TDS features (1,790 samples of left context), an MLP decoder fed its previous output, no initial pose (3.0 M parameters)",
+    "tds-small": "the regression_emg2pose design with the small TDS and a 64-unit MLP decoder, for CPU trials and tests",
+    "tds-tracking": "emg2pose's tracking_emg2pose: regression_emg2pose started from the true pose (pose tasks; given the initial pose)",
+    "tds-tracking-small": "tracking_emg2pose with the small TDS (pose tasks; given the initial pose)",
+    "tds-linear": "the TDS network with a stateless linear read-out (not one of emg2pose's experiments)",
+    "tds-linear-small": "the stateless TDS read-out at 25 k parameters",
+    "neuropose": "NeuroPose as emg2pose's regression_neuropose configures it (6.4 M parameters, no context lost)",
     "neuropose-small": "the NeuroPose design at ~10 k parameters, for CPU trials and tests",
-    "sensingdynamics": "SensingDynamics' 3-D convolutions on the 16-electrode ring (~130 k parameters, left context 166 samples)",
-    "sensingdynamics-small": "the SensingDynamics design at a few thousand parameters, for CPU trials and tests",
-    "vemg2pose": "emg2pose's best pose model: TDS features, a 2x512 LSTM fed its previous pose, velocity from the true initial pose (pose tasks)",
-    "vemg2pose-small": "the vemg2pose design with the small TDS and a 32-unit LSTM (pose tasks)",
-    "vemg2pose-regression": "emg2pose's regression_vemg2pose: no initial pose, positions for 250 ms then velocities (pose tasks)",
+    "sensingdynamics": "SensingDynamics' 3-D convolutions on the 16-electrode ring (left context 1,790 samples, as TDS)",
+    "sensingdynamics-small": "the SensingDynamics design at a few thousand parameters (left context 622 samples), for CPU trials and tests",
+    "vemg2pose": "emg2pose's tracking_vemg2pose: TDS features, a 2x512 LSTM fed its previous pose, velocity from the true initial pose (pose tasks; given the initial pose)",
+    "vemg2pose-small": "tracking_vemg2pose with the small TDS and a 32-unit LSTM (pose tasks; given the initial pose)",
+    "vemg2pose-regression": "emg2pose's regression_vemg2pose (its best regression model): no initial pose, positions for 250 ms then velocities (pose tasks)",
+    "vemg2pose-regression-small": "regression_vemg2pose with the small TDS and a 32-unit LSTM (pose tasks)",
 }
+
+EMG2POSE_CONFIG = {
+    "tds": "regression_emg2pose",
+    "tds-tracking": "tracking_emg2pose",
+    "neuropose": "regression_neuropose",
+    "vemg2pose": "tracking_vemg2pose",
+    "vemg2pose-regression": "regression_vemg2pose",
+}
+"""The emg2pose experiment (`config/experiment/<name>.yaml`) each network reproduces
+(small variants: the same design at CPU size); SensingDynamics and the stateless TDS
+read-out are not emg2pose's."""
 
 POSE_ONLY = ("vemg2pose",)  # families that predict poses only
 
@@ -61,10 +79,20 @@ def family(name: str) -> str:
     return name.split("-")[0]
 
 
+def emg2pose_config(name: str) -> str | None:
+    """The emg2pose experiment a network name reproduces (None: not one of emg2pose's)."""
+    return EMG2POSE_CONFIG.get(name.removesuffix("-small"))
+
+
+def needs_initial_pose(name: str) -> bool:
+    """Whether a network is one of the tracking variants, given the true initial pose."""
+    return name.removesuffix("-small") in ("tds-tracking", "vemg2pose")
+
+
 def suits(name: str, task) -> bool:
     """Whether network `name` can be trained for `task` (pose-only families need a
     pose target)."""
-    return not (family(name) in POSE_ONLY and task.bounded)
+    return not ((family(name) in POSE_ONLY or needs_initial_pose(name)) and task.bounded)
 
 
 def count_parameters(model) -> int:
@@ -79,10 +107,10 @@ def build(name: str, task):
         from e2t.models import cldm
 
         return cldm.build(name, task)
-    if name in ("tds", "tds-small"):
+    if name in ("tds-linear", "tds-linear-small"):
         from e2t.models.tds import Regressor, TdsConfig
 
-        cfg = TdsConfig.emg2pose() if name == "tds" else TdsConfig.small()
+        cfg = TdsConfig.emg2pose() if name == "tds-linear" else TdsConfig.small()
         return Regressor(task.in_channels, task.out_channels, cfg, bounded=task.bounded)
     if name in ("neuropose", "neuropose-small"):
         from e2t.models.neuropose import NeuroPose, NeuroPoseConfig
@@ -94,13 +122,18 @@ def build(name: str, task):
 
         cfg = SensingDynamicsConfig.full() if name == "sensingdynamics" else SensingDynamicsConfig.small()
         return SensingDynamics(task.in_channels, task.out_channels, cfg, bounded=task.bounded)
-    if name in ("vemg2pose", "vemg2pose-small", "vemg2pose-regression"):
+    stateful = {
+        "tds": "emg2pose_regression", "tds-small": "emg2pose_regression_small", "tds-tracking": "emg2pose_tracking",
+        "tds-tracking-small": "emg2pose_tracking_small", "vemg2pose": "tracking", "vemg2pose-small": "small",
+        "vemg2pose-regression": "regression", "vemg2pose-regression-small": "regression_small",
+    }  # fmt: skip
+    if name in stateful:
         from e2t.models.vemg2pose import StatefulConfig, StatefulPose
 
-        if task.bounded:
+        if task.bounded and not suits(name, task):
             raise ValueError(f"{name} predicts poses: tasks emg2pose and tendon2pose, not {task.name}")
-        cfg = {"vemg2pose": StatefulConfig.tracking, "vemg2pose-small": StatefulConfig.small, "vemg2pose-regression": StatefulConfig.regression}[name]()
-        return StatefulPose(task.in_channels, task.out_channels, cfg)
+        cfg = getattr(StatefulConfig, stateful[name])()
+        return StatefulPose(task.in_channels, task.out_channels, cfg, bounded=task.bounded)
     raise ValueError(f"unknown network {name!r}; networks: {', '.join(network_names())}")
 
 
@@ -147,5 +180,5 @@ def from_description(d: dict):
     if fam == "vemg2pose":
         from e2t.models.vemg2pose import StatefulConfig, StatefulPose
 
-        return StatefulPose(d["in_channels"], d["out_channels"], StatefulConfig.from_dict(d["config"]))
+        return StatefulPose(d["in_channels"], d["out_channels"], StatefulConfig.from_dict(d["config"]), bounded=bool(d.get("bounded", False)))
     raise ValueError(f"unknown network family {fam!r}")

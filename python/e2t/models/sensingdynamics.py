@@ -15,10 +15,13 @@ The adaptations here (also in docs/models.md):
   circularly padded, so every layer keeps the 16 positions and the network commutes
   with rotating the band (emg2pose's rotation augmentation);
 - no padding in time and no flattening of time: the convolutions are valid in time,
-  so one output frame depends on `left_context + 1` samples (about the window the
-  original predicts from, 83 ms at 2 kHz) and frames come every `event_stride`
-  samples; the MLP is applied to every frame (over channels x electrodes), and the
-  frames are interpolated linearly onto every target sample, as TDS's are;
+  so one output frame depends on `left_context + 1` samples and frames come every
+  `event_stride` samples; the MLP is applied to every frame (over channels x
+  electrodes), and the frames are interpolated linearly onto every target sample, as
+  TDS's are. The temporal context is that of TDS (1,790 samples, 0.9 s at 2 kHz: an
+  event search of 63 samples at a stride of 32, then 55 frames in the spatio-temporal
+  convolution), so both read the same span of EMG for each output (the earlier
+  31-sample kernel at stride 8 over 18 frames saw 83 ms, a tenth of TDS's);
 - batch normalisation (the 2022 paper's) instead of instance normalisation, and no
   per-window standardisation of the input: both would make a frame's output depend on
   the whole window, so on where windows are cut;
@@ -39,11 +42,11 @@ from torch.nn import functional as F
 class SensingDynamicsConfig:
     channels: tuple[int, int, int] = (32, 16, 16)  # the three 3-D convolutions' outputs
     mlp: tuple[int, int] = (128, 128)  # hidden sizes of the per-frame MLP
-    event_kernel: int = 31  # the event-search convolution over time (samples)
-    event_stride: int = 8
+    event_kernel: int = 63  # the event-search convolution over time (samples)
+    event_stride: int = 32
     spatial_kernel: int = 8  # along the ring, dilated
     spatial_dilation: int = 2
-    temporal_kernel: int = 18  # of the spatio-temporal convolution (frames)
+    temporal_kernel: int = 55  # of the spatio-temporal convolution (frames); left context 62 + 54 x 32 = 1,790 samples, TDS's
     final_spatial_kernel: int = 3
     dropout: float = 0.2
 
@@ -53,7 +56,7 @@ class SensingDynamicsConfig:
 
     @staticmethod
     def small() -> SensingDynamicsConfig:
-        return SensingDynamicsConfig(channels=(4, 4, 4), mlp=(16, 16), event_kernel=15, event_stride=8, spatial_kernel=4, temporal_kernel=9)
+        return SensingDynamicsConfig(channels=(4, 4, 4), mlp=(16, 16), event_kernel=31, event_stride=16, spatial_kernel=4, temporal_kernel=38)
 
     @property
     def left_context(self) -> int:

@@ -1,5 +1,6 @@
-"""emg2pose's stateful pose decoder ("vemg2pose"): TDS features read by an LSTM that
-also sees its own previous pose, rolled out step by step.
+"""emg2pose's stateful pose decoders: TDS features read by a decoder (an LSTM,
+"vemg2pose", or an MLP, emg2pose's `regression_emg2pose`, e2t's "tds") that also sees
+its own previous output, rolled out step by step.
 
 Written from emg2pose's description and configuration (`config/experiment/
 tracking_vemg2pose.yaml`, `config/pose_module/decoder/lstm.yaml`,
@@ -14,6 +15,14 @@ pose. In the regression configuration (`vemg2pose-regression`,
 position and a velocity: the position for the first `num_position_steps` samples (500,
 250 ms), the previous pose plus the velocity after. The rolled-out poses are
 interpolated linearly back onto every target sample.
+
+The MLP decoder (`config/pose_module/decoder/mlp.yaml`, `pose_stateful.yaml`): the
+features and the previous output (84 inputs for poses) through Linear 512, LayerNorm,
+LeakyReLU, Linear 512, LayerNorm, LeakyReLU, Linear 20, scaled by 0.01; with
+`predict_vel` False (`regression_emg2pose`, `tracking_emg2pose`) its output is the
+pose itself. For muscle controls (`bounded`, the emg2tendon task, which emg2pose does
+not have) the decoder's output goes through a sigmoid instead of the 0.01 scale, and
+the previous controls are its state.
 """
 
 from __future__ import annotations
@@ -38,6 +47,10 @@ class StatefulConfig:
     predict_vel: bool = True
     provide_initial_pose: bool = True
     num_position_steps: int = 0  # samples (at sample_hz) predicted as positions before velocities; 0: velocity throughout
+    decoder: str = "lstm"  # "lstm" (SequentialLSTM) or "mlp" (emg2pose's MLP decoder)
+    mlp: tuple[int, ...] = (512, 512)  # the MLP decoder's hidden layers
+    layer_norm: bool = True  # in the MLP decoder
+    state_condition: bool = True  # the previous output is a decoder input
 
     @staticmethod
     def tracking() -> StatefulConfig:
@@ -53,6 +66,29 @@ class StatefulConfig:
     def small() -> StatefulConfig:
         return StatefulConfig(tds=TdsConfig.small(), hidden=32, layers=1)
 
+    @staticmethod
+    def regression_small() -> StatefulConfig:
+        return dataclasses.replace(StatefulConfig.regression(), tds=TdsConfig.small(), hidden=32, layers=1)
+
+    @staticmethod
+    def emg2pose_regression() -> StatefulConfig:
+        """emg2pose's `regression_emg2pose`: TDS + the MLP decoder fed its previous pose
+        (`state_condition`), positions (`predict_vel` False), no initial pose."""
+        return StatefulConfig(tds=TdsConfig.emg2pose(), decoder="mlp", predict_vel=False, provide_initial_pose=False)
+
+    @staticmethod
+    def emg2pose_tracking() -> StatefulConfig:
+        """emg2pose's `tracking_emg2pose`: as `regression_emg2pose`, started from the true pose."""
+        return dataclasses.replace(StatefulConfig.emg2pose_regression(), provide_initial_pose=True)
+
+    @staticmethod
+    def emg2pose_regression_small() -> StatefulConfig:
+        return dataclasses.replace(StatefulConfig.emg2pose_regression(), tds=TdsConfig.small(), mlp=(64, 64))
+
+    @staticmethod
+    def emg2pose_tracking_small() -> StatefulConfig:
+        return dataclasses.replace(StatefulConfig.emg2pose_regression_small(), provide_initial_pose=True)
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["tds"] = self.tds.to_dict()
@@ -62,6 +98,8 @@ class StatefulConfig:
     def from_dict(d: dict) -> StatefulConfig:
         d = dict(d)
         d["tds"] = TdsConfig.from_dict(d["tds"])
+        if "mlp" in d:
+            d["mlp"] = tuple(int(h) for h in d["mlp"])
         return StatefulConfig(**d)
 
 
@@ -71,15 +109,32 @@ class StatefulPose(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, config: StatefulConfig | None = None, bounded: bool = False):
         super().__init__()
-        if bounded:
-            raise ValueError("vemg2pose predicts poses (tasks emg2pose, tendon2pose), not bounded muscle controls")
         cfg = config or StatefulConfig.tracking()
-        self.config, self.in_channels, self.out_channels, self.bounded = cfg, in_channels, out_channels, False
+        if cfg.decoder not in ("lstm", "mlp"):
+            raise ValueError(f"decoder must be 'lstm' or 'mlp', got {cfg.decoder!r}")
+        if bounded and (cfg.decoder != "mlp" or cfg.predict_vel or cfg.provide_initial_pose or cfg.num_position_steps):
+            raise ValueError("vemg2pose predicts poses (tasks emg2pose, tendon2pose), not bounded muscle controls")
+        self.config, self.in_channels, self.out_channels, self.bounded = cfg, in_channels, out_channels, bool(bounded)
         self.net = TdsNetwork(in_channels, cfg.tds)
-        self.lstm = nn.LSTM(self.net.out_features + out_channels, cfg.hidden, cfg.layers, batch_first=True)
-        self.head = nn.Sequential(nn.LeakyReLU(), nn.Linear(cfg.hidden, out_channels * (2 if cfg.num_position_steps else 1)))
+        n_in = self.net.out_features + (out_channels if cfg.state_condition else 0)
+        n_out = out_channels * (2 if cfg.num_position_steps else 1)
+        if cfg.decoder == "lstm":
+            self.lstm = nn.LSTM(n_in, cfg.hidden, cfg.layers, batch_first=True)
+            self.head = nn.Sequential(nn.LeakyReLU(), nn.Linear(cfg.hidden, n_out))
+        else:
+            layers: list[nn.Module] = []
+            sizes = (n_in, *cfg.mlp)
+            for a, b in zip(sizes[:-1], sizes[1:]):
+                layers += [nn.Linear(a, b), *([nn.LayerNorm(b)] if cfg.layer_norm else []), nn.LeakyReLU()]
+            self.head = nn.Sequential(*layers, nn.Linear(sizes[-1], n_out))
         self.left_context = self.net.left_context
         self.needs_initial_pose = cfg.provide_initial_pose
+
+    def _decode(self, inputs: torch.Tensor, hidden):
+        if self.config.decoder == "lstm":
+            out, hidden = self.lstm(inputs[:, None], hidden)
+            return self.head(out[:, 0]), hidden
+        return self.head(inputs), None
 
     def forward(self, x: torch.Tensor, initial: torch.Tensor | None = None) -> torch.Tensor:
         cfg = self.config
@@ -100,8 +155,13 @@ class StatefulPose(nn.Module):
         hidden = None
         preds = []
         for t in range(steps):
-            out, hidden = self.lstm(torch.cat([feats[:, :, t], state], dim=-1)[:, None], hidden)
-            o = self.head(out[:, 0]) * cfg.scale
+            inputs = torch.cat([feats[:, :, t], state], dim=-1) if cfg.state_condition else feats[:, :, t]
+            o, hidden = self._decode(inputs, hidden)
+            if self.bounded:  # muscle controls: a sigmoid instead of the scale
+                state = torch.sigmoid(o)
+                preds.append(state)
+                continue
+            o = o * cfg.scale
             if cfg.num_position_steps:
                 pos, vel = o.split(self.out_channels, dim=-1)
                 state = pos if t < position_steps else state + vel
