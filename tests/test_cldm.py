@@ -1,7 +1,10 @@
 """The CLDM (e2t.models.cldm, e2t.models.autoencoder): shapes, the joining of pieces,
-and a toy CLDM trained on synthetic windows (CPU, tiny configuration)."""
+the sampler against exact oracles (v and epsilon), and a toy CLDM trained on synthetic
+windows (CPU, tiny configuration)."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -259,3 +262,157 @@ def test_autoencoder_ignores_samples_outside_the_mask():
     y2[~m[:, None, :].expand_as(y2)] = 1e6  # whatever lies outside the mask
     torch.manual_seed(1)
     torch.testing.assert_close(ae.loss(y2, m)[1], a)
+
+
+# ---------------------------------------------------------------------------
+# the sampler against oracles (no training): what an exact UNet would predict
+
+
+class _Oracle(torch.nn.Module):
+    """A stand-in UNet predicting, for a noisy latent z_t, the scheduler's target
+    (noise or v) of the clean latent `x0(z_t, a)` (a function of the noisy latent and
+    alpha-bar of the timestep). Records what it was shown."""
+
+    def __init__(self, model, x0_of):
+        super().__init__()
+        self.ac, self.pred, self.x0_of, self.latent = model.scheduler.alphas_cumprod, model.cfg.prediction, x0_of, model.cfg.output_ae.latent
+        self.seen = []
+
+    def forward(self, inp, t):
+        import types
+
+        z = inp[:, : self.latent]
+        a = self.ac[t].to(z.dtype)[:, None, None]
+        x0 = self.x0_of(z, a)
+        eps = (z - a.sqrt() * x0) / (1 - a).sqrt()
+        self.seen.append((int(t[0]), z.clone()))
+        out = eps if self.pred == "epsilon" else a.sqrt() * eps - (1 - a).sqrt() * x0
+        return types.SimpleNamespace(sample=out)
+
+
+def _oracle_model(prediction, **kw):
+    import dataclasses
+
+    torch.manual_seed(0)
+    return C.Cldm(3, 2, dataclasses.replace(C.CldmConfig.small(), prediction=prediction, **kw)).eval()
+
+
+@pytest.mark.parametrize("prediction", ["v_prediction", "epsilon"])
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_sampler_recovers_a_known_latent_from_the_exact_prediction(prediction, sampler):
+    m = _oracle_model(prediction)
+    lz, padded = 30, 32  # two padded positions, as 500 -> 504
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randn(3, m.cfg.output_ae.latent, padded, generator=g).clamp(-3, 3)
+    x0[..., lz:] = 0  # the padding is zeros in training
+    m.unet = _Oracle(m, lambda z, a: x0)
+    m.set_sampler(sampler, 7)
+    c = torch.zeros(3, m.cfg.input_ae.latent, padded)
+    z = m.reverse(c, lz, torch.Generator().manual_seed(2))
+    torch.testing.assert_close(z, x0[..., :lz], atol=1e-4, rtol=0)
+    assert len(m.unet.seen) == (7 if sampler == "ddim" else m.cfg.timesteps)
+    # the padded positions shown to the UNet after the first step: the starting noise at
+    # each step's noise level (as training shows them), not whatever the chain made
+    t0, z0 = m.unet.seen[0]
+    pad0 = z0[..., lz:]
+    for t, zt in m.unet.seen[1:]:
+        torch.testing.assert_close(zt[..., lz:], pad0 * float((1 - m.scheduler.alphas_cumprod[t]).sqrt()), atol=1e-6, rtol=0)
+    # the clean estimate is clipped: a latent beyond `clip` comes back at the bound
+    m.unet = _Oracle(m, lambda z, a: torch.full_like(z, 10.0))
+    assert float(m.reverse(c, lz, torch.Generator().manual_seed(2)).max()) <= m.cfg.clip + 1e-5
+
+
+@pytest.mark.parametrize("prediction", ["v_prediction", "epsilon"])
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_sampler_draws_a_two_point_distribution_in_its_proportions(prediction, sampler):
+    # x0 = +1 with probability 0.8, -1 otherwise, each latent value independently: the
+    # exact posterior mean is tanh(sqrt(a) z / (1 - a) + atanh(0.6)); a sampler that
+    # follows it must land on +-1 with 80% at +1
+    m = _oracle_model(prediction)
+    m.unet = _Oracle(m, lambda z, a: torch.tanh(a.sqrt() * z / (1 - a) + math.atanh(0.6)))
+    m.set_sampler(sampler, 50)
+    c = torch.zeros(64, m.cfg.input_ae.latent, 32)
+    z = m.reverse(c, 32, torch.Generator().manual_seed(3))
+    assert float((z.abs() - 1).abs().max()) < 1e-3
+    share = float((z > 0).double().mean())  # 8,192 values: the sampling error's std is 0.0044
+    assert abs(share - 0.8) < 0.02, share
+
+
+def test_unet_uses_every_skip_and_old_descriptions_keep_their_unet():
+    torch.manual_seed(0)
+    m = C.build("cldm", TASKS["emg2tendon"])
+    assert len(m.unet.up_blocks) == len(m.unet.down_blocks) == 4
+    seen = []
+    for b in m.unet.up_blocks:
+        b.register_forward_hook(lambda mod, args, kwargs, out: seen.append(tuple(kwargs["res_hidden_states_tuple"][0].shape[1:])), with_kwargs=True)
+    with torch.no_grad():
+        y = m.unet(torch.randn(1, 32, 504), torch.tensor([10])).sample
+    assert tuple(y.shape) == (1, 16, 504)
+    assert seen == [(256, 63), (128, 126), (64, 252), (32, 504)]  # the finest skip (down block 0's, full length) is used
+    old = C.describe(m)
+    for k in ("full_up", "clip", "renoise_pad", "samples"):
+        del old["config"][k]
+    o = C.from_description(old)  # a checkpoint of before: one up block fewer, its sampler
+    assert len(o.unet.up_blocks) == 3 and (o.cfg.clip, o.cfg.renoise_pad, o.samples) == (None, False, 1)
+
+
+def test_mean_of_k_samples():
+    m = _oracle_model("v_prediction")
+    calls = []
+
+    def reverse(c, lz, generator=None):
+        calls.append(len(c))
+        return torch.arange(len(c), dtype=c.dtype)[:, None, None].expand(len(c), m.cfg.output_ae.latent, lz)
+
+    m.reverse = reverse
+    m.output_ae.decode = lambda z: z[:, :1].repeat_interleave(m.cfg.output_ae.factor, dim=-1).expand(-1, 2, -1)
+    m.set_sampler("ddim", 2, samples=3)
+    y = m(torch.zeros(2, 3, m.cfg.sample_size))
+    assert calls == [6]  # 2 pieces x 3 samples in one batch
+    torch.testing.assert_close(y[:, 0, 0], torch.tensor([1.0, 4.0]))  # means of samples (0, 1, 2) and (3, 4, 5)
+    with pytest.raises(ValueError, match="samples"):
+        m.set_sampler(samples=0)
+    assert C.from_description(C.describe(m)).samples == 3
+
+
+def test_electrode_roll_is_the_regressors_rotation():
+    from e2t.train import rotate_electrodes
+
+    x = torch.randn(9, 16, 5)
+    torch.testing.assert_close(C.roll_electrodes(x, torch.Generator().manual_seed(4)), rotate_electrodes(x, torch.Generator().manual_seed(4)), rtol=0, atol=0)
+
+
+class _Jittered(_Windows):
+    """Toy windows with a loader's epoch interface: records the epochs it was set to."""
+
+    jitter = True
+
+    def __init__(self, *a):
+        super().__init__(*a)
+        self.epoch, self.epochs = 0, []
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+        self.epochs.append(epoch)
+
+
+def test_stages_validate_stop_early_keep_the_best_and_set_epochs():
+    torch.manual_seed(0)
+    model = C.Cldm(3, 2, C.CldmConfig.small())
+    ds = _Jittered(*toy(64, seed=5))
+    said = []
+    C.fit_loaders(model, TOY, C.window_loader(ds, 32, seed=0), None, network="cldm-small", lr=3e-3, progress=False, log=said.append,
+                  val_loader=C.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False), max_epochs=3)  # fmt: skip
+    assert 1 in ds.epochs and 2 in ds.epochs  # new offsets each epoch
+    rep = model.stage_report
+    for k in ("ae-emg", "ae-joint_angles", "diffusion"):
+        assert rep[k]["validated"] and rep[k]["validations"] == 3 and len(rep[k]["history"]) == 3
+        assert rep[k]["val_loss"] == min(h["val_loss"] for h in rep[k]["history"])  # the best kept
+    assert all(-10 < h["r2"] <= 1 for h in rep["ae-joint_angles"]["history"])
+    assert any("reconstruction R^2" in s and "joint_angles" in s for s in said)
+    # the kept autoencoder is the best epoch's: its validation R^2 recomputed equals the report's
+    sums: dict = {}
+    with torch.no_grad():
+        for b in C.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False):
+            C._add(sums, C.reconstruction_sums(model.output_ae, b["joint_angles"], b["no_ik_failure"]))
+    assert abs(C.reconstruction_r2(sums) - rep["ae-joint_angles"]["r2"]) < 1e-6
