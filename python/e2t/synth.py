@@ -54,32 +54,39 @@ class SessionPlan:
     generalization: str | None
 
 
-def plan_dataset(sessions: int, seconds: float, seed: int) -> list[SessionPlan]:
+def plan_dataset(sessions: int, seconds: float, seed: int, test_users: int = 1) -> list[SessionPlan]:
     """Who, what and when for each file: several users and stages, both hands, and
-    test files that hold out a user, a stage, and both."""
+    test files that hold out a user, a stage, and both. `test_users`: how many users
+    each test group has (held-out users, and as many other users in the held-out
+    stage; 1: the first three files are the test groups, as always)."""
     if sessions < 1:
         raise ValueError("sessions must be at least 1")
+    k_test = int(test_users)
+    if k_test < 1:
+        raise ValueError("test_users must be at least 1")
     rng = np.random.default_rng(seed)
     n_users = max(3, -(-sessions // 3))
+    if k_test > 1 and (n_users < 2 * k_test + 1 or sessions < 3 * k_test + 1):
+        raise ValueError(f"{test_users} users per test group need at least {3 * k_test + 1} sessions and {2 * k_test + 1} users ({sessions} sessions make {n_users} users)")
     users = [f"{rng.integers(16**6):06x}" for _ in range(n_users)]
     days = {u: 1_670_284_800 + _DAY * int(rng.integers(0, 300)) for u in users}
     tags = {u: f"{rng.integers(16**5):05x}" for u in users}
-    held_user, held_stage = users[0], STAGES[0]
+    held_users, held_stage = set(users[:k_test]), STAGES[0]
     # the first files cover every test group; the rest are train/val
-    combos = [(users[0], STAGES[0]), (users[0], STAGES[1]), (users[1], STAGES[0])]
+    combos = [(u, st) for u in users[:k_test] for st in STAGES[:2]] + [(u, STAGES[0]) for u in users[k_test : 2 * k_test]]
     plans: list[SessionPlan] = []
     recording: dict[str, int] = {}
     for i in range(sessions):
         if i < len(combos):
             user, stage = combos[i]
         else:
-            user = users[1 + (i % (n_users - 1))]
+            user = users[k_test + (i % (n_users - k_test))]
             stage = STAGES[1 + int(rng.integers(len(STAGES) - 1))]
         side = "left" if i % 2 else "right"
         session = f"{_date(days[user])}-{days[user]}-{tags[user]}-cv-emg-pose-train@2"
         k = recording.get(session, 0)
         recording[session] = k + 1
-        hu, hs = user == held_user, stage == held_stage
+        hu, hs = user in held_users, stage == held_stage
         if hu or hs:
             split, gen = "test", ("user_stage" if hu and hs else "user" if hu else "stage")
         else:
@@ -528,15 +535,16 @@ METADATA_COLUMNS = (
 
 def synthesize(
     out: str | os.PathLike, sessions: int = 6, seconds: float = 10.0, seed: int = 0, progress: bool = True,
-    *, measurement: Measurement | None = None, moving_wrist: bool = False,
+    *, measurement: Measurement | None = None, moving_wrist: bool = False, test_users: int = 1,
 ) -> list[SessionPlan]:
     """Write a synthetic emg2pose-format dataset (and its clean ground truth) to `out`;
-    `measurement` and `moving_wrist` as in `make_session`."""
+    `measurement` and `moving_wrist` as in `make_session`, `test_users` as in
+    `plan_dataset`."""
     from tqdm import tqdm
 
     out = Path(out)
     (out / GROUND_TRUTH).mkdir(parents=True, exist_ok=True)
-    plans = plan_dataset(sessions, seconds, seed)
+    plans = plan_dataset(sessions, seconds, seed, test_users)
     rows = []
     for plan in tqdm(plans, desc="synth", unit="session", disable=not progress):
         data = make_session(plan, measurement=measurement, moving_wrist=moving_wrist)
