@@ -141,8 +141,8 @@ def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
     import e2t.store as st
 
     shutil.copytree(src, dst)
-    old = st.FAST_CODEC
-    st.FAST_CODEC = codec
+    old = st.layout.FAST_CODEC
+    st.layout.FAST_CODEC = codec  # the module _array_spec reads it from
     try:
         for g in sorted(p for p in (dst / "sessions").iterdir() if p.is_dir()):
             grp = zarr.open_group(g, mode="r+")
@@ -153,7 +153,7 @@ def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
                 b = grp.create_array(name, shape=x.shape, dtype=x.dtype, attributes=attrs, dimension_names=dims, **{k: v for k, v in st._array_spec(name, x, "fast").items() if k != "dimension_names"})
                 b[...] = x
     finally:
-        st.FAST_CODEC = old
+        st.layout.FAST_CODEC = old
 
 
 def construct(store: str, count: int = 25_000) -> None:

@@ -249,11 +249,11 @@ def test_fast_chunks_are_equal_and_barely_padded():
 def blocks_store_dir(synth_dir, tmp_path_factory):
     """The earlier `fast` layout (EMG and joint angles in Blosc-lz4hc blocks of 8 KiB),
     which stores written before the uncompressed one still have: read in part."""
-    import e2t.store
+    import e2t.store.layout
 
     dst = tmp_path_factory.mktemp("loader-blocks") / "store.zarr"
     with pytest.MonkeyPatch.context() as mp_:
-        mp_.setattr(e2t.store, "FAST_CODEC", ("lz4hc", 5))
+        mp_.setattr(e2t.store.layout, "FAST_CODEC", ("lz4hc", 5))
         rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
     assert rep.failed == 0
     return dst

@@ -223,9 +223,9 @@ class CountingStore(zarr.storage.WrapperStore):
 
 
 def test_time_range_reads_only_its_chunks(synth_dir, tmp_path, monkeypatch):
-    monkeypatch.setattr(st, "CHUNK_SAMPLES", 1024)  # a 3 s session becomes 6 chunks
-    monkeypatch.setattr(st, "CHUNK_FRAMES", 256)
-    monkeypatch.setattr(st, "LONG", 1)  # joint angles and tendon arrays in chunks of those lengths too
+    monkeypatch.setattr(st.layout, "CHUNK_SAMPLES", 1024)  # a 3 s session becomes 6 chunks
+    monkeypatch.setattr(st.layout, "CHUNK_FRAMES", 256)
+    monkeypatch.setattr(st.layout, "LONG", 1)  # joint angles and tendon arrays in chunks of those lengths too
     dst = tmp_path / "s.zarr"
     assert convert(synth_dir, dst, workers=0, progress=False, limit=1).exit_code == 0
     s = st.open_store(dst)

@@ -1,0 +1,183 @@
+"""Where a store lives: a local folder or an fsspec URL, with raw file access beside
+zarr's store object."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from e2t.store.common import LOCK, StoreError, _warnings_off
+
+
+def is_url(s: str) -> bool:
+    return "://" in s
+
+
+@dataclass
+class Location:
+    """A store's place: the zarr store object, and raw file access beside it (for the
+    manifest and the lock). Local paths use zarr's LocalStore (atomic writes); URLs use
+    FsspecStore."""
+
+    url: str
+    storage_options: dict | None = None
+    read_only: bool = False
+    zstore: Any = field(init=False, repr=False)
+    fs: Any = field(init=False, default=None, repr=False)
+    root: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        import zarr.storage
+
+        url = os.fspath(self.url)
+        self.url = url
+        if is_url(url):
+            import fsspec
+
+            opts = dict(self.storage_options or {})
+            protocol = url.split("://", 1)[0]
+            if protocol == "file":
+                opts.setdefault("auto_mkdir", True)
+            try:
+                self.fs, self.root = fsspec.url_to_fs(url, **opts)
+            except (ImportError, ValueError) as e:
+                raise StoreError(url, f"cannot open this URL: {e}") from None
+            self.root = self.root.rstrip("/")
+            self.zstore = zarr.storage.FsspecStore.from_url(url, storage_options=opts, read_only=self.read_only)
+        else:
+            self.root = str(Path(url).absolute())
+            if self.read_only and not Path(self.root).is_dir():
+                raise StoreError(url, "no such store (not a directory)")
+            self.zstore = zarr.storage.LocalStore(self.root, read_only=self.read_only)
+
+    # which processes can see it
+    @property
+    def local(self) -> bool:
+        return self.fs is None
+
+    @property
+    def protocol(self) -> str:
+        if self.fs is None:
+            return "local"
+        p = self.fs.protocol
+        return p[0] if isinstance(p, (tuple, list)) else str(p)
+
+    @property
+    def shared(self) -> bool:
+        """Whether another process on this machine sees the same store (memory:// does not)."""
+        return self.protocol != "memory"
+
+    def picklable(self) -> tuple:
+        return (self.url, self.storage_options)
+
+    # raw files
+    def _path(self, key: str) -> str:
+        return f"{self.root}/{key}" if key else self.root
+
+    def read_bytes(self, key: str) -> bytes | None:
+        p = self._path(key)
+        try:
+            if self.fs is None:
+                with open(p, "rb") as f:
+                    return f.read()
+            return self.fs.cat_file(p)
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            return None
+
+    def read_many(self, keys: list[str]) -> dict[str, bytes | None]:
+        if self.fs is None or not keys:
+            return {k: self.read_bytes(k) for k in keys}
+        paths = [self._path(k) for k in keys]
+        got = self.fs.cat(paths, on_error="omit")
+        out = {}
+        for k, p in zip(keys, paths):
+            v = got.get(p)
+            if v is None:  # some filesystems key results without the protocol or a leading slash
+                v = got.get(p.lstrip("/"))
+            out[k] = v if isinstance(v, (bytes, bytearray)) else None
+        return out
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        """Write a raw file atomically: temp then rename (local), temp then move (fsspec),
+        plain write (memory://, whose writes are atomic already)."""
+        p = self._path(key)
+        tmp = f"{p}.tmp-{uuid.uuid4().hex[:12]}"
+        if self.fs is None:
+            Path(p).parent.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, p)
+        elif self.protocol == "memory":
+            self.fs.pipe_file(p, data)
+        else:
+            self.fs.pipe_file(tmp, data)
+            self.fs.mv(tmp, p)
+
+    def exists(self, key: str) -> bool:
+        p = self._path(key)
+        return os.path.exists(p) if self.fs is None else bool(self.fs.exists(p))
+
+    def delete(self, key: str) -> None:
+        p = self._path(key)
+        with contextlib.suppress(FileNotFoundError):
+            if self.fs is None:
+                if os.path.isdir(p):
+                    shutil.rmtree(p)
+                elif os.path.exists(p):
+                    os.remove(p)
+            elif self.fs.exists(p):
+                self.fs.rm(p, recursive=True)
+
+    def list_dir(self, key: str) -> list[str]:
+        p = self._path(key)
+        try:
+            if self.fs is None:
+                return sorted(os.listdir(p))
+            return sorted(e.rstrip("/").rsplit("/", 1)[-1] for e in self.fs.ls(p, detail=False))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def is_empty(self) -> bool:
+        return not [n for n in self.list_dir("") if n != LOCK]
+
+    def size_bytes(self, key: str = "") -> int | None:
+        """Bytes stored under `key` (None if the filesystem cannot say)."""
+        p = self._path(key)
+        if self.fs is not None:
+            try:
+                return int(self.fs.du(p))
+            except Exception:
+                return None
+        total = 0
+        for dirpath, _, files in os.walk(p):
+            for f in files:
+                with contextlib.suppress(OSError):
+                    total += os.path.getsize(os.path.join(dirpath, f))
+        return total
+
+    # zarr
+    def group(self, path: str = "", mode: str = "r"):
+        import zarr
+
+        with _warnings_off():
+            return zarr.open_group(self.zstore, path=path, mode=mode, zarr_format=3, use_consolidated=False)
+
+
+_LOCATIONS: dict[tuple, Location] = {}
+
+
+def location(url: str, storage_options: dict | None = None, read_only: bool = False) -> Location:
+    """A Location, cached per process (keeps zarr's store object and handles open)."""
+    key = (os.fspath(url), json.dumps(storage_options or {}, sort_keys=True), read_only)
+    loc = _LOCATIONS.get(key)
+    if loc is None:
+        loc = _LOCATIONS[key] = Location(os.fspath(url), storage_options, read_only)
+    return loc

@@ -1,0 +1,137 @@
+"""What is written for one session: its arrays and attributes, computed from a source
+session and its tendon result."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.store.common import EMG_NAMES, SESSION_FORMAT, array_sha256, e2t_version, jsonable, utcnow
+from e2t.store.layout import DEFAULT_LAYOUT, regular_time, time_layout
+
+DEFAULT_KEEP_BITS = 16
+"""Mantissa bits kept in the float32 tendon outputs (23 = all of float32)."""
+
+
+def round_mantissa(x: np.ndarray, keep_bits: int) -> np.ndarray:
+    """float32 copy of x with the mantissa rounded (to nearest, ties to even) to
+    `keep_bits` bits; relative error at most 2**-(keep_bits+1). NaN and inf kept."""
+    y = np.array(x, dtype=np.float32, copy=True, order="C")
+    if keep_bits >= 23:
+        return y
+    if keep_bits < 1:
+        raise ValueError("keep_bits must be in 1..23")
+    drop = np.uint32(23 - keep_bits)
+    b = y.view(np.uint32)
+    finite = np.isfinite(y)
+    half = np.uint32((1 << (23 - keep_bits - 1)) - 1)
+    mask = np.uint32((0xFFFFFFFF >> int(drop)) << int(drop))
+    r = (b + half + ((b >> drop) & np.uint32(1))) & mask
+    b[finite] = r[finite]
+    return y
+
+
+@dataclass
+class SessionPayload:
+    """Everything written for one session: arrays by path inside the session group, and
+    the e2t attributes of the session and tendon groups."""
+
+    name: str
+    arrays: dict[str, np.ndarray]
+    attrs: dict
+    tendon_attrs: dict
+    layout: str = DEFAULT_LAYOUT
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.arrays.values())
+
+
+def session_payload(session, result, *, row: dict, source: dict, params: dict, phash: str, keep_bits: int = DEFAULT_KEEP_BITS, layout: str = DEFAULT_LAYOUT) -> SessionPayload:
+    """Arrays and attributes of one converted session (`session`: an e2t.Session;
+    `result`: its e2t.tendon.TendonResult)."""
+    from e2t.tendon import QP_STATUS
+
+    name = session.meta.filename
+    time = np.asarray(session.time, dtype=np.float64)
+    factor = int(result.report.get("model", {}).get("factor", 4))
+    t_layout = time_layout(time)
+    n = len(result.time)
+    if n != -(-len(time) // factor):
+        raise ValueError(f"the tendon result has {n} frames for {len(time)} samples (expected ceil(T/{factor}))")
+    for k, w in (("ctrl", None), ("act", None), ("joint_angles", len(JOINT_NAMES)), ("valid", 0), ("status", 0)):
+        shape = np.shape(getattr(result, k))
+        if shape[0] != n or (w == 0 and len(shape) != 1) or (w and shape[1:] != (w,)):
+            raise ValueError(f"the tendon result's {k} has shape {shape} for {n} frames")
+    arrays: dict[str, np.ndarray] = {
+        "emg": np.ascontiguousarray(session.emg, dtype=np.float32),
+        "joint_angles": np.ascontiguousarray(session.joint_angles, dtype=np.float32),
+        "ik_valid": np.ascontiguousarray(session.ik_valid, dtype=bool),
+    }
+    if t_layout["storage"] == "array":
+        arrays["time"] = time
+    valid = np.asarray(result.valid, dtype=bool)
+    for k in ("ctrl", "act", "joint_angles"):
+        y = round_mantissa(getattr(result, k), keep_bits)
+        y[~valid] = np.nan  # the contract: NaN outside valid frames, nowhere else
+        arrays[f"tendon/{k}"] = y
+    arrays["tendon/status"] = np.ascontiguousarray(result.status, dtype=np.uint8)
+    arrays["tendon/valid"] = valid
+    if getattr(result, "tracking_error", None) is not None:  # the worst joint's departure per frame (deg)
+        te = np.asarray(result.tracking_error, dtype=np.float32).copy()
+        te[~valid] = np.nan
+        arrays["tendon/tracking_error"] = te
+    from e2t.simulate import keyframe_arrays, keyframe_attrs
+
+    keyframes = keyframe_arrays(result)  # exact start states for simulations (e2t.simulate)
+    arrays.update(keyframes)
+    tendon_rate = SAMPLE_RATE / factor
+    if t_layout["storage"] == "regular" and np.array_equal(np.asarray(result.time, dtype=np.float64), regular_time({"start": t_layout["start"], "rate_hz": tendon_rate}, 0, n)):
+        tt_layout = {"storage": "regular", "start": t_layout["start"], "rate_hz": tendon_rate, "formula": "time[k] = start + k / rate_hz (float64)"}
+    else:
+        tt_layout = {"storage": "array", "rate_hz": tendon_rate, "array": "time"}
+        arrays["tendon/time"] = np.ascontiguousarray(result.time, dtype=np.float64)
+    muscles = list(getattr(result, "muscle_names", ()) or ())
+    arrays_doc = {k: {"shape": list(v.shape), "dtype": str(v.dtype), "sha256": array_sha256(v)} for k, v in arrays.items()}
+    report = jsonable(result.report)
+    attrs = {
+        "format": SESSION_FORMAT,
+        "complete": True,
+        "filename": name,
+        "samples": int(len(time)),
+        "frames": int(n),
+        "rate_hz": SAMPLE_RATE,
+        "time": t_layout,
+        "source": jsonable(source),
+        "params": jsonable(params),
+        "params_hash": phash,
+        "keep_bits": int(keep_bits),
+        "layout": layout,
+        "arrays": arrays_doc,
+        "channels": list(EMG_NAMES),
+        "joints": list(JOINT_NAMES),
+        "muscles": muscles,
+        "warnings": list(session.meta.warnings),
+        "e2t_version": e2t_version(),
+        "converted_at": utcnow(),
+        "row": jsonable(row),
+    }
+    tendon_attrs = {
+        "rate_hz": tendon_rate,
+        "factor": factor,
+        "frames": int(n),
+        "time": tt_layout,
+        "frame_to_sample": f"frame k is at source sample {factor}*k",
+        "muscles": muscles,
+        "joints": list(JOINT_NAMES),
+        "status_codes": list(QP_STATUS),
+        "keep_bits": int(keep_bits),
+        "nan_outside_valid": True,
+        "report": report,
+        "runs": jsonable(result.runs),
+    }
+    if keyframes:
+        tendon_attrs["keyframes"] = keyframe_attrs()
+    return SessionPayload(name=name, arrays=arrays, attrs=attrs, tendon_attrs=tendon_attrs, layout=layout)

@@ -1,0 +1,257 @@
+"""Reading: an opened store (manifest in memory) and its sessions (arrays lazy)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import polars as pl
+
+from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
+from e2t.store.layout import regular_time
+from e2t.store.location import Location
+from e2t.store.manifest import read_manifest
+from e2t.store.markers import parse_marker, read_root_attrs, session_key
+
+
+class TendonArrays:
+    """The 500 Hz arrays of a stored session (zarr arrays: slicing reads only the chunks
+    it needs)."""
+
+    def __init__(self, group, attrs: dict):
+        self._g = group
+        self.attrs = attrs
+        self.ctrl = group["ctrl"]
+        self.act = group["act"]
+        self.joint_angles = group["joint_angles"]
+        self.status = group["status"]
+        self.valid = group["valid"]
+        self._time = group["time"] if attrs["time"]["storage"] == "array" else None
+        try:  # stores made before it existed have no per-frame tracking error
+            self.tracking_error = group["tracking_error"]
+        except KeyError:
+            self.tracking_error = None
+
+    @property
+    def frames(self) -> int:
+        return int(self.ctrl.shape[0])
+
+    @property
+    def rate(self) -> float:
+        return float(self.attrs["rate_hz"])
+
+    @property
+    def factor(self) -> int:
+        return int(self.attrs["factor"])
+
+    @property
+    def muscle_names(self) -> tuple[str, ...]:
+        return tuple(self.attrs["muscles"])
+
+    def time(self, k0: int = 0, k1: int | None = None) -> np.ndarray:
+        k1 = self.frames if k1 is None else min(k1, self.frames)
+        if self._time is not None:
+            return np.asarray(self._time[k0:k1])
+        return regular_time(self.attrs["time"], k0, k1)
+
+
+class StoredSession:
+    """One session of a store: metadata in memory, arrays lazy (zarr arrays; a slice
+    reads only the chunks it touches)."""
+
+    def __init__(self, store: Store, name: str, row: dict, group, attrs: dict):
+        self.store = store
+        self.name = name
+        self.row = row
+        self.attrs = attrs
+        self._g = group
+        self.emg = group["emg"]
+        self.joint_angles = group["joint_angles"]
+        self.ik_valid = group["ik_valid"]
+        self._time = group["time"] if attrs["time"]["storage"] == "array" else None
+        tg = group["tendon"]
+        self.tendon = TendonArrays(tg, tg.attrs["e2t"])
+        self._time_cache: np.ndarray | None = None
+
+    # metadata
+    @property
+    def meta(self) -> dict:
+        return self.row
+
+    @property
+    def report(self) -> dict:
+        """The fidelity report of the tendon computation (e2t.tendon's, as JSON)."""
+        return self.tendon.attrs.get("report") or {}
+
+    @property
+    def params(self) -> dict:
+        """Every conversion parameter (the tendon method's and ``keep_bits``)."""
+        return self.attrs.get("params") or {}
+
+    @property
+    def runs(self) -> list[dict]:
+        """The simulated runs: first frame, frame count, initial qpos/qvel/act."""
+        return self.tendon.attrs.get("runs") or []
+
+    def simulate(self, ctrl, start_frame: int = 0, *, threads: int | None = None) -> np.ndarray:
+        """MyoHand driven by `ctrl` ((n, 39) in [0, 1], 500 Hz) from the recorded state at
+        model frame `start_frame`: the (n, 20) emg2pose angles (radians) of frames
+        start_frame.. (NaN past the end of its valid run). See `e2t.simulate`."""
+        from e2t.simulate import simulate_session
+
+        return simulate_session(self, ctrl, int(start_frame), threads=threads)
+
+    def start_state(self, frame: int) -> dict[str, np.ndarray]:
+        """The recorded MyoHand state (qpos, qvel, act) at model frame `frame`."""
+        from e2t.simulate import start_state
+
+        return start_state(self, frame)
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        return tuple(self.attrs.get("channels", EMG_NAMES))
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(self.attrs.get("joints", JOINT_NAMES))
+
+    @property
+    def samples(self) -> int:
+        return int(self.emg.shape[0])
+
+    def __len__(self) -> int:
+        return self.samples
+
+    @property
+    def duration(self) -> float:
+        return self.samples / SAMPLE_RATE
+
+    def __repr__(self) -> str:
+        r = self.row
+        return f"StoredSession({self.name!r}, user={r.get('user')!r}, stage={r.get('stage')!r}, split={r.get('split')!r}, samples={self.samples}, frames={self.tendon.frames})"
+
+    # time
+    def time(self, i0: int = 0, i1: int | None = None) -> np.ndarray:
+        """Unix seconds of source samples i0..i1."""
+        i1 = self.samples if i1 is None else min(i1, self.samples)
+        if self._time is None:
+            return regular_time(self.attrs["time"], i0, i1)
+        if self._time_cache is not None:
+            return self._time_cache[i0:i1]
+        return np.asarray(self._time[i0:i1])
+
+    def index(self, seconds: float) -> int:
+        """First sample whose time is >= time[0] + seconds."""
+        if self.samples == 0:
+            return 0
+        if self._time is None:
+            return int(min(self.samples, max(0, math.ceil(seconds * self.attrs["time"]["rate_hz"] - 1e-9))))
+        if self._time_cache is None:
+            self._time_cache = np.asarray(self._time[:])
+        t = self._time_cache
+        return int(np.searchsorted(t, t[0] + seconds, side="left"))
+
+    def read(self, start: float | None = None, end: float | None = None) -> dict[str, np.ndarray]:
+        """A time range ``start <= t - t0 < end`` (seconds from the first sample) of every
+        array; only the chunks that cover it are read. Tendon arrays (``tendon_*``) cover
+        the model frames whose source sample lies in the range."""
+        i0 = 0 if start is None else self.index(start)
+        i1 = self.samples if end is None else max(i0, self.index(end))
+        f = self.tendon.factor
+        k0, k1 = -(-i0 // f), min(self.tendon.frames, -(-i1 // f))
+        k1 = max(k0, k1)
+        out = {
+            "time": self.time(i0, i1),
+            "emg": np.asarray(self.emg[i0:i1]),
+            "joint_angles": np.asarray(self.joint_angles[i0:i1]),
+            "ik_valid": np.asarray(self.ik_valid[i0:i1]),
+            "tendon_time": self.tendon.time(k0, k1),
+            "tendon_ctrl": np.asarray(self.tendon.ctrl[k0:k1]),
+            "tendon_act": np.asarray(self.tendon.act[k0:k1]),
+            "tendon_joint_angles": np.asarray(self.tendon.joint_angles[k0:k1]),
+            "tendon_status": np.asarray(self.tendon.status[k0:k1]),
+            "tendon_valid": np.asarray(self.tendon.valid[k0:k1]),
+        }
+        out["offset"] = np.int64(i0)
+        out["tendon_offset"] = np.int64(k0)
+        return out
+
+
+class Store:
+    """An e2t store, opened: the manifest in memory, sessions opened on demand."""
+
+    def __init__(self, loc: Location, attrs: dict, manifest: pl.DataFrame):
+        self.loc = loc
+        self.attrs = attrs
+        self.manifest = manifest
+        self._sessions: dict[str, StoredSession] = {}
+        self._groups = None
+
+    @property
+    def url(self) -> str:
+        return self.loc.url
+
+    def __repr__(self) -> str:
+        counts = dict(self.manifest.group_by("status").len().iter_rows()) if self.manifest.height else {}
+        return f"Store({self.url!r}, sessions={self.manifest.height}, {counts})"
+
+    def __len__(self) -> int:
+        return self.manifest.height
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._ok_names()
+
+    def _ok_names(self) -> set[str]:
+        return set(self.manifest.filter(pl.col("status") == "ok")["filename"].to_list())
+
+    def select(self, split: str | None = None, generalization: str | None = None, *, status: str | None = "ok", where: pl.Expr | None = None) -> pl.DataFrame:
+        """Manifest rows of a split / generalization group (``ok`` rows by default)."""
+        from e2t.source import split_filter
+
+        df = self.manifest.filter(split_filter(split, generalization))
+        if status is not None:
+            df = df.filter(pl.col("status") == status)
+        return df.filter(where) if where is not None else df
+
+    def sessions(self, split: str | None = None, generalization: str | None = None, *, where: pl.Expr | None = None) -> list[str]:
+        """Names (file stems) of the converted sessions of a split / generalization group."""
+        return self.select(split, generalization, where=where)["filename"].to_list()
+
+    def session(self, name: str) -> StoredSession:
+        """A converted session, its arrays lazy. Raises StoreError if it is not ``ok`` in
+        the manifest or its group is not complete and in agreement with the manifest."""
+        s = self._sessions.get(name)
+        if s is not None:
+            return s
+        rows = self.manifest.filter(pl.col("filename") == name)
+        if rows.height == 0:
+            raise StoreError(self.url, f"no session {name!r} in the manifest")
+        row = rows.row(0, named=True)
+        if row["status"] != "ok":
+            raise StoreError(self.url, f"session {name!r} is {row['status']}" + (f": {row['error']}" if row.get("error") else ""))
+        marker = parse_marker(self.loc.read_bytes(f"{session_key(name)}/zarr.json"))
+        if marker is None:
+            raise StoreError(self.url, f"session {name!r}: its group is missing or incomplete (interrupted conversion?); run e2t convert again")
+        if marker.get("params_hash") != row.get("params_hash") or (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
+            raise StoreError(self.url, f"session {name!r}: its group does not match the manifest (source checksum or parameters differ)")
+        with _warnings_off():
+            g = self.loc.group(session_key(name), mode="r")
+        s = StoredSession(self, name, row, g, marker)
+        self._sessions[name] = s
+        return s
+
+    def __iter__(self):
+        return iter(self.sessions())
+
+
+def open_store(url: str | os.PathLike, *, storage_options: dict | None = None) -> Store:
+    """Open an e2t store (a local path or an fsspec URL) for reading. Reads only the root
+    metadata and the manifest; sessions open on demand with `Store.session`."""
+    url = os.fspath(url)
+    loc = Location(url, storage_options, read_only=True)
+    attrs = read_root_attrs(loc)
+    if attrs is None:
+        raise StoreError(url, "not an e2t store (no zarr.json with e2t attributes at its root)")
+    return Store(loc, attrs, read_manifest(loc))
