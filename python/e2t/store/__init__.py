@@ -58,6 +58,7 @@ from e2t.store.location import (
 )
 from e2t.store.layout import (
     CHUNK_SAMPLES,
+    CHUNK_CRC32C,
     CHUNK_FRAMES,
     BLOSC_LEVEL,
     BLOSC_BLOCK,
@@ -141,6 +142,7 @@ __all__ = [
     "Location",
     "location",
     "CHUNK_SAMPLES",
+    "CHUNK_CRC32C",
     "CHUNK_FRAMES",
     "BLOSC_LEVEL",
     "BLOSC_BLOCK",

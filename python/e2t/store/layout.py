@@ -42,9 +42,17 @@ def regular_time(layout: dict, i0: int, i1: int) -> np.ndarray:
     return layout["start"] + np.arange(i0, i1, dtype=np.float64) / layout["rate_hz"]
 
 
+CHUNK_CRC32C = True
+"""Every inner chunk ends its codec chain with Zarr v3's ``crc32c`` codec (4 bytes: the
+CRC32C of the encoded chunk, checked by zarr-python and e2t's loader on every read). The
+shard index keeps its own ``crc32c`` index codec (the sharding default). False writes
+the earlier chains (for benchmarks and tests of old stores)."""
+
+
 def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
-    """Chunks, shard and codecs of one array (the measured choice: docs/store.md)."""
-    from zarr.codecs import BloscCodec, TransposeCodec, ZstdCodec
+    """Chunks, shard and codecs of one array (the measured choice: docs/store.md). The
+    inner chain is [transpose?, bytes, compressor?, crc32c] (`CHUNK_CRC32C`)."""
+    from zarr.codecs import BloscCodec, Crc32cCodec, TransposeCodec, ZstdCodec
 
     rows = x.shape[0]
     if x.dtype == np.float32 and x.ndim == 2:
@@ -67,6 +75,8 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
         target = CHUNK_SAMPLES * 16 if not path.startswith("tendon/") else CHUNK_FRAMES * 16
         filters = []
         compressors = [ZstdCodec(level=3)]
+    if CHUNK_CRC32C:
+        compressors = [*(compressors or []), Crc32cCodec()]
     chunk = max(1, min(target, rows))
     if layout == "fast" and path in FAST_ARRAYS and FAST_CODEC is None and rows > chunk:
         chunk = -(-rows // -(-rows // chunk))  # uncompressed: equal chunks, the last one barely padded
