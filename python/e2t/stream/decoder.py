@@ -145,6 +145,85 @@ def _no_stream(model) -> str:
 # samples of any chunk length -> frames
 
 
+class TorchRunner:
+    """Runs a step module in torch: `(x (stride, channels) float32, state) -> (frame
+    (features,), state)`."""
+
+    def __init__(self, step: nn.Module):
+        self.step = step
+
+    def initial_state(self):
+        return self.step.initial_state()
+
+    def __call__(self, x: np.ndarray, state):
+        y, *state = self.step(torch.from_numpy(np.ascontiguousarray(x.T))[None], *state)
+        return y[0, :, -1].numpy(), state
+
+
+def _layer_norm(norm: nn.LayerNorm, h: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+class FastTdsRunner:
+    """A `TdsStep` computed time-major with each convolution as one matrix product over
+    its unfolded input (5-10x fewer microseconds than torch's convolutions on the few
+    frames of a step, on one core); the same numbers as the step to float rounding."""
+
+    def __init__(self, step: TdsStep):
+        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, _Pointwise
+
+        self.step = step
+        self.ops = []
+        for layer, spec in zip(step.layers, step.specs):
+            if isinstance(layer, ConvBlock):
+                w = layer.conv.weight.detach()
+                self.ops.append(("conv", spec, w.reshape(w.shape[0], -1).contiguous(), layer.conv.bias.detach(), layer.norm))
+            elif isinstance(layer, TdsConvBlock):
+                w = layer.conv.weight.detach()  # (ch, ch, 1, k)
+                self.ops.append(("tds", spec, w.reshape(w.shape[0], -1).contiguous(), layer.conv.bias.detach(), layer))
+            elif isinstance(layer, TdsFcBlock):
+                self.ops.append(("fc", None, layer, None, None))
+            elif isinstance(layer, _Pointwise):
+                self.ops.append(("linear", None, layer.linear.weight.detach(), layer.linear.bias.detach(), None))
+            else:
+                raise StreamError(f"a TDS layer the streaming decoder does not know: {type(layer).__name__}")
+        head = step.head
+        self.head = None if head is None else (head.weight.detach()[:, :, 0].contiguous(), head.bias.detach())
+
+    def initial_state(self):
+        return [torch.zeros(s[2], s[1]) for s in self.step.state_shapes]
+
+    def __call__(self, x: np.ndarray, state):
+        from torch.nn import functional as F
+
+        h = torch.from_numpy(x)  # (stride, channels)
+        new, i = [], 0
+        for kind, spec, w, b, mod in self.ops:
+            if kind == "fc":
+                h = w.norm(h + w.fc2(F.relu(w.fc1(h))))
+                continue
+            if kind == "linear":
+                h = F.linear(h, w, b)
+                continue
+            k, s = spec
+            buf = torch.cat([state[i], h], dim=0)
+            new.append(buf[buf.shape[0] - (k - s) :])
+            i += 1
+            if kind == "conv":
+                u = buf.unfold(0, k, s)  # (n, C, k)
+                h = _layer_norm(mod, F.relu(F.linear(u.reshape(u.shape[0], -1), w, b)))
+            else:
+                ch, width = mod.channels, mod.width
+                u = buf.reshape(buf.shape[0], ch, width).unfold(0, k, 1)  # (n, ch, width, k)
+                n = u.shape[0]
+                y = F.linear(u.permute(0, 2, 1, 3).reshape(n * width, ch * k), w, b)  # (n * width, ch)
+                y = F.relu(y).reshape(n, width, ch).transpose(1, 2).reshape(n, ch * width)
+                h = _layer_norm(mod.norm, y + buf[buf.shape[0] - n :])
+        if self.head is not None:
+            h = F.linear(h, *self.head)
+        return h[-1].numpy(), new
+
+
 class FrameStream:
     """Feeds a step samples of any chunk length. Frame k stands for input sample
     `left_context + k * stride` (its last one), as the offline network's frame k does;
@@ -153,14 +232,16 @@ class FrameStream:
 
     def __init__(self, step: nn.Module, runner=None):
         self.step = step
-        self.runner = runner  # callable(x, state) -> (frame, state); default: the torch step
+        if runner is None:
+            runner = FastTdsRunner(step) if isinstance(step, TdsStep) else TorchRunner(step)
+        self.runner = runner  # (x (stride, channels), state) -> (frame, state)
         self.left, self.stride, self.channels = int(step.left_context), int(step.stride), int(step.in_channels)
         self.reset()
 
     def reset(self) -> None:
-        self.state = self.step.initial_state() if self.runner is None else self.runner.initial_state()
+        self.state = self.runner.initial_state()
         e0 = self.left % self.stride
-        self.pending = np.zeros((self.channels, self.stride - 1 - e0), dtype=np.float32)
+        self.pending = np.zeros((self.stride - 1 - e0, self.channels), dtype=np.float32)
         self.next_end = e0  # the sample index the next step ends at
         self.frames = 0  # kept frames so far
 
@@ -169,24 +250,18 @@ class FrameStream:
         x = np.asarray(x, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.channels:
             raise StreamError(f"a chunk must be (samples, {self.channels}); got {x.shape}")
-        buf = np.concatenate([self.pending, x.T], axis=1) if self.pending.shape[1] else np.ascontiguousarray(x.T)
-        n = buf.shape[1] // self.stride
+        buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
+        n = buf.shape[0] // self.stride
         outs, ks = [], []
         with torch.inference_mode():
             for i in range(n):
-                chunk = torch.from_numpy(buf[None, :, i * self.stride : (i + 1) * self.stride])
-                if self.runner is None:
-                    y, *self.state = self.step(chunk, *self.state)
-                    y = y[0, :, -1].numpy()
-                else:
-                    y, self.state = self.runner(chunk.numpy(), self.state)
-                    y = y[0, :, -1]
+                y, self.state = self.runner(buf[i * self.stride : (i + 1) * self.stride], self.state)
                 if self.next_end >= self.left:
                     outs.append(y)
                     ks.append(self.frames)
                     self.frames += 1
                 self.next_end += self.stride
-        self.pending = buf[:, n * self.stride :]
+        self.pending = np.array(buf[n * self.stride :], dtype=np.float32)
         if not outs:
             return np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
         return np.stack(outs).astype(np.float32, copy=False), np.asarray(ks, np.int64)
@@ -418,11 +493,13 @@ class Decoder:
         self.step = frame_step(model)
         runner = None
         if backend == "onnx":
-            from e2t.stream.export import OnnxStep
+            from e2t.stream.export import OnnxRunner
 
-            runner = OnnxStep.from_model(model, self.step, onnx_path)
+            runner = OnnxRunner.from_step(self.step, onnx_path)
+        elif backend == "torch-modules":  # the step's own modules (what is exported), not the fast path
+            runner = TorchRunner(self.step)
         elif backend != "torch":
-            raise StreamError(f"backend must be 'torch' or 'onnx', got {backend!r}")
+            raise StreamError(f"backend must be 'torch', 'torch-modules' or 'onnx', got {backend!r}")
         self.frames = FrameStream(self.step, runner)
         self.left = int(model.left_context)
         if isinstance(model, StatefulPose):
