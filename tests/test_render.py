@@ -236,3 +236,40 @@ def test_cli_render_errors(store_path, stored, tmp_path, capsys, extra, words):
     rc = cli(["render", str(store_path), "nope", "-o", str(tmp_path / "x.gif")])
     err = capsys.readouterr().err
     assert rc == 2 and "no session 'nope'" in err and str(store_path) in err
+
+
+_EXIT_SCRIPT = """
+import sys
+from e2t import render
+ok, why = render.gl_available()
+if not ok:
+    print("NO-GL", why)
+    sys.exit(0)
+kept = []
+left = render.HandRenderer(32, 24)  # never closed: freed at exit
+left.draw(None)
+closed = render.HandRenderer(32, 24)
+closed.draw(None)
+closed.close()
+closed.close()  # twice is fine
+kept.append(closed)  # a closed renderer alive at exit
+ctx = render._context_class()(8, 8)  # a bare context, made current and left for __del__
+ctx.make_current()
+kept.append(ctx)
+print("DREW")
+"""
+
+
+def test_no_traceback_at_interpreter_exit():
+    """Renderers left open, closed twice, or alive at exit, and a bare context: the
+    process exits without MuJoCo's GL context `__del__` printing a traceback (its
+    OpenGL module is torn down by then)."""
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", _EXIT_SCRIPT], capture_output=True, text=True, timeout=120)
+    if p.stdout.startswith("NO-GL"):
+        pytest.skip(f"no offscreen OpenGL here (MUJOCO_GL={render.gl_backend()}): {p.stdout[6:].strip()}")
+    assert p.returncode == 0, p.stderr
+    assert "DREW" in p.stdout
+    assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr

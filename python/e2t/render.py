@@ -15,6 +15,7 @@ imported earlier in the process with another default.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import copy
 import functools
@@ -22,6 +23,7 @@ import math
 import os
 import sys
 import time as _time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -124,7 +126,44 @@ def _context_class():
         raise
     except Exception as e:  # PyOpenGL raises several kinds when the library is missing
         raise RenderError(f"MUJOCO_GL={backend}", f"cannot load the OpenGL library ({type(e).__name__}: {e}); {_install_hint(backend)}") from None
-    return GLContext
+    return _freed_once(GLContext)
+
+
+@functools.cache
+def _freed_once(base: type) -> type:
+    """MuJoCo's GL context class with a `free` that does nothing the second time and a
+    `__del__` that never raises. MuJoCo's own `__del__` frees again, also after an
+    explicit `free`, and at interpreter exit, when the OpenGL module it calls is already
+    torn down, that prints a traceback ('NoneType' object has no attribute
+    'OSMesaDestroyContext'); e2t frees its contexts itself (`_Offscreen.close`, at exit
+    `_close_all`)."""
+
+    class Context(base):  # type: ignore[misc, valid-type]
+        def free(self) -> None:
+            if getattr(self, "_context", None) is None:  # freed already, or never made
+                return
+            super().free()
+
+        def __del__(self) -> None:
+            try:  # plain try: at interpreter exit even contextlib may be gone
+                self.free()
+            except Exception:  # nothing to report to; the process frees it
+                pass
+
+    Context.__name__ = Context.__qualname__ = f"{base.__module__}.{base.__name__} (freed once)"
+    return Context
+
+
+_OPEN: weakref.WeakSet = weakref.WeakSet()  # render targets not closed yet
+
+
+@atexit.register
+def _close_all() -> None:
+    """Close the render targets still open at interpreter exit, while the GL modules
+    are still there."""
+    for off in list(_OPEN):
+        with contextlib.suppress(Exception):
+            off.close()
 
 
 _AVAILABLE: tuple[bool, str] | None = None
@@ -161,6 +200,7 @@ class _Offscreen:
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
         self.rect = mujoco.MjrRect(0, 0, width, height)
         self.rgb = np.empty((height, width, 3), dtype=np.uint8)
+        _OPEN.add(self)
 
     def render(self, scene) -> np.ndarray:
         self.gl.make_current()
@@ -169,6 +209,8 @@ class _Offscreen:
         return np.flipud(self.rgb).copy()  # GL's rows go bottom-up
 
     def close(self) -> None:
+        """Free the mjrContext, then the GL context (idempotent; also done at exit)."""
+        _OPEN.discard(self)
         if getattr(self, "con", None) is not None:
             self.gl.make_current()
             self.con.free()
