@@ -297,6 +297,7 @@ class _FrameOutputs:
 
     def __init__(self, left: int, stride: int, every: int, mode: str, bounded: bool):
         self.left, self.S, self.E, self.mode, self.bounded = left, stride, every, mode, bounded
+        self.first = -(-left // every) * every  # output samples are the multiples of `every` from the left context on
         self.reset()
 
     def reset(self):
@@ -313,7 +314,7 @@ class _FrameOutputs:
     def take(self, samples_seen: int) -> tuple[list[int], list[np.ndarray]]:
         idx, vals = [], []
         while True:
-            o = self.left + self.j * self.E
+            o = self.first + self.j * self.E
             rel = o - self.left
             k, r = divmod(rel, self.S)
             if self.mode == "hold":
@@ -332,7 +333,7 @@ class _FrameOutputs:
             idx.append(o)
             vals.append(_sigmoid(v) if self.bounded else v)
             self.j += 1
-        keep = (self.j * self.E) // self.S  # the first frame a later output needs
+        keep = (self.first + self.j * self.E - self.left) // self.S  # the first frame a later output needs
         if keep > self.k0:
             del self.frames[: keep - self.k0]
             self.k0 = keep
@@ -360,6 +361,7 @@ class _Rollout:
         if abs(R - round(R)) > 1e-9:
             raise StreamError(f"a rollout every {R} samples: the streaming decoder needs a whole number")
         self.R = int(round(R))
+        self.first = -(-self.left // every) * every
         self.position_steps = round(cfg.num_position_steps * cfg.rollout_hz / cfg.sample_hz)
         if cfg.provide_initial_pose and initial is None:
             raise StreamError("this model starts from the true pose at its first output sample: pass initial_pose")
@@ -415,7 +417,7 @@ class _Rollout:
                 self.i += 1
         idx, vals = [], []
         while True:
-            o = self.left + self.j * self.E
+            o = self.first + self.j * self.E
             i, r = divmod(o - self.left, self.R)
             if self.mode == "hold":
                 if o >= samples_seen or i >= self.i:
@@ -429,7 +431,7 @@ class _Rollout:
             vals.append(v)
             self.j += 1
         # forget what no later output needs
-        lo_step = (self.left + self.j * self.E - self.left) // self.R
+        lo_step = (self.first + self.j * self.E - self.left) // self.R
         for d in [s for s in self.states if s < lo_step - 1]:
             del self.states[d]
         lo_frame = (self.i * self.R) // self.S
@@ -536,6 +538,15 @@ class Decoder:
 
     # -- properties
     @property
+    def first(self) -> int:
+        """The first output's sample number: the first multiple of 2000 / output_hz at
+        or after the left context (outputs fall on the same samples as the store's
+        500 Hz frames)."""
+        if self.inner is not None:
+            return self.inner.left + self.outer.first
+        return self.out.first
+
+    @property
     def stride(self) -> int:
         return self.outer.stride if self.inner is not None else int(self.step.stride)
 
@@ -550,7 +561,7 @@ class Decoder:
     def lookahead(self) -> int:
         """The most samples an output waits for after its own sample (0 in hold mode)."""
         period = math.lcm(self.every, 4000)
-        first = self.left
+        first = self.first
         return max(self.needed(first + j * self.every) - (first + j * self.every) for j in range(period // self.every + 1))
 
     # -- streaming
@@ -596,7 +607,7 @@ class Decoder:
         idx, vals = self.out.take(self.samples)
         idx_a = np.asarray(idx, np.int64)
         t = self._times[idx_a - self._times_from] if len(idx_a) else np.zeros(0)
-        keep_from = self.left + self.out.j * self.every  # the next output's sample
+        keep_from = self.out.first + self.out.j * self.every  # the next output's sample
         drop = min(max(0, keep_from - self._times_from), len(self._times))
         self._times, self._times_from = self._times[drop:], self._times_from + drop
         v = np.stack(vals).astype(np.float32) if vals else np.zeros((0, self.out_channels), np.float32)
@@ -647,7 +658,7 @@ def offline_outputs(model, x, every: int = 4, initial_pose=None) -> tuple[np.nda
             raise StreamError(f"{x.shape[0]} samples: the offline outputs need at least left context + 1 + stride = {left + 1 + S}")
         L = left + S * m + 1
         y = model(torch.from_numpy(np.ascontiguousarray(x[:L].T))[None])[0].numpy().T  # (S*m + 1, out)
-    j = np.arange(0, y.shape[0], every)
+    j = np.arange(-(-left // every) * every, L, every) - left
     return left + j, y[j]
 
 
@@ -693,7 +704,7 @@ def _offline_rollout(model, x, every, initial_pose):
     y = torch.stack(preds, dim=-1)[None]  # (1, out, steps): step i at sample i*R
     n = (steps - 1) * R + 1
     y = torch.nn.functional.interpolate(y, size=n, mode="linear", align_corners=True)[0].numpy().T
-    j = np.arange(0, n, every)
+    j = np.arange(-(-left // every) * every, left + n, every) - left
     return left + j, y[j]
 
 
