@@ -15,8 +15,9 @@ pytest.importorskip("scipy")
 
 from e2t import benchmark, train  # noqa: E402
 from e2t.convert import convert  # noqa: E402
+from e2t.store import open_store  # noqa: E402
 
-NETS = ("sensingdynamics-small", "neuropose-small", "tds-small", "vemg2pose-small")
+NETS = ("sensingdynamics-small", "neuropose-small", "tds-small", "vemg2pose-regression-small")
 
 
 @pytest.fixture(scope="module")
@@ -34,33 +35,66 @@ def test_tables_bold_the_best_and_test_against_it():
     users = [f"u{i}" for i in range(6)]
     rng = np.random.default_rng(0)
     base = rng.uniform(10, 12, 6)
+    mean_row = base + 5.0
     cells = {}
     for g in benchmark.GROUPS:
         for s in benchmark.SETTINGS:
             cells[(s, "tds", g)] = _users(dict(zip(users, base)))
             cells[(s, "neuropose", g)] = _users(dict(zip(users, base + rng.uniform(0.5, 1.0, 6))))  # worse for every user
-            cells[(s, "vemg2pose", g)] = "—"
-    df, t1, t2 = benchmark.tables(cells, ("neuropose", "tds", "vemg2pose"))
+            cells[(s, "vemg2pose-regression", g)] = "—"
+            cells[(s, benchmark.MEAN, g)] = _users(dict(zip(users, mean_row)))
+            cells[(s, benchmark.FLOOR, g)] = _users(dict(zip(users, base - 4.0))) if s in benchmark.SIM_SETTINGS else "—"
+    df, t1, t2 = benchmark.tables(cells, ("neuropose", "tds", "vemg2pose-regression"))
     row = df.filter((pl.col("table") == 1) & (pl.col("group") == "user") & (pl.col("setting") == "emg2pose") & (pl.col("network") == "neuropose"))
     # exact two-sided signed-rank p-value with all 6 differences of one sign: 2 / 2**6
     assert row["p_vs_best"][0] == pytest.approx(2 / 64) and row["best"][0] == "tds"
     assert row["mean"][0] == pytest.approx(float(np.mean(cells[("emg2pose", "neuropose", "user")]["angle_mae_deg"].to_numpy())))
     assert row["std"][0] == pytest.approx(float(np.std(cells[("emg2pose", "neuropose", "user")]["angle_mae_deg"].to_numpy())))
+    assert row["emg2pose_config"][0] == "regression_neuropose"
+    # the share of the gap from the mean row closed: to 0 outside the simulation, to the floor in it
+    tds = df.filter((pl.col("table") == 1) & (pl.col("group") == "user") & (pl.col("network") == "tds"))
+    gap = dict(zip(tds["setting"].to_list(), tds["gap_closed"].to_list()))
+    assert gap["emg2pose"] == pytest.approx(5.0 / np.mean(mean_row)) and gap["two_step_sim"] == pytest.approx(5.0 / 9.0)
     lines = t1.splitlines()
-    assert lines[0] == "| Test Set | Network | sEMG-to-Pose | Tendon-to-Pose | Two-Step | Two-Step Simulation |"
-    tds_line = next(line for line in lines if "| TDS |" in line)
-    assert tds_line.count("**") == 8 and f"**{np.mean(base):.1f} ± {np.std(base):.1f}**" in tds_line
-    assert "(p=0.031)" in next(line for line in lines if "| NeuroPose |" in line)
-    assert "User, Stage" in t1 and t2.splitlines()[0] == "| Test Set | Network | RMSE | MAE |"
+    assert lines[0] == "| Test Set | Row | " + " | ".join(benchmark.SETTINGS.values()) + " |"
+    tds_line = next(line for line in lines if "| TDS (regression_emg2pose) |" in line)
+    assert tds_line.count("**") == 10 and f"**{np.mean(base):.1f} ± {np.std(base):.1f}**" in tds_line  # best, p < 0.05 against every row
+    assert "(p=0.031)" in next(line for line in lines if "| NeuroPose (regression_neuropose) |" in line)
+    floor_line = next(line for line in lines if benchmark.REF_LABELS[benchmark.FLOOR] in line)
+    assert floor_line.count("—") == 3 and "**" not in floor_line  # the floor: in the simulation columns only, never bold
+    assert "User, Stage" in t1 and t2.splitlines()[0] == "| Test Set | Row | RMSE | MAE |"
+    # better on average but not for enough users: the best, not bold
+    few = {k: (_users(dict(zip(users[:4], v["angle_mae_deg"].to_list()[:4]))) if isinstance(v, pl.DataFrame) else v) for k, v in cells.items()}
+    df4, t4, _ = benchmark.tables(few, ("neuropose", "tds"))
+    assert "**" not in t4 and "(best)" in t4  # 4 users: the smallest two-sided p is 2 / 16 = 0.125
+    assert not df4["bold"].any()
 
 
 def test_grid_includes_the_cldm_when_present(monkeypatch):
     import e2t.models
+    from e2t.models import needs_initial_pose
 
     monkeypatch.setattr(e2t.models, "cldm_available", lambda: True)
     assert benchmark.networks(True) == (*NETS, "cldm-small") and benchmark.networks(False)[-1] == "cldm"
     monkeypatch.setattr(e2t.models, "cldm_available", lambda: False)
     assert benchmark.networks(True) == NETS
+    assert not any(needs_initial_pose(n) for n in benchmark.networks(False))  # tracking variants only on request
+
+
+def test_simulation_protocols_and_the_floor(store):
+    from e2t.sim_eval import evaluate_simulated
+
+    kw = dict(split="test", window=1000, batch_size=8, progress=False)
+    floors = [evaluate_simulated(None, store, protocol="run", reset_s=r, **kw)[1]["pooled_angle_mae_deg"] for r in (None, 0.5)]
+    _, window_floor = evaluate_simulated(None, store, **kw)
+    # the recorded controls replay the recorded run exactly, however often the state is reset
+    assert floors[0] == pytest.approx(floors[1], abs=0.02) and floors[0] < 2.0 and window_floor["pooled_angle_mae_deg"] < 2.0
+    const = benchmark.constant_predictor(np.full(39, 0.3), 16)
+    once = evaluate_simulated(const, store, protocol="run", **kw)[1]["pooled_angle_mae_deg"]
+    often = evaluate_simulated(const, store, protocol="run", reset_s=0.1, **kw)[1]["pooled_angle_mae_deg"]
+    assert often < once  # reset to the recorded state every 0.1 s, wrong controls drift less far
+    with pytest.raises(Exception, match="protocol"):
+        evaluate_simulated(None, store, protocol="sometimes", **kw)
 
 
 def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, capsys):
@@ -73,20 +107,31 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
     printed = capsys.readouterr().out
     t1, t2 = (out / "table1.md").read_text(), (out / "table2.md").read_text()
     assert t1 in printed and t2 in printed
-    for lab in ("SensingDynamics (small)", "NeuroPose (small)", "TDS (small)", "vemg2pose (small)"):
+    labels = [benchmark.label(n) for n in NETS]
+    assert labels == ["SensingDynamics (small)", "NeuroPose (small; regression_neuropose)", "TDS (small; regression_emg2pose)", "vemg2pose (small; regression_vemg2pose)"]
+    for lab in (*labels, *benchmark.REF_LABELS.values()):
         assert t1.count(f"| {lab} |") == 3  # one row per test group
-    assert t2.count("| vemg2pose (small) |") == 0 and t2.count("| TDS (small) |") == 3
-    assert t1.count(benchmark.NO_SIM) == 9 and (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert t2.count(f"| {labels[3]} |") == 0 and t2.count(f"| {labels[2]} |") == 3 and t2.count(benchmark.REF_LABELS[benchmark.FLOOR]) == 0
+    assert t1.count(benchmark.NO_SIM) == 2 * 3 * 5 and (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     df = pl.read_csv(out / "results.csv")
-    assert df.filter(pl.col("table") == 1).height == 3 * 4 * 4 and df.filter(pl.col("table") == 2).height == 3 * 2 * 3
+    assert df.filter(pl.col("table") == 1).height == 3 * 5 * 6 and df.filter(pl.col("table") == 2).height == 3 * 2 * 4
+    # the mean row: the training split's per-channel mean, scored as a model
+    mean_pose = benchmark.training_mean(store, "joint_angles")
+    st = open_store(store)
+    direct = [np.asarray(st.session(n).joint_angles[:], dtype=np.float64)[np.asarray(st.session(n).ik_valid[:])] for n in st.sessions(split="train")]
+    np.testing.assert_allclose(mean_pose, np.concatenate(direct).mean(axis=0), rtol=1e-9)
+    _, sm = train.evaluate(benchmark.constant_predictor(mean_pose, 16), store, "emg2pose", split="test", generalization="stage", window=1000)
+    cell = df.filter((pl.col("table") == 1) & (pl.col("group") == "stage") & (pl.col("network") == benchmark.MEAN) & (pl.col("setting") == "emg2pose"))
+    assert cell["mean"][0] == pytest.approx(sm["angle_mae_deg"], rel=1e-9)
     # a cell is the model's score, as e2t evaluate gives it
     model, _ = train.load(out / "models" / "emg2pose" / "tds-small.pt")
     _, s = train.evaluate(model, store, "emg2pose", split="test", generalization="stage", window=1000)
     cell = df.filter((pl.col("table") == 1) & (pl.col("group") == "stage") & (pl.col("network") == "tds-small") & (pl.col("setting") == "emg2pose"))
     assert cell["mean"][0] == pytest.approx(s["angle_mae_deg"], rel=1e-9)
-    chain = train.two_step(train.load(out / "models" / "emg2tendon" / "tds-small.pt")[0], train.load(out / "models" / "tendon2pose" / "vemg2pose-small.pt")[0])
+    chain = train.two_step(train.load(out / "models" / "emg2tendon" / "tds-small.pt")[0], train.load(out / "models" / "tendon2pose" / "vemg2pose-regression-small.pt")[0])
     _, s2 = train.evaluate(chain, store, "emg2pose", split="test", generalization="user", window=1000)
-    cell = df.filter((pl.col("group") == "user") & (pl.col("network") == "vemg2pose-small") & (pl.col("setting") == "two_step"))
+    cell = df.filter((pl.col("group") == "user") & (pl.col("network") == "vemg2pose-regression-small") & (pl.col("setting") == "two_step"))
     assert cell["mean"][0] == pytest.approx(s2["angle_mae_deg"], rel=1e-9)  # vemg2pose's first step is TDS's
 
     # killed: a model trained but not saved, a table and a score not written; started again
@@ -105,3 +150,17 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     assert main(["benchmark", str(store), "--out", str(out), "--networks", "tds,nothing"]) == 2
     assert "unknown network" in capsys.readouterr().err
+
+
+def test_synth_test_groups_with_several_users():
+    from e2t.synth import plan_dataset
+
+    plans = plan_dataset(48, 60.0, 0, test_users=6)  # the CPU recipe's store
+    assert len({p.user for p in plans}) == 16
+    for g in benchmark.GROUPS:
+        assert len({p.user for p in plans if p.generalization == g}) == 6  # enough users for a Wilcoxon p below 0.05
+    train_users = {p.user for p in plans if p.split == "train"}
+    assert not train_users & {p.user for p in plans if p.generalization in ("user", "user_stage")}  # held out
+    assert {p.user for p in plans if p.generalization == "stage"} <= train_users  # known users, a new stage
+    with pytest.raises(ValueError, match="test group"):
+        plan_dataset(10, 1.0, 0, test_users=4)

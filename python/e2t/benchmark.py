@@ -1,11 +1,23 @@
-"""The paper's benchmark in one command: `e2t benchmark STORE --out DIR [--quick]`.
+"""The paper's benchmark in one command: `e2t benchmark STORE --out DIR [--quick | --preset cpu]`.
 
 Trains what is missing (or reuses the finished checkpoints in DIR), evaluates every
 network in every setting the paper reports on the three test groups, and writes
 Table 1 (angular error, degrees: sEMG -> pose, tendon -> pose, two-step, two-step
-simulation) and Table 2 (sEMG -> tendon: controls RMSE and MAE) in the paper's layout,
-as Markdown and CSV, with Wilcoxon signed-rank p-values across users between each
-network and the best of its column (scipy), and a figure.
+simulation under two reset protocols) and Table 2 (sEMG -> tendon: controls RMSE and
+MAE) in the paper's layout, as Markdown and CSV, with Wilcoxon signed-rank p-values
+across users between each row and the best network of its column (scipy), a figure
+and the learning curves.
+
+The rows are emg2pose's experiments (`e2t.models.EMG2POSE_CONFIG`: TDS =
+`regression_emg2pose`, NeuroPose = `regression_neuropose`, vemg2pose =
+`regression_vemg2pose`; the tracking variants, given the true initial pose, only when
+asked for with `--networks`, and labelled so), SensingDynamics, the CLDM when present,
+and two reference rows: the training split's per-channel mean as a predictor (every
+column), and, in the simulation columns, the recorded controls simulated under the
+same protocol (the floor). results.csv gives each cell's share of the gap from the
+mean row closed: (mean row - cell) / (mean row - floor), the floor being 0 outside the
+simulation columns. A cell is bold when its network is the best of its column and
+better than every other row but the floor (two-sided Wilcoxon p < 0.05 across users).
 
 DIR holds `models/<task>/<network>.pt` (e2t checkpoints, written whole or not at all),
 `runs/<task>/<network>/` (Lightning checkpoints and logs; an interrupted training
@@ -14,7 +26,9 @@ scores, each written whole), and the tables and figure. A killed benchmark, star
 again, picks up where it stopped.
 
 `--quick` runs the whole grid with the small networks, tiny windows and a few steps
-each: a check of the pipeline, not of the networks.
+each: a check of the pipeline, not of the networks. `--preset cpu` (with `--budget
+MINUTES`) trains the small networks long enough to learn on 2 CPU cores
+(docs/benchmarks.md has the recipe and a run).
 """
 
 from __future__ import annotations
@@ -33,12 +47,23 @@ import polars as pl
 from e2t.errors import E2TError
 
 GROUPS = {"user": "User", "stage": "Stage", "user_stage": "User, Stage"}
-SETTINGS = {"emg2pose": "sEMG-to-Pose", "tendon2pose": "Tendon-to-Pose", "two_step": "Two-Step", "two_step_sim": "Two-Step Simulation"}
+SETTINGS = {
+    "emg2pose": "sEMG-to-Pose", "tendon2pose": "Tendon-to-Pose", "two_step": "Two-Step",
+    "two_step_sim": "Two-Step Simulation (periodic reset)", "two_step_sim_run": "Two-Step Simulation (one reset per run)",
+}  # fmt: skip
+SIM_SETTINGS = ("two_step_sim", "two_step_sim_run")
 CONTROL_METRICS = {"rmse": "RMSE", "mae": "MAE"}
-FULL = ("sensingdynamics", "neuropose", "tds", "vemg2pose")
+FULL = ("sensingdynamics", "neuropose", "tds", "vemg2pose-regression")
 QUICK = tuple(f"{n}-small" for n in FULL)
+MEAN, FLOOR = "train-mean", "recorded-controls"
+REFERENCES = (MEAN, FLOOR)
 LABELS = {"sensingdynamics": "SensingDynamics", "neuropose": "NeuroPose", "tds": "TDS", "vemg2pose": "vemg2pose", "cldm": "CLDM"}
+REF_LABELS = {MEAN: "Mean of the training split (reference)", FLOOR: "Recorded controls, simulated (floor)"}
 NO_SIM = "n/a (needs e2t.simulate)"
+PRESETS = {
+    # 2 CPU cores: the small networks, windows and batches a tenth of emg2pose's, early stopping on val_loss
+    "cpu": {"window": 2000, "val_window": 4000, "batch_size": 16, "patience": 6, "epochs": 60, "max_steps": 600, "eval_window": 4000},
+}
 
 
 class BenchmarkError(E2TError):
@@ -55,6 +80,9 @@ class Plan:
     eval_window: int
     eval_batch: int
     device: str | None
+    reset_s: float = 5.0  # the simulation's reset period for two_step_sim
+    max_time_s: float | None = None  # training time per model (--budget)
+    use_config: bool = True  # the experiment files' windows, clip and lr (full runs)
 
 
 def networks(quick: bool) -> tuple[str, ...]:
@@ -69,10 +97,19 @@ def networks(quick: bool) -> tuple[str, ...]:
 
 
 def label(network: str) -> str:
-    from e2t.models import family
+    """A row's name: the network, the emg2pose experiment it reproduces, and whether it
+    is the small variant or a tracking one (given the true initial pose)."""
+    from e2t.models import emg2pose_config, family, needs_initial_pose
 
+    if network in REF_LABELS:
+        return REF_LABELS[network]
     lab = LABELS.get(family(network), network)
-    return lab + (" (small)" if network.endswith("-small") else "")
+    if network.removesuffix("-small") == "tds-linear":
+        lab += " linear read-out"
+    notes = [n for n in ("small" if network.endswith("-small") else None, emg2pose_config(network)) if n]
+    if needs_initial_pose(network):
+        notes.append("tracking: given the initial pose")
+    return lab + (f" ({'; '.join(notes)})" if notes else "")
 
 
 def _first_step(network: str) -> str:
@@ -80,7 +117,7 @@ def _first_step(network: str) -> str:
     pose-only networks (vemg2pose is TDS features with a pose decoder)."""
     from e2t.models import POSE_ONLY, family
 
-    if family(network) in POSE_ONLY:
+    if family(network) in POSE_ONLY or network.removesuffix("-small") == "tds-tracking":
         return "tds-small" if network.endswith("-small") else "tds"
     return network
 
@@ -109,8 +146,8 @@ def _train_kw(network: str, task_name: str, plan: Plan) -> dict:
     from e2t.train import RECIPE_KEYS, Recipe, experiments
 
     kw = Recipe().to_dict()
-    if not plan.quick:
-        exp = experiments().get(f"{task_name}-{family(network)}", {})
+    if plan.use_config:
+        exp = experiments().get(f"{task_name}-{network}") or experiments().get(f"{task_name}-{family(network)}", {})
         kw.update({k: v for k, v in exp.items() if k in RECIPE_KEYS})
     kw.update(plan.train_kw)
     return kw
@@ -127,10 +164,78 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
     if bar is not None:
         bar.set_postfix_str(f"training {task_name} {network}")
     kw = _train_kw(network, task_name, plan)
+    if plan.max_time_s and not network.startswith("cldm"):
+        kw["callbacks"] = (_timer(plan.max_time_s),)
     res = train.train_network(plan.store, task_name, network, plan.out / "runs" / task_name / network, progress=False, **kw)
     if res.is_global_zero:
         train.save(res, path, task_name, network=network)
+        _note_loss(plan, task_name, network, res)
     return res.model
+
+
+def _note_loss(plan: Plan, task_name: str, network: str, res) -> None:
+    """What each model was trained on (the loss, and whether the fingertip term ran), in
+    DIR/losses.json."""
+    path = plan.out / "losses.json"
+    got = json.loads(path.read_text()) if path.is_file() else {}
+    rec = getattr(res, "recipe", {}) or {}
+    got[f"{task_name}/{network}"] = {"loss": rec.get("loss"), "steps": len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None)}
+    _write_atomic(path, lambda p: Path(p).write_text(json.dumps(got, indent=1)))
+
+
+def constant_predictor(values, in_channels: int):
+    """A model that predicts `values` (one per output channel) at every sample: the
+    training split's mean as a reference row. Scored by the same code as the networks."""
+    import torch
+
+    class Constant(torch.nn.Module):
+        left_context = 0
+
+        def __init__(self, v, cin):
+            super().__init__()
+            self.register_buffer("value", torch.as_tensor(np.asarray(v, dtype=np.float32)))
+            self.in_channels, self.out_channels = int(cin), int(len(v))
+
+        def forward(self, x):
+            return self.value[None, :, None].expand(x.shape[0], -1, x.shape[-1]).to(x.dtype)
+
+    return Constant(values, in_channels).eval()
+
+
+def training_mean(store, field: str, split: str = "train") -> np.ndarray:
+    """The per-channel mean of `field` ("joint_angles": over the samples without IK
+    failure; "ctrl": over the valid tendon frames) over every session of `split`."""
+    from e2t.store import Store, open_store
+
+    st = store if isinstance(store, Store) else open_store(store)
+    names = st.sessions(split=split)
+    if not names:
+        raise BenchmarkError(f"{st.url}: no sessions in split {split!r} to take the mean of {field} from")
+    total, count = 0.0, 0
+    for name in names:
+        s = st.session(name)
+        if field == "joint_angles":
+            x, m = np.asarray(s.joint_angles[:], dtype=np.float64), np.asarray(s.ik_valid[:], dtype=bool)
+        elif field == "ctrl":
+            x, m = np.asarray(s.tendon.ctrl[:], dtype=np.float64), np.asarray(s.tendon.valid[:], dtype=bool)
+        else:
+            raise BenchmarkError(f"no training mean of {field!r}: joint_angles or ctrl")
+        total = total + np.where(m[:, None], x, 0.0).sum(axis=0)
+        count += int(m.sum())
+    if count == 0:
+        raise BenchmarkError(f"{st.url}: split {split!r} has no valid samples of {field}")
+    return np.asarray(total / count)
+
+
+def _reference_means(plan: Plan) -> dict:
+    """The training split's mean pose and mean controls, cached in DIR/reference.json."""
+    path = plan.out / "reference.json"
+    if path.is_file():
+        got = json.loads(path.read_text())
+        return {k: np.asarray(v) for k, v in got.items()}
+    got = {"joint_angles": training_mean(plan.store, "joint_angles"), "ctrl": training_mean(plan.store, "ctrl")}
+    _write_atomic(path, lambda p: Path(p).write_text(json.dumps({k: v.tolist() for k, v in got.items()})))
+    return got
 
 
 def _scores(plan: Plan, setting: str, network: str, group: str, compute):
@@ -155,8 +260,13 @@ def _scores(plan: Plan, setting: str, network: str, group: str, compute):
     return per_user
 
 
+def _sim_kw(plan: Plan, setting: str) -> dict:
+    return {"protocol": "run", "reset_s": plan.reset_s if setting == "two_step_sim" else None}
+
+
 def _evaluate_all(plan: Plan, progress: bool) -> dict:
-    """{(setting, network, group): per-user frame or None or NO_SIM}."""
+    """{(setting, row, group): per-user frame or None or a note}; rows are the networks
+    and the reference rows (`REFERENCES`)."""
     from tqdm import tqdm
 
     from e2t import train
@@ -165,28 +275,45 @@ def _evaluate_all(plan: Plan, progress: bool) -> dict:
     sim = _simulator()
     cells: dict = {}
     jobs = []
-    for n in plan.networks:
+    for n in (*REFERENCES, *plan.networks):
         for g in GROUPS:
             for s in (*SETTINGS, "emg2tendon"):
-                if s == "emg2tendon" and family(n) in POSE_ONLY:
+                if s == "emg2tendon" and (family(n) in POSE_ONLY or n == FLOOR):
                     continue
                 jobs.append((s, n, g))
     bar = tqdm(jobs, desc="benchmark", unit="cell", disable=not progress, file=sys.stderr, dynamic_ncols=True)
     ev = dict(window=plan.eval_window, batch_size=plan.eval_batch)
+    refs = None
     for s, n, g in bar:
         bar.set_postfix_str(f"{s} {n} {g}")
-        if s == "two_step_sim":
-            if family(n) in POSE_ONLY:
+        if n in REFERENCES and refs is None:
+            refs = _reference_means(plan)
+        if n == FLOOR and s not in SIM_SETTINGS:
+            cells[(s, n, g)] = "—"
+            continue
+        if s in SIM_SETTINGS:
+            if family(n) in POSE_ONLY or n.removesuffix("-small") == "tds-tracking":
                 cells[(s, n, g)] = "—"
                 continue
             if sim is None:
                 cells[(s, n, g)] = NO_SIM
                 continue
 
-            def compute(n=n, g=g):
-                m = model(plan, "emg2tendon", n, bar)
+            def compute(s=s, n=n, g=g):
+                if n == FLOOR:
+                    m = None
+                elif n == MEAN:
+                    m = constant_predictor(refs["ctrl"], 16)
+                else:
+                    m = model(plan, "emg2tendon", n, bar)
                 kw = {"progress": False} if "progress" in inspect.signature(sim).parameters else {}
-                return sim(m, plan.store, split="test", generalization=g, **ev, **kw)
+                return sim(m, plan.store, split="test", generalization=g, **ev, **kw, **_sim_kw(plan, s))
+        elif n == MEAN:
+
+            def compute(s=s, g=g):
+                t = "emg2pose" if s == "two_step" else s
+                const = constant_predictor(refs["ctrl"] if s == "emg2tendon" else refs["joint_angles"], 39 if s == "tendon2pose" else 16)
+                return train.evaluate(const, plan.store, t, split="test", generalization=g, device=plan.device, **ev)
         elif s == "two_step":
 
             def compute(n=n, g=g):
@@ -197,7 +324,7 @@ def _evaluate_all(plan: Plan, progress: bool) -> dict:
             def compute(s=s, n=n, g=g):
                 return train.evaluate(model(plan, s, n, bar), plan.store, s, split="test", generalization=g, device=plan.device, **ev)
 
-        if s == "two_step_sim":
+        if s in SIM_SETTINGS:
             try:
                 cells[(s, n, g)] = _scores(plan, s, n, g, compute)
             except E2TError as e:  # e.g. a store without the simulation's start states: say so, retry next time
@@ -213,7 +340,7 @@ def _evaluate_all(plan: Plan, progress: bool) -> dict:
 
 
 def _wilcoxon(a: pl.DataFrame, b: pl.DataFrame, metric: str) -> float:
-    """Two-sided Wilcoxon signed-rank p-value between two networks' per-user scores,
+    """Two-sided Wilcoxon signed-rank p-value between two rows' per-user scores,
     paired by user (NaN with fewer than two paired users or no difference)."""
     from scipy.stats import wilcoxon
 
@@ -227,19 +354,33 @@ def _wilcoxon(a: pl.DataFrame, b: pl.DataFrame, metric: str) -> float:
 
 
 def _column(cells: dict, setting: str, group: str, nets, metric: str) -> list[dict]:
-    """The rows of one column of a table: mean, std, users, p-value against the best."""
+    """The rows of one column of a table: mean, std (across users, ddof 0), users,
+    p-value against the best network, the share of the gap from the mean row closed,
+    and whether the best is bold (better than every other row but the floor, p < 0.05)."""
     have = {n: cells.get((setting, n, group)) for n in nets}
     frames = {n: v for n, v in have.items() if isinstance(v, pl.DataFrame) and v.height}
     means = {n: float(np.nanmean(v[metric].to_numpy())) for n, v in frames.items()}
-    best = min(means, key=means.get) if means else None
+    contenders = {n: m for n, m in means.items() if n not in REFERENCES}
+    best = min(contenders, key=contenders.get) if contenders else None
+    ref = means.get(MEAN)
+    floor = means.get(FLOOR, 0.0) if setting in SIM_SETTINGS else 0.0
+    pvals = {n: (None if n == best or best is None else _wilcoxon(frames[n], frames[best], metric)) for n in frames}
+    others = [n for n in frames if n not in (best, FLOOR)]
+    bold = best is not None and bool(others) and all(pvals[n] is not None and not math.isnan(pvals[n]) and pvals[n] < 0.05 and means[n] > means[best] for n in others)
     rows = []
     for n in nets:
         v = have[n]
-        row = {"group": group, "network": n, "setting": setting, "metric": metric, "mean": None, "std": None, "users": 0, "best": best, "p_vs_best": None, "note": ""}
+        row = {
+            "group": group, "network": n, "setting": setting, "metric": metric, "mean": None, "std": None, "users": 0, "best": best,
+            "p_vs_best": None, "gap_closed": None, "bold": False, "reference": n in REFERENCES, "note": "",
+        }  # fmt: skip
         if isinstance(v, pl.DataFrame) and v.height:
             x = v[metric].to_numpy()
             row.update(mean=float(np.nanmean(x)), std=float(np.nanstd(x)), users=int(v.height))
-            row["p_vs_best"] = None if n == best else _wilcoxon(v, frames[best], metric)
+            row["p_vs_best"] = pvals.get(n)
+            if ref is not None and n != FLOOR and not math.isclose(ref, floor):
+                row["gap_closed"] = (ref - row["mean"]) / (ref - floor)
+            row["bold"] = bold and n == best
         elif isinstance(v, str):
             row["note"] = v
         elif (setting, n, group) in cells:
@@ -255,14 +396,28 @@ def _cell(r: dict, digits: int) -> str:
         note = r["note"] or "—"
         return "n/a (simulation failed: see results.csv)" if note.startswith("n/a (simulation:") else note
     s = f"{r['mean']:.{digits}f} ± {r['std']:.{digits}f}"
-    if r["network"] == r["best"]:
+    if r["bold"]:
         return f"**{s}**"
+    if r["network"] == r["best"]:
+        return s + " (best)"
     p = r["p_vs_best"]
     return s + (f" (p={p:.2g})" if p is not None and not math.isnan(p) else " (p n/a)")
 
 
+SCHEMA = {
+    "table": pl.Int64, "group": pl.String, "network": pl.String, "setting": pl.String, "metric": pl.String, "mean": pl.Float64,
+    "std": pl.Float64, "users": pl.Int64, "best": pl.String, "p_vs_best": pl.Float64, "gap_closed": pl.Float64, "bold": pl.Boolean,
+    "reference": pl.Boolean, "note": pl.String, "emg2pose_config": pl.String,
+}  # fmt: skip
+
+
 def tables(cells: dict, nets) -> tuple[pl.DataFrame, str, str]:
-    """The long-format results, and Tables 1 and 2 as Markdown."""
+    """The long-format results, and Tables 1 and 2 as Markdown. `nets`: the rows (the
+    reference rows `REFERENCES` are added first when they have cells)."""
+    from e2t.models import emg2pose_config
+
+    refs = [r for r in REFERENCES if r not in nets and any(k[1] == r for k in cells)]
+    nets = (*refs, *nets)
     rows = []
     for g in GROUPS:
         for s in SETTINGS:
@@ -270,13 +425,15 @@ def tables(cells: dict, nets) -> tuple[pl.DataFrame, str, str]:
         pose_nets = [n for n in nets if any((("emg2tendon", n, gg) in cells) for gg in GROUPS)]
         for m in CONTROL_METRICS:
             rows += [{"table": 2, **r} for r in _column(cells, "emg2tendon", g, pose_nets, m)]
-    df = pl.DataFrame(rows, schema={"table": pl.Int64, "group": pl.String, "network": pl.String, "setting": pl.String, "metric": pl.String, "mean": pl.Float64, "std": pl.Float64, "users": pl.Int64, "best": pl.String, "p_vs_best": pl.Float64, "note": pl.String})
+    for r in rows:
+        r["emg2pose_config"] = None if r["network"] in REFERENCES else emg2pose_config(r["network"])
+    df = pl.DataFrame(rows, schema=SCHEMA)
     by = {(r["table"], r["group"], r["network"], r["setting"], r["metric"]): r for r in rows}
-    t1 = ["| Test Set | Network | " + " | ".join(SETTINGS.values()) + " |", "| --- | --- | " + " | ".join("---" for _ in SETTINGS) + " |"]
+    t1 = ["| Test Set | Row | " + " | ".join(SETTINGS.values()) + " |", "| --- | --- | " + " | ".join("---" for _ in SETTINGS) + " |"]
     for g, gl in GROUPS.items():
         for i, n in enumerate(nets):
             t1.append(f"| {gl if i == 0 else ''} | {label(n)} | " + " | ".join(_cell(by[(1, g, n, s, "angle_mae_deg")], 1) for s in SETTINGS) + " |")
-    t2 = ["| Test Set | Network | " + " | ".join(CONTROL_METRICS.values()) + " |", "| --- | --- | --- | --- |"]
+    t2 = ["| Test Set | Row | " + " | ".join(CONTROL_METRICS.values()) + " |", "| --- | --- | --- | --- |"]
     for g, gl in GROUPS.items():
         pose_nets = [n for n in nets if (2, g, n, "emg2tendon", "rmse") in by]
         for i, n in enumerate(pose_nets):
@@ -294,7 +451,8 @@ def figure(df: pl.DataFrame, path: Path, nets) -> Path | None:
     except ImportError:
         return None
     t1 = df.filter(pl.col("table") == 1)
-    fig, axes = plt.subplots(1, len(GROUPS), figsize=(4.2 * len(GROUPS), 3.6), sharey=True, squeeze=False)
+    nets = [n for n in (*REFERENCES, *nets) if t1.filter(pl.col("network") == n).height]
+    fig, axes = plt.subplots(1, len(GROUPS), figsize=(4.6 * len(GROUPS), 3.8), sharey=True, squeeze=False)
     width = 0.8 / max(1, len(nets))
     for ax, (g, gl) in zip(axes[0], GROUPS.items()):
         for k, n in enumerate(nets):
@@ -303,11 +461,57 @@ def figure(df: pl.DataFrame, path: Path, nets) -> Path | None:
             errs = [sub.filter(pl.col("setting") == s)["std"].to_list() for s in SETTINGS]
             y = [v[0] if v and v[0] is not None else np.nan for v in vals]
             e = [v[0] if v and v[0] is not None else 0.0 for v in errs]
-            ax.bar(np.arange(len(SETTINGS)) + (k - (len(nets) - 1) / 2) * width, y, width, yerr=e, label=label(n), capsize=2)
-        ax.set_xticks(np.arange(len(SETTINGS)), [s.replace(" ", "\n", 1) for s in SETTINGS.values()], fontsize=7)
+            ax.bar(np.arange(len(SETTINGS)) + (k - (len(nets) - 1) / 2) * width, y, width, yerr=e, label=label(n), capsize=2, hatch="//" if n in REFERENCES else None)
+        ax.set_xticks(np.arange(len(SETTINGS)), [s.replace(" ", "\n", 1).replace(" (", "\n(") for s in SETTINGS.values()], fontsize=6)
         ax.set_title(f"Test set: {gl}", fontsize=9)
     axes[0][0].set_ylabel("angular error (deg), mean ± std across users")
-    axes[0][-1].legend(fontsize=7)
+    axes[0][-1].legend(fontsize=5)
+    fig.tight_layout()
+    _write_atomic(path, lambda p: fig.savefig(p, dpi=120, format="png"))
+    plt.close(fig)
+    return path
+
+
+def learning_curves(out: Path, path: Path) -> Path | None:
+    """Every trained model's training loss (per step, smoothed) and validation loss
+    (per epoch) from the runs' CSV logs, one panel per task."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    tasks_ = sorted(p.name for p in (out / "runs").iterdir() if p.is_dir()) if (out / "runs").is_dir() else []
+    if not tasks_:
+        return None
+    fig, axes = plt.subplots(1, len(tasks_), figsize=(4.6 * len(tasks_), 3.6), squeeze=False)
+    for ax, t in zip(axes[0], tasks_):
+        for k, run in enumerate(sorted(p for p in (out / "runs" / t).iterdir() if p.is_dir())):
+            logs = sorted(run.rglob("metrics.csv"))
+            if not logs:
+                continue
+            frames = [pl.read_csv(f, infer_schema_length=10000) for f in logs]
+            colour = f"C{k % 10}"
+            for name, f in zip([p.relative_to(run).parts[0] if len(logs) > 1 else "" for p in logs], frames):
+                tag = f"{run.name}{' ' + name if name and name != 'csv' else ''}"
+                tl = next((c for c in ("train_loss_step", "train_loss") if c in f.columns), None)
+                if tl is not None and "step" in f.columns:
+                    d = f.select("step", tl).drop_nulls()
+                    if d.height:
+                        y = d[tl].to_numpy().astype(float)
+                        w = max(1, len(y) // 30)
+                        ys = np.convolve(y, np.ones(w) / w, mode="valid")
+                        ax.plot(d["step"].to_numpy()[w - 1 :], ys, color=colour, lw=0.8, alpha=0.6)
+                if "val_loss" in f.columns and "step" in f.columns:
+                    d = f.select("step", "val_loss").drop_nulls()
+                    if d.height:
+                        ax.plot(d["step"].to_numpy(), d["val_loss"].to_numpy(), "o-", color=colour, ms=3, lw=1.2, label=tag)
+        ax.set_title(f"{t}: train (thin, smoothed), validation (dots)", fontsize=8)
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss")
+        ax.set_yscale("log")
+        ax.legend(fontsize=6)
     fig.tight_layout()
     _write_atomic(path, lambda p: fig.savefig(p, dpi=120, format="png"))
     plt.close(fig)
@@ -319,6 +523,8 @@ def run(
     out,
     *,
     quick: bool = False,
+    preset: str | None = None,
+    budget_minutes: float | None = None,
     nets: tuple[str, ...] | None = None,
     steps: int | None = None,
     accelerator: str = "auto",
@@ -327,10 +533,15 @@ def run(
     workers: int = 0,
     eval_window: int | None = None,
     eval_batch: int = 8,
+    reset_s: float = 5.0,
+    control_loss: str | None = None,
+    emg2pose: str | None = None,
     progress: bool = True,
 ) -> dict[str, Path]:
-    """Train what is missing, evaluate every cell, write the tables and the figure.
-    Returns the paths written."""
+    """Train what is missing, evaluate every cell, write the tables, the figure and the
+    learning curves. `preset` ("cpu"): the small networks with `PRESETS`' settings;
+    `budget_minutes`: the training time split evenly over the models still to train
+    (Lightning's `max_time` per model). Returns the paths written."""
     from e2t import train
 
     train._lightning()
@@ -338,15 +549,41 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
     from e2t.models import network_names
 
-    nets = tuple(nets) if nets else networks(quick)
+    if preset is not None and preset not in PRESETS:
+        raise BenchmarkError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+    if quick and preset:
+        raise BenchmarkError("--quick and --preset are two different runs: pick one")
+    small = quick or preset is not None
+    nets = tuple(nets) if nets else networks(small)
     unknown = [n for n in nets if n not in network_names()]
     if unknown:
         raise BenchmarkError(f"unknown network(s) {unknown}; networks: {', '.join(network_names())}")
+    if not reset_s > 0:
+        raise BenchmarkError(f"the simulation's reset period must be > 0 s, got {reset_s}")
     kw: dict = {"accelerator": accelerator, "devices": devices, "precision": precision, "workers": workers}
+    if control_loss is not None:
+        kw["control_loss"] = control_loss
+    if emg2pose is not None:
+        kw["emg2pose"] = emg2pose
+    ew = eval_window
     if quick:
         kw.update(window=600, val_window=1000, batch_size=4, epochs=10**6, patience=10**6, max_steps=steps or 3)
+        ew = ew or 1000
+    elif preset is not None:
+        p = dict(PRESETS[preset])
+        ew = ew or p.pop("eval_window")
+        p.pop("eval_window", None)
+        kw.update(p)
+        if steps is not None:
+            kw["max_steps"] = steps
     elif steps is not None:
         kw["max_steps"] = steps
+    if budget_minutes is not None:
+        if not budget_minutes > 0:
+            raise BenchmarkError(f"--budget must be > 0 minutes, got {budget_minutes}")
+        todo = _models_to_train(out, nets)
+        per = budget_minutes * 60.0 / max(1, len(todo))
+        kw["max_time_s"] = per
     dev = None
     try:
         import torch
@@ -354,29 +591,69 @@ def run(
         dev = "cuda" if accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available() else None
     except ImportError:
         pass
-    plan = Plan(str(store), out, nets, quick, kw, eval_window or (1000 if quick else 10000), eval_batch, dev)
-    (out / "benchmark.json").write_text(json.dumps({"store": str(store), "networks": list(nets), "quick": quick, "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window}, indent=1))
+    plan = Plan(
+        str(store), out, nets, quick, {k: v for k, v in kw.items() if k != "max_time_s"}, ew or 10000, eval_batch, dev,
+        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"),
+    )  # fmt: skip
+    (out / "benchmark.json").write_text(json.dumps({
+        "store": str(store), "networks": list(nets), "quick": quick, "preset": preset, "budget_minutes": budget_minutes,
+        "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window,
+        "simulation": {"two_step_sim": f"protocol run, reset every {plan.reset_s:g} s", "two_step_sim_run": "protocol run, reset once per run"},
+        "std": "across users, population (ddof 0)",
+    }, indent=1))  # fmt: skip
     cells = _evaluate_all(plan, progress)
     df, t1, t2 = tables(cells, nets)
     paths = {"csv": out / "results.csv", "table1_md": out / "table1.md", "table2_md": out / "table2.md", "table1_csv": out / "table1.csv", "table2_csv": out / "table2.csv"}
     _write_atomic(paths["csv"], lambda p: df.write_csv(p))
     for k in (1, 2):
         _write_atomic(paths[f"table{k}_csv"], lambda p, k=k: df.filter(pl.col("table") == k).drop("table").write_csv(p))
-    head1 = "Table 1: angular error (degrees, lower is better), mean ± std across users; bold: the best of its column; (p=): two-sided Wilcoxon signed-rank test across users against it.\n\n"
-    head2 = "Table 2: sEMG -> tendon controls, RMSE and MAE, mean ± std across users; bold and p-values as in Table 1.\n\n"
+    head = (
+        "mean ± std across users (std: population, ddof 0); **bold**: the best network of its column when better than every other row "
+        "(the floor excepted) by a two-sided Wilcoxon signed-rank test across users, p < 0.05; (best): the best network, not significantly so; "
+        "(p=): the test against the best network. Reference rows: the training split's per-channel mean as a predictor, and in the simulation "
+        "columns the recorded controls simulated under the same protocol (the floor). results.csv: gap_closed = (mean row - cell) / (mean row - floor).\n\n"
+    )
+    sim_note = f"Simulation: the model predicts each valid run whole; MyoHand starts from the recorded state at its first frame and is reset to the recorded state every {plan.reset_s:g} s, or once per run.\n\n"
+    head1 = "Table 1: angular error (degrees, lower is better), " + head + sim_note
+    head2 = "Table 2: sEMG -> tendon controls, RMSE and MAE, " + head
     _write_atomic(paths["table1_md"], lambda p: Path(p).write_text(head1 + t1))
     _write_atomic(paths["table2_md"], lambda p: Path(p).write_text(head2 + t2))
     fig = figure(df, out / "table1.png", nets)
     if fig is not None:
         paths["figure"] = fig
+    curves = learning_curves(out, out / "curves.png")
+    if curves is not None:
+        paths["curves"] = curves
     return paths
+
+
+def _models_to_train(out: Path, nets) -> list[tuple[str, str]]:
+    """(task, network) pairs the grid needs that DIR has no finished model of."""
+    from e2t.models import POSE_ONLY, family, needs_initial_pose
+
+    need = set()
+    for n in nets:
+        if not (family(n) in POSE_ONLY or needs_initial_pose(n)):
+            need.add(("emg2tendon", n))
+        need.add(("emg2pose", n))
+        need.add(("tendon2pose", n))
+        need.add(("emg2tendon", _first_step(n)))
+    return sorted(p for p in need if not (out / "models" / p[0] / f"{p[1]}.pt").is_file())
+
+
+def _timer(seconds: float):
+    """Lightning's Timer: stop a model's training after `seconds`."""
+    from lightning.pytorch.callbacks import Timer
+
+    return Timer(duration={"seconds": float(seconds)}, interval="step")
 
 
 def _cmd_benchmark(args) -> int:
     nets = tuple(args.networks.split(",")) if args.networks else None
     paths = run(
-        args.store, args.out, quick=args.quick, nets=nets, steps=args.max_steps, accelerator=args.accelerator, devices=args.devices,
-        precision=args.precision, workers=args.workers, eval_window=args.window, eval_batch=args.batch_size, progress=not args.quiet,
+        args.store, args.out, quick=args.quick, preset=args.preset, budget_minutes=args.budget, nets=nets, steps=args.max_steps,
+        accelerator=args.accelerator, devices=args.devices, precision=args.precision, workers=args.workers, eval_window=args.window,
+        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, progress=not args.quiet,
     )  # fmt: skip
     print(paths["table1_md"].read_text())
     print(paths["table2_md"].read_text())
@@ -389,12 +666,17 @@ def add_commands(sub) -> None:
 
     b = sub.add_parser("benchmark", help="the paper's Tables 1 and 2: train what is missing, evaluate every network in every setting (needs PyTorch Lightning)")
     b.add_argument("store")
-    b.add_argument("--out", required=True, help="folder for models, runs, scores, tables and the figure (reused: a stopped benchmark resumes)")
-    b.add_argument("--quick", action="store_true", help="the small networks, tiny windows and a few steps each: a check of the pipeline")
-    b.add_argument("--networks", default=None, help="comma-separated networks (default: the paper's, plus vemg2pose and the CLDM when present)")
+    b.add_argument("--out", required=True, help="folder for models, runs, scores, tables and figures (reused: a stopped benchmark resumes)")
+    b.add_argument("--quick", action="store_true", help="the small networks, tiny windows and a few steps each: a check of the pipeline (< 10 min), not of the networks")
+    b.add_argument("--preset", choices=tuple(PRESETS), default=None, help="cpu: the small networks trained long enough to learn on 2 CPU cores (docs/benchmarks.md)")
+    b.add_argument("--budget", type=float, default=None, metavar="MINUTES", help="training time in all, split evenly over the models still to train")
+    b.add_argument("--networks", default=None, help="comma-separated networks (default: the paper's rows from emg2pose's regression experiments, SensingDynamics, and the CLDM when present; tracking variants such as vemg2pose only when named)")
     b.add_argument("--max-steps", type=int, default=None, help="training steps per model (default: the recipe's epochs and early stopping; --quick: 3)")
-    b.add_argument("--window", type=int, default=None, help="test window in samples (default 10000; --quick: 1000)")
+    b.add_argument("--window", type=int, default=None, help="test window in samples, plus each network's context (default 10000; --quick: 1000; --preset cpu: 4000)")
     b.add_argument("--batch-size", type=int, default=8, help="test windows per batch")
+    b.add_argument("--sim-reset", dest="sim_reset", type=float, default=5.0, metavar="SECONDS", help="the simulation column's reset to the recorded state, every this many seconds (default 5; the other column resets once per run)")
+    b.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's)")
+    b.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout for the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone, noted in losses.json)")
     b.add_argument("--accelerator", default="auto")
     b.add_argument("--devices", type=_devices, default="auto")
     b.add_argument("--precision", default="auto")
@@ -403,4 +685,4 @@ def add_commands(sub) -> None:
     b.set_defaults(func=_cmd_benchmark)
 
 
-__all__ = ["BenchmarkError", "figure", "networks", "run", "tables"]
+__all__ = ["BenchmarkError", "PRESETS", "constant_predictor", "figure", "learning_curves", "networks", "run", "tables", "training_mean"]
