@@ -20,6 +20,17 @@ def synth_dir(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def synth_store(synth_dir, tmp_path_factory) -> Path:
+    """`synth_dir` converted into an e2t store (splits train, val, test), once per test
+    run. Do not modify it: copy it."""
+    from e2t.convert import convert
+
+    dst = tmp_path_factory.mktemp("synth_store") / "store.zarr"
+    assert convert(synth_dir, dst, workers=0, progress=False).failed == 0
+    return dst
+
+
 @pytest.fixture
 def dataset(synth_dir, tmp_path) -> Path:
     """A private, modifiable copy of the synthetic dataset."""

@@ -22,7 +22,9 @@ Windows are sharded by rank (`EpochSampler`), so a multi-GPU or multi-node run i
 Lightning's flags (`devices`, `num_nodes`, `strategy`). Every training step's
 randomness (dropout, the rotation) is seeded by (seed, step, rank) and the window
 order by (seed, epoch), so a run resumed from its last checkpoint repeats an
-uninterrupted one.
+uninterrupted one. ``last.ckpt`` is written at every epoch's end and after the step that
+reaches max_steps, with the loader's position in the epoch (`_loader`'s
+`state_dict`), so a run stopped mid-epoch resumes mid-epoch.
 
 `evaluate` scores a model per user on a split or test group (`e2t.tasks.report`);
 `save` / `load` write and read e2t checkpoints (plain dicts, no Lightning needed);
@@ -424,6 +426,7 @@ def _lit_classes():
 _NOISE = (
     r".*does not have many workers.*", r".*LeafSpec.*", r".*exists and is not empty.*", r".*callbacks used to create the checkpoint.*",
     r".*You defined a `validation_step` but have no `val_dataloader`.*", r".*is smaller than the logging interval.*",
+    r".*could not find the monitored key.*",  # an epoch cut by max_steps before its validation: best.ckpt stays as it was
 )  # fmt: skip
 
 
@@ -482,17 +485,25 @@ def _best_in_memory():
 
 
 def _last_checkpoint(path: Path):
-    """A callback writing `path` (the run's ``last.ckpt``) when training ends, however it
-    ends (--max-steps mid-epoch, the last epoch, early stopping): the last step's model,
-    optimizer, loop and loader position. ModelCheckpoint(save_last=True) writes it only
-    at the end of each epoch (after validation), so a run stopped mid-epoch resumed from
-    the epoch before. The step's randomness needs no saved state: it is seeded by (seed,
-    step, rank), the window order and jitter by (seed, epoch)."""
+    """A callback writing `path` (the run's ``last.ckpt``) at the end of every epoch
+    (after its validation) and after the step that reaches the run's max_steps: that
+    step's model, optimizer, loop and loader position. (ModelCheckpoint(save_last=True) writes it at epoch ends only, and also at
+    the end of an epoch cut short by max_steps, in a state Lightning resumes from as if
+    that epoch were done: a run stopped mid-epoch resumed at the next one. A checkpoint
+    written at the step's end resumes mid-epoch.) The step's randomness needs no saved
+    state: it is seeded by (seed, step, rank), the window order and jitter by (seed,
+    epoch)."""
     L = _lightning()
 
     class LastCheckpoint(L.Callback):
-        def on_train_end(self, trainer, module):
-            trainer.save_checkpoint(path, weights_only=False)
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            step = trainer.global_step
+            if 0 < trainer.max_steps <= step:
+                trainer.save_checkpoint(path, weights_only=False)
+
+        def on_train_epoch_end(self, trainer, module):
+            if trainer.fit_loop.epoch_loop.batch_progress.current.processed >= trainer.num_training_batches:  # not an epoch cut by max_steps
+                trainer.save_checkpoint(path, weights_only=False)
 
     return LastCheckpoint()
 
@@ -507,10 +518,10 @@ def _trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, va
         ck = _best_in_memory()
         callbacks = [ck] + ([EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)] if validate else [])
     elif validate:
-        ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_last=True, save_top_k=1, enable_version_counter=False)
+        ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_last=False, save_top_k=1, enable_version_counter=False)
         callbacks = [ck, EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)]
     else:
-        ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", save_last=True, save_top_k=1, enable_version_counter=False)
+        ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", save_last=False, save_top_k=1, enable_version_counter=False)
         callbacks = [ck]
     if run_dir is not None:
         callbacks.append(_last_checkpoint(run_dir / "checkpoints" / "last.ckpt"))
@@ -622,7 +633,7 @@ def fit(
         )  # fmt: skip
     t0 = time.perf_counter()
     with _quiet(progress):
-        trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None)
+        trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None, weights_only=True)  # tensors and plain data only: no pickled code runs
     seconds = time.perf_counter() - t0
     best = ck.best_model_path or None
     best_score = float(ck.best_model_score) if ck.best_model_score is not None else None
