@@ -392,11 +392,14 @@ def test_an_uncompressed_chunk_of_the_wrong_size_names_the_array(fast_store_dir,
     raw = bytearray(shard.read_bytes())
     at = len(raw) - 16 * n - 4  # the shard index: (offset, nbytes) per chunk, then a crc32c
     idx = np.frombuffer(raw[at : at + 16], dtype="<u8").copy()
-    idx[1] -= 4  # the index says the first chunk is 4 bytes short (crc32c not checked by the loader)
+    idx[1] -= 4  # the index says the first chunk is 4 bytes short
     raw[at : at + 16] = idx.tobytes()
     shard.write_bytes(bytes(raw))
-    with pytest.raises(e2t.loader.LoaderError, match=r"emg.*chunk 0 holds"):
+    with pytest.raises(e2t.loader.LoaderError, match=r"emg.*shard 0: the shard index does not match its CRC32C"):
         ds[0]
+    # unchecked, the loader still refuses a chunk of the wrong size
+    with pytest.raises(e2t.loader.LoaderError, match=r"emg.*chunk 0: holds"):
+        WindowDataset(bad, window=1000, fields=("emg",), verify_checksums=False)[0]
 
 
 def test_window_info_can_be_left_out(fast_store_dir):

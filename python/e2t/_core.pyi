@@ -324,3 +324,11 @@ def blosc_decompress_into(
     """Whole chunks into float32 arrays of exactly their decompressed size, in place."""
 
 # --- blosc (end)
+
+# CRC32C (e2t-core's checksum module): Zarr v3's `crc32c` codec appends it, 4 bytes
+# little-endian, to each chunk; the sharding codec to each shard index.
+
+__all__ += ["crc32c"]
+
+def crc32c(data: _Bytes | npt.NDArray[np.generic]) -> int:
+    """CRC32C (Castagnoli) of a bytes-like object; hardware-accelerated, GIL released."""

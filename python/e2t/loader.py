@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import sys
 import threading
+import warnings
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 
@@ -131,26 +132,39 @@ class _Outputs:
             return b
 
 
+class _Changed(Exception):
+    """A file of the store was replaced since the session was checked."""
+
+
 class _Files:
     """Read-only memory maps of local shard files (bounded number kept open): chunk
-    bytes are sliced out without copying and only the pages decoded are touched."""
+    bytes are sliced out without copying and only the pages decoded are touched.
+
+    A map keeps the file it was opened on, even after a reconvert renames a new version
+    into its place; a file opened again after its map was dropped must be the same file
+    (device, inode) as the first time, else `_Changed` is raised."""
 
     def __init__(self, max_open: int = 256):  # each map holds a file descriptor
         self.max_open = max_open
         self.maps: OrderedDict = OrderedDict()
+        self.ids: dict[str, tuple[int, int]] = {}
 
     def get(self, path: str):
+        """The map of `path`; None if it does not exist (an empty file: an empty view)."""
         m = self.maps.get(path)
         if m is None:
             import mmap
+            import os
 
             try:
                 with open(path, "rb") as f:
-                    m = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
-            except FileNotFoundError:
+                    st = os.fstat(f.fileno())
+                    ident = (st.st_dev, st.st_ino)
+                    if self.ids.setdefault(path, ident) != ident:
+                        raise _Changed(path)
+                    m = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)) if st.st_size else memoryview(b"")
+            except (FileNotFoundError, NotADirectoryError):
                 return None
-            except ValueError:  # an empty file cannot be mapped
-                return memoryview(b"")
             self.maps[path] = m
             while len(self.maps) > self.max_open:
                 self.maps.popitem(last=False)
@@ -159,138 +173,301 @@ class _Files:
         return m
 
 
-def _decoder(codecs: list[dict]):
-    """bytes -> ndarray decoder for an inner chunk's codec chain, or None if unknown."""
-    import numcodecs
+MAX_SAMPLES = 1 << 36
+"""Longest session the manifest may declare (397 days at 2 kHz)."""
+MAX_CHUNK_BYTES = 64 << 20
+"""Largest decoded inner chunk the loader accepts (e2t writes ~1-5 MiB): a zarr.json
+declaring more is refused before anything is allocated."""
+MAX_INDEX_ENTRIES = 1 << 20
+"""Most inner chunks per shard (a 16 MiB shard index)."""
+MAX_COLUMNS = 4096
+MAX_ROWS = 1 << 40
+_DTYPES = {"float32": "f4", "float64": "f8", "bool": "?", "uint8": "u1", "int32": "i4", "int64": "i8"}
+_WARNED_UNCHECKED: set[str] = set()
 
+
+def _decoder(codecs: list[dict], where: str):
+    """(transpose order, endian, compressor names, crc32c last?) of an inner chunk's
+    codec chain; LoaderError for anything else."""
     order = None
     endian = "little"
-    comp = []
-    for c in codecs:
-        name, cfg = c["name"], c.get("configuration", {})
-        if name == "transpose":
-            order = tuple(cfg["order"])
-        elif name == "bytes":
+    comp: list[str] = []
+    crc = False
+    for k, c in enumerate(codecs):
+        if not isinstance(c, dict) or "name" not in c:
+            raise LoaderError(f"{where}: zarr.json has a malformed codec entry {c!r}")
+        name, cfg = c["name"], c.get("configuration") or {}
+        if crc:
+            raise LoaderError(f"{where}: codec {name!r} after crc32c (crc32c must be the last codec)")
+        if name == "transpose" and not comp:
+            order = tuple(int(o) for o in cfg["order"])
+        elif name == "bytes" and not comp:
             endian = cfg.get("endian", "little") or "little"
-        elif name == "blosc":
-            comp.append(numcodecs.Blosc())
-        elif name == "zstd":
-            comp.append(numcodecs.Zstd())
-        elif name == "gzip":
-            comp.append(numcodecs.GZip())
+        elif name in ("blosc", "zstd"):
+            comp.append(name)
+        elif name == "crc32c":
+            crc = True
         else:
-            return None
-    return order, endian, comp
+            raise LoaderError(f"{where}: codec {name!r} is not one this reader decodes (transpose, bytes, blosc, zstd, crc32c)")
+    if len(comp) > 1:
+        raise LoaderError(f"{where}: more than one compressor ({comp})")
+    return order, endian, comp, crc
+
+
+def _zstd_content_size(raw) -> int | None:
+    """The decompressed size a Zstandard frame declares in its header (RFC 8878 3.1.1.1),
+    None if it declares none."""
+    b = bytes(raw[:18])
+    if len(b) < 6 or b[:4] != b"\x28\xb5\x2f\xfd":
+        return None
+    fhd = b[4]
+    fcs_flag, single = fhd >> 6, (fhd >> 5) & 1
+    pos = 5 + (0 if single else 1) + (0, 1, 2, 4)[fhd & 3]
+    n = (1 if single else 0, 2, 4, 8)[fcs_flag]
+    if n == 0 or len(b) < pos + n:
+        return None
+    v = int.from_bytes(b[pos : pos + n], "little")
+    return v + 256 if n == 2 else v
 
 
 class _Array:
-    """Row ranges of one array of the store, read chunk-wise.
+    """Row ranges of one array of one session, read chunk-wise from its shards.
 
     Two ways to a window's rows: decode the whole inner chunk and keep it in the cache
     (`_chunk`), or, for e2t's float32 arrays (channel-major Blosc chunks inside shards),
-    decode only the Blosc blocks the window touches (`plan`, in Rust, no cache)."""
+    decode only the Blosc blocks the window touches (`plan`, in Rust, no cache).
 
-    def __init__(self, fs, path: str, meta: dict, cache: _LRU, files: _Files | None):
-        self.fs, self.path, self.cache, self.files = fs, path, cache, files
-        self.shape = tuple(meta["shape"])
-        self.dtype = np.dtype({"float32": "f4", "float64": "f8", "bool": "?", "uint8": "u1", "int32": "i4", "int64": "i8"}[meta["data_type"]])
-        fill = meta.get("fill_value", 0)
-        self.fill = np.nan if isinstance(fill, str) and fill.lower() == "nan" else fill
+    Nothing is made up: every chunk a read needs must be in its shard's index, within
+    the shard, and (when the codec chain ends in ``crc32c``) match its checksum; the
+    shard index must match its CRC32C. Anything else raises LoaderError naming the
+    session, the array and the chunk."""
+
+    def __init__(self, ds, fs, path: str, meta: dict, cache: _LRU, files: _Files | None, where: str):
+        self.ds, self.fs, self.path, self.cache, self.files, self.where = ds, fs, path, cache, files, where
+        self.verify = ds.verify_checksums
+        self.verified: set[int] = set()
+        try:
+            self._parse(meta)
+        except LoaderError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise LoaderError(f"{where}: zarr.json is not a Zarr v3 array this reader knows ({type(e).__name__}: {e})") from None
+
+    def _parse(self, meta: dict) -> None:
+        where = self.where
+        if meta.get("node_type") != "array" or meta.get("zarr_format") != 3:
+            raise LoaderError(f"{where}: zarr.json is not a Zarr v3 array")
+        if meta["data_type"] not in _DTYPES:
+            raise LoaderError(f"{where}: unknown data type {meta['data_type']!r}")
+        self.dtype = np.dtype(_DTYPES[meta["data_type"]])
+        shape = tuple(meta["shape"])
+        if not 1 <= len(shape) <= 2 or any(not isinstance(s, int) or s < 0 for s in shape) or shape[0] > MAX_ROWS or (len(shape) == 2 and shape[1] > MAX_COLUMNS):
+            raise LoaderError(f"{where}: declared shape {list(shape)} is not (rows <= 2**40, columns <= {MAX_COLUMNS})")
+        self.shape = shape
         outer = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
         codecs = meta["codecs"]
-        sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
+        sep = (meta.get("chunk_key_encoding") or {}).get("configuration", {}).get("separator", "/")
+        if sep not in ("/", "."):
+            raise LoaderError(f"{where}: chunk key separator {sep!r}")
         self.sep = sep
-        self._zarr = None
-        self.partial = self.blosc_f32 = self.raw_f32 = False
-        self.sharded = len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed" and codecs[0]["configuration"].get("index_location", "end") == "end"
-        if self.sharded:
-            cfg = codecs[0]["configuration"]
-            self.inner = tuple(cfg["chunk_shape"])
-            self.outer = outer
-            self.dec = _decoder(cfg["codecs"])
-            idx_names = [c["name"] for c in cfg["index_codecs"]]
-            self.index_crc = "crc32c" in idx_names
-            if self.dec is None or any(n not in ("bytes", "crc32c") for n in idx_names) or any(o % i for o, i in zip(outer, self.inner)):
-                self.sharded = False
-            else:
-                names = [c["name"] for c in cfg["codecs"]]
-                order, endian, _ = self.dec
-                block = int(cfg["codecs"][-1].get("configuration", {}).get("blocksize", 0) or 0)
-                # rows of every channel contiguous, float32 little-endian, Blosc only: decoded
-                # in Rust; in part when the blocks are small against the chunk
-                self.blosc_f32 = (
-                    names == ["transpose", "bytes", "blosc"] and order == (1, 0) and endian == "little"
-                    and self.dtype == np.float32 and len(self.shape) == 2 and self.inner[1] == self.shape[1]
-                )  # fmt: skip
-                self.partial = self.blosc_f32 and 0 < block <= PARTIAL_MAX_BLOCK
-                # uncompressed channel-major float32 in local shards (`--layout fast`): a
-                # window's rows are copied straight out of the memory-mapped shard
-                self.raw_f32 = (
-                    names == ["transpose", "bytes"] and order == (1, 0) and endian == "little"
-                    and self.dtype == np.float32 and len(self.shape) == 2 and self.inner[1] == self.shape[1]
-                    and files is not None
-                )  # fmt: skip
-        if not self.sharded:
-            self.inner = outer
-            self.outer = outer
+        if not (len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed"):
+            raise LoaderError(f"{where}: not stored in shards (codecs {[c.get('name') for c in codecs]}): a layout this reader does not read; convert the store again with this e2t")
+        cfg = codecs[0]["configuration"]
+        self.index_at_end = cfg.get("index_location", "end") == "end"
+        if cfg.get("index_location", "end") not in ("start", "end"):
+            raise LoaderError(f"{where}: shard index location {cfg.get('index_location')!r}")
+        self.inner = tuple(cfg["chunk_shape"])
+        if len(outer) != len(shape) or len(self.inner) != len(shape) or any(not isinstance(v, int) or v < 1 for v in outer + self.inner):
+            raise LoaderError(f"{where}: chunk shapes {list(outer)} / {list(self.inner)} do not fit shape {list(shape)}")
+        if any(o % i for o, i in zip(outer, self.inner)) or self.inner[1:] != shape[1:] or outer[1:] != shape[1:]:
+            raise LoaderError(f"{where}: shards {list(outer)} and chunks {list(self.inner)} must cover whole rows of {list(shape)} (and shards a multiple of chunks)")
+        nbytes = int(np.prod(self.inner, dtype=np.float64)) * self.dtype.itemsize
+        if nbytes > MAX_CHUNK_BYTES:
+            raise LoaderError(f"{where}: declared chunks of {list(self.inner)} ({nbytes / 2**20:.0f} MiB decoded) are larger than the loader's bound of {MAX_CHUNK_BYTES >> 20} MiB")
+        self.outer = outer
+        self.per_shard = outer[0] // self.inner[0]
+        if self.per_shard > MAX_INDEX_ENTRIES:
+            raise LoaderError(f"{where}: shards of {self.per_shard} chunks (more than {MAX_INDEX_ENTRIES})")
+        idx = [c.get("name") for c in cfg["index_codecs"]]
+        if idx not in (["bytes"], ["bytes", "crc32c"]) or (cfg["index_codecs"][0].get("configuration") or {}).get("endian", "little") != "little":
+            raise LoaderError(f"{where}: shard index codecs {idx} (expected little-endian bytes, then crc32c)")
+        self.index_crc = idx[-1] == "crc32c"
+        self.dec = _decoder(cfg["codecs"], where)
+        order, endian, comp, self.chunk_crc = self.dec
+        if not self.chunk_crc and self.verify and self.ds.url not in _WARNED_UNCHECKED:
+            _WARNED_UNCHECKED.add(self.ds.url)
+            warnings.warn(f"{self.ds.url}: written by an e2t without chunk checksums ({where}): its chunks cannot be verified; convert it again to a new store", stacklevel=4)
+        if order is not None and sorted(order) != list(range(len(shape))):
+            raise LoaderError(f"{where}: transpose order {list(order)}")
+        fill = meta.get("fill_value", 0)
+        self.fill = np.nan if isinstance(fill, str) and fill.lower() == "nan" else fill
+        names = [c["name"] for c in cfg["codecs"] if c["name"] != "crc32c"]
+        block = int(next((c.get("configuration") or {} for c in cfg["codecs"] if c["name"] == "blosc"), {}).get("blocksize", 0) or 0)
+        two_d = self.dtype == np.float32 and len(shape) == 2 and order == (1, 0) and endian == "little"
+        # rows of every channel contiguous, float32 little-endian, Blosc only: decoded in
+        # Rust; in part when the blocks are small against the chunk
+        self.blosc_f32 = two_d and names == ["transpose", "bytes", "blosc"]
+        self.partial = self.blosc_f32 and 0 < block <= PARTIAL_MAX_BLOCK
+        # uncompressed channel-major float32 in local shards (`--layout fast`): a window's
+        # rows are copied straight out of the memory-mapped shard
+        self.raw_f32 = two_d and names == ["transpose", "bytes"] and self.files is not None
         self.rows = self.inner[0]
-        self.per_shard = self.outer[0] // self.inner[0]
+        self.n_chunks = -(-shape[0] // self.rows)
+        self.chunk_nbytes = int(np.prod(self.inner)) * self.dtype.itemsize
 
-    def _zarr_array(self):
-        if self._zarr is None:
-            import zarr
-
-            self._zarr = zarr.open_array(store=zarr.storage.FsspecStore(self.fs, path=self.path.rstrip("/"), read_only=True), mode="r")
-        return self._zarr
-
-    def _shard_index(self, shard: int) -> np.ndarray:
-        key = (self.path, "index", shard)
-        idx = self.cache.get(key)
-        if idx is None:
-            n = self.per_shard * int(np.prod([o // i for o, i in zip(self.outer[1:], self.inner[1:])], dtype=np.int64))
-            nbytes = 16 * n + (4 if self.index_crc else 0)
-            f = self._key(shard)
-            raw = None
-            if self.files is not None:
-                m = self.files.get(f)
-                if m is not None and len(m) >= nbytes:
-                    raw = bytes(m[len(m) - nbytes :])
-            else:
-                try:
-                    size = self.fs.size(f)
-                    raw = self.fs.cat_file(f, start=size - nbytes, end=size)
-                except FileNotFoundError:
-                    raw = None
-            if raw is None:
-                idx = np.full((n, 2), _EMPTY, dtype=np.uint64)
-            else:
-                idx = np.frombuffer(raw[: 16 * n], dtype="<u8").reshape(n, 2).copy()
-            self.cache.put(key, idx)
-        return idx
+    def _fail(self, what: str, c: int | None = None, exc: BaseException | None = None) -> LoaderError:
+        at = f", chunk {c}" if c is not None else ""
+        return LoaderError(f"{self.where}{at}: {what}" + (f" ({type(exc).__name__}: {exc})" if exc is not None and str(exc) else ""))
 
     def _key(self, shard: int) -> str:
         return f"{self.path}/c{self.sep}" + self.sep.join([str(shard)] + ["0"] * (len(self.shape) - 1))
 
+    def _fetch(self, f: str, start: int, end: int | None, c: int | None, what: str) -> bytes:
+        """Bytes `start..end` of remote file `f` (a negative start without end: the last
+        bytes); any failure (status other than success, timeout, missing file) raises."""
+        from e2t.remote import RemoteError
+
+        try:
+            return self.fs.cat_file(f, start=start, end=end)
+        except FileNotFoundError as e:
+            raise self._fail(f"{what}: the shard file is missing ({f})", c) from e
+        except RemoteError as e:
+            raise self._fail(f"{what}: {e}", c) from None
+        except Exception as e:  # aiohttp's ClientResponseError (4xx), timeouts, OSError
+            raise self._fail(f"{what}: reading {f} failed", c, e) from None
+
+    def open_shards(self) -> None:
+        """Map every shard file now (local stores): the session is checked once its
+        files are open, and a map keeps the version it opened."""
+        if self.files is not None:
+            for shard in range(-(-self.n_chunks // self.per_shard)):
+                self.files.get(self._key(shard))
+
+    def _shard_index(self, shard: int) -> np.ndarray:
+        key = (self.path, "index", shard)
+        idx = self.cache.get(key)
+        if idx is not None:
+            return idx
+        n = self.per_shard
+        nbytes = 16 * n + (4 if self.index_crc else 0)
+        f = self._key(shard)
+        what = f"shard {shard}"
+        if self.files is not None:
+            m = self.files.get(f)
+            if m is None:
+                raise self._fail(f"{what}: the shard file is missing ({f})")
+            size = len(m)
+            if size < nbytes:
+                raise self._fail(f"{what}: the shard file has {size} bytes, less than its {nbytes}-byte index (truncated or emptied?)")
+            raw = m[size - nbytes :] if self.index_at_end else m[:nbytes]
+            data_lo, data_hi = (0, size - nbytes) if self.index_at_end else (nbytes, size)
+        else:
+            raw = self._fetch(f, -nbytes if self.index_at_end else 0, None if self.index_at_end else nbytes, None, f"{what} index")
+            if len(raw) != nbytes:
+                raise self._fail(f"{what}: read {len(raw)} bytes of its {nbytes}-byte index (truncated shard?)")
+            data_lo, data_hi = (0, None) if self.index_at_end else (nbytes, None)
+        if self.index_crc and self.verify:
+            stored = int.from_bytes(raw[-4:], "little")
+            if _crc32c(raw[:-4]) != stored:
+                raise self._fail(f"{what}: the shard index does not match its CRC32C checksum (corrupt or swapped index)")
+        idx = np.frombuffer(raw[: 16 * n], dtype="<u8").reshape(n, 2).copy()
+        written = idx[:, 0] != _EMPTY
+        off, nb = idx[written, 0], idx[written, 1]
+        limit = MAX_CHUNK_BYTES + (MAX_CHUNK_BYTES >> 4) + 64  # compressed data may be slightly larger
+        bad = (off < data_lo) | (nb > limit) | (idx[written, 1] == _EMPTY)
+        if data_hi is not None:
+            bad |= (off > data_hi) | (nb > data_hi - np.minimum(off, data_hi))
+        if bad.any():
+            k = int(np.flatnonzero(written)[np.flatnonzero(bad)[0]])
+            raise self._fail(f"{what}: its index places chunk {shard * n + k} at bytes {int(idx[k, 0])}..+{int(idx[k, 1])}, outside the shard's data (truncated shard or corrupt index)")
+        self.cache.put(key, idx)
+        return idx
+
     def _raw(self, c: int):
-        """The stored (compressed) bytes of inner chunk `c`, or None if it was never
-        written. Local: a slice of the memory-mapped shard; remote: fetched once and
-        kept in the cache."""
+        """The stored bytes of inner chunk `c` (without its checksum, once verified).
+        Local: a slice of the memory-mapped shard; remote: fetched once and kept in the
+        cache. A chunk that is not in the store raises."""
+        if not 0 <= c < self.n_chunks:
+            raise self._fail(f"outside the array's {self.n_chunks} chunks", c)
         shard, k = divmod(c, self.per_shard)
         off, nb = self._shard_index(shard)[k]
         if off == _EMPTY:
-            return None
+            raise self._fail(f"not in the store (an empty slot of shard {shard}'s index): e2t writes every chunk, so the shard is damaged or from an older e2t; convert it again", c)
         off, nb = int(off), int(nb)
         if self.files is not None:
             m = self.files.get(self._key(shard))
             if m is None or off + nb > len(m):
-                raise LoaderError(f"{self.path}: shard {shard} is shorter than its index says (truncated file?)")
-            return m[off : off + nb]
+                raise self._fail(f"shard {shard} is shorter than its index says (truncated file?)", c)
+            raw = m[off : off + nb]
+            if self.chunk_crc:
+                if self.verify and c not in self.verified:
+                    self._check(raw, c)
+                    self.verified.add(c)
+                raw = raw[:-4]
+            return raw
         key = (self.path, "raw", c)
         raw = self.cache.get(key)
         if raw is None:
-            raw = self.fs.cat_file(self._key(shard), start=off, end=off + nb)
+            raw = self._fetch(self._key(shard), off, off + nb, c, f"chunk bytes {off}..{off + nb} of shard {shard}")
+            if len(raw) != nb:
+                raise self._fail(f"read {len(raw)} of its {nb} bytes (shard {shard} truncated?)", c)
+            self.ds._fetched(self)
+            if self.chunk_crc:
+                if self.verify:
+                    self._check(raw, c)
+                raw = memoryview(raw)[:-4]
             self.cache.put(key, raw)
         return raw
+
+    def _check(self, raw, c: int) -> None:
+        if len(raw) < 4:
+            raise self._fail(f"{len(raw)} bytes: shorter than its CRC32C checksum", c)
+        if _crc32c(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+            raise self._fail("its bytes do not match their CRC32C checksum (corrupt chunk)", c)
+
+    def _decode_py(self, raw, c: int) -> np.ndarray:
+        """A chunk of any supported codec chain, decoded into the declared chunk shape
+        (sizes checked against the compressed headers before anything is allocated)."""
+        from e2t import _core
+
+        order, endian, comp, _ = self.dec
+        n = self.chunk_nbytes
+        if comp == ["blosc"]:
+            declared = int.from_bytes(bytes(raw[4:8]), "little") if len(raw) >= 16 else -1
+            if declared != n:
+                raise self._fail(f"its Blosc header declares {declared} bytes, the chunk holds {n}", c)
+            if n % 4 == 0:
+                out = np.empty(n // 4, dtype=np.float32)
+                try:
+                    _core.blosc_decompress_into([(raw, out)])
+                except ValueError as e:
+                    raise self._fail("cannot be decoded", c, e) from None
+                data = out.view(np.uint8)
+            else:
+                import numcodecs
+
+                data = np.frombuffer(numcodecs.Blosc().decode(raw), dtype=np.uint8)
+        elif comp == ["zstd"]:
+            import numcodecs
+
+            declared = _zstd_content_size(raw)
+            if declared != n:
+                raise self._fail(f"its Zstandard frame declares {declared} bytes, the chunk holds {n}", c)
+            try:
+                data = np.frombuffer(numcodecs.Zstd().decode(raw), dtype=np.uint8)
+            except Exception as e:
+                raise self._fail("cannot be decoded", c, e) from None
+        else:
+            data = np.frombuffer(raw, dtype=np.uint8)
+        if data.size != n:
+            raise self._fail(f"decodes to {data.size} bytes, expected {n}", c)
+        dt = self.dtype.newbyteorder("<" if endian == "little" else ">")
+        stored = self.inner if order is None else tuple(self.inner[o] for o in order)
+        x = data.view(dt).reshape(stored)
+        if order is not None:
+            x = x.transpose(np.argsort(order))  # back to the array's axes: (rows, ...)
+        x = np.ascontiguousarray(np.moveaxis(x, 0, -1))  # time last
+        return x.astype(self.dtype, copy=False)
 
     def _chunk(self, c: int, keep: bool = True) -> np.ndarray:
         """Inner chunk `c`, decoded, time on the LAST axis ((C, rows) for 2-D arrays,
@@ -301,28 +478,11 @@ class _Array:
         if x is not None:
             return x
         n_valid = min(self.rows, self.shape[0] - c * self.rows)
-        if not self.sharded:
-            r0 = c * self.rows
-            x = np.ascontiguousarray(np.asarray(self._zarr_array()[r0 : r0 + n_valid]).T)
-        else:
-            raw = self._raw(c)
-            if raw is None:
-                x = np.full(self.inner[::-1], self.fill, dtype=self.dtype)
-            elif self.blosc_f32:
-                need = {key: (self, c, raw, self.cache.buffer(self.shape[1] * self.rows) if keep else np.empty(self.shape[1] * self.rows, np.float32))}
-                return _decode_many(need, 1, keep)[key]
-            else:
-                order, endian, comp = self.dec
-                for codec in reversed(comp):
-                    raw = codec.decode(raw)
-                dt = self.dtype.newbyteorder("<" if endian == "little" else ">")
-                stored = self.inner if order is None else tuple(self.inner[o] for o in order)
-                x = np.frombuffer(raw, dtype=dt, count=int(np.prod(stored))).reshape(stored)
-                if order is None or order[-1] != 0:  # stored time-major: bring time last
-                    x = x.transpose(np.argsort(order)) if order is not None else x
-                    x = np.ascontiguousarray(np.moveaxis(x, 0, -1))
-                x = x.astype(self.dtype, copy=False)
-            x = x[..., :n_valid]
+        raw = self._raw(c)
+        if self.blosc_f32:
+            need = {key: (self, c, raw, self.cache.buffer(self.shape[1] * self.rows) if keep else np.empty(self.shape[1] * self.rows, np.float32))}
+            return _decode_many(need, 1, keep)[key]
+        x = self._decode_py(raw, c)[..., :n_valid]
         if keep:
             self.cache.put(key, x)
         return x
@@ -350,9 +510,7 @@ class _Array:
         for c in range(r0 // self.rows, (r1 - 1) // self.rows + 1):
             key = (self.path, c)
             if key not in need and key not in self.cache:
-                raw = self._raw(c)
-                if raw is not None:
-                    need[key] = (self, c, raw, self.cache.buffer(self.shape[1] * self.rows))
+                need[key] = (self, c, self._raw(c), self.cache.buffer(self.shape[1] * self.rows))
 
     def plan(self, r0: int, r1: int, out: np.ndarray, w: int, at: int, tasks: list, whole: bool) -> None:
         """Put rows r0..r1 (inside the array) into ``out[w, :, at:]``: from a cached
@@ -364,24 +522,24 @@ class _Array:
             o = at + c * self.rows + a - r0
             if self.raw_f32:  # uncompressed: a copy out of the mapped shard, nothing cached
                 raw = self._raw(c)
-                if raw is None:
-                    out[w, :, o : o + b - a] = self.fill
-                    continue
                 if len(raw) != 4 * self.rows * self.shape[1]:
-                    raise LoaderError(f"{self.path}: chunk {c} holds {len(raw)} bytes, expected {self.rows} x {self.shape[1]} float32")
+                    raise self._fail(f"holds {len(raw)} bytes, expected {self.rows} x {self.shape[1]} float32", c)
                 out[w, :, o : o + b - a] = np.frombuffer(raw, dtype="<f4").reshape(self.shape[1], self.rows)[:, a:b]
                 continue
             x = self.cache.get((self.path, c)) if (whole or not self.partial) else None
             if x is None and self.partial and not whole:
-                raw = self._raw(c)
-                if raw is None:
-                    out[w, :, o : o + b - a] = self.fill
-                else:
-                    tasks.append((raw, self.rows, a, b, w, o))
+                tasks.append(((self, c), (self._raw(c), self.rows, a, b, w, o)))
                 continue
             if x is None:
                 x = self._chunk(c)
             out[w, :, o : o + b - a] = x[:, a:b]
+
+
+def _crc32c(data) -> int:
+    from e2t import _core
+
+    return _core.crc32c(data)
+
 
 def _decode_many(need: dict, threads: int, keep: bool = True) -> dict:
     """Decode the chunks `_Array.missing` collected, on `threads` threads, into the cache
@@ -390,10 +548,14 @@ def _decode_many(need: dict, threads: int, keep: bool = True) -> dict:
         return {}
     from e2t import _core
 
+    items = list(need.values())
     try:
-        _core.blosc_decompress_into([(raw, out) for _, _, raw, out in need.values()], threads=threads)
+        _core.blosc_decompress_into([(raw, out) for _, _, raw, out in items], threads=threads)
     except ValueError as e:
-        raise LoaderError(f"{next(iter(need.values()))[0].path}...: {e}") from None
+        msg = str(e)
+        k = int(msg.split()[1].rstrip(":")) if msg.startswith("task ") else 0
+        a, c = items[k][0], items[k][1]
+        raise a._fail("cannot be decoded: " + msg.split(": ", 1)[-1], c) from None
     got = {}
     for key, (a, c, _, out) in need.items():
         n_valid = min(a.rows, a.shape[0] - c * a.rows)
@@ -461,7 +623,12 @@ class WindowDataset:
         storage_options: dict | None = None,
         max_tracking_error_deg: float | None = None,
         window_info: bool = True,
+        verify_checksums: bool = True,
+        timeout: tuple[float, float] | float | None = None,
+        retries: int | None = None,
+        redirects: str = "same-origin",
     ):
+        from e2t.remote import http_options
         from e2t.store import Store, open_store
 
         unknown = [f for f in fields if f not in FIELDS]
@@ -475,9 +642,15 @@ class WindowDataset:
             raise ValueError(f"threads must be >= 1, got {threads}")
         if window < 1 or (stride is not None and stride < 1) or min(padding) < 0:
             raise ValueError("window and stride must be >= 1 and padding >= 0")
-        st = store if isinstance(store, Store) else open_store(store, storage_options=storage_options)
+        if isinstance(store, Store):
+            st = store
+            storage_options = http_options(st.url, st.loc.storage_options if storage_options is None else storage_options, timeout=timeout, retries=retries, redirects=redirects)
+        else:
+            storage_options = http_options(str(store), storage_options, timeout=timeout, retries=retries, redirects=redirects)
+            st = open_store(store, storage_options=storage_options)
         self.url = st.url
         self.storage_options = storage_options
+        self.verify_checksums = bool(verify_checksums)
         self.window, self.stride = int(window), int(stride or window)
         self.jitter, self.padding, self.skip_invalid = bool(jitter), (int(padding[0]), int(padding[1])), bool(skip_invalid)
         self.fields = tuple(fields)
@@ -499,7 +672,9 @@ class WindowDataset:
                     f"{st.url}: {len(lacking)} session(s) have no per-frame tracking error (e.g. {lacking[0]}): "
                     "the store was made by an older e2t; convert again to a new store to mask by it"
                 )
+        rows = self._checked_rows(st, rows)
         self.sessions = rows["filename"].to_list()
+        self.write_ids = rows["write_id"].to_list() if "write_id" in rows.columns else [None] * rows.height
         self.lengths = rows["samples"].cast(pl.Int64).to_numpy() if rows.height else np.zeros(0, np.int64)
         self.frames = rows["frames"].cast(pl.Int64).to_numpy() if rows.height else np.zeros(0, np.int64)
         self.factor = 4
@@ -513,6 +688,46 @@ class WindowDataset:
         per_frame = {"ctrl": 156 * up, "act": 156 * up, "tendon_valid": 1}
         self.decoded_bytes = int(self.lengths.sum()) * sum(per_sample.get(f, 0) for f in self.fields) + int(self.frames.sum()) * sum(per_frame.get(f, 0) for f in self.fields)
         self.whole_chunks = decode == "chunk" or (decode == "auto" and self.decoded_bytes <= self.cache_mb * 2**20)
+
+    # -- the manifest, checked ---------------------------------------------------
+
+    def _checked_rows(self, st, rows: pl.DataFrame) -> pl.DataFrame:
+        """The manifest rows to read: names usable as in `Store.session`, lengths
+        bounded, and only sessions whose group is complete and is the one the manifest
+        describes (others left out with a warning)."""
+        from e2t.store import StoreError, check_name, read_markers
+
+        for col in ("filename", "samples", "frames"):
+            if col not in rows.columns:
+                raise LoaderError(f"{self.url}: the manifest has no {col!r} column")
+        for name, n, nf in rows.select("filename", "samples", "frames").iter_rows():
+            try:
+                check_name(name)
+            except StoreError as e:
+                raise LoaderError(f"{self.url}: manifest row {name!r}: {e}") from None
+            for what, v in (("samples", n), ("frames", nf)):
+                if not isinstance(v, int) or not 0 <= v <= MAX_SAMPLES:
+                    raise LoaderError(f"{self.url}: session {name!r}: the manifest says {v!r} {what}, not a session length (0 .. 2**36)")
+        if not rows.height:
+            return rows
+        names = rows["filename"].to_list()
+        markers = read_markers(st.loc, names)
+        wid = rows["write_id"].to_list() if "write_id" in rows.columns else [None] * len(names)
+        keep, left = [], []
+        for name, w, row in zip(names, wid, rows.select("params_hash", "source_sha256").iter_rows() if {"params_hash", "source_sha256"} <= set(rows.columns) else [(None, None)] * len(names)):
+            m = markers.get(name)
+            if m is None:
+                left.append(f"{name} (its group is missing or incomplete)")
+            elif w is not None and m.get("write_id") != w:
+                left.append(f"{name} (its group was written by another convert than the manifest's: a convert running?)")
+            elif row[0] is not None and (m.get("params_hash") != row[0] or (m.get("source") or {}).get("sha256") != row[1]):
+                left.append(f"{name} (its group does not match the manifest's source checksum or parameters)")
+            else:
+                keep.append(name)
+        if left:
+            warnings.warn(f"{self.url}: {len(left)} session(s) left out: {'; '.join(left[:5])}{' ...' if len(left) > 5 else ''}", stacklevel=3)
+            rows = rows.filter(pl.col("filename").is_in(keep))
+        return rows
 
     # -- the index ---------------------------------------------------------------
 
@@ -549,11 +764,14 @@ class WindowDataset:
         from e2t import _core
 
         rs, ra, rl = self._runs
-        self.index_session, self.index_start = _core.window_index(
-            np.ascontiguousarray(self.lengths, dtype=np.int64), rs, ra, rl, self.window, self.stride,
-            pad_left=self.padding[0], pad_right=self.padding[1], jitter=self.jitter,
-            require_valid=self.skip_invalid, seed=self.seed, epoch=self.epoch,
-        )  # fmt: skip
+        try:
+            self.index_session, self.index_start = _core.window_index(
+                np.ascontiguousarray(self.lengths, dtype=np.int64), rs, ra, rl, self.window, self.stride,
+                pad_left=self.padding[0], pad_right=self.padding[1], jitter=self.jitter,
+                require_valid=self.skip_invalid, seed=self.seed, epoch=self.epoch,
+            )  # fmt: skip
+        except ValueError as e:
+            raise LoaderError(f"{self.url}: the manifest's lengths and valid runs give no window index: {e}") from None
 
     def set_epoch(self, epoch: int) -> None:
         """New jitter offsets (deterministic for the seed and epoch)."""
@@ -577,22 +795,103 @@ class WindowDataset:
 
             fs, root = fsspec.core.url_to_fs(self.url, **(self.storage_options or {}))
             local = "file" in (fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,))
-            self._state = {"fs": fs, "root": root.rstrip("/"), "cache": _LRU(int(self.cache_mb * 2**20)), "arrays": {}, "files": _Files() if local else None, "outputs": _Outputs()}
+            self._state = {
+                "fs": fs, "root": root.rstrip("/"), "cache": _LRU(int(self.cache_mb * 2**20)), "sessions": {},
+                "files": _Files() if local else None, "outputs": _Outputs(), "recheck": set(),
+                "row": {n: k for k, n in enumerate(self.sessions)},
+            }  # fmt: skip
         return self._state
 
-    def _array(self, session: str, name: str) -> _Array:
+    def _arrays_of(self) -> list[str]:
+        names = {"emg": ["emg"], "joint_angles": ["joint_angles"], "no_ik_failure": ["ik_valid"], "ctrl": ["tendon/ctrl"], "act": ["tendon/act"], "tendon_valid": ["tendon/valid"]}
+        out = [a for f in self.fields for a in names[f]]
+        if self.max_tracking_error_deg is not None:
+            out.append("tendon/tracking_error")
+        return out
+
+    def _marker_check(self, session: str) -> None:
+        """The session's marker says complete and carries the manifest's write id."""
+        from e2t.store import parse_marker
+
         s = self._open()
-        key = (session, name)
-        a = s["arrays"].get(key)
-        if a is None:
+        f = f"{s['root']}/sessions/{session}/zarr.json"
+        try:
+            raw = s["fs"].cat_file(f)
+        except FileNotFoundError:
+            raw = None
+        except Exception as e:
+            raise LoaderError(f"{self.url}: session {session!r}: reading its marker failed ({type(e).__name__}: {e})") from None
+        m = parse_marker(raw)
+        if m is None:
+            raise LoaderError(f"{self.url}: session {session!r}: the store changed: its group is missing or incomplete now (converted again while this dataset reads it?); open the dataset again")
+        want = self.write_ids[s["row"][session]]
+        if want is not None and m.get("write_id") != want:
+            raise LoaderError(f"{self.url}: session {session!r}: the store changed: the session was converted again (write id {m.get('write_id')!r}, the manifest this dataset read says {want!r}); open the dataset again")
+
+    def _session(self, session: str) -> dict:
+        """The arrays of a session, opened and checked: its marker complete and of the
+        manifest's write id, every array's zarr.json against the manifest's lengths and
+        the loader's bounds, the shard files (local) mapped, then the marker checked
+        again, so that what was opened is the version the manifest describes."""
+        s = self._open()
+        got = s["sessions"].get(session)
+        if got is not None:
+            return got
+        if session not in s["row"]:
+            raise LoaderError(f"{self.url}: session {session!r} is not in this dataset's selection")
+        k = s["row"][session]
+        self._marker_check(session)
+        arrays = {}
+        for name in self._arrays_of():
             path = f"{s['root']}/sessions/{session}/{name}"
+            where = f"{self.url}: session {session!r}, array {name!r}"
             try:
                 meta = json.loads(s["fs"].cat_file(f"{path}/zarr.json"))
             except FileNotFoundError:
                 raise LoaderError(f"{self.url}: session {session!r} has no array {name!r}") from None
-            a = _Array(s["fs"], path, meta, s["cache"], s["files"])
-            s["arrays"][key] = a
+            except (ValueError, UnicodeDecodeError) as e:
+                raise LoaderError(f"{where}: zarr.json is not valid JSON ({e})") from None
+            except LoaderError:
+                raise
+            except Exception as e:
+                raise LoaderError(f"{where}: reading zarr.json failed ({type(e).__name__}: {e})") from None
+            if not isinstance(meta, dict):
+                raise LoaderError(f"{where}: zarr.json is not a JSON object")
+            a = _Array(self, s["fs"], path, meta, s["cache"], s["files"], where)
+            a.session = session
+            rows = int(self.frames[k]) if name.startswith("tendon/") else int(self.lengths[k])
+            ndim = 2 if name in ("emg", "joint_angles", "tendon/ctrl", "tendon/act") else 1
+            if len(a.shape) != ndim or a.shape[0] != rows:
+                unit = "frames" if name.startswith("tendon/") else "samples"
+                raise LoaderError(f"{where}: shape {list(a.shape)}, but the manifest says {rows} {unit} ({ndim}-D): manifest and arrays disagree")
+            a.open_shards()
+            arrays[name] = a
+        self._marker_check(session)
+        s["sessions"][session] = arrays
+        return arrays
+
+    def _array(self, session: str, name: str) -> _Array:
+        a = self._session(session).get(name)
+        if a is None:
+            raise LoaderError(f"{self.url}: session {session!r}: array {name!r} was not opened (not among the fields)")
         return a
+
+    def _fetched(self, a: _Array) -> None:
+        """A remote chunk was fetched: its session's marker is checked again at the end
+        of the read (a reconvert between the session's check and this fetch shows)."""
+        self._open()["recheck"].add(a.session)
+
+    def _after_read(self) -> None:
+        s = self._open()
+        while s["recheck"]:
+            name = s["recheck"].pop()
+            try:
+                self._marker_check(name)
+            except LoaderError:
+                s["sessions"].pop(name, None)
+                s["cache"].items.clear()  # may hold the new version's bytes
+                s["cache"].bytes = 0
+                raise
 
     def __getitem__(self, i: int) -> dict:
         if i < 0:
@@ -622,6 +921,11 @@ class WindowDataset:
         return self._read(idx)
 
     def _read(self, idx: list[int], whole: bool | None = None) -> dict:
+        out = self._read_fields(idx, whole)
+        self._after_read()
+        return out
+
+    def _read_fields(self, idx: list[int], whole: bool | None = None) -> dict:
 
         whole = self.whole_chunks if whole is None else whole
         sess = [int(self.index_session[i]) for i in idx]
@@ -688,9 +992,12 @@ class WindowDataset:
                 a.plan(r0, r1, buf, w, r0 - s0, tasks, whole)
         if tasks:
             try:
-                _core.blosc_gather(tasks, buf, threads=self.threads)
+                _core.blosc_gather([t for _, t in tasks], buf, threads=self.threads)
             except ValueError as e:
-                raise LoaderError(f"{self.url}: {label} of {sorted(set(names))[:3]}: {e}") from None
+                msg = str(e)
+                k = int(msg.split()[1].rstrip(":")) if msg.startswith("task ") else 0
+                a, c = tasks[k][0]
+                raise a._fail("cannot be decoded: " + msg.split(": ", 1)[-1], c) from None
 
     def _tendon(self, names: list[str], name: str, i0s: list[int], length: int, whole: bool) -> np.ndarray:
         """ctrl or act of each window: the stored 500 Hz frames brought onto the 2 kHz

@@ -160,7 +160,7 @@ pub fn gather_rows(
             chunk.typesize
         )));
     }
-    if chunk.nbytes != rows * cols * 4 {
+    if rows.checked_mul(cols).and_then(|v| v.checked_mul(4)) != Some(chunk.nbytes) {
         return Err(BloscError::Shape(format!(
             "chunk holds {} bytes, expected {rows} x {cols} float32",
             chunk.nbytes
@@ -172,7 +172,9 @@ pub fn gather_rows(
         )));
     }
     let n = r1 - r0;
-    if offset + n > stride || dest.len() < cols * stride {
+    if offset.checked_add(n).is_none_or(|e| e > stride)
+        || cols.checked_mul(stride).is_none_or(|m| dest.len() < m)
+    {
         return Err(BloscError::Shape(format!(
             "destination of {} values too small for {cols} x {stride} (offset {offset}, {n} rows)",
             dest.len()

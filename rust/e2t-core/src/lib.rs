@@ -8,9 +8,11 @@
 //! - [`track`]: e2t's tracking step: next-step activations as the QP variable.
 //! - [`window`]: the window index of the training loaders.
 //! - [`blosc`]: decoding parts of Blosc-compressed chunks (the loaders' read path).
+//! - [`checksum`]: the CRC32C checksums of Zarr v3 chunks and shard indexes.
 
 pub mod blosc;
 pub mod boxqp;
+pub mod checksum;
 pub mod condition;
 pub mod muscle;
 pub mod resample;

@@ -72,6 +72,10 @@ fn offset(spec: &WindowSpec, session: u32, run: u64, slack: u64) -> u64 {
     ((splitmix64(&mut s) as u128 * span as u128) >> 64) as u64
 }
 
+/// Most windows an index may hold (16 bytes each: 4 GiB): a larger request is an
+/// error, not an allocation that aborts the process.
+pub const MAX_WINDOWS: usize = 1 << 28;
+
 /// Appends the windows of one span `[lo, hi)` (a valid run, or the whole session).
 fn cut(
     spec: &WindowSpec,
@@ -81,19 +85,26 @@ fn cut(
     hi: u64,
     total: u64,
     out: &mut Vec<(u32, u64)>,
-) {
+) -> Result<(), WindowError> {
     // the core must lie in [lo, hi), the padded window in [0, total)
     let first = lo.max(spec.pad_left);
     let last_end = hi.min(total.saturating_sub(spec.pad_right));
-    if last_end < first + spec.window {
-        return;
+    if last_end < first.saturating_add(spec.window) {
+        return Ok(());
     }
     let slack = last_end - first - spec.window;
-    let mut start = first + offset(spec, session, run, slack);
-    while start + spec.window <= last_end {
-        out.push((session, start));
-        start += spec.stride;
+    let start = first + offset(spec, session, run, slack);
+    let n = (last_end - start - spec.window) / spec.stride + 1;
+    if n > (MAX_WINDOWS - out.len()) as u64 {
+        return Err(WindowError(format!(
+            "the window index would hold more than {MAX_WINDOWS} windows (session {session} alone has {n}): \
+             a larger stride, fewer sessions, or a session length that is wrong"
+        )));
     }
+    out.try_reserve(n as usize)
+        .map_err(|e| WindowError(format!("no memory for {n} windows: {e}")))?;
+    out.extend((0..n).map(|k| (session, start + k * spec.stride)));
+    Ok(())
 }
 
 /// The windows, as `(session, start)` in session order, then time order.
@@ -124,11 +135,11 @@ pub fn window_index(
                     lengths.len()
                 ))
             })?;
-            if r.start + r.len > total {
+            if r.start.checked_add(r.len).is_none_or(|end| end > total) {
                 return Err(WindowError(format!(
                     "run [{}, {}) of session {} is past its {} samples",
                     r.start,
-                    r.start + r.len,
+                    r.start.saturating_add(r.len),
                     r.session,
                     total
                 )));
@@ -145,12 +156,12 @@ pub fn window_index(
                 r.start + r.len,
                 total,
                 &mut out,
-            );
+            )?;
             k += 1;
         }
     } else {
         for (s, &total) in lengths.iter().enumerate() {
-            cut(spec, s as u32, 0, 0, total, total, &mut out);
+            cut(spec, s as u32, 0, 0, total, total, &mut out)?;
         }
     }
     Ok(out)
@@ -312,6 +323,27 @@ mod tests {
         assert_eq!(w.first(), Some(&(0, 10)));
         assert!(w.iter().all(|&(_, t)| t >= 10 && t + 100 + 5 <= 1_000));
         assert_eq!(w.len(), 9); // starts 10, 110, ..., 810 (810 + 105 <= 1000; 910 + 105 > 1000)
+    }
+
+    #[test]
+    fn a_huge_index_is_an_error_not_an_abort() {
+        let mut sp = spec(2000, 2000);
+        sp.require_valid = false;
+        let e = window_index(&[1u64 << 40], &[], &sp).unwrap_err();
+        assert!(e.0.contains("more than"), "{e}");
+        sp.require_valid = true;
+        let runs = [Run {
+            session: 0,
+            start: 0,
+            len: 1 << 40,
+        }];
+        assert!(window_index(&[1u64 << 40], &runs, &sp).is_err());
+        let runs = [Run {
+            session: 0,
+            start: u64::MAX - 1,
+            len: 5,
+        }];
+        assert!(window_index(&[10], &runs, &sp).is_err());
     }
 
     #[test]

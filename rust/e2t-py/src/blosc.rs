@@ -77,7 +77,7 @@ fn blosc_gather<'py>(
                 "task {k}: chunk buffer is not contiguous"
             )));
         }
-        if window >= n_win || r1 < r0 || offset + (r1 - r0) > len {
+        if window >= n_win || r1 < r0 || offset.checked_add(r1 - r0).is_none_or(|e| e > len) {
             return Err(value_error(format!(
                 "task {k}: rows {r0}..{r1} at window {window}, offset {offset} do not fit an output of shape {shape:?}"
             )));

@@ -2,6 +2,7 @@
 use pyo3::prelude::*;
 
 mod blosc;
+mod checksum;
 mod condition;
 mod qp;
 mod resample;
@@ -13,6 +14,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     resample::register(m)?;
     blosc::register(m)?;
+    checksum::register(m)?;
     condition::register(m)?;
     qp::register(m)?;
     track::register(m)?;
