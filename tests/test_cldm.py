@@ -416,3 +416,37 @@ def test_stages_validate_stop_early_keep_the_best_and_set_epochs():
         for b in C.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False):
             C._add(sums, C.reconstruction_sums(model.output_ae, b["joint_angles"], b["no_ik_failure"]))
     assert abs(C.reconstruction_r2(sums) - rep["ae-joint_angles"]["r2"]) < 1e-6
+
+
+def _latent_toy(n, g):
+    """A condition that determines the target exactly: the clean latent is the
+    conditioning latent with its channels rotated by one (unit variance; the mean
+    predictor's squared error is 1)."""
+    c = torch.randn(n, 4, 16, generator=g)
+    return c, c.roll(1, dims=1)
+
+
+def test_trained_sampler_recovers_a_target_the_condition_determines():
+    # the same tiny UNet and budget (150 Adam steps of 32 latents) for each target, then
+    # DDIM 10 steps: v recovers the target (measured 0.075, the mean predictor 1.0),
+    # epsilon, whose clean estimate at high noise divides its error by sqrt(alpha-bar)
+    # (0.006 at t = 999), does not at this budget (measured 1.04; docs/cldm.md)
+    import dataclasses
+
+    err = {}
+    for pred in ("v_prediction", "epsilon"):
+        torch.manual_seed(0)
+        m = C.Cldm(3, 2, dataclasses.replace(C.CldmConfig.small(), prediction=pred))
+        opt = torch.optim.Adam(m.unet.parameters(), lr=3e-3)
+        g = torch.Generator().manual_seed(0)
+        for _ in range(150):
+            c, z0 = _latent_toy(32, g)
+            loss = m.latent_loss(c, z0, 16)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        m.eval().set_sampler("ddim", 10)
+        c, z0 = _latent_toy(256, torch.Generator().manual_seed(9))  # held out
+        err[pred] = float(((m.reverse(c, 16, torch.Generator().manual_seed(1)) - z0) ** 2).mean())
+    assert err["v_prediction"] < 0.15, err
+    assert err["v_prediction"] < 0.25 * err["epsilon"], err

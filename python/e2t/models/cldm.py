@@ -206,7 +206,16 @@ class Cldm(nn.Module):
             c = self._pad(self.input_ae.encode(x))
             z0 = self.output_ae.encode(y, mask)
         lz = z0.shape[-1]
-        z0 = self._pad(z0)
+        m = None
+        if mask is not None:
+            f = self.output_ae.factor
+            m = F.max_pool1d(mask[:, None, :].float(), f, f)  # a latent position counts if any of its samples does
+        return self.latent_loss(c, self._pad(z0), lz, m, generator)
+
+    def latent_loss(self, c, z0, length: int, mask=None, generator: torch.Generator | None = None):
+        """The objective in latent space: padded conditioning `c` and clean latent `z0`
+        (zeros past `length`), the error counted on positions before `length` where
+        `mask` (N, 1, length) is set."""
         if generator is None:
             noise = torch.randn_like(z0)
             t = torch.randint(0, self.cfg.timesteps, (z0.shape[0],), device=z0.device)
@@ -221,11 +230,10 @@ class Cldm(nn.Module):
             target = z0
         else:
             target = self.scheduler.get_velocity(z0, noise, t)
-        d2 = ((pred - target) ** 2)[..., :lz]
+        d2 = ((pred - target) ** 2)[..., :length]
         if mask is None:
             return d2.mean()
-        f = self.output_ae.factor
-        m = F.max_pool1d(mask[:, None, :].to(d2.dtype), f, f)  # a latent position counts if any of its samples does
+        m = mask.to(d2.dtype)
         return (d2 * m).sum() / (m.sum() * d2.shape[1]).clamp(min=1)
 
     def _scheduler(self):
