@@ -146,6 +146,26 @@ def test_summary_figure(store, tmp_path):
     assert "5 converted sessions" in fig.get_suptitle()
 
 
+def test_envelope_shows_every_sample():
+    """The EMG panel's min/max envelope covers every sample: of a 10 s window (20,000
+    samples in 3,000 slices) the last second is there, and a spike in the last sample."""
+    rng = np.random.default_rng(0)
+    t = np.arange(20_000) / 2000.0
+    y = rng.standard_normal(20_000)
+    y[-1] = 50.0
+    tb, lo, hi = plot._envelope(t, y, 3000)
+    assert len(tb) == 3000 and hi.max() == 50.0 and lo.min() == y.min()
+    assert t[-1] - tb[-1] < 4 / 2000 and tb[0] - t[0] < 4 / 2000  # the slices span the whole window
+    starts = np.linspace(0, 20_000, 3001).astype(int)
+    for i in rng.integers(0, 3000, 20):  # each slice's extremes, by brute force
+        assert hi[i] == y[starts[i] : starts[i + 1]].max() and lo[i] == y[starts[i] : starts[i + 1]].min()
+    y2 = rng.standard_normal((7, 3))  # fewer samples than slices, and columns
+    tb2, lo2, hi2 = plot._envelope(np.arange(7.0), y2, 10)
+    np.testing.assert_array_equal(lo2, y2)
+    np.testing.assert_array_equal(hi2, y2)
+    np.testing.assert_array_equal(tb2, np.arange(7.0))
+
+
 def test_invalid_spans():
     t = np.arange(10) / 500.0
     v = np.array([1, 1, 0, 0, 1, 1, 1, 0, 1, 0], dtype=bool)
@@ -173,7 +193,8 @@ def test_cli_plot_and_summary(store_path, store, tmp_path, capsys):
         (["plot", "{store}", "recording", "-o", "{tmp}/x.png"], ["ambiguous", "{store}"]),
         (["plot", "{store}", "{name}", "-o", "{tmp}/x.png", "--start", "99"], ["past its end", "{name}"]),
         (["plot", "{store}", "{name}", "-o", "{tmp}/x.png", "--seconds", "0"], ["--seconds must be > 0", "{name}"]),
-        (["plot", "{store}", "{name}", "-o", "{tmp}/x.jpeg"], ["unknown figure kind", "x.jpeg"]),
+        (["plot", "{store}", "{name}", "-o", "{tmp}/x.jpeg"], ["unknown image format '.jpeg'", "x.jpeg", ".png, .pdf, .svg"]),
+        (["plot", "{store}", "--summary", "-o", "{tmp}/x.jpgx"], ["unknown image format '.jpgx'", "x.jpgx", ".png, .pdf, .svg"]),
         (["plot", "{store}", "{name}", "-o", "{tmp}/nowhere/x.png"], ["folder does not exist"]),
         (["plot", "{store}", "-o", "{tmp}/x.png"], ["give a SESSION", "{store}"]),
         (["plot", "{store}", "{name}", "--summary", "-o", "{tmp}/x.png"], ["give no SESSION"]),

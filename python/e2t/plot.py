@@ -123,11 +123,15 @@ def invalid_spans(t: np.ndarray, valid: np.ndarray) -> list[tuple[float, float]]
 
 
 def _envelope(t: np.ndarray, y: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Min and max of y in `bins` equal slices of t (for series longer than the picture is wide)."""
-    n = len(t) // bins * bins
-    tb = t[:n].reshape(bins, -1).mean(axis=1)
-    yb = y[:n].reshape(bins, -1, *y.shape[1:])
-    return tb, yb.min(axis=1), yb.max(axis=1)
+    """Min and max of y in `bins` consecutive slices of the samples, every sample in one
+    (slices of n // bins or n // bins + 1 samples), at each slice's mean time; for
+    series longer than the picture is wide."""
+    n = len(t)
+    bins = max(1, min(int(bins), n))
+    starts = np.linspace(0, n, bins + 1).astype(np.int64)[:-1]
+    counts = np.diff(np.append(starts, n))
+    tb = np.add.reduceat(np.asarray(t, dtype=np.float64), starts) / counts
+    return tb, np.minimum.reduceat(y, starts, axis=0), np.maximum.reduceat(y, starts, axis=0)
 
 
 def _fmt_deg(x: Any) -> str:
@@ -302,14 +306,21 @@ def session_figure(
     return fig
 
 
-def save_figure(fig, out: str | os.PathLike, *, dpi: int = 100) -> Path:
-    """Write a figure (PNG, PDF or SVG by suffix) atomically; returns the path."""
+def check_figure_path(out: str | os.PathLike) -> Path:
+    """`out` as a Path, or a PlotError naming the problem: an image format (its suffix)
+    e2t does not write, or a folder that does not exist."""
     out = Path(out)
-    suffix = out.suffix.lower()
-    if suffix not in FIGURE_SUFFIXES:
-        raise PlotError(str(out), f"unknown figure kind {out.suffix or '(no suffix)'!r}: use {', '.join(FIGURE_SUFFIXES)}")
+    if out.suffix.lower() not in FIGURE_SUFFIXES:
+        raise PlotError(str(out), f"unknown image format {out.suffix or '(no suffix)'!r} (the file name's suffix says it): use one of {', '.join(FIGURE_SUFFIXES)}")
     if not out.parent.is_dir():
         raise PlotError(str(out), "its folder does not exist")
+    return out
+
+
+def save_figure(fig, out: str | os.PathLike, *, dpi: int = 100) -> Path:
+    """Write a figure (PNG, PDF or SVG by suffix) atomically; returns the path."""
+    out = check_figure_path(out)
+    suffix = out.suffix.lower()
     tmp = out.with_name(f".{out.stem}.part{out.suffix}")
     try:
         fig.savefig(tmp, dpi=dpi, format=suffix[1:])
@@ -494,6 +505,7 @@ def plot_stored_session(store, name: str, out: str | os.PathLike, *, start: floa
     `store`: an `e2t.store.Store` or its URL."""
     from e2t.store import open_store
 
+    check_figure_path(out)  # before the reading and drawing
     if isinstance(store, (str, os.PathLike)):
         store = open_store(store)
     name = resolve_session(store, name)
@@ -508,6 +520,7 @@ def plot_store_summary(store, out: str | os.PathLike, *, dpi: int = 100) -> Path
     """The summary figure of a store (an `e2t.store.Store` or its URL) written to `out`."""
     from e2t.store import open_store
 
+    check_figure_path(out)
     if isinstance(store, (str, os.PathLike)):
         store = open_store(store)
     try:
@@ -515,6 +528,33 @@ def plot_store_summary(store, out: str | os.PathLike, *, dpi: int = 100) -> Path
     except PlotError as e:
         raise PlotError(store.url, e.problem) from None
     return save_figure(fig, out, dpi=dpi)
+
+
+def stream_log_figure(log):
+    """A figure of a stream log (`e2t stream --log`, a Polars frame or CSV path): the
+    decoder's compute time per chunk and the age of the newest output at publication,
+    over the stream's time."""
+    from e2t.stream.log import read_log
+
+    df = read_log(log) if isinstance(log, (str, os.PathLike)) else log
+    if df.height == 0:
+        raise PlotError(str(log), "the stream log has no chunks")
+    t = df["received"].to_numpy() - float(df["received"][0])
+    fig = _figure_class()(figsize=(10, 4.5), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    c = df["compute_ms"].to_numpy()
+    ax1.plot(t, c, lw=0.6, color="tab:blue")
+    ax1.set_ylabel("compute per chunk (ms)", fontsize=8)
+    ax1.set_title(f"stream log: {df.height} chunks; compute median {np.median(c):.3f} ms, p99 {np.percentile(c, 99):.3f} ms", fontsize=9)
+    a = df["age_ms"].to_numpy()
+    ok = np.isfinite(a)
+    ax2.plot(t[ok], a[ok], lw=0.6, color="tab:red")
+    ax2.set_ylabel("output age at publication (ms)", fontsize=8)
+    ax2.set_xlabel("stream time (s)", fontsize=8)
+    for ax in (ax1, ax2):
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    return fig
 
 
 # ---------------------------------------------------------------------------
@@ -532,6 +572,10 @@ def _png_size(path: Path) -> str:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    if args.stream_log:
+        out = save_figure(stream_log_figure(args.store), args.out, dpi=args.dpi)
+        print(f"wrote {out} ({_png_size(out)})" if out.suffix.lower() == ".png" else f"wrote {out}")
+        return 0
     if args.summary and args.session:
         raise PlotError(args.store, "--summary plots the whole store: give no SESSION")
     if not args.summary and not args.session:
@@ -572,6 +616,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("session", nargs="?", help="session name (file stem), or a part of it that only one session has")
     p.add_argument("-o", "--out", required=True, help="output file (.png; .pdf and .svg work too)")
     p.add_argument("--summary", action="store_true", help="the whole store's fidelity instead of one session")
+    p.add_argument("--stream-log", action="store_true", help="STORE is a stream log (e2t stream --log): latency over the stream's time")
     p.add_argument("--start", type=float, default=0.0, help="window start, seconds from the session's start (default 0)")
     p.add_argument("--seconds", type=float, default=10.0, help="window length in seconds (default 10)")
     p.add_argument("--dpi", type=int, default=100, help="pixels per inch (default 100: a 1500 px wide session figure)")
