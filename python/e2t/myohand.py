@@ -168,6 +168,35 @@ def model_versions() -> dict[str, str]:
     return {"mujoco": mujoco.__version__, "myo_sim": myo_sim.__version__, "model": "myohand"}
 
 
+def _apply(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``x @ M.T`` for (..., n) `x`, summed in one fixed order by elementwise operations
+    (column 0 first), not by BLAS: a BLAS product's rounding depends on the CPU's kernel,
+    the thread count and the row's place in the matrix, and the tendon loop tracks these
+    values (docs/tendon.md, "What is bitwise")."""
+    out = x[..., 0, None] * M[:, 0]
+    for j in range(1, M.shape[1]):
+        out += x[..., j, None] * M[:, j]
+    return out
+
+
+def _inverse(A: np.ndarray) -> np.ndarray:
+    """A's inverse by Gauss-Jordan elimination with partial pivoting in elementwise float64
+    operations (the same bits on every CPU, unlike LAPACK's kernels)."""
+    n = len(A)
+    m = np.hstack([np.array(A, dtype=np.float64), np.eye(n)])
+    for c in range(n):
+        p = c + int(np.argmax(np.abs(m[c:, c])))
+        if m[p, c] == 0:
+            raise ValueError("joint map: A must be invertible")
+        if p != c:
+            m[[c, p]] = m[[p, c]]
+        m[c] = m[c] / m[c, c]
+        for r in range(n):
+            if r != c and m[r, c] != 0:
+                m[r] = m[r] - m[r, c] * m[c]
+    return np.ascontiguousarray(m[:, n:])
+
+
 @dataclass(frozen=True, eq=False)
 class JointMap:
     """emg2pose joint order -> MyoHand qpos, as data: ``q_myohand = A q_emg2pose + b``.
@@ -198,7 +227,7 @@ class JointMap:
             raise ValueError(f"joint map: A must be invertible (condition number {cond:.3g})")
         A.setflags(write=False)
         b.setflags(write=False)
-        inv = np.linalg.inv(A)
+        inv = _inverse(A)
         inv.setflags(write=False)
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "b", b)
@@ -360,11 +389,11 @@ class JointMap:
 
     def to_myohand(self, angles: np.ndarray) -> np.ndarray:
         """(..., 20) emg2pose angles -> (..., 20) MyoHand joint values (same order)."""
-        return np.asarray(angles, dtype=np.float64) @ self.A.T + self.b
+        return _apply(self.A, np.asarray(angles, dtype=np.float64)) + self.b
 
     def to_emg2pose(self, q: np.ndarray) -> np.ndarray:
         """(..., 20) MyoHand joint values (mapped order) -> emg2pose angles (the exact inverse)."""
-        return (np.asarray(q, dtype=np.float64) - self.b) @ self._inv.T
+        return _apply(self._inv, np.asarray(q, dtype=np.float64) - self.b)
 
     def out_of_range(self, angles: np.ndarray, ranges: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """(..., 20) emg2pose angles and (20, 2) MyoHand ranges (mapped order) -> (20,)

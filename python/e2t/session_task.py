@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import importlib
-import os
 import time
 import traceback
 from pathlib import Path
@@ -78,13 +77,11 @@ def _destination_message(loc: st.Location, e: OSError) -> str:
 
 def write_payload(loc: st.Location, payload) -> str | None:
     """Write a session's group (`e2t.store.write_session`). On any error what was written
-    is removed; a fault of the destination (`destination_error`) is returned as its
+    is removed and the session's previous version is left as it was; a fault of the destination (`destination_error`) is returned as its
     message (the session is not at fault), any other error is raised."""
     try:
-        st.write_session(loc, payload)
+        st.write_session(loc, payload)  # a failure leaves the old version as it was (and removes its own temporary group)
     except Exception as e:
-        with contextlib.suppress(Exception):
-            st.invalidate_session(loc, payload.name)
         dest = destination_error(e)
         if dest is None:
             raise
@@ -92,10 +89,27 @@ def write_payload(loc: st.Location, payload) -> str | None:
     return None
 
 
+def one_thread():
+    """A context in which BLAS and OpenMP thread pools (OpenBLAS, MKL, BLIS, OpenMP) use
+    one thread (threadpoolctl). Every conversion runs in it, whoever runs it (in-process,
+    the local pool, a Dask worker), so no result can depend on the caller's thread
+    settings. (e2t's conversion makes no BLAS call today, docs/distributed.md, "The same
+    bits everywhere"; this keeps one added later from making the store depend on them.
+    e2t's Rust core starts no threads; MuJoCo's mj_step is single-threaded.)"""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1)
+
+
 def run_task(task: dict, compute: Callable | None = None, loc: st.Location | None = None) -> dict:
-    """Convert one session (in a worker, or inline). Never raises for a bad session:
-    returns ``{"status": "ok" | "failed" | "unchanged", ...}``."""
-    from e2t.source import read_session
+    """Convert one session (in a worker, or inline), single-threaded (`one_thread`).
+    Never raises for a bad session: returns ``{"status": "ok" | "failed" | "unchanged", ...}``."""
+    with one_thread():
+        return _run_task(task, compute, loc)
+
+
+def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> dict:
+    from e2t.source import UnreadableSource, read_session, source_checksum, source_stat
 
     t0 = time.perf_counter()
     name, path = task["filename"], task["path"]
@@ -106,18 +120,15 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
         loc = st.location(*task["store"])
     source: dict[str, Any] = {"path": path}
     try:
-        try:
-            stat = os.stat(path)
-        except OSError as e:
-            raise SourceError(path, f"cannot stat the file: {e.strerror or e}") from None
+        stat = source_stat(path)  # a regular file (a FIFO or device is refused unopened), or UnreadableSource
         source.update(size=int(stat.st_size), mtime_ns=int(stat.st_mtime_ns))
-        try:
-            source["sha256"] = st.file_sha256(path)
-        except OSError as e:
-            raise SourceError(path, f"cannot read the file: {e.strerror or e}") from None
+        allow_external = bool(task.get("allow_external"))
+        source["sha256"], external = source_checksum(path, allow_external=allow_external)
+        if external:  # the checksum covers their bytes too; the driver never trusts the stat alone for these
+            source["external"] = external
         if task.get("verify_sha256") and task["verify_sha256"] == source["sha256"]:
             return {"filename": name, "status": "unchanged", "source": source, "seconds": time.perf_counter() - t0, "frames": 0}
-        session = read_session(path, row=meta_row)
+        session = read_session(path, row=meta_row, allow_external=allow_external)
         preset, tendon_params, keep_bits = _split_params(params)
         if "joint_map" in params:
             from e2t.myohand import JointMap
@@ -139,6 +150,8 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
         return {"filename": name, "status": "ok", "row": row, "frames": frames, "payload": payload, "seconds": time.perf_counter() - t0}
     except Exception as e:  # a bad session must not stop the others
         msg = _error_message(path, e)
+        if isinstance(e, UnreadableSource):  # not read at all: an earlier converted version stays as it was
+            return {"filename": name, "status": "unreadable", "error": msg, "frames": 0, "seconds": time.perf_counter() - t0}
         if write_here and loc is not None:
             with contextlib.suppress(Exception):
                 st.invalidate_session(loc, name)
