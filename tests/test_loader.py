@@ -92,6 +92,22 @@ def test_batches(store_dir):
     assert collate([ds[0], ds[1]])["joint_angles"].shape == (2, 20, 500)
 
 
+def test_out_of_range_windows_are_named(store_dir):
+    """An out-of-range batch names only the offending indices (README's read_batch(range(64))
+    on a store of fewer windows)."""
+    ds = WindowDataset(store_dir, window=500)
+    n = len(ds)
+    with pytest.raises(IndexError) as e:
+        ds.read_batch(range(n + 3))
+    msg = str(e.value)
+    assert msg.startswith(f"windows {n}, {n + 1}, {n + 2} out of range:") and f"has {n} windows" in msg and f"{n - 2}" not in msg  # not the in-range ones
+    with pytest.raises(IndexError, match=rf"^window {-n - 1} out of range"):
+        ds.__getitems__([0, -n - 1, -1])
+    with pytest.raises(IndexError, match=r"\(20 in all\)"):
+        ds.read_batch(list(range(n, n + 20)))
+    assert ds.read_batch([0, -1])["emg"].shape[0] == 2
+
+
 def _item(ds, i):
     return ds[i]["emg"]
 

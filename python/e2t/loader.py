@@ -575,6 +575,17 @@ def _runs_from_manifest(df: pl.DataFrame, col: str):
     return df[a].to_list(), df[b].to_list()
 
 
+def _window_indices(indices, n: int) -> list[int]:
+    """`indices` as window numbers in [0, n) (negative ones count from the end), or an
+    IndexError listing the ones out of range (the first 10, and how many)."""
+    given = [int(i) for i in indices]
+    bad = [i for i in given if not -n <= i < n]
+    if bad:
+        shown = ", ".join(map(str, bad[:10])) + (f", ... ({len(bad)} in all)" if len(bad) > 10 else "")
+        raise IndexError(f"window{'s' if len(bad) > 1 else ''} {shown} out of range: the dataset has {n} windows (0..{n - 1}, or -{n}..-1)" if n else f"window{'s' if len(bad) > 1 else ''} {shown} out of range: the dataset has no windows")
+    return [i + n if i < 0 else i for i in given]
+
+
 class WindowDataset:
     """Fixed-length windows of the sessions of a split of an e2t store.
 
@@ -903,22 +914,14 @@ class WindowDataset:
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict]:
         """Many windows in one read (torch's DataLoader calls this for a batch)."""
-        n = len(self)
-        idx = [int(i) + n if int(i) < 0 else int(i) for i in indices]
-        bad = [i for i in idx if not 0 <= i < n]
-        if bad:
-            raise IndexError(f"window {bad[0]} out of range ({n} windows)")
+        idx = _window_indices(indices, len(self))
         b = self._read(idx)
         return [{k: v[j] for k, v in b.items()} for j in range(len(idx))]
 
     def read_batch(self, indices: Sequence[int]) -> dict:
         """Windows `indices` as one batch: arrays stacked on a first axis, and lists of
         session names and offsets (what `collate` of the single windows gives)."""
-        n = len(self)
-        idx = [int(i) + n if int(i) < 0 else int(i) for i in indices]
-        if any(not 0 <= i < n for i in idx):
-            raise IndexError(f"a window of {list(indices)[:5]}... is out of range ({n} windows)")
-        return self._read(idx)
+        return self._read(_window_indices(indices, len(self)))
 
     def _read(self, idx: list[int], whole: bool | None = None) -> dict:
         out = self._read_fields(idx, whole)
