@@ -393,7 +393,7 @@ def test_a_reader_open_across_a_reconvert_never_mixes_versions(small_chunks, syn
     shutil.copytree(small_chunks, dst)
     fields = ("ctrl", "emg")
     opened = WindowDataset(dst, window=500, stride=500, fields=fields)  # manifest read, nothing else
-    reading = WindowDataset(dst, window=500, stride=500, fields=fields)
+    reading = WindowDataset(dst, window=500, stride=500, fields=fields, cache_mb=0.01)  # re-reads go to the files
     before = reading.read_batch(range(len(reading)))  # sessions opened, shards mapped
     before = {k: v.copy() for k, v in before.items() if isinstance(v, np.ndarray)}
     with pytest.MonkeyPatch.context() as mp:
@@ -404,11 +404,13 @@ def test_a_reader_open_across_a_reconvert_never_mixes_versions(small_chunks, syn
     assert not np.allclose(after["ctrl"], before["ctrl"])  # the new version differs
     with pytest.raises(LoaderError, match=r"the store changed"):
         opened[0]
-    # a reader that had the session open keeps the version it opened, or refuses
-    try:
-        again = reading.read_batch(range(len(reading)))
-    except LoaderError as e:
-        assert "the store changed" in str(e)
-    else:
-        np.testing.assert_array_equal(again["ctrl"], before["ctrl"])
-        np.testing.assert_array_equal(again["emg"], before["emg"])
+    # a reader that had the session open keeps the version it opened (its maps hold
+    # the files it checked), bit for bit, though nothing of it is cached
+    again = reading.read_batch(range(len(reading)))
+    np.testing.assert_array_equal(again["ctrl"], before["ctrl"])
+    np.testing.assert_array_equal(again["emg"], before["emg"])
+    # a shard map dropped and opened again finds another file: refused
+    files = reading._open()["files"]
+    files.maps.clear()
+    with pytest.raises(LoaderError, match=r"the store changed"):
+        reading.read_batch(range(len(reading)))

@@ -12,8 +12,14 @@ zarr-python is the fallback for layouts this reader does not know). Uncompressed
 (``--layout fast``) are copied out of the memory-mapped shards; Blosc chunks are decoded
 in Rust, whole into a bounded per-process LRU cache or only the blocks a window needs.
 Output buffers are reused once nothing refers to them.
-Any fsspec URL works: a local path, ``file://``, ``http(s)://`` (a plain static server),
+Any fsspec URL works: a local path, ``file://``, ``http(s)://`` (a static server that
+honours byte ranges; timeouts, retries and same-origin redirects from `e2t.remote`),
 object storage.
+
+Nothing is made up: every chunk read must be in the store (no fill values), the shard
+indexes' and chunks' CRC32C are verified, the manifest is checked against the arrays and
+the session markers (`write_id`), and any failure is a `LoaderError` naming session,
+array and chunk.
 """
 
 from __future__ import annotations
@@ -132,8 +138,11 @@ class _Outputs:
             return b
 
 
-class _Changed(Exception):
+class _Changed(LoaderError):
     """A file of the store was replaced since the session was checked."""
+
+    def __init__(self, path: str):
+        super().__init__(f"{path}: the store changed: this file was replaced since the dataset opened it (the session was converted again); open the dataset again")
 
 
 class _Files:
@@ -610,6 +619,15 @@ class WindowDataset:
     `window_info`: every window carries ``session``, ``start``, ``window_start`` and
     ``window_end`` (default); False leaves only the fields, which torch's DataLoader
     workers then pass faster (each collated key is one more shared-memory tensor).
+    `verify_checksums`: verify the shard indexes' and chunks' CRC32C (default; False
+    only to measure what it costs). `timeout` ((connect, read) seconds, default (10,
+    15)), `retries` (default 2) and `redirects` (``"same-origin"`` or ``"any"``): bounds
+    of HTTP(S) reads (`e2t.remote`).
+
+    Nothing is made up: a chunk that is missing, short, corrupt or unreadable, an
+    array that disagrees with the manifest, or a session converted again since the
+    manifest was read raises `LoaderError` naming session, array and chunk
+    (docs/loader.md "What is checked").
     """
 
     def __init__(
