@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     from e2t.calibrate import add_commands as add_calibration_commands
 
     add_calibration_commands(sub)
+
+    from e2t.stream.commands import add_commands as add_stream_commands
+
+    add_stream_commands(sub)
     return p
 
 

@@ -20,3 +20,8 @@ class SourceError(E2TError):
 
 class TrainError(E2TError):
     """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
+
+
+class StreamError(E2TError):
+    """The streaming decoder cannot run as asked (a model that does not stream, a bad
+    chunk, an LSL stream of the wrong shape): names which and why."""

@@ -11,6 +11,13 @@ See docs/stream.md. Needs PyTorch (the models extra); ONNX and LSL the stream ex
 
 from __future__ import annotations
 
-from e2t.stream.decoder import Decoder, Output, StreamError, offline_outputs
-
 __all__ = ["Decoder", "Output", "StreamError", "offline_outputs"]
+
+
+def __getattr__(name: str):
+    # lazy: `e2t.stream.commands` (the command line) is imported without torch
+    if name in __all__:
+        from e2t.stream import decoder
+
+        return getattr(decoder, name)
+    raise AttributeError(f"module 'e2t.stream' has no attribute {name!r}")

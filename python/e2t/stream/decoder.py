@@ -19,13 +19,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from e2t.errors import E2TError
+from e2t.errors import StreamError
 
 SAMPLE_HZ = 2000.0
-
-
-class StreamError(E2TError):
-    """A model or input the streaming decoder cannot take (names which and why)."""
 
 
 # ---------------------------------------------------------------------------

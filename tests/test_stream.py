@@ -1,0 +1,362 @@
+"""The streaming decoder (e2t.stream): equal to the offline model for every chunk size,
+its latency, ONNX export, LSL end to end, replay with --simulate, the stream log."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="the streaming decoder needs PyTorch (the models extra)")
+
+# LSL on this machine only: resolution on the loopback, no IPv6, no multicast beyond the machine
+_LSL_CFG = Path(__import__("tempfile").gettempdir()) / f"e2t-lsl-test-{os.getpid()}.cfg"
+
+from e2t.models import build  # noqa: E402
+from e2t.stream.decoder import Decoder, StreamError, offline_outputs  # noqa: E402
+from e2t.tasks import task  # noqa: E402
+
+CHUNKS = (1, 7, 20, 40, 1000)
+
+
+def _model(name, task_name, seed=0):
+    torch.manual_seed(seed)
+    m = build(name, task(task_name)).eval()
+    # untrained LayerNorm/BatchNorm parameters are 1 and 0: perturb every parameter so
+    # that no layer is an identity the test could not see through
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(seed + 1)
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        for b in m.buffers():
+            if b.dtype.is_floating_point:
+                b.add_(0.05 * torch.rand(b.shape, generator=g))
+    return m
+
+
+def _fwd(model, x, *more):
+    with torch.inference_mode():
+        return model(torch.from_numpy(np.ascontiguousarray(x.T))[None], *more)
+
+
+def _input(model, n_extra, channels, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((model.left_context + n_extra, channels)).astype(np.float32)
+
+
+CASES = [
+    ("tds-small", "emg2tendon"),  # e2t's tds: the MLP decoder fed its previous controls
+    ("tds-linear-small", "emg2tendon"),
+    ("sensingdynamics-small", "emg2tendon"),
+    ("vemg2pose-small", "emg2pose"),  # the LSTM, started from the true pose
+    ("vemg2pose-regression-small", "emg2pose"),  # positions then velocities
+    ("tds-small", "emg2pose"),
+    ("tds-linear-small", "tendon2pose"),
+]
+
+
+@pytest.mark.parametrize("name,task_name", CASES)
+def test_equal_to_offline_for_every_chunk_size(name, task_name):
+    t = task(task_name)
+    m = _model(name, task_name)
+    x = _input(m, 700, t.in_channels)
+    init = np.random.default_rng(3).standard_normal(t.out_channels).astype(np.float32) if getattr(m, "needs_initial_pose", False) else None
+    i_ref, v_ref = offline_outputs(m, x, 4, init)
+    assert len(i_ref) > 200 and (i_ref % 4 == 0).all() and i_ref[0] >= m.left_context
+    for chunk in CHUNKS:
+        d = Decoder(m, task_name, initial_pose=init)
+        o = d.run(x, chunk)
+        n = len(i_ref) if chunk == 1 else min(len(o), len(i_ref))
+        assert len(o) >= len(i_ref) - 1, (chunk, len(o), len(i_ref))
+        np.testing.assert_array_equal(o.index[:n], i_ref[:n])
+        np.testing.assert_allclose(o.values[:n], v_ref[:n], atol=1e-5, rtol=0, err_msg=f"chunk {chunk}")
+        np.testing.assert_allclose(o.times, o.index / 2000.0)
+    if t.bounded:
+        assert (v_ref >= 0).all() and (v_ref <= 1).all()
+    assert np.ptp(v_ref, axis=0).max() > 1e-3  # the outputs move: the comparison sees something
+
+
+def test_frame_networks_offline_is_their_forward():
+    """The oracle of the frame networks is their own forward pass on the whole input:
+    the decoder's output at sample o is model(x)[o - left] (an aligned window)."""
+    m = _model("tds-linear-small", "emg2tendon")
+    S = m.net.stride
+    x = _input(m, 40 * S + 1, 16)  # left + S*m + 1 samples
+    y = _fwd(m, x)[0].numpy().T
+    o = Decoder(m, "emg2tendon").run(x, 13)
+    np.testing.assert_allclose(o.values, y[o.index - m.left_context], atol=1e-5)
+    assert len(o) == len(range(-(-m.left_context // 4) * 4, len(x), 4))
+
+
+def test_stateful_rollout_matches_forward_where_grids_meet():
+    """A StatefulPose's forward spreads its steps over the window; at its first output
+    sample (step 0, frame 0) it and the streaming rollout agree exactly, and with the
+    grid of forward nearly (the warp is one step over the window)."""
+    m = _model("tds-small", "emg2pose")
+    x = _input(m, 4001, 16)
+    y = _fwd(m, x)[0].numpy().T
+    o = Decoder(m, "emg2pose", output_hz=2000).run(x, 40)
+    assert o.index[0] == m.left_context
+    np.testing.assert_allclose(o.values[0], y[0], atol=1e-5)
+
+
+def test_full_size_tds_emg2tendon():
+    m = _model("tds", "emg2tendon")
+    x = _input(m, 500, 16)
+    i_ref, v_ref = offline_outputs(m, x, 4)
+    for chunk in (7, 40):
+        o = Decoder(m, "emg2tendon").run(x, chunk)
+        n = min(len(o), len(i_ref))
+        assert n >= len(i_ref) - 1
+        np.testing.assert_allclose(o.values[:n], v_ref[:n], atol=1e-5)
+
+
+def test_chain_equals_the_offline_two_steps():
+    a, b = _model("tds-small", "emg2tendon"), _model("tds-linear-small", "tendon2pose", seed=1)
+    x = _input(a, b.left_context + 500, 16)
+    i_ref, v_ref = offline_outputs(__import__("e2t.models.chain", fromlist=["Chain"]).Chain(a, b), x, 4)
+    # the oracle composed by hand: the second network's forward on the first's forward
+    y1 = _fwd(a, x)  # 2 kHz controls from sample left_a (a stateful model: the fixed grid differs)
+    assert y1.shape[-1] == len(x) - a.left_context
+    for chunk in CHUNKS:
+        o = Decoder.chain(a, b).run(x, chunk)
+        n = min(len(o), len(i_ref))
+        assert n >= len(i_ref) - 1
+        np.testing.assert_array_equal(o.index[:n], i_ref[:n])
+        np.testing.assert_allclose(o.values[:n], v_ref[:n], atol=1e-5)
+    assert i_ref[0] >= a.left_context + b.left_context
+
+
+def test_chain_of_frame_networks_against_their_forwards():
+    a, b = _model("tds-linear-small", "emg2tendon"), _model("tds-linear-small", "tendon2pose", seed=1)
+    Sa = a.net.stride
+    n1 = b.left_context + 30 * b.net.stride + 1  # the second's aligned window
+    n1 += (-(n1 - 1)) % Sa  # the first's output of S*m + 1 samples
+    x = _input(a, n1, 16)
+    mid = _fwd(a, x)[0].numpy().T
+    assert mid.shape[0] == n1
+    L2 = b.left_context + ((n1 - b.left_context - 1) // b.net.stride) * b.net.stride + 1
+    y = _fwd(b, mid[:L2])[0].numpy().T
+    o = Decoder.chain(a, b, output_hz=2000).run(x, 40)
+    k = o.index - a.left_context - b.left_context
+    sel = k < len(y)
+    np.testing.assert_allclose(o.values[sel], y[k[sel]], atol=1e-5)
+    assert sel.sum() > 100
+
+
+def test_hold_mode_has_no_lookahead_and_the_frames_are_exact():
+    m = _model("tds-linear-small", "emg2tendon")
+    S = m.net.stride
+    x = _input(m, 800, 16)
+    i_ref, v_ref = offline_outputs(m, x, 4)
+    d = Decoder(m, "emg2tendon", mode="hold")
+    assert d.lookahead == 0
+    seen = 0
+    for i in range(len(x)):
+        o = d.push(x[i : i + 1])
+        seen += 1
+        assert all(idx == seen - 1 for idx in o.index)  # out as soon as its own sample is in
+        for idx, v in zip(o.index, o.values):
+            k = (idx - m.left_context) // S
+            frame_sample = m.left_context + k * S
+            j = np.searchsorted(i_ref, frame_sample)
+            if j < len(i_ref) and i_ref[j] == frame_sample:
+                np.testing.assert_allclose(v, v_ref[j], atol=1e-5)  # the held frame is the offline one
+
+
+def test_interpolate_mode_lookahead_is_what_it_states():
+    for name, tn in (("tds-linear-small", "emg2tendon"), ("tds-small", "emg2tendon"), ("vemg2pose-regression-small", "emg2pose")):
+        m = _model(name, tn)
+        x = _input(m, 600, 16)
+        d = Decoder(m, tn)
+        worst = 0
+        for i in range(len(x)):
+            o = d.push(x[i : i + 1])
+            for idx in o.index:
+                assert d.needed(int(idx)) == i  # completed by exactly the sample the decoder says
+                worst = max(worst, i - int(idx))
+        assert worst == d.lookahead > 0
+
+
+def test_times_are_carried():
+    m = _model("tds-small", "emg2tendon")
+    x = _input(m, 400, 16)
+    times = 1000.0 + np.cumsum(np.full(len(x), 0.0005)) + np.random.default_rng(0).uniform(0, 1e-5, len(x))
+    o = Decoder(m, "emg2tendon").run(x, 33, times=times)
+    np.testing.assert_array_equal(o.times, times[o.index])
+
+
+def test_what_does_not_stream_says_so():
+    m = _model("neuropose-small", "emg2tendon")
+    with pytest.raises(StreamError, match="NeuroPose does not stream"):
+        Decoder(m, "emg2tendon")
+    from e2t.models import cldm_available
+
+    if cldm_available():
+        c = build("cldm-small", task("emg2tendon"))
+        with pytest.raises(StreamError, match="CLDM does not stream"):
+            Decoder(c, "emg2tendon")
+    d = Decoder(_model("tds-small", "emg2tendon"), "emg2tendon")
+    with pytest.raises(StreamError, match=r"\(samples, 16\)"):
+        d.push(np.zeros((10, 15), np.float32))
+    with pytest.raises(StreamError, match="NaN"):
+        d.push(np.full((3, 16), np.nan, np.float32))
+    with pytest.raises(StreamError, match="output rate"):
+        Decoder(_model("tds-small", "emg2tendon"), output_hz=300)
+    with pytest.raises(StreamError, match="initial_pose"):
+        Decoder(_model("vemg2pose-small", "emg2pose"), "emg2pose")
+
+
+def test_from_checkpoint_weights_only(tmp_path):
+    from e2t.train import save
+
+    m = _model("tds-small", "emg2tendon")
+    p = save(m, tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
+    b = _model("tds-linear-small", "tendon2pose", seed=1)
+    q = save(b, tmp_path / "b.pt", task_name="tendon2pose", network="tds-linear-small")
+    x = _input(m, b.left_context + 600, 16)
+    np.testing.assert_allclose(Decoder.from_checkpoint(p).run(x).values, Decoder(m, "emg2tendon").run(x).values, atol=1e-6)
+    np.testing.assert_allclose(Decoder.from_checkpoint(p, q).run(x).values, Decoder.chain(m, b).run(x).values, atol=1e-6)
+    with pytest.raises(StreamError, match="emg2tendon model then a tendon2pose"):
+        Decoder.from_checkpoint(q, p)
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    from e2t.errors import E2TError
+
+    with pytest.raises(E2TError, match="bad.pt"):
+        Decoder.from_checkpoint(tmp_path / "bad.pt")
+
+
+# ---------------------------------------------------------------------------
+# ONNX
+
+
+@pytest.mark.parametrize("name", ["tds-linear-small", "tds-small", "sensingdynamics-small"])
+def test_onnx_step_equals_torch(name, tmp_path):
+    pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
+    pytest.importorskip("onnxruntime", reason="running the exported step needs onnxruntime (the stream extra)")
+    from e2t.stream.export import export_onnx, read_metadata
+
+    m = _model(name, "emg2tendon")
+    p = export_onnx(m, tmp_path / "step.onnx")
+    meta = read_metadata(p)
+    assert meta["left_context"] == m.left_context
+    x = _input(m, 700, 16)
+    a = Decoder(m, "emg2tendon").run(x, 40)
+    b = Decoder(m, "emg2tendon", backend="onnx", onnx_path=p).run(x, 40)
+    c = Decoder(m, "emg2tendon", backend="torch-modules").run(x, 40)
+    np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_allclose(b.values, a.values, atol=1e-4)
+    np.testing.assert_allclose(c.values, a.values, atol=1e-5)
+    other = _model("tds-linear-small", "tendon2pose")
+    with pytest.raises(StreamError, match="another network"):
+        Decoder(other, "tendon2pose", backend="onnx", onnx_path=p)
+
+
+def test_export_command(tmp_path, capsys):
+    pytest.importorskip("onnxruntime", reason="e2t export checks with onnxruntime (the stream extra)")
+    pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
+    from e2t.cli import main
+    from e2t.train import save
+
+    p = save(_model("tds-small", "emg2tendon"), tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
+    assert main(["export", str(p), "--onnx", str(tmp_path / "m.onnx")]) == 0
+    out = capsys.readouterr().out
+    assert "onnxruntime vs torch max |diff|" in out and (tmp_path / "m.onnx").is_file()
+    diff = float(out.split("max |diff| ")[1].split()[0])
+    assert diff <= 1e-4
+
+
+# ---------------------------------------------------------------------------
+# LSL, replay, --simulate, the log
+
+
+def _lsl():
+    os.environ.setdefault("LSLAPICFG", str(_LSL_CFG))
+    _LSL_CFG.write_text("[ports]\nIPv6 = disable\n[multicast]\nResolveScope = machine\nMachineAddresses = {127.0.0.1}\n[lab]\nKnownPeers = {127.0.0.1}\n")
+    try:
+        from e2t.stream.lsl import pylsl
+
+        return pylsl()
+    except StreamError as e:
+        pytest.skip(f"pylsl cannot load liblsl here: {e}")
+
+
+@pytest.fixture
+def tendon_ckpt(tmp_path):
+    from e2t.train import save
+
+    return save(_model("tds-small", "emg2tendon"), tmp_path / "tendon.pt", task_name="emg2tendon", network="tds-small")
+
+
+def test_lsl_end_to_end(synth_store, tendon_ckpt, tmp_path):
+    """A stored session published by an LSL outlet, decoded by `e2t stream --lsl-in`,
+    published again and read by an LSL inlet: no frame lost, the values the offline
+    model's, the timestamps those of the output samples."""
+    lsl = _lsl()
+    from e2t.cli import main
+    from e2t.store import open_store
+    from e2t.stream.lsl import replay_to_lsl
+
+    store = open_store(synth_store)
+    name = store.manifest.filter(store.manifest["status"] == "ok")["filename"][0]
+    tag = f"{os.getpid()}-{time.monotonic_ns()}"
+    src_name, out_name = f"e2t-test-emg-{tag}", f"e2t-test-ctrl-{tag}"
+    seconds = 1.5
+    th = replay_to_lsl(synth_store, name, src_name, speed=0, seconds=seconds)
+    rc = {}
+    cmd = ["stream", str(tendon_ckpt), "--lsl-in", src_name, "--lsl-out", out_name, "--wait-consumer", "15", "--idle", "2", "--timeout", "15", "--quiet", "--log", str(tmp_path / "log.csv")]
+    worker = threading.Thread(target=lambda: rc.setdefault("rc", main(cmd)), daemon=True)
+    worker.start()
+    found = lsl.resolve_byprop("name", out_name, 1, 20)
+    assert found, "the stream's outlet did not appear"
+    assert found[0].channel_count() == 39 and found[0].nominal_srate() == 500
+    inlet = lsl.StreamInlet(found[0], max_buflen=60)
+    inlet.open_stream(10)
+    emg = th.source.emg
+    m = Decoder.from_checkpoint(tendon_ckpt).model
+    i_ref, v_ref = offline_outputs(m, emg, 4)
+    vals, ts = [], []
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and sum(len(v) for v in vals) < len(i_ref):
+        v, t = inlet.pull_chunk(timeout=0.2, max_samples=4096)
+        if t:
+            vals.append(np.asarray(v, np.float32))
+            ts.extend(t)
+    worker.join(30)
+    th.join(5)
+    assert rc.get("rc") == 0
+    got = np.concatenate(vals)
+    assert len(got) >= len(i_ref)  # no frame lost (the stream may complete one more than the aligned offline window)
+    np.testing.assert_allclose(got[: len(i_ref)], v_ref, atol=1e-5)
+    offline_times = th.source.t0 + i_ref / 2000.0
+    assert np.max(np.abs(np.asarray(ts[: len(i_ref)]) - offline_times)) < 1e-3
+    assert (tmp_path / "log.csv").is_file()
+
+
+def test_replay_simulate_and_the_log_plot(synth_store, tendon_ckpt, tmp_path, capsys):
+    pytest.importorskip("matplotlib", reason="the log's plot needs matplotlib (the plot extra)")
+    from e2t.cli import main
+    from e2t.render import gl_available
+
+    ok, why = gl_available()
+    if not ok:
+        pytest.skip(f"offscreen rendering unavailable: {why}")
+    from e2t.store import open_store
+
+    name = open_store(synth_store).manifest["filename"][0]
+    gif, log = tmp_path / "hand.gif", tmp_path / "log.csv"
+    args = ["stream", str(tendon_ckpt), "--replay", str(synth_store), name, "--speed", "0", "--seconds", "0.6", "--quiet", "--simulate", str(gif), "--fps", "10", "--log", str(log)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "pose error" in out and "latency: compute per chunk" in out
+    err = float(out.split("pose error ")[1].split()[0])
+    assert np.isfinite(err) and err >= 0
+    assert gif.stat().st_size > 1000
+    assert main(["plot", str(log), "--stream-log", "-o", str(tmp_path / "lat.png")]) == 0
+    assert (tmp_path / "lat.png").stat().st_size > 1000
+    (tmp_path / "notlog.csv").write_text("a,b\n1,2\n")
+    assert main(["plot", str(tmp_path / "notlog.csv"), "--stream-log", "-o", str(tmp_path / "x.png")]) == 2
