@@ -660,7 +660,7 @@ def _describe_report(r: dict) -> str:
 
 def fit_loaders(model: Cldm, task, loader, out_dir=None, *, network: str = "cldm", lr: float = 1e-4, ae_steps: int | dict | None = None,
                 diffusion_steps: int | None = None, progress: bool = True, log=None, val_loader=None, patience: int = 10,
-                stop_patience: int = 20, ema: float | None = 0.999, seed: int = 0, rotation: bool = True, **trainer_kwargs) -> dict:  # fmt: skip
+                stop_patience: int = 20, ema: float | None = 0.999, seed: int = 0, rotation: bool = True, tag: str = "", **trainer_kwargs) -> dict:  # fmt: skip
     """The stages in order on `loader` (dict batches of the task's fields, windows of
     `sample_size` samples): the input's and the output's autoencoders, then the
     diffusion model, each validated on `val_loader` (when given) every epoch, stopped
@@ -668,7 +668,8 @@ def fit_loaders(model: Cldm, task, loader, out_dir=None, *, network: str = "cldm
     weights (`ema` decay; None: no EMA) kept. EMG inputs are rotated by -1, 0 or +1
     electrodes (`rotation`, 16-channel EMG). With `out_dir`, each finished stage is
     saved there (``ae-<field>-<network>.pt``, ``<network>-<task>.pt``) and reused by a
-    later run (an autoencoder is shared by the tasks of its signal). `ae_steps`: a cap
+    later run (an autoencoder is shared by the tasks of its signal; `tag` is added to
+    the diffusion stage's name, ``<network>-<task>-<tag>.pt``). `ae_steps`: a cap
     on each autoencoder's steps, or a dict of caps by field. Returns the stages'
     losses; `model.stage_report` holds each stage's validation figures (the
     autoencoders' reconstruction R^2), which the log also gives."""
@@ -696,7 +697,7 @@ def fit_loaders(model: Cldm, task, loader, out_dir=None, *, network: str = "cldm
         if path is not None:
             _save_stage(path, what, ae, rep)
     what = {"stage": "diffusion", "task": task.name, "in_channels": model.in_channels, "out_channels": model.out_channels, "config": model.cfg.to_dict()}
-    path = out / f"{network}-{task.name}.pt" if out is not None else None
+    path = out / f"{network}-{task.name}{'-' + tag if tag else ''}.pt" if out is not None else None
     got = _load_stage(path, what, model) if path is not None else None
     if got is not None:
         reports["diffusion"] = got
@@ -751,7 +752,8 @@ def window_loader(ds, batch_size: int, *, seed: int = 0, shuffle: bool = True, w
 def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: str = "train", val_split: str | None = "val",
                val_windows: int | None = 512, batch_size: int = 16, workers: int = 0, seed: int = 0, lr: float = 1e-4,
                ae_steps: int | None = None, diffusion_steps: int | None = None, progress: bool = True, patience: int = 10,
-               stop_patience: int = 20, ema: float | None = 0.999, rotation: bool = True, log=None, **trainer_kwargs) -> Cldm:  # fmt: skip
+               stop_patience: int = 20, ema: float | None = 0.999, rotation: bool = True, log=None, config: dict | None = None,
+               **trainer_kwargs) -> Cldm:  # fmt: skip
     """Train a CLDM (`network`: "cldm" or "cldm-small") for `task_name` on `split` of
     `store`: jittered windows of `sample_size` samples through `WindowDataset` (new
     offsets every epoch), the needed autoencoders, then the diffusion model, each
@@ -760,7 +762,9 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
     weights (`fit_loaders`), each stage saved in `out_dir` and reused when it is
     already there. `trainer_kwargs` go to Lightning's `Trainer` (`max_epochs`,
     `max_time`, `val_check_interval`, `accelerator`, ...); `ae_steps` /
-    `diffusion_steps` cap the stages. Returns the trained model."""
+    `diffusion_steps` cap the stages. `config`: settings of the network's
+    `CldmConfig` replaced (e.g. ``{"prediction": "epsilon"}``; the diffusion stage's
+    file then names them). Returns the trained model."""
     from e2t.errors import TrainError
     from e2t.loader import WindowDataset
     from e2t.tasks import task
@@ -770,8 +774,11 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
     torch.manual_seed(seed)
     try:
         model = build(network, t)
-    except ValueError as e:
-        raise TrainError(str(e)) from None
+        if config:
+            model = Cldm(t.in_channels, t.out_channels, dataclasses.replace(model.cfg, **config), bounded=t.bounded)
+    except (ValueError, TypeError) as e:
+        raise TrainError(f"{network}: {e}") from None
+    tag = "-".join(f"{k}={v}" for k, v in sorted((config or {}).items()))
     fields = tuple(dict.fromkeys(f for f in (t.input, t.target, t.mask, MASK_OF.get(t.input), MASK_OF.get(t.target)) if f))
     p = model.cfg.sample_size
     try:
@@ -797,7 +804,7 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
         say(f"cldm: {len(ds)} training windows of {p} samples ({split}), {len(vds)} validation windows ({val_split})")
     stage_losses = fit_loaders(model, t, loader, out_dir, network=network, lr=lr, ae_steps=ae_steps, diffusion_steps=diffusion_steps, progress=progress,
                                log=say, val_loader=val_loader, patience=patience, stop_patience=stop_patience, ema=ema, seed=seed, rotation=rotation,
-                               **trainer_kwargs)  # fmt: skip
+                               tag=tag, **trainer_kwargs)  # fmt: skip
     model.stage_losses = stage_losses  # every step's loss of the stages trained in this run
     model.losses = stage_losses.get("diffusion", [])
     return model
