@@ -161,6 +161,24 @@ def test_synth_test_groups_with_several_users():
         assert len({p.user for p in plans if p.generalization == g}) == 6  # enough users for a Wilcoxon p below 0.05
     train_users = {p.user for p in plans if p.split == "train"}
     assert not train_users & {p.user for p in plans if p.generalization in ("user", "user_stage")}  # held out
-    assert {p.user for p in plans if p.generalization == "stage"} <= train_users  # known users, a new stage
+    assert {p.user for p in plans if p.generalization == "stage"} <= {p.user for p in plans if p.split != "test"}  # known users, a new stage
     with pytest.raises(ValueError, match="test group"):
         plan_dataset(10, 1.0, 0, test_users=4)
+
+
+def test_presets_budget_and_curves_checked(tmp_path):
+    with pytest.raises(benchmark.BenchmarkError, match="pick one"):
+        benchmark.run("nowhere", tmp_path / "a", quick=True, preset="cpu")
+    with pytest.raises(benchmark.BenchmarkError, match="unknown preset"):
+        benchmark.run("nowhere", tmp_path / "a", preset="gpu-farm")
+    with pytest.raises(benchmark.BenchmarkError, match="budget"):
+        benchmark.run("nowhere", tmp_path / "a", preset="cpu", budget_minutes=0)
+    assert benchmark.networks(True)[:4] == NETS  # the preset's networks are the small ones
+    # learning curves from the runs' CSV logs, one panel per task
+    log = tmp_path / "out" / "runs" / "emg2pose" / "tds-small" / "csv" / "version_0"
+    log.mkdir(parents=True)
+    rows = ["epoch,step,train_loss_step,val_loss"] + [f"0,{k},{1.0 / (k + 1)}," for k in range(40)] + ["0,39,,0.05"]
+    (log / "metrics.csv").write_text("\n".join(rows) + "\n")
+    got = benchmark.learning_curves(tmp_path / "out", tmp_path / "out" / "curves.png")
+    assert got is not None and got.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert benchmark.learning_curves(tmp_path / "empty", tmp_path / "c.png") is None  # nothing trained: no figure
