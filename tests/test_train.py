@@ -226,7 +226,8 @@ def test_cli_list_config_and_resume(store, tmp_path, capsys):
     assert main(["train", "--list"]) == 0
     listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
     nets = ("tds", "neuropose", "sensingdynamics")
-    assert set(listed) == {f"{t}-{n}" for t in tasks.TASKS for n in nets} | {"emg2pose-vemg2pose", "tendon2pose-vemg2pose"}
+    assert set(listed) == {f"{t}-{n}" for t in tasks.TASKS for n in nets} | {f"{t}-vemg2pose{v}" for t in ("emg2pose", "tendon2pose") for v in ("", "-regression")}
+    assert train.experiment("emg2pose-vemg2pose-regression")["grad_clip"] == 0.0  # regression_vemg2pose: no clipping
     assert train.experiment("emg2pose-vemg2pose")["window"] == 10000  # emg2pose's 11,790 less the context
     ck = tmp_path / "pose.pt"
     args = ["train", str(store), "--config", "emg2pose-neuropose", "--network", "neuropose-small", "--window", "640", "--val-window", "1000", "--batch-size", "2", "--epochs", "1", "-o", str(ck), "--quiet"]
