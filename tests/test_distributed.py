@@ -17,6 +17,8 @@ import pytest
 
 distributed = pytest.importorskip("distributed")
 
+from store_digest import differences, store_digest  # noqa: E402
+
 from e2t.convert import convert, validate  # noqa: E402
 from e2t.synth import synthesize  # noqa: E402
 
@@ -113,14 +115,18 @@ def test_convert_on_a_cluster_survives_a_dead_worker(cluster, src, tmp_path):
     assert again.converted == 0 and again.up_to_date == 6
 
 
-def test_local_scheduler_matches_the_process_pool(src, tmp_path):
+def test_local_scheduler_matches_the_in_process_run_bitwise(src, tmp_path):
+    """A Dask local cluster (its nanny gives each worker one BLAS/OpenMP thread) and the
+    in-process run (this process's thread settings; 2 OpenBLAS threads on a 2-core
+    machine unless told otherwise): the same store arrays, byte for byte, and the same
+    manifest numbers. (Once the 9th digit of rms_deg_median differed on a 2-core AVX2
+    machine: the joint map's BLAS product depended on the thread count.)"""
     a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
     convert(src, a, workers=0, progress=False)
     convert(src, b, scheduler="local", workers=2, progress=False)
-    ma = pl.read_parquet(a / "manifest.parquet").sort("filename")
-    mb = pl.read_parquet(b / "manifest.parquet").sort("filename")
-    assert ma["filename"].to_list() == mb["filename"].to_list()
-    assert ma["rms_deg_median"].to_list() == mb["rms_deg_median"].to_list()
+    da, db = store_digest(a), store_digest(b)
+    assert sum(k.endswith("tendon/ctrl") for k in da) == 6
+    assert not differences(da, db), differences(da, db)[:8]
     assert validate(b).ok
     shutil.rmtree(a)
 

@@ -119,7 +119,11 @@ def test_batched_and_one_window_paths_agree_exactly(long_run, store):
 
 def test_the_reduced_model_steps_bitwise_like_the_loops(long_run):
     """No unused sites, no contact: checked against the stock model in rollouts from a
-    stored state under random controls (which move the hand far from the recording)."""
+    stored state under random controls (which move the hand far from the recording).
+    Bitwise on any CPU: both models run here, on the same MuJoCo code (built for AVX, no
+    run-time dispatch) and libm; what once made this CPU-dependent was the joint map's
+    BLAS product, whose rounding changed with a row's place in the matrix on some
+    kernels (the 400 compared frames against 401), now summed in a fixed order."""
     import mujoco
     from mujoco import rollout
 
@@ -139,6 +143,43 @@ def test_the_reduced_model_steps_bitwise_like_the_loops(long_run):
     got = sim.simulate({k: np.tile(v, (3, 1)) for k, v in st.items()}, np.concatenate([c, c[:, -1:]], axis=1), params=s.params)
     jm = JointMap.default()
     assert np.array_equal(got[:, 1:], jm.to_emg2pose(want[:, :, 1 : 1 + ref.nq][:, :, jm.qpos_index(ref)]))
+
+
+_SIM_SCRIPT = """
+import sys
+import numpy as np
+import e2t
+store, name, k, n, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+s = e2t.open_store(store).session(name)
+np.save(out, s.simulate(np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64), start_frame=k, threads=1))
+"""
+
+
+def test_simulating_on_a_cpu_without_fma_stays_within_1e_4_deg_over_5_s_cpu_dependent(store_dir, long_run, tmp_path):
+    """CPU-dependent: a store simulated on a CPU whose libm takes another path (emulated:
+    glibc's code for CPUs without FMA, through its tunables) is not bitwise the store's
+    machine's simulation. Measured: 1e-13 deg from the first frames, at most 3e-9 deg
+    after 5 s under the stored controls (the system is unstable, but 1e-13 e-folds only
+    to that); the test allows 1e-4 deg, the stored pose's own rounding."""
+    import os
+    import platform
+    import subprocess
+    import sys
+
+    if platform.libc_ver()[0] != "glibc" or "fma" not in open("/proc/cpuinfo").read().split():
+        pytest.skip("CPU-dependent: needs glibc on a CPU with FMA (to emulate one without)")
+    s, f0, n = long_run
+    k = f0 + 137
+    here = s.simulate(_ctrl(s, k, WINDOW), start_frame=k, threads=1)
+    env = {kk: v for kk, v in os.environ.items() if kk != "GLIBC_TUNABLES"}
+    env["GLIBC_TUNABLES"] = "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F"
+    out = tmp_path / "nofma.npy"
+    p = subprocess.run([sys.executable, "-W", "ignore", "-c", _SIM_SCRIPT, str(store_dir), s.name, str(k), str(WINDOW), str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    there = np.load(out)
+    d = np.degrees(np.abs(there - here))
+    assert d.max() < 1e-4, d.max()
+    assert d[:250].max() < 1e-9, d[:250].max()  # the first 0.5 s: rounding only
 
 
 def test_bad_controls_and_frames_are_errors_naming_the_window(long_run):
