@@ -45,7 +45,15 @@ $(VENV)/.torch: $(VENV)/.deps pyproject.toml
 	else echo "under 12 GB free: the models extra not installed, the model tests will skip"; fi
 	touch $@
 
-py-test: build $(VENV)/.torch
+# The `stream` extra (pylsl with its liblsl, onnx, onnxruntime; ~70 MB) for the LSL and
+# ONNX tests of e2t.stream; they skip, saying so, where it could not be installed.
+STREAM_EXTRA = $(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['stream']))"
+$(VENV)/.stream: $(VENV)/.deps pyproject.toml
+	@($(PY) -m pip install -q $$($(STREAM_EXTRA)) && $(PY) -c "import pylsl, onnx, onnxruntime; pylsl.local_clock()") \
+	  || (echo "the stream extra could not be installed: the LSL and ONNX tests will skip")
+	touch $@
+
+py-test: build $(VENV)/.torch $(VENV)/.stream
 	$(PY) -m pytest -q
 
 test: rust-check stubs py-test  ## everything CI runs
