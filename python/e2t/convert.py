@@ -180,6 +180,7 @@ class ConvertReport:
     workers: int = 0
     failures: list[tuple[str, str]] = field(default_factory=list)
     skips: list[tuple[str, str]] = field(default_factory=list)
+    kept: list[tuple[str, str]] = field(default_factory=list)  # source unreadable: the converted version kept as it was
     source_problems: list[str] = field(default_factory=list)
     stopped: str | None = None
     manifest: pl.DataFrame | None = None
@@ -197,7 +198,7 @@ class ConvertReport:
         lines = [f"e2t convert: {self.src} -> {self.dst}"]
         lines.append(
             f"  {self.selected} sessions selected: {self.converted} converted, {self.up_to_date + self.unchanged} up to date, "
-            f"{self.failed} failed, {self.skipped} skipped" + (f", {self.pending} not done" if self.pending else "")
+            f"{self.failed} failed, {self.skipped} skipped" + (f", {len(self.kept)} kept (source unreadable)" if self.kept else "") + (f", {self.pending} not done" if self.pending else "")
         )
         lines.append(f"  {self.frames:,} model frames in {self.seconds:.1f} s ({self.frames_per_second:,.0f} frames/s, {self.workers} worker{'s' if self.workers != 1 else ''})")
         if self.stopped:
@@ -209,6 +210,12 @@ class ConvertReport:
             lines.append("")
             lines.append(f"failed ({len(self.failures)}):")
             lines.extend(f"  {n}: {e}" for n, e in self.failures)
+        if self.kept:
+            lines.append("")
+            lines.append(f"source unreadable, the converted version kept as it was ({len(self.kept)}):")
+            lines.extend(f"  {n}: {e}" for n, e in self.kept[:20])
+            if len(self.kept) > 20:
+                lines.append(f"  ... and {len(self.kept) - 20} more")
         if self.skips:
             lines.append("")
             lines.append(f"skipped ({len(self.skips)}):")
@@ -273,6 +280,7 @@ def _meta_row(row: dict) -> dict:
 def _refresh_meta(row: dict, meta: dict) -> dict:
     """A stored row with its metadata columns taken from the current metadata.csv."""
     r = dict(row)
+    r["source_problem"] = None
     for k, v in meta.items():
         if k in ("path", "filename", "start", "end"):
             continue
@@ -281,13 +289,22 @@ def _refresh_meta(row: dict, meta: dict) -> dict:
     return r
 
 
-def _open_target(dst: str, storage_options: dict | None, overwrite: bool) -> st.Location:
+def _locate_target(dst: str, storage_options: dict | None) -> st.Location:
+    """The destination's Location; nothing in it is read or changed yet."""
     try:
         loc = st.Location(dst, storage_options)
     except st.StoreError as e:
         raise ConvertError(str(e)) from None
     if loc.local and os.path.exists(loc.root) and not os.path.isdir(loc.root):
         raise ConvertError(f"{dst}: exists and is a file, not a store folder")
+    return loc
+
+
+def _prepare_target(loc: st.Location, overwrite: bool) -> None:
+    """Check the destination and create its root if needed; with `overwrite`, delete an
+    existing e2t store's contents first. Called only while holding the store's lock
+    (`store_lock`): a concurrent run is refused before anything is deleted."""
+    dst = loc.url
     attrs = st.read_root_attrs(loc)
     if attrs is None:
         if not loc.is_empty():
@@ -301,7 +318,6 @@ def _open_target(dst: str, storage_options: dict | None, overwrite: bool) -> st.
         raise ConvertError(f"{dst}: store format {attrs.get('format')!r}, this e2t writes {st.FORMAT!r}; use --overwrite to replace it")
     if attrs is None:
         st.create_root(loc)
-    return loc
 
 
 def convert(
@@ -326,6 +342,7 @@ def convert(
     pool: Any = None,
     scheduler: str | None = None,
     joint_map=None,
+    allow_external: bool = False,
 ) -> ConvertReport:
     """Convert an emg2pose dataset folder (or a selection of it) into an e2t store.
 
@@ -341,6 +358,12 @@ def convert(
     windows when the data does not fit the loader's cache; docs/store.md).
     `joint_map`: ``"calibrated"`` (default), ``"identity"``, a joint-map file or a
     `JointMap` (docs/joint-map.md); its name and digest are in the parameters and hash.
+    `allow_external`: read session files whose data lie partly in other files (HDF5
+    external links, external storage, virtual datasets); refused by default. Their
+    checksum then covers those files' bytes, and a rerun checksums them again.
+    Only regular files are read; a source that cannot be stat'ed, opened or read on a
+    rerun (a dangling link, an unmounted disk) leaves its converted version and manifest
+    row as they were (`ConvertReport.kept`, with the reason).
     Returns a `ConvertReport`; its `exit_code` is non-zero if any session failed or was
     left unfinished.
     """
@@ -373,15 +396,16 @@ def convert(
         # touch the store only when given a session, after the lock is taken
         pool = Pool(n_workers, {"parent_pid": os.getpid(), "compute": compute, "warm": None if compute else cparams}) if n_workers else None
     try:
-        loc = _open_target(dst, storage_options, overwrite)
-        with store_lock(loc):
-            return _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start)
+        loc = _locate_target(dst, storage_options)
+        with store_lock(loc):  # first: nothing is deleted or written before the lock is held
+            _prepare_target(loc, overwrite)
+            return _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start, allow_external)
     finally:
         if pool is not None:
             pool.close(kill=True)  # no-op if already closed
 
 
-def _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start) -> ConvertReport:
+def _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start, allow_external=False) -> ConvertReport:
     st.remove_temp_files(loc)
     old = st.read_manifest(loc) if loc.exists(st.MANIFEST) else st.empty_manifest()
     old_rows = {r["filename"]: r for r in old.iter_rows(named=True)}
@@ -392,6 +416,7 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
 
     rows: dict[str, dict] = {}
     tasks: list[dict] = []
+    keep: dict[str, dict] = {}  # the row of a converted version to keep if the source turns out unreadable
     for meta in present.iter_rows(named=True):
         name = meta["filename"]
         mrow = _meta_row(meta)
@@ -406,7 +431,11 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
             "write_in_worker": loc.shared,
             "compute": compute,
             "estimate": _estimate_frames(meta),
+            "allow_external": bool(allow_external),
         }
+        orow0 = old_rows.get(name)
+        if marker is not None and orow0 and orow0.get("status") == "ok" and orow0.get("params_hash") == marker.get("params_hash") and orow0.get("source_sha256") == (marker.get("source") or {}).get("sha256"):
+            keep[name] = orow0
         if marker is not None and marker.get("params_hash") == phash:
             msrc = marker.get("source") or {}
             known = dict(msrc)
@@ -415,7 +444,8 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
                 known.update(size=orow.get("source_size"), mtime_ns=orow.get("source_mtime_ns"))
             try:
                 stt = os.stat(meta["path"])
-                same = known.get("size") == stt.st_size and known.get("mtime_ns") == stt.st_mtime_ns
+                # a file reading other files' bytes is checksummed again: its own stat cannot tell
+                same = known.get("size") == stt.st_size and known.get("mtime_ns") == stt.st_mtime_ns and not msrc.get("external")
             except OSError:
                 same = False
             base = dict(orow) if orow and orow.get("status") == "ok" and orow.get("params_hash") == phash and orow.get("source_sha256") == msrc.get("sha256") else dict(marker.get("row") or {})
@@ -427,6 +457,7 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
                 continue
             task["verify_sha256"] = msrc.get("sha256")
             task["known_row"] = _refresh_meta(base, mrow)
+            keep.setdefault(name, base)
         tasks.append(task)
     for meta in missing.iter_rows(named=True):
         name = meta["filename"]
@@ -452,7 +483,7 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
     report.workers = 0
     tasks.sort(key=lambda t: -t["estimate"])  # longest first: the last ones to finish are short
     if tasks:
-        report.workers = _run(loc, tasks, rows, report, old, pool, strict, progress)
+        report.workers = _run(loc, tasks, rows, report, old, pool, strict, progress, keep)
         manifest = st.merge_manifest(old, list(rows.values()))
         _write_manifest(loc, manifest)
     report.manifest = manifest
@@ -510,7 +541,7 @@ def _check_free_space(loc: st.Location, tasks: list[dict], old: pl.DataFrame) ->
     return need
 
 
-def _run(loc, tasks, rows, report, old, pool, strict, progress) -> int:
+def _run(loc, tasks, rows, report, old, pool, strict, progress, keep=None) -> int:
     from tqdm import tqdm
 
     n_workers = 0 if pool is None else min(_pool_size(pool), len(tasks))
@@ -543,10 +574,20 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress) -> int:
                 stop["why"] = res["error"]
             bar.update(t["estimate"])
             return
+        if status == "unreadable":
+            kept = (keep or {}).get(name)
+            if kept is not None:  # the converted version and its row stay as they were; the reason is reported
+                rows[name] = {**kept, "source_problem": res["error"]}
+                report.kept.append((name, res["error"]))
+            else:
+                res = {**res, "row": st.manifest_row(t["row"], status="failed", error=res["error"], source={"path": t["path"]}, params=t["params"], phash=t["params_hash"])}
+                status = "failed"
         if status == "failed" and res.get("invalidate"):
             with contextlib.suppress(Exception):
                 st.invalidate_session(loc, name)
-        if status == "unchanged":
+        if status == "unreadable":
+            pass
+        elif status == "unchanged":
             row = dict(t["known_row"])
             row.update(source_size=res["source"]["size"], source_mtime_ns=res["source"]["mtime_ns"])
             rows[name] = row
@@ -656,6 +697,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         scheduler=args.scheduler,
         joint_map=args.joint_map,
+        allow_external=args.allow_external,
     )
     print(rep.table())
     return rep.exit_code
@@ -701,7 +743,8 @@ def add_commands(subparsers) -> None:
     run.add_argument("--workers", type=int, default=None, help="worker processes (default: the cores; 0: in this process)")
     run.add_argument("--scheduler", default=None, metavar="ADDR", help="run on a Dask cluster: tcp://HOST:PORT of its scheduler, or 'local' (needs e2t[dask])")
     run.add_argument("--strict", action="store_true", help="stop at the first failure")
-    run.add_argument("--overwrite", action="store_true", help="delete an existing e2t store at DST and start anew")
+    run.add_argument("--overwrite", action="store_true", help="delete an existing e2t store at DST and start anew (only once this run holds the store's lock)")
+    run.add_argument("--allow-external", action="store_true", help="read session files whose data lie partly in other files (HDF5 external links, external storage, virtual datasets; refused by default); their bytes are then part of the recorded checksum")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_convert)
 

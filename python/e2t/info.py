@@ -161,4 +161,12 @@ def info(url: str | os.PathLike, *, storage_options: dict | None = None, failure
             lines.append(f"  {r['status']}: {r['filename']}: {r['error']}")
         if bad.height > failures:
             lines.append(f"  ... and {bad.height - failures} more")
+    kept = m.filter(pl.col("source_problem").is_not_null()) if "source_problem" in m.columns else m.clear()
+    if kept.height:
+        lines.append("")
+        lines.append(f"source unreadable at the last run, the converted version kept ({kept.height}):")
+        for r in kept.head(failures).iter_rows(named=True):
+            lines.append(f"  {r['filename']}: {r['source_problem']}")
+        if kept.height > failures:
+            lines.append(f"  ... and {kept.height - failures} more")
     return "\n".join(lines)

@@ -13,8 +13,10 @@ Which value wins when two places disagree:
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
+import stat as _stat
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,6 +35,10 @@ GENERALIZATIONS = ("user", "stage", "user_stage")
 RATE_TOLERANCE = 0.01  # relative: median sample interval vs. 1/2000 s
 IK_TOLERANCE = 1e-6  # rad: a frame whose 20 angles are all within this of 0 is an IK failure
 TIME_TOLERANCE = 0.75  # of a sample period: a step further from 1/2000 s than this breaks a run (a missing sample makes it 1; jitter stays well below)
+
+MAX_ROWS = 1 << 31
+"""Most samples a session file may declare (12 days at 2 kHz): beyond, it is refused
+before anything is allocated."""
 
 _STEM_RE = re.compile(r"^(?P<session>.+)-recording-(?P<recording>\d+)_(?P<side>left|right)$")
 
@@ -153,15 +159,168 @@ def _attr_float(path: str, attrs, key: str) -> float | None:
         raise SourceError(path, f"attribute {key!r} is not a number: {attrs[key]!r}") from None
 
 
-def _open_h5(path: str):
+class UnreadableSource(SourceError):
+    """The file could not be found, stat'ed, opened or read (an OS error: a dangling
+    symbolic link, an unmounted disk, no permission), or is not a regular file (a FIFO,
+    a device, a directory): as opposed to read and found bad. `e2t convert` keeps an
+    earlier converted version of such a session as it was."""
+
+
+_KINDS = ((_stat.S_ISFIFO, "a FIFO (named pipe)"), (_stat.S_ISCHR, "a character device"), (_stat.S_ISBLK, "a block device"), (_stat.S_ISSOCK, "a socket"), (_stat.S_ISDIR, "a directory"))
+
+
+def source_stat(path: str | os.PathLike) -> os.stat_result:
+    """`os.stat` of a session file (symbolic links followed), refusing what is not a
+    regular file by its type, without opening it (a FIFO would block). Raises
+    `UnreadableSource`."""
+    path = os.fspath(path)
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        if os.path.islink(path):
+            raise UnreadableSource(path, f"a symbolic link to a missing file ({os.readlink(path)})") from None
+        if isinstance(e, FileNotFoundError):
+            raise UnreadableSource(path, "no such file") from None
+        raise UnreadableSource(path, f"cannot stat the file: {e.strerror or e}") from None
+    if not _stat.S_ISREG(st.st_mode):
+        kind = next((k for f, k in _KINDS if f(st.st_mode)), "not a regular file")
+        raise UnreadableSource(path, f"{kind}, not a regular file: only regular files are read")
+    return st
+
+
+def _sha256_regular(path: str, h, bufsize: int = 1 << 22) -> None:
+    """Feed a regular file's bytes to `h`: opened non-blocking (a FIFO put in its place
+    since the stat cannot block) and checked again on the open descriptor."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        raise UnreadableSource(path, f"cannot open the file: {e.strerror or e}") from None
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        if not _stat.S_ISREG(os.fstat(fd).st_mode):
+            raise UnreadableSource(path, "not a regular file: only regular files are read")
+        try:
+            while True:
+                b = f.read(bufsize)
+                if not b:
+                    break
+                h.update(b)
+        except OSError as e:
+            raise UnreadableSource(path, f"cannot read the file: {e.strerror or e}") from None
+
+
+def _outside(f) -> tuple[list[str], list[str]]:
+    """(files, descriptions) of what reading the timeseries of open file `f` would read
+    from other files: an external link (or a soft link through one) to the group or the
+    dataset, external raw storage, virtual-dataset sources."""
     import h5py
 
-    if not os.path.isfile(path):
-        raise SourceError(path, "no such file")
+    base = Path(f.filename).parent
+    files: list[str] = []
+    what: list[str] = []
+
+    def add(name: str, desc: str) -> None:
+        files.append(str((base / name).absolute()))
+        what.append(desc)
+
+    glink = f.get(GROUP, getlink=True)
+    if isinstance(glink, h5py.ExternalLink):
+        add(glink.filename, f"/{GROUP} is an external link to {glink.filename}")
     try:
-        return h5py.File(path, "r")
+        g = f.get(GROUP)
+    except (KeyError, OSError):  # a link that does not resolve
+        return files, what
+    if not isinstance(g, h5py.Group):
+        return files, what
+    if g.file.filename != f.filename and not isinstance(glink, h5py.ExternalLink):
+        add(g.file.filename, f"/{GROUP} resolves into another file, {g.file.filename}")
+    dlink = g.get(DATASET, getlink=True)
+    if isinstance(dlink, h5py.ExternalLink):
+        add(dlink.filename, f"/{GROUP}/{DATASET} is an external link to {dlink.filename}")
+    try:
+        ds = g.get(DATASET)
+    except (KeyError, OSError):
+        return files, what
+    if not isinstance(ds, h5py.Dataset):
+        return files, what
+    if ds.file.filename != g.file.filename and not isinstance(dlink, h5py.ExternalLink):
+        add(ds.file.filename, f"/{GROUP}/{DATASET} resolves into another file, {ds.file.filename}")
+    plist = ds.id.get_create_plist()
+    for i in range(plist.get_external_count()):
+        n = plist.get_external(i)[0]
+        n = n.decode() if isinstance(n, bytes) else str(n)
+        add(n, f"/{GROUP}/{DATASET} keeps its bytes in the external file {n}")
+    if ds.is_virtual:
+        for vs in ds.virtual_sources():
+            if vs.file_name != ".":
+                add(vs.file_name, f"/{GROUP}/{DATASET} is a virtual dataset reading {vs.file_name}")
+    return files, what
+
+
+def external_files(path: str | os.PathLike) -> list[str]:
+    """The files outside `path` whose bytes reading its timeseries would read: HDF5
+    external links on the way to it, external raw storage, virtual-dataset sources
+    (absolute paths, in a fixed order, no repeats). Empty for an ordinary file."""
+    path = os.fspath(path)
+    with _open_h5(path, allow_external=True) as f:
+        files, _ = _outside(f)
+    me = str(Path(path).absolute())
+    return sorted({x for x in files if x != me})
+
+
+def source_checksum(path: str | os.PathLike, *, allow_external: bool = False) -> tuple[str, list[str]]:
+    """(SHA-256, external files) of a session file: the file's own bytes; with
+    `allow_external`, then each external file's (`external_files`, in order), so the
+    checksum covers every byte reading it uses. Without it a file that reads bytes from
+    elsewhere is refused (`SourceError`). A file with no externals has the plain
+    SHA-256 of its bytes either way."""
+    path = os.fspath(path)
+    source_stat(path)
+    h = hashlib.sha256()
+    _sha256_regular(path, h)
+    try:
+        with _open_h5(path, allow_external=True) as f:
+            files, what = _outside(f)
+    except SourceError:  # not readable as HDF5: its own bytes are all it has (reading it then says why)
+        return h.hexdigest(), []
+    me = str(Path(path).absolute())
+    ext = sorted({x for x in files if x != me})
+    if what and not allow_external:
+        raise SourceError(path, _external_message(what))
+    for e in ext:
+        source_stat(e)
+        _sha256_regular(e, h)
+    return h.hexdigest(), ext
+
+
+def _external_message(what: list[str]) -> str:
+    return (
+        f"reads data from outside the file ({'; '.join(what[:3])}" + (" ..." if len(what) > 3 else "")
+        + "): refused; pass --allow-external (allow_external=True) to read it (the outside files' bytes are then part of the recorded checksum)"
+    )
+
+
+def _open_h5(path: str, allow_external: bool = False):
+    import h5py
+
+    source_stat(path)
+    try:
+        f = h5py.File(path, "r")
     except OSError as e:
         raise SourceError(path, f"not a readable HDF5 file (truncated or not HDF5): {e}") from None
+    if not allow_external:
+        try:
+            _refuse_external(path, f)
+        except BaseException:
+            f.close()
+            raise
+    return f
+
+
+def _refuse_external(path: str, f) -> None:
+    """SourceError if reading the timeseries would read bytes of another file."""
+    _, what = _outside(f)
+    if what:
+        raise SourceError(path, _external_message(what))
 
 
 def _check_dataset(path: str, f):
@@ -179,6 +338,8 @@ def _check_dataset(path: str, f):
         raise SourceError(path, f"'/{GROUP}/{DATASET}' is not a compound dataset (dtype {dt})")
     if ds.ndim != 1:
         raise SourceError(path, f"'/{GROUP}/{DATASET}' must be 1-D, has shape {ds.shape}")
+    if ds.shape[0] > MAX_ROWS:
+        raise SourceError(path, f"'/{GROUP}/{DATASET}' declares {ds.shape[0]:,} samples (more than {MAX_ROWS:,}, {MAX_ROWS / SAMPLE_RATE / 86400:.0f} days at 2 kHz): not a session file")
     want = {"time": (), "joint_angles": (len(JOINT_NAMES),), "emg": (EMG_CHANNELS,)}
     for name, shape in want.items():
         if name not in dt.names:
@@ -192,13 +353,13 @@ def _check_dataset(path: str, f):
     return group, ds
 
 
-def read_meta(path: str | os.PathLike, row: dict | None = None) -> SessionMeta:
+def read_meta(path: str | os.PathLike, row: dict | None = None, *, allow_external: bool = False) -> SessionMeta:
     """A session file's metadata without reading its samples.
 
     `row` is its metadata.csv row, if known: it wins over the file's attributes.
     """
     path = os.fspath(path)
-    with _open_h5(path) as f:
+    with _open_h5(path, allow_external) as f:
         group, ds = _check_dataset(path, f)
         return _meta(path, group.attrs, ds.shape[0], row)
 
@@ -315,21 +476,45 @@ def _index_of_time(ds, n: int, t: float) -> int:
     return lo
 
 
+def _check_stored(path: str, ds, i0: int, i1: int) -> None:
+    """The rows i0..i1 are stored in the file: a chunked dataset whose chunks were never
+    written would read as its fill value (data made up), a contiguous one whose bytes
+    are not allocated likewise."""
+    if i1 <= i0:
+        return
+    if ds.chunks:
+        c = int(ds.chunks[0])
+        need = set(range(i0 // c, (i1 - 1) // c + 1))
+        have = set()
+        try:
+            for k in range(ds.id.get_num_chunks()):
+                have.add(int(ds.id.get_chunk_info(k).chunk_offset[0]) // c)
+        except (AttributeError, OSError, ValueError):
+            return  # an HDF5 library that cannot list chunks: reading proceeds
+        missing = sorted(need - have)
+        if missing:
+            raise SourceError(path, f"'/{GROUP}/{DATASET}': {len(missing)} of its chunks of {c} samples are not stored (the first at sample {missing[0] * c}); they would read as fill values")
+    elif ds.id.get_storage_size() < ds.shape[0] * ds.dtype.itemsize and not ds.is_virtual and not ds.id.get_create_plist().get_external_count():
+        raise SourceError(path, f"'/{GROUP}/{DATASET}' declares {ds.shape[0]:,} samples but stores {ds.id.get_storage_size():,} bytes of the {ds.shape[0] * ds.dtype.itemsize:,} they need")
+
+
 def read_session(
     path: str | os.PathLike,
     start: float | None = None,
     end: float | None = None,
     *,
     row: dict | None = None,
+    allow_external: bool = False,
 ) -> Session:
     """Read an emg2pose session file, checked.
 
     `start`/`end` select a time range ``start <= time < end`` in seconds from the first
     sample (not unix time); only that range is read from the file. `row` is the file's
-    metadata.csv row, if known.
+    metadata.csv row, if known. A file reading bytes from other files (HDF5 external
+    links, external storage, virtual datasets) is refused unless `allow_external`.
     """
     path = os.fspath(path)
-    with _open_h5(path) as f:
+    with _open_h5(path, allow_external) as f:
         group, ds = _check_dataset(path, f)
         n = ds.shape[0]
         meta = _meta(path, group.attrs, n, row)
@@ -340,10 +525,13 @@ def read_session(
                 i0 = _index_of_time(ds, n, t0 + float(start))
             if end is not None:
                 i1 = max(i0, _index_of_time(ds, n, t0 + float(end)))
+        _check_stored(path, ds, i0, i1)
         try:
             rec = ds[i0:i1]
         except OSError as e:
             raise SourceError(path, f"cannot read samples {i0}..{i1} (truncated file?): {e}") from None
+        except MemoryError:
+            raise SourceError(path, f"samples {i0}..{i1} ({(i1 - i0) * ds.dtype.itemsize / 1e9:,.1f} GB) do not fit in memory") from None
     time = np.ascontiguousarray(rec["time"], dtype=np.float64)
     time_warnings = _check_time(path, time, i0)
     if time_warnings:

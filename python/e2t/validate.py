@@ -44,6 +44,8 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
         P(f"{where}: parameter hash {marker.get('params_hash')} differs from the manifest's {row.get('params_hash')}")
     if (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
         P(f"{where}: source checksum in the group differs from the manifest's")
+    if marker.get("write_id") != row.get("write_id"):
+        P(f"{where}: the group's write_id {marker.get('write_id')} differs from the manifest's {row.get('write_id')} (written after the manifest, or the manifest is stale)")
     try:
         want = json.loads(row.get("arrays") or "{}")
     except ValueError:
@@ -64,6 +66,15 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
         return
     data: dict[str, np.ndarray] = {}
     for path, spec in want.items():
+        raw = loc.read_bytes(f"{st.session_key(name)}/{path}/zarr.json")
+        if raw is None:
+            P(f"{where}/{path}: array missing")
+            continue
+        try:  # the document first, bounded: a bad one is named, never a KeyError or an allocation
+            st.check_array_meta(raw, f"{where}/{path}")
+        except st.StoreError as e:
+            P(f"{where}/{path}: {e.problem}")
+            continue
         try:
             a = g[path]
         except KeyError:
@@ -166,7 +177,7 @@ def _check_keyframes(data: dict, valid: np.ndarray, where: str, P) -> None:
             P(f"{where}: {k.split('/', 1)[1]} missing beside keyframe")
         elif x.shape[0] != len(kf) or not np.all(np.isfinite(x)):
             P(f"{where}/{k.split('/', 1)[1]}: {x.shape[0]} rows for {len(kf)} keyframes, or NaN/inf values")
-        elif k.endswith("act") and (x.min() < 0 or x.max() > 1):
+        elif k.endswith("act") and x.size and (x.min() < 0 or x.max() > 1):
             P(f"{where}/keyframe_act: activations outside [0, 1]")
 
 
@@ -232,8 +243,16 @@ def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None,
                 p = src_files.get(name)
                 if p is None:
                     P(f"{where}: no source file for it under {source}")
-                elif st.file_sha256(p) != row.get("source_sha256"):
-                    P(f"{where}: the source file {p} has changed since conversion (checksum differs)")
+                else:
+                    from e2t.source import source_checksum
+
+                    try:
+                        sha, _ = source_checksum(p, allow_external=True)  # the same bytes convert checksummed
+                    except SourceError as e:
+                        P(f"{where}: cannot check the source: {e}")
+                    else:
+                        if sha != row.get("source_sha256"):
+                            P(f"{where}: the source file {p} has changed since conversion (checksum differs)")
         elif status == "pending":
             P(f"{where}: pending (a conversion was interrupted); run e2t convert again")
         elif marker is not None:

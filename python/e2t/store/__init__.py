@@ -51,6 +51,14 @@ from e2t.store.common import (
     file_sha256,
     array_sha256,
 )
+from e2t.store.arraymeta import (
+    CODECS,
+    DTYPES,
+    MAX_CHUNK_BYTES,
+    MAX_CHUNKS_PER_SHARD,
+    MAX_ROWS,
+    check_array_meta,
+)
 from e2t.store.location import (
     is_url,
     Location,
@@ -81,6 +89,7 @@ from e2t.store.payload import (
     session_payload,
 )
 from e2t.store.markers import (
+    TEMP_PREFIX,
     _e2t_attrs,
     read_root_attrs,
     session_key,
@@ -115,6 +124,11 @@ from e2t.store.write import (
     _write_arrays,
 )
 from e2t.store.read import (
+    FRAME_ARRAYS,
+    SAMPLE_ARRAYS,
+    check_marker,
+    check_session_arrays,
+    expected_arrays,
     TendonArrays,
     StoredSession,
     Store,
@@ -122,6 +136,18 @@ from e2t.store.read import (
 )
 
 __all__ = [
+    "CODECS",
+    "DTYPES",
+    "MAX_CHUNK_BYTES",
+    "MAX_CHUNKS_PER_SHARD",
+    "MAX_ROWS",
+    "check_array_meta",
+    "TEMP_PREFIX",
+    "FRAME_ARRAYS",
+    "SAMPLE_ARRAYS",
+    "check_marker",
+    "check_session_arrays",
+    "expected_arrays",
     "FORMAT",
     "SESSION_FORMAT",
     "SESSIONS",

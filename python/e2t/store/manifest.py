@@ -87,6 +87,8 @@ BASE_COLUMNS: dict[str, Any] = {
     "params_hash": pl.String,
     "params": pl.String,
     "converted_at": pl.String,
+    "write_id": pl.String,
+    "source_problem": pl.String,  # set when a rerun could not read the source and kept this version
     "convert_seconds": pl.Float64,
 }
 PARAM_PREFIX = "param_"
@@ -223,6 +225,7 @@ def manifest_row(meta_row: dict, *, status: str, error: str | None = None, sourc
         r.update(measurement_columns(rep))
         r["arrays"] = json.dumps(a["arrays"], sort_keys=True)
         r["converted_at"] = a.get("converted_at")
+        r["write_id"] = a.get("write_id")
     return r
 
 

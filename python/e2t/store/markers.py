@@ -4,8 +4,10 @@ attributes, session names and the temporary files an interrupted run leaves."""
 from __future__ import annotations
 
 import json
+import os
+import re
 
-from e2t.store.common import SESSION_FORMAT, SESSIONS, StoreError
+from e2t.store.common import MANIFEST, SESSION_FORMAT, SESSIONS, StoreError
 from e2t.store.location import Location
 
 
@@ -33,9 +35,31 @@ def session_key(name: str) -> str:
     return f"{SESSIONS}/{name}"
 
 
+TEMP_PREFIX = ".e2t-"
+"""Names in ``sessions/`` that start with this are e2t's own temporary groups (a new
+version being written, ``.e2t-new-<hex>``; an old one being replaced, ``.e2t-old-<hex>``).
+`check_name` refuses every name starting with '.', so none can be a session's."""
+
+_ZARR_PARTIAL = re.compile(r"^zarr\.[0-9a-f]+\.partial$")  # zarr LocalStore's temp file for a zarr.json
+_BYTES_TMP = re.compile(r"^" + re.escape(MANIFEST) + r"\.tmp-[0-9a-f]+$")  # Location.write_bytes' temp file
+
+
 def check_name(name: str) -> None:
-    if not name or "/" in name or name in (".", "..") or name.startswith("__") or name.startswith("."):
-        raise StoreError(name, "not a usable session name (empty, has '/', or starts with '.' or '__')")
+    """Refuse a name that cannot be a session's: empty, with '/' or '\\' or a NUL,
+    '.'/'..', starting with '.' (e2t's temporary groups) or '__', or a name zarr uses
+    (``zarr.json`` and its temporary files)."""
+    if (
+        not isinstance(name, str)
+        or not name
+        or "/" in name
+        or "\\" in name
+        or "\0" in name
+        or name.startswith("__")
+        or name.startswith(".")
+        or name == "zarr.json"
+        or _ZARR_PARTIAL.match(name)
+    ):
+        raise StoreError(str(name), "not a usable session name (empty, has '/', or starts with '.' or '__', or is a name zarr uses)")
 
 
 def parse_marker(raw: bytes | None) -> dict | None:
@@ -52,12 +76,19 @@ def read_markers(loc: Location, names: list[str]) -> dict[str, dict | None]:
     return {n: parse_marker(raw[f"{session_key(n)}/zarr.json"]) for n in names}
 
 
-def is_temp_name(name: str) -> bool:
-    """A temporary file of zarr's LocalStore (``zarr.<hex>.partial``): it writes
-    ``zarr.json`` through one, and creating a group writes one for each parent group
-    (dropped when the parent exists). A process killed at that moment leaves it. Also
-    e2t's own ``<name>.tmp-<hex>`` of :meth:`Location.write_bytes` (the manifest)."""
-    return name.endswith(".partial") or ".tmp-" in name
+def is_temp_name(name: str, base: str = SESSIONS) -> bool:
+    """Whether `name` in folder `base` (``""``: the root, or ``sessions``) is a
+    temporary file or group, never a session: zarr LocalStore's
+    ``zarr.<hex>.partial`` (it writes each ``zarr.json`` through one; a process
+    killed at that moment leaves it), e2t's ``.e2t-new-<hex>``/``.e2t-old-<hex>``
+    session groups (`TEMP_PREFIX`), and, at the root only, the manifest's
+    ``manifest.parquet.tmp-<hex>`` (`Location.write_bytes`). Exact patterns: a session
+    whose name merely contains ``.tmp-`` or ends in ``.partial`` is a session."""
+    if _ZARR_PARTIAL.match(name):
+        return True
+    if base == SESSIONS:
+        return name.startswith(TEMP_PREFIX)
+    return bool(_BYTES_TMP.match(name))
 
 
 def list_session_groups(loc: Location) -> list[str]:
@@ -67,13 +98,31 @@ def list_session_groups(loc: Location) -> list[str]:
 def remove_temp_files(loc: Location) -> list[str]:
     """Delete the temporary files an interrupted run left at the root and in
     ``sessions/`` (call only while holding the store's lock). Returns their keys.
-    Temporary files inside a session group need no care: such a group has no
-    completeness marker and is rewritten whole."""
+    A ``.e2t-old-<hex>`` group (a replaced version, left by a kill between the two
+    renames of a swap that could not be atomic) whose session has no group now is
+    renamed back instead: the complete old version comes back. Temporary files inside
+    a session group need no care: such a group has no completeness marker and is
+    rewritten whole."""
     gone = []
     for base in ("", SESSIONS):
         for n in loc.list_dir(base):
-            if is_temp_name(n):
-                key = f"{base}/{n}" if base else n
-                loc.delete(key)
-                gone.append(key)
+            if not is_temp_name(n, base):
+                continue
+            key = f"{base}/{n}" if base else n
+            if base == SESSIONS and n.startswith(TEMP_PREFIX + "old-") and (loc.local or loc.protocol in ("file", "local")):
+                m = parse_marker(loc.read_bytes(f"{key}/zarr.json"))
+                target = m.get("filename") if m else None
+                if isinstance(target, str) and _usable(target) and not loc.exists(session_key(target)):
+                    os.rename(loc._path(key), loc._path(session_key(target)))
+                    continue
+            loc.delete(key)
+            gone.append(key)
     return gone
+
+
+def _usable(name: str) -> bool:
+    try:
+        check_name(name)
+    except StoreError:
+        return False
+    return True

@@ -3,6 +3,7 @@ session and its tendon result."""
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,6 +117,7 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         "warnings": list(session.meta.warnings),
         "e2t_version": e2t_version(),
         "converted_at": utcnow(),
+        "write_id": uuid.uuid4().hex,  # this version's identity: the manifest row carries the same (Store.session checks)
         "row": jsonable(row),
     }
     tendon_attrs = {

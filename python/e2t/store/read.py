@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 
 import numpy as np
 import polars as pl
 
 from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.store.arraymeta import check_array_meta
 from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
 from e2t.store.layout import regular_time
 from e2t.store.location import Location
 from e2t.store.manifest import read_manifest
-from e2t.store.markers import parse_marker, read_root_attrs, session_key
+from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key
 
 
 class TendonArrays:
@@ -220,11 +222,17 @@ class Store:
         return self.select(split, generalization, where=where)["filename"].to_list()
 
     def session(self, name: str) -> StoredSession:
-        """A converted session, its arrays lazy. Raises StoreError if it is not ``ok`` in
-        the manifest or its group is not complete and in agreement with the manifest."""
+        """A converted session, its arrays lazy. Raises StoreError if its name is not a
+        usable session name (`check_name`: never a path outside the store), it is not
+        ``ok`` in the manifest, its group is not complete, or its group does not agree
+        with the manifest: source checksum, parameters, ``write_id`` (the version the
+        manifest describes: a different one means the store changed since it was
+        opened), and every array's ``zarr.json`` (`check_array_meta`: shapes against
+        the manifest's ``samples`` and ``frames``, data types, bounded chunk sizes)."""
         s = self._sessions.get(name)
         if s is not None:
             return s
+        check_name(name)
         rows = self.manifest.filter(pl.col("filename") == name)
         if rows.height == 0:
             raise StoreError(self.url, f"no session {name!r} in the manifest")
@@ -234,16 +242,99 @@ class Store:
         marker = parse_marker(self.loc.read_bytes(f"{session_key(name)}/zarr.json"))
         if marker is None:
             raise StoreError(self.url, f"session {name!r}: its group is missing or incomplete (interrupted conversion?); run e2t convert again")
-        if marker.get("params_hash") != row.get("params_hash") or (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
-            raise StoreError(self.url, f"session {name!r}: its group does not match the manifest (source checksum or parameters differ)")
+        check_marker(self.url, name, row, marker)
+        check_session_arrays(self.loc, name, row, marker)
         with _warnings_off():
             g = self.loc.group(session_key(name), mode="r")
         s = StoredSession(self, name, row, g, marker)
         self._sessions[name] = s
         return s
 
+    def complete(self, names: list[str] | None = None) -> list[str]:
+        """Of `names` (default: every ``ok`` session), those whose name is usable and
+        whose group is complete and agrees with the manifest (marker only: one small read
+        per session, concurrent on remote stores). The others are left out with a
+        warning naming them and why."""
+        names = self.sessions() if names is None else list(names)
+        usable, bad = [], []
+        for n in names:
+            try:
+                check_name(n)
+                usable.append(n)
+            except StoreError as e:
+                bad.append(f"{n!r}: {e.problem}")
+        markers = read_markers(self.loc, usable)
+        rows = {r["filename"]: r for r in self.manifest.filter(pl.col("filename").is_in(usable)).iter_rows(named=True)}
+        out = []
+        for n in usable:
+            m, row = markers.get(n), rows.get(n)
+            if row is None or row.get("status") != "ok":
+                bad.append(f"{n!r}: not ok in the manifest")
+            elif m is None:
+                bad.append(f"{n!r}: its group is missing or incomplete")
+            else:
+                try:
+                    check_marker(self.url, n, row, m)
+                except StoreError as e:
+                    bad.append(e.problem)
+                    continue
+                out.append(n)
+        if bad:
+            warnings.warn(f"{self.url}: {len(bad)} session(s) left out: " + "; ".join(bad[:10]) + (" ..." if len(bad) > 10 else ""), stacklevel=2)
+        return out
+
     def __iter__(self):
         return iter(self.sessions())
+
+
+def check_marker(url: str, name: str, row: dict, marker: dict) -> None:
+    """A complete session marker against its manifest row: source checksum, parameter
+    hash and ``write_id`` (one per written version; stores written before it have none
+    in either). Raises StoreError."""
+    if marker.get("write_id") != row.get("write_id"):
+        raise StoreError(url, f"session {name!r}: the store changed since it was opened (its group is version {marker.get('write_id')}, the manifest read describes {row.get('write_id')}); open the store again")
+    if marker.get("params_hash") != row.get("params_hash") or (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
+        raise StoreError(url, f"session {name!r}: its group does not match the manifest (source checksum or parameters differ)")
+
+
+SAMPLE_ARRAYS = ("emg", "joint_angles", "ik_valid", "time")
+FRAME_ARRAYS = ("tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status", "tendon/valid", "tendon/time", "tendon/tracking_error")
+
+
+def expected_arrays(row: dict, marker: dict) -> dict[str, tuple[tuple[int, ...], str]]:
+    """The shape and data type each array of a session must have: the marker's record,
+    with the manifest's ``samples`` (2 kHz arrays) or ``frames`` (500 Hz tendon arrays)
+    as first dimension where the manifest gives them."""
+    arrays = marker.get("arrays")
+    if not isinstance(arrays, dict):
+        raise StoreError(f"sessions/{row.get('filename')}", "the marker has no array list")
+    samples, frames = row.get("samples"), row.get("frames")
+    out = {}
+    for path, spec in arrays.items():
+        try:
+            shape = tuple(int(x) for x in spec["shape"])
+            dt = str(spec["dtype"])
+        except (KeyError, TypeError, ValueError):
+            raise StoreError(f"sessions/{row.get('filename')}/{path}", "the marker's record of this array has no usable shape and dtype") from None
+        n = samples if path in SAMPLE_ARRAYS else frames if path in FRAME_ARRAYS else None
+        if n is not None and shape:
+            shape = (int(n), *shape[1:])
+        out[path] = (shape, dt)
+    return out
+
+
+def check_session_arrays(loc: Location, name: str, row: dict, marker: dict) -> dict[str, dict]:
+    """Every array of a session: its zarr.json checked (`check_array_meta`) against the
+    marker's shapes and dtypes with the manifest's ``samples``/``frames`` as first
+    dimension. One concurrent read of the small zarr.json files. Returns
+    `check_array_meta`'s result per array path. Raises StoreError naming the array."""
+    want = expected_arrays(row, marker)
+    for k in ("emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/valid"):
+        if k not in want:
+            raise StoreError(f"{loc.url}/{session_key(name)}", f"the marker lists no {k!r} array")
+    keys = {p: f"{session_key(name)}/{p}/zarr.json" for p in want}
+    raw = loc.read_many(list(keys.values()))
+    return {p: check_array_meta(raw.get(k), f"{loc.url}/{session_key(name)}/{p}", shape=want[p][0], dtype=want[p][1]) for p, k in keys.items()}
 
 
 def open_store(url: str | os.PathLike, *, storage_options: dict | None = None) -> Store:

@@ -1,6 +1,31 @@
-"""Writing: a new store's root, and one session's group (marker last)."""
+"""Writing: a new store's root, and one session's group.
+
+A session is written whole under a temporary name (``sessions/.e2t-new-<hex>``: it
+starts with '.', which `check_name` refuses for sessions, so it can never be a
+session's name), its marker last; only then does it take the session's place:
+
+- local stores (a folder, or ``file://``): one ``renameat2(RENAME_EXCHANGE)`` swaps the
+  two directories atomically (Linux); where that is not available, two renames (old
+  version to ``.e2t-old-<hex>``, new one into place; the next run's
+  `remove_temp_files` puts a stranded old version back). A reader sees the old complete
+  version or the new complete one, never a mix, never none (with the exchange).
+- other fsspec stores (object stores, ``memory://``): there is no atomic directory
+  rename. The old version's marker is removed first, then its files; the new version's
+  files are moved in, its marker last. From the start of the swap to its end the
+  session reads as incomplete (refused, never mixed); a kill in between leaves it
+  incomplete, and the next run converts it again.
+
+A failure before the swap (full disk, a kill, any error) leaves the old version as it
+was and only the temporary group, which is removed (or, after a kill, by the next run).
+"""
 
 from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import shutil
+import uuid
 
 import numpy as np
 
@@ -8,7 +33,7 @@ from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, _warnin
 from e2t.store.layout import _ARRAY_ATTRS, _array_spec
 from e2t.store.location import Location
 from e2t.store.manifest import empty_manifest, write_manifest
-from e2t.store.markers import check_name, session_key
+from e2t.store.markers import TEMP_PREFIX, check_name, session_key
 from e2t.store.payload import SessionPayload
 
 
@@ -38,24 +63,79 @@ def invalidate_session(loc: Location, name: str) -> None:
 
 
 def write_session(loc: Location, payload: SessionPayload) -> dict:
-    """Write one session: old group removed (marker first), group created with
-    ``complete: false``, every array written, then the attributes with ``complete:
-    true`` last. Returns the final attributes."""
+    """Write one session: a group created under a temporary name with ``complete:
+    false``, every array written, then the attributes with ``complete: true``; then it
+    replaces the session's group (see the module's docstring). The old version is
+    untouched until the new one is complete. Returns the final attributes."""
     name = payload.name
     check_name(name)
-    invalidate_session(loc, name)
-    with _warnings_off():
-        sessions = loc.group(SESSIONS, mode="a")
-        g = sessions.create_group(name, attributes={"e2t": {"format": SESSION_FORMAT, "complete": False, "filename": name, "started_at": utcnow()}})
-        g.create_group("tendon", attributes={"e2t": payload.tendon_attrs})
-        _write_arrays(loc, session_key(name), payload)
-        stored = loc.size_bytes(session_key(name))
-        payload.attrs["stored_bytes"] = stored
-        if isinstance(payload.attrs.get("row"), dict):
-            payload.attrs["row"]["stored_bytes"] = stored
-        # last: the marker (zarr.json rewritten whole; LocalStore writes it atomically)
-        g.attrs.put({"e2t": payload.attrs})
+    tmp = f"{TEMP_PREFIX}new-{uuid.uuid4().hex}"
+    try:
+        with _warnings_off():
+            sessions = loc.group(SESSIONS, mode="a")
+            g = sessions.create_group(tmp, attributes={"e2t": {"format": SESSION_FORMAT, "complete": False, "filename": name, "started_at": utcnow()}})
+            g.create_group("tendon", attributes={"e2t": payload.tendon_attrs})
+            _write_arrays(loc, session_key(tmp), payload)
+            stored = loc.size_bytes(session_key(tmp))
+            payload.attrs["stored_bytes"] = stored
+            if isinstance(payload.attrs.get("row"), dict):
+                payload.attrs["row"]["stored_bytes"] = stored
+            # last: the marker (zarr.json rewritten whole; LocalStore writes it atomically)
+            g.attrs.put({"e2t": payload.attrs})
+        _swap_in(loc, tmp, name)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            loc.delete(session_key(tmp))
+        raise
     return payload.attrs
+
+
+def _local_root(loc: Location) -> bool:
+    """Whether the store's keys are plain paths of this machine's filesystem."""
+    return loc.local or loc.protocol in ("file", "local")
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+_AT_FDCWD = -100
+
+
+def _rename_exchange(a: str, b: str) -> bool:
+    """Swap two existing paths atomically (Linux renameat2 RENAME_EXCHANGE); False
+    where the C library or the filesystem cannot (the caller falls back)."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    return fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0
+
+
+def _swap_in(loc: Location, tmp: str, name: str) -> None:
+    """The complete group at ``sessions/<tmp>`` takes the place of session `name`."""
+    new_key, key = session_key(tmp), session_key(name)
+    new, dst = loc._path(new_key), loc._path(key)
+    if _local_root(loc):
+        if not os.path.lexists(dst):
+            os.rename(new, dst)
+            return
+        if _rename_exchange(new, dst):  # `new` now holds the old version
+            shutil.rmtree(new, ignore_errors=True)
+            return
+        old = loc._path(session_key(f"{TEMP_PREFIX}old-{uuid.uuid4().hex}"))
+        os.rename(dst, old)  # kept complete: remove_temp_files puts it back if the next rename never happens
+        os.rename(new, dst)
+        shutil.rmtree(old, ignore_errors=True)
+        return
+    fs = loc.fs
+    invalidate_session(loc, name)
+    marker = f"{new}/zarr.json"
+    for f in sorted(fs.find(new)):
+        f = "/" + f.lstrip("/") if new.startswith("/") else f
+        if f != marker:
+            fs.mv(f, dst + f[len(new) :])
+    fs.mv(marker, f"{dst}/zarr.json")
+    loc.delete(new_key)
 
 
 def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
