@@ -172,11 +172,23 @@ def _apply(M: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``x @ M.T`` for (..., n) `x`, summed in one fixed order by elementwise operations
     (column 0 first), not by BLAS: a BLAS product's rounding depends on the CPU's kernel,
     the thread count and the row's place in the matrix, and the tendon loop tracks these
-    values (docs/tendon.md, "What is bitwise")."""
-    out = x[..., 0, None] * M[:, 0]
-    for j in range(1, M.shape[1]):
-        out += x[..., j, None] * M[:, j]
-    return out
+    values (docs/distributed.md, "The same bits everywhere"). M's zeros are skipped
+    (adding an exact 0 changes no sum); rows of `x` with NaN or inf take every term, as a
+    dense product would (0 * NaN is NaN)."""
+    x2 = x.reshape(-1, x.shape[-1])
+    xt = np.ascontiguousarray(x2.T)
+    out = np.zeros((M.shape[0], len(x2)))
+    with np.errstate(invalid="ignore"):  # inf - inf, 0 * inf: NaN, as BLAS gives it, quietly
+        for i in range(M.shape[0]):
+            for j in np.flatnonzero(M[i]):
+                out[i] += M[i, j] * xt[j]
+        bad = np.flatnonzero(~np.isfinite(x2).all(axis=1))
+        if len(bad):
+            dense = np.zeros((M.shape[0], len(bad)))
+            for j in range(M.shape[1]):
+                dense += M[:, j, None] * xt[j, bad]
+            out[:, bad] = dense
+    return np.ascontiguousarray(out.T).reshape(*x.shape[:-1], M.shape[0])
 
 
 def _inverse(A: np.ndarray) -> np.ndarray:
