@@ -103,7 +103,7 @@ def test_a_cpu_without_fma_agrees_to_a_tolerance_cpu_dependent(src, native, tmp_
     through glibc's tunables) the tendon loop rounds differently from its first frames
     on. Being a closed loop it stays on the reference: the achieved pose differs by at
     most 8e-6 rad (a few float32 ulps), `rms_deg_median` by 2e-6 of itself; the controls
-    by 2e-6 at the 99th percentile, but by up to 0.023 in a few frames where the QP is
+    by 4e-6 at the 99th percentile, but by up to 0.023 in a few frames where the QP is
     nearly degenerate (two muscles nearly interchangeable) and QP iteration counts can
     differ (measured on 2 sessions of 2 s). So the store is bitwise equal only between
     CPUs whose libm takes the same path (all x86-64 CPUs with AVX2 and FMA, given the
