@@ -103,7 +103,9 @@ class Pool:
         self.workers = [self._new() for _ in range(n)]
 
     def _new(self) -> _Worker:
-        # one thread per worker: parallelism is across processes (BLAS/OpenMP pools would oversubscribe)
+        # one thread per worker: parallelism is across processes (BLAS/OpenMP pools would
+        # oversubscribe). Results do not depend on it: each task pins its own thread pools
+        # (e2t.session_task.one_thread) and the conversion makes no BLAS call.
         saved = {k: os.environ.get(k) for k in _SINGLE_THREAD}
         for k, v in _SINGLE_THREAD.items():
             os.environ.setdefault(k, v)

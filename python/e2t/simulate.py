@@ -30,8 +30,11 @@ myo-sim MyoHand, `tausmooth`, hand) with two changes that provably change nothin
 the dynamics and are checked when it is built: the 864 sites no tendon passes through
 are removed (MuJoCo computes every site's pose at every step), and contact is switched
 off when no geom that can collide can ever reach another (a bound over every pose the
-joints allow). Rollouts of the two models are bitwise equal (tested); the simulation is
-about 1.4x as fast (bench/bench_simulate.py).
+joints allow). Rollouts of the two models are bitwise equal (tested; on any CPU, as both
+run the same code there); the simulation is about 1.4x as fast (bench/bench_simulate.py).
+A store simulated on a CPU whose libm takes other code than the converting machine's
+(no FMA, another glibc) differs by 1e-13 deg at first, a few 1e-9 deg after 5 s
+(docs/distributed.md, "The same bits everywhere").
 """
 
 from __future__ import annotations
