@@ -1,0 +1,138 @@
+"""The streaming decoder's compute per hop on one CPU core, per network (full and small).
+
+For each network: hops of 10 ms and 20 ms of 2 kHz sEMG pushed into `e2t.stream.Decoder`
+(torch, one thread; and onnxruntime, one thread, where the step exports), after the
+left context has filled; the median and p99 of the time per push, and the algorithmic
+latency: the hop plus the decoder's look-ahead (interpolate mode: the offline outputs;
+hold mode: none). Then the replay throughput: a session's worth of sEMG through the
+full-size TDS emg2tendon decoder in 20 ms chunks and out through a real LSL outlet
+(`run_stream`), as a multiple of real time. Untrained weights (time does not depend on
+them). Prints a markdown table (docs/stream.md holds one).
+
+    python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--no-onnx] [--no-lsl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from e2t.models import build, count_parameters
+from e2t.stream.decoder import Decoder
+from e2t.tasks import task
+
+NETWORKS = {
+    "tds": "emg2tendon", "tds-small": "emg2tendon", "tds-linear": "emg2tendon", "tds-linear-small": "emg2tendon",
+    "sensingdynamics": "emg2tendon", "sensingdynamics-small": "emg2tendon",
+    "vemg2pose": "emg2pose", "vemg2pose-small": "emg2pose", "vemg2pose-regression": "emg2pose",
+}  # fmt: skip
+
+
+def time_hops(dec: Decoder, x: np.ndarray, hop: int, warm: int, hops: int, clock=time.thread_time) -> np.ndarray:
+    """Milliseconds per push of `hop` samples; by default the CPU time of this thread
+    (what one core spends on the hop, whatever else the machine runs: on a shared
+    machine the wall time adds the time the thread waited for a core)."""
+    dec.reset()
+    dec.run(x[:warm], hop)
+    ts = np.empty(hops)
+    with torch.inference_mode():
+        for k in range(hops):
+            i = warm + k * hop
+            t0 = clock()
+            dec.push(x[i : i + hop])
+            ts[k] = clock() - t0
+    return ts * 1e3
+
+
+def step_mflop(model) -> float:
+    """Floating-point operations of one frame step (torch's count of the step's own
+    modules: convolutions and matrix products), in millions."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from e2t.stream.decoder import frame_step
+
+    step = frame_step(model).eval()
+    st = step.initial_state()
+    with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+        step(torch.zeros(1, step.in_channels, step.stride), *st)
+    return fc.get_total_flops() / 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--hops", type=int, default=300, help="timed hops per network and hop size (default 300)")
+    ap.add_argument("--networks", default=",".join(NETWORKS))
+    ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--no-lsl", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    onnx_ok = not args.no_onnx
+    if onnx_ok:
+        try:
+            import onnx  # noqa: F401
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            onnx_ok = False
+    print(f"one thread; load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {args.hops} hops each")
+    print()
+    print("CPU time of the decoding thread per hop (ms); wall: the same hops' wall-clock time")
+    print()
+    print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch p99 | ONNX median | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    rng = np.random.default_rng(0)
+    tmp = tempfile.mkdtemp(prefix="e2t-bench-stream-")
+    for name in args.networks.split(","):
+        tn = NETWORKS[name]
+        t = task(tn)
+        m = build(name, t).eval()
+        init = np.zeros(t.out_channels, np.float32) if getattr(m, "needs_initial_pose", False) else None
+        warm = m.left_context + 400
+        x = rng.standard_normal((warm + args.hops * 40 + 40, t.in_channels)).astype(np.float32)
+        dec = Decoder(m, tn, initial_pose=init)
+        onnx_dec = None
+        if onnx_ok:
+            from e2t.stream.export import export_onnx
+
+            p = export_onnx(m, os.path.join(tmp, f"{name}.onnx"))
+            onnx_dec = Decoder(m, tn, initial_pose=init, backend="onnx", onnx_path=p)
+        look = dec.lookahead / 2.0
+        mflop = step_mflop(m)
+        for hop in (20, 40):
+            a = time_hops(dec, x, hop, warm, args.hops)
+            w = time_hops(dec, x, hop, warm, args.hops, clock=time.perf_counter)
+            o = time_hops(onnx_dec, x, hop, warm, args.hops) if onnx_dec is not None else None
+            on = f"{np.median(o):.3f} | {np.percentile(o, 99):.3f}" if o is not None else "- | -"
+            hop_ms = hop / 2.0
+            print(f"| {name} | {tn} | {count_parameters(m):,} | {dec.stride / 2:g} ms | {mflop:.1f} | {hop_ms:g} ms | {np.median(a):.3f} | {np.percentile(a, 99):.3f} | {on} | {np.percentile(w, 99):.3f} | {look:.1f} | {hop_ms + look:.1f} / {hop_ms:.1f} |", flush=True)
+    print()
+    if not args.no_lsl:
+        from e2t.stream.lsl import LslSink, pylsl, run_stream
+
+        try:
+            pylsl()
+        except Exception as e:  # noqa: BLE001
+            print(f"replay through LSL: skipped ({e})")
+            return
+        m = build("tds", task("emg2tendon")).eval()
+        seconds = 30.0
+        x = rng.standard_normal((int(seconds * 2000), 16)).astype(np.float32)
+        chunks = [(x[i : i + 40], 100.0 + np.arange(i, min(i + 40, len(x))) / 2000.0) for i in range(0, len(x), 40)]
+        sink = LslSink(f"e2t-bench-{os.getpid()}", 39, 500.0)
+        c0 = time.process_time()
+        log = run_stream(Decoder(m, "emg2tendon"), chunks, sink, keep=False)
+        cpu = time.process_time() - c0
+        print(
+            f"replay, full-size TDS emg2tendon, 20 ms chunks out through an LSL outlet: {seconds:g} s of sEMG in {log.wall_s:.2f} s wall "
+            f"= {seconds / log.wall_s:.1f}x real time; {cpu:.2f} s of CPU (all threads) = {seconds / cpu:.1f}x real time per core"
+        )
+        print(f"load average at the end {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
