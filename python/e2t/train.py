@@ -632,8 +632,15 @@ def fit(
             extra=callbacks,
         )  # fmt: skip
     t0 = time.perf_counter()
+    import pickle
+
     with _quiet(progress):
-        trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None, weights_only=True)  # tensors and plain data only: no pickled code runs
+        try:  # weights_only=True: tensors and plain data only, no pickled code runs (passed explicitly, so TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override it)
+            trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume is not None else None, weights_only=True)
+        except pickle.UnpicklingError as e:
+            if resume is None:
+                raise
+            raise TrainError(f"{resume}: refused: this checkpoint holds more than tensors and plain data (e2t reads checkpoints with weights_only=True; {str(e).splitlines()[-1][:200]})") from None
     seconds = time.perf_counter() - t0
     best = ck.best_model_path or None
     best_score = float(ck.best_model_score) if ck.best_model_score is not None else None

@@ -1,0 +1,76 @@
+"""Checkpoints are read with ``weights_only=True`` on every path, resume included, so a
+checkpoint whose pickle runs code is refused, whatever TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD
+says (torch lets that variable override only calls that do not pass weights_only)."""
+
+from __future__ import annotations
+
+import csv
+import pickle
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("lightning")
+
+from conftest import write_h5  # noqa: E402
+from e2t import train  # noqa: E402
+from e2t.convert import convert  # noqa: E402
+from e2t.errors import TrainError  # noqa: E402
+
+BASE = "2023-03-01-1677628800-ckpts-cv-emg-pose-train@2"
+HEADER = ["session", "user", "stage", "start", "end", "side", "filename", "moving_hand", "held_out_user", "held_out_stage", "split", "generalization"]
+
+
+class Payload:
+    """Unpickling this runs `Path.touch(marker)`: what a hostile checkpoint does."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ckpt")
+    src = root / "src"
+    src.mkdir()
+    rows = [("train", "", "left"), ("train", "", "right"), ("val", "", "left"), ("test", "user", "right")]
+    with (src / "metadata.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(HEADER)
+        for k, (split, gen, side) in enumerate(rows):
+            stem = f"{BASE}-recording-{k}_{side}"
+            w.writerow([BASE, f"user{k}", "FingerTaps", "", "", side, stem, side, "False", "False", split, gen])
+            write_h5(src / f"{stem}.hdf5", n=2400, attrs={"session": BASE, "user": f"user{k}"})
+    dst = root / "store.zarr"
+    assert convert(src, dst, workers=0, progress=False).failed == 0
+    return dst
+
+
+@pytest.fixture
+def evil(tmp_path, monkeypatch) -> tuple[Path, Path]:
+    marker = tmp_path / "code-ran"
+    path = tmp_path / "last.ckpt"
+    with path.open("wb") as f:
+        pickle.dump({"state_dict": {}, "e2t": Payload(marker), "pytorch-lightning_version": "2.4.0"}, f)
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    return path, marker
+
+
+def test_resume_refuses_a_code_running_checkpoint(store, evil, tmp_path):
+    path, marker = evil
+    with pytest.raises(TrainError, match="refused: this checkpoint holds more than tensors"):
+        train.fit(store, "emg2pose", network="sensingdynamics-small", epochs=1, run_dir=tmp_path / "run", resume=path, window=600, val_window=1000, batch_size=2, progress=False)
+    assert not marker.exists()
+
+
+def test_score_and_load_refuse_a_code_running_checkpoint(store, evil):
+    path, marker = evil
+    with pytest.raises(TrainError, match="not a readable checkpoint"):
+        train.score(path, store)
+    with pytest.raises(TrainError):
+        train.load(path)
+    assert not marker.exists()
