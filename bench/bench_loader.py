@@ -19,6 +19,8 @@ e2t is measured in two regimes:
   compact store with EMG and joint angles re-encoded so), or nothing (`fast`:
   uncompressed, a copy out of the page cache); and the chunk-local shuffle
   `batches(pool_chunks=8)`.
+`--rows verify`: the cost of verifying the CRC32C checksums (shard indexes and chunks),
+the same reads with `verify_checksums` True and False alternated, in both regimes.
 Both readers are also measured through torch's DataLoader with 2 spawned workers
 (batches of 32, the default collate), best of 3 passes after a warm one.
 """
@@ -187,7 +189,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="reuse a folder with src/ (e2t synth), store.zarr and store-fast.zarr")
     ap.add_argument("--construct", default=None, help="only time dataset construction over this store")
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers for the DataLoader rows (0: none)")
-    ap.add_argument("--rows", default="warm,cache,dataloader", help="which groups of rows: warm, cache (a third of the data), dataloader")
+    ap.add_argument("--rows", default="warm,cache,dataloader", help="which groups of rows: warm, cache (a third of the data), dataloader, verify (checksums on and off)")
     args = ap.parse_args()
     if args.construct:
         construct(args.construct)
@@ -239,6 +241,18 @@ def main() -> None:
             for f in ("ctrl", "act") if "cache" in rows else ():
                 ds = WindowDataset(stores["fast"], window=window, fields=(*ej, f), cache_mb=third, decode="window")
                 row(f"e2t cache 1/3, fast: + {f} at 2 kHz, read_batch(32)", *rate(ds, max(100, args.reads // 4), batch=32))
+            if "verify" in rows:  # the checksums' cost: the same reads with and without, alternated
+                for layout in ("compact", "fast"):
+                    for regime, mb, dec in (("warm", 256, "auto"), ("cache 1/3", third, "window")):
+                        got: dict[bool, tuple[float, float]] = {True: (0.0, 0.0), False: (0.0, 0.0)}
+                        for _ in range(2):
+                            for v in (False, True):
+                                r = rate(WindowDataset(stores[layout], window=window, fields=ej, cache_mb=mb, decode=dec, verify_checksums=v), args.reads, batch=32)
+                                got[v] = max(got[v], r)
+                        key = f"nv-{layout}-{regime}"
+                        base[key] = got[False]
+                        row(f"e2t {regime}, {layout}: checksums not verified (1.00x)", *got[False])
+                        row(f"e2t {regime}, {layout}: CRC32C verified (vs not)", *got[True], against=key)
             if args.workers and "dataloader" in rows:
                 base["dl"] = loader_rate(h5, args.reads, workers=args.workers)
                 row(f"emg2pose-style h5py, DataLoader {args.workers} workers", *base["dl"], against="dl")
