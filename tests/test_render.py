@@ -245,14 +245,18 @@ ok, why = render.gl_available()
 if not ok:
     print("NO-GL", why)
     sys.exit(0)
+import mujoco
+model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="0.1"/></worldbody></mujoco>')
+scene = mujoco.MjvScene(model, maxgeom=10)
+mujoco.mjv_updateScene(model, mujoco.MjData(model), mujoco.MjvOption(), None, mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
 kept = []
-left = render.HandRenderer(32, 24)  # never closed: freed at exit
-left.draw(None)
-closed = render.HandRenderer(32, 24)
-closed.draw(None)
+left = render._Offscreen(model, 32, 24)  # the render target of HandRenderer, never closed: freed at exit
+assert left.render(scene).shape == (24, 32, 3)
+closed = render._Offscreen(model, 32, 24)
+closed.render(scene)
 closed.close()
 closed.close()  # twice is fine
-kept.append(closed)  # a closed renderer alive at exit
+kept.append(closed)  # a closed one alive at exit
 ctx = render._context_class()(8, 8)  # a bare context, made current and left for __del__
 ctx.make_current()
 kept.append(ctx)
@@ -261,9 +265,10 @@ print("DREW")
 
 
 def test_no_traceback_at_interpreter_exit():
-    """Renderers left open, closed twice, or alive at exit, and a bare context: the
-    process exits without MuJoCo's GL context `__del__` printing a traceback (its
-    OpenGL module is torn down by then)."""
+    """Render targets (HandRenderer's, on a one-geom model to stay fast) left open,
+    closed twice, or alive at exit, and a bare context: the process exits without
+    MuJoCo's GL context `__del__` printing a traceback (its OpenGL module is torn down
+    by then)."""
     import subprocess
     import sys
 
