@@ -363,3 +363,43 @@ def test_inspect_a_file_declaring_1e10_rows_is_a_clear_error(tmp_path, capsys):
         read_session(p)
     with pytest.raises(SourceError, match="chunks of 1000 samples are not stored"):  # never written: fill values
         read_session(q)
+
+
+def test_virtual_dataset_is_refused_unless_allowed(tmp_path):
+    from e2t.source import read_session, source_checksum
+
+    name = stem(0)
+    src = make_dataset(tmp_path / "src", [name])
+    f = src / f"{name}.hdf5"
+    real = tmp_path / "real.h5"
+    f.rename(real)
+    with h5py.File(real, "r") as h:
+        ds = h["emg2pose/timeseries"]
+        layout = h5py.VirtualLayout(shape=ds.shape, dtype=ds.dtype)
+        layout[:] = h5py.VirtualSource(ds)
+        attrs = dict(h["emg2pose"].attrs)
+        rec = ds[...]
+    with h5py.File(f, "w") as h:
+        g = h.create_group("emg2pose")
+        g.create_virtual_dataset("timeseries", layout)
+        g.attrs.update(attrs)
+    with pytest.raises(SourceError, match="virtual dataset reading .*real.h5"):
+        read_session(f)
+    assert np.array_equal(read_session(f, allow_external=True).emg, rec["emg"])
+    sha, ext = source_checksum(f, allow_external=True)
+    assert ext == [str(real)] and sha == hashlib.sha256(f.read_bytes() + real.read_bytes()).hexdigest()
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root reads files whatever their permissions")
+def test_unreadable_permissions_on_a_rerun_keep_the_converted_version(one):
+    src, dst, name = one
+    m0 = marker(dst, name)
+    f = src / f"{name}.hdf5"
+    os.utime(f, ns=(1, 1))  # the stat differs: the file must be read again
+    f.chmod(0)
+    try:
+        rep = convert(src, dst, workers=0, progress=False)
+    finally:
+        f.chmod(0o644)
+    assert [n for n, _ in rep.kept] == [name] and "cannot open" in rep.kept[0][1]
+    assert marker(dst, name) == m0

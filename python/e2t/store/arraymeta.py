@@ -41,6 +41,7 @@ def _codec_names(codecs: Any, where: str, what: str) -> list[tuple[str, dict]]:
         raise StoreError(where, f"zarr.json: {what} must be a non-empty list of codecs")
     out = []
     for c in codecs:
+        conf: Any
         if isinstance(c, str):
             name, conf = c, {}
         elif isinstance(c, dict) and isinstance(c.get("name"), str):

@@ -76,7 +76,7 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
         filters = []
         compressors = [ZstdCodec(level=3)]
     if CHUNK_CRC32C:
-        compressors = [*(compressors or []), Crc32cCodec()]
+        compressors = [*(compressors or []), Crc32cCodec()]  # type: ignore[list-item]
     chunk = max(1, min(target, rows))
     if layout == "fast" and path in FAST_ARRAYS and FAST_CODEC is None and rows > chunk:
         chunk = -(-rows // -(-rows // chunk))  # uncompressed: equal chunks, the last one barely padded
