@@ -7,7 +7,13 @@ before a fence annotates it:
 - ``<!-- not-run: reason -->``: the block is not run (a reason is required);
 - ``<!-- not-run "TEXT" "OTHER": reason -->``: in a sh block, the lines containing
   TEXT or OTHER are not run (the rest are);
-- ``<!-- slow -->``: the block is run with the tiny settings test_docs.py states.
+- ``<!-- slow -->``: the block is run with the tiny settings test_docs.py states;
+- ``<!-- tiny: "TEXT" -> "OTHER" -->``: the test runs the block with TEXT replaced by
+  OTHER (fewer epochs, say), each pair written out in the Markdown source.
+
+A python block with ``if __name__ == "__main__":`` is run as a script in a process of
+its own (as a user saving it would run it); the others of a file run in order in one
+namespace, as one session would.
 
 Blank lines and comments may not separate an annotation from its fence.
 """
@@ -38,6 +44,18 @@ class Block:
     skip_lines: tuple[str, ...] = ()  # sh lines containing one of these are not run
     skip_reason: str | None = None
     slow: bool = False
+    tiny: tuple[tuple[str, str], ...] = ()  # (text, replacement) for the test run
+
+    @property
+    def script(self) -> bool:
+        return self.kind == "python" and re.search(r"^if __name__ == .__main__.:", self.code, re.M) is not None
+
+    @property
+    def test_code(self) -> str:
+        code = self.code
+        for a, b in self.tiny:
+            code = code.replace(a, b)
+        return code
 
     @property
     def runnable(self) -> bool:
@@ -78,6 +96,11 @@ def blocks(path: str | Path) -> list[Block]:
             body = n.group("body")
             if body == "slow":
                 b.slow = True
+            elif body.startswith("tiny:"):
+                pairs = re.findall(r'"([^"]*)"\s*->\s*"([^"]*)"', body)
+                if not pairs:
+                    raise MarkdownError(f'{path}:{k + 1}: a tiny note is <!-- tiny: "TEXT" -> "OTHER" -->')
+                b.tiny += tuple(pairs)
             elif body.startswith("not-run"):
                 nr = _NOT_RUN.match(body)
                 if not nr:
@@ -88,6 +111,9 @@ def blocks(path: str | Path) -> list[Block]:
                 else:
                     b.not_run = nr.group("reason")
             k -= 1
+        for a, _ in b.tiny:
+            if a not in b.code:
+                raise MarkdownError(f"{path}:{b.line}: its tiny note replaces {a!r}, which the block does not have")
         if b.skip_lines:
             missing = [s for s in b.skip_lines if s not in b.code]
             if missing:
@@ -103,7 +129,7 @@ def sh_commands(block: Block) -> list[str]:
     lines of a not-run note left out."""
     cmds: list[str] = []
     cur = ""
-    for raw in block.code.splitlines():
+    for raw in block.test_code.splitlines():
         line = raw.rstrip()
         if line.endswith("\\"):
             cur += line[:-1] + " "
@@ -116,7 +142,7 @@ def sh_commands(block: Block) -> list[str]:
         prev = None
         while prev != cmd:  # nested brackets: the innermost first
             prev, cmd = cmd, re.sub(r"\s*\[[^\[\]]*\]", "", cmd)
-        cmd = cmd.strip()
+        cmd = " ".join(cmd.split())
         if cmd:
             cmds.append(cmd)
     return cmds

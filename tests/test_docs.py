@@ -1,0 +1,349 @@
+"""The documentation runs as written: every ```sh and ```python block of README.md and
+docs/*.md (tests/mdblocks.py reads them) is run against a small synthetic store, made
+once per test run the way the docs say (`e2t synth`, 6 sessions, seed 0, but 6 s each;
+`e2t convert`), and docs/cli.md is what the parser gives.
+
+Placeholders are bound, nothing else is changed: each file's blocks run in a folder of
+their own where ``STORE``, ``DST``, ``store``, ``emg2tendon.zarr`` and ``docst`` are a
+copy of the store, ``SRC``, ``src`` and ``path/to/emg2pose`` the synthetic dataset,
+``OUT`` a new folder, ``SESSION`` a session of the store, ``https://host/`` a local HTTP
+server of that folder (byte ranges honoured), ``/tmp/`` a folder inside it, and
+``emg2tendon.pt``, ``tendon2pose.pt``, ``tendon.pt`` untrained small models of those
+tasks. Tiny settings (stated here, the same for every block): training runs 2 steps of
+600-sample windows (validation 1,000) in batches of 2, the CLDM's stages 1 step each,
+evaluation windows are 1,000 samples, renders 2 frames a second of 80x60 pictures,
+syntheses 2 sessions of 1 s, conversions 1 session (`--limit 1`), benchmarks `--quick`
+with TDS-small and 1 step; `<!-- tiny: ... -->` notes in the Markdown say what else.
+Blocks marked ``<!-- not-run: reason -->`` are not run (the reason is required).
+"""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import os
+import re
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+import mdblocks
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+STORE_ALIASES = ("STORE", "DST", "store", "emg2tendon.zarr", "docst")
+SOURCE_ALIASES = ("SRC", "src", "path/to/emg2pose")
+SECONDS = 6.0
+
+TINY_FLAGS = {  # appended to each e2t command (argparse: the last value of a flag wins)
+    "synth": ["--sessions", "2", "--seconds", "1", "--quiet"],
+    "convert": ["--limit", "1", "--quiet"],
+    "train": ["--max-steps", "2", "--window", "600", "--val-window", "1000", "--batch-size", "2", "--quiet", "--accelerator", "cpu"],
+    "evaluate": ["--window", "1000"],
+    "benchmark": ["--quick", "--networks", "tds-small", "--max-steps", "1", "--quiet"],
+    "render": ["--seconds", "0.5", "--fps", "2", "--width", "80", "--height", "60", "--quiet"],
+}
+
+
+def _blocks():
+    return [(path, b) for path in DOCS for b in mdblocks.blocks(path)]
+
+
+def _doc_id(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix()
+
+
+# ---------------------------------------------------------------------------
+# the data the docs' placeholders name
+
+
+class _RangeHandler(http.server.SimpleHTTPRequestHandler):
+    """A static server that honours byte ranges (what object storage does)."""
+
+    def log_message(self, *args):
+        pass
+
+    def send_head(self):
+        rng = self.headers.get("Range")
+        path = self.translate_path(self.path)
+        if not rng or not os.path.isfile(path):
+            return super().send_head()
+        m = re.match(r"bytes=(\d*)-(\d*)", rng)
+        size = os.path.getsize(path)
+        a = int(m.group(1)) if m.group(1) else max(0, size - int(m.group(2)))
+        b = min(int(m.group(2)), size - 1) if m.group(1) and m.group(2) else size - 1
+        f = open(path, "rb")  # noqa: SIM115 (closed by the server)
+        f.seek(a)
+        self.send_response(206)
+        self.send_header("Content-Type", "application/octet-stream")
+        self.send_header("Content-Range", f"bytes {a}-{b}/{size}")
+        self.send_header("Content-Length", str(b - a + 1))
+        self.end_headers()
+        self._left = b - a + 1
+        return f
+
+    def copyfile(self, source, outputfile):
+        n = getattr(self, "_left", None)
+        if n is None:
+            return super().copyfile(source, outputfile)
+        outputfile.write(source.read(n))
+
+
+@pytest.fixture(scope="session")
+def doc_data(tmp_path_factory):
+    """The synthetic dataset and its store, as the docs' own commands make them."""
+    from e2t.convert import convert
+    from e2t.synth import synthesize
+
+    base = tmp_path_factory.mktemp("docs")
+    synthesize(base / "src", sessions=6, seconds=SECONDS, seed=0, progress=False)
+    assert convert(base / "src", base / "store.zarr", workers=2, progress=False).failed == 0
+    models = base / "models"
+    models.mkdir()
+    try:
+        from e2t import tasks, train
+        from e2t.models import build
+
+        for name, t in (("emg2tendon", "emg2tendon"), ("tendon", "emg2tendon"), ("tendon2pose", "tendon2pose")):
+            train.save(build("tds-small", tasks.task(t)), models / f"{name}.pt", t)
+    except ImportError:
+        pass  # no PyTorch: the blocks that need it skip
+    return base
+
+
+@pytest.fixture
+def workdir(doc_data, tmp_path, monkeypatch):
+    """A folder of one file's blocks, its placeholders bound (the module docstring)."""
+    w = tmp_path / "w"
+    w.mkdir()
+    shutil.copytree(doc_data / "store.zarr", w / "store.zarr")
+    for alias in STORE_ALIASES:
+        if not (w / alias).exists():
+            (w / alias).symlink_to(w / "store.zarr", target_is_directory=True)
+    shutil.copytree(doc_data / "src", w / "source")
+    for alias in SOURCE_ALIASES:
+        (w / alias).parent.mkdir(parents=True, exist_ok=True)
+        (w / alias).symlink_to(w / "source", target_is_directory=True)
+    for pt in (doc_data / "models").glob("*.pt"):
+        shutil.copy(pt, w / pt.name)
+    (w / "tmp").mkdir()
+    monkeypatch.chdir(w)
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_RangeHandler, directory=str(w)))
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield w, f"http://127.0.0.1:{server.server_address[1]}/"
+    server.shutdown()
+    server.server_close()
+
+
+def _session(w: Path) -> str:
+    from e2t.store import open_store
+
+    return open_store(w / "store.zarr").sessions()[0]
+
+
+def _bind(text: str, w: Path, url: str) -> str:
+    text = text.replace("https://host/", url)
+    return re.sub(r"(?<![\w./])/tmp/", str(w / "tmp") + "/", text)
+
+
+# ---------------------------------------------------------------------------
+# running a block
+
+
+def _tiny_python(monkeypatch):
+    """The tiny settings for python blocks: the library's slow entry points wrapped."""
+    try:
+        from e2t import train
+    except ImportError:
+        return
+    fit = train.fit
+
+    @functools.wraps(fit)
+    def tiny_fit(*a, **kw):
+        kw.update(max_steps=2, window=600, val_window=1000, batch_size=2, progress=False, accelerator="cpu")
+        return fit(*a, **kw)
+
+    monkeypatch.setattr(train, "fit", tiny_fit)
+    for mod, fn in ((train, "evaluate"), (train, "score")):
+        orig = getattr(mod, fn)
+
+        def small_window(*a, _orig=orig, **kw):
+            kw["window"] = 1000
+            return _orig(*a, **kw)
+
+        monkeypatch.setattr(mod, fn, small_window)
+    try:
+        from e2t import sim_eval
+
+        orig_sim = sim_eval.evaluate_simulated
+
+        def small_sim(*a, **kw):
+            kw.update(window=1000, progress=False)
+            return orig_sim(*a, **kw)
+
+        monkeypatch.setattr(sim_eval, "evaluate_simulated", small_sim)
+    except ImportError:
+        pass
+    try:
+        from e2t.models import cldm
+
+        if hasattr(cldm, "fit_stages"):
+            orig_stages = cldm.fit_stages
+
+            def tiny_stages(store, task_name, out_dir, network="cldm", **kw):
+                kw.update(ae_steps=1, diffusion_steps=1, batch_size=2, val_windows=2, progress=False)
+                return orig_stages(store, task_name, out_dir, "cldm-small", **kw)
+
+            monkeypatch.setattr(cldm, "fit_stages", tiny_stages)
+    except ImportError:
+        pass
+    from e2t import render
+
+    traj = render.render_trajectory
+
+    def tiny_render(*a, **kw):
+        kw.update(fps=2, width=80, height=60, progress=False)
+        return traj(*a, **kw)
+
+    monkeypatch.setattr(render, "render_trajectory", tiny_render)
+
+
+def _needs(code: str) -> None:
+    """Skip (saying why) a file whose blocks need the models extra when it is missing."""
+    if re.search(r"\bimport torch\b|\bfrom torch\b|e2t\.train|from e2t import train|\be2t (train|evaluate|benchmark)\b|\bcldm\b", code):
+        for mod in ("torch", "lightning"):
+            pytest.importorskip(mod, reason=f"these blocks need {mod} (the models extra)")
+
+
+def _run_sh(block: mdblocks.Block, w: Path, url: str) -> None:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}", "MPLBACKEND": "Agg"}
+    session = _session(w)
+    for cmd in mdblocks.sh_commands(block):
+        cmd = _bind(cmd, w, url)
+        cmd = re.sub(r"\bSESSION\b", session, cmd)
+        words = cmd.split()
+        if words[:1] == ["e2t"] and len(words) > 1 and words[1] in TINY_FLAGS:
+            cmd += " " + " ".join(TINY_FLAGS[words[1]])
+        r = subprocess.run(["bash", "-c", cmd], cwd=w, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, f"{block.where}: `{cmd}` exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+
+
+def _run_python(block: mdblocks.Block, ns: dict, w: Path, url: str) -> None:
+    code = _bind(block.test_code, w, url)
+    if block.script:  # as a user saving it would run it: a process of its own
+        script = w / f"block_{block.line}.py"
+        script.write_text(code)
+        r = subprocess.run([sys.executable, str(script)], cwd=w, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, f"{block.where}: the script exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+        return
+    exec(compile(code, f"{block.path}:{block.line}", "exec"), ns)
+
+
+def _runnable(path: Path) -> list[mdblocks.Block]:
+    return [b for b in mdblocks.blocks(path) if b.runnable]
+
+
+# ---------------------------------------------------------------------------
+# the tests
+
+
+def test_every_block_is_read_and_says_why_when_not_run():
+    """Every fence is closed and every not-run note has a reason (mdblocks raises
+    otherwise); runnable blocks exist in README.md and the docs."""
+    blocks = _blocks()
+    runnable = [b for _, b in blocks if b.runnable]
+    assert len(runnable) >= 20
+    for _, b in blocks:
+        if b.lang in mdblocks.RUNNABLE and b.not_run is not None:
+            assert len(b.not_run) > 8, f"{b.where}: say why it is not run"
+
+
+def test_block_reader_on_a_sample(tmp_path):
+    md = tmp_path / "x.md"
+    md.write_text(
+        'Text.\n\n```sh\ne2t info DST   # comment\ne2t convert SRC DST [--workers N] \\\n  --quiet\n```\n\n'
+        '<!-- not-run "gpu": needs a GPU -->\n```sh\ne2t info DST\nbash gpu.sh\n```\n\n'
+        '<!-- not-run: a sketch -->\n```python\nx = 1\n```\n\n'
+        '<!-- tiny: "range(10)" -> "range(1)" -->\n```python\nfor i in range(10): pass\n```\n\n'
+        "```\nlisting\n```\n"
+    )  # fmt: skip
+    bs = mdblocks.blocks(md)
+    assert [(b.lang, b.line, b.runnable) for b in bs] == [("sh", 3, True), ("sh", 10, True), ("python", 16, False), ("python", 21, True), ("", 25, False)]
+    assert mdblocks.sh_commands(bs[0]) == ["e2t info DST", "e2t convert SRC DST --quiet"]
+    assert mdblocks.sh_commands(bs[1]) == ["e2t info DST"] and bs[1].skip_reason == "needs a GPU"
+    assert bs[2].not_run == "a sketch" and bs[3].test_code == "for i in range(1): pass\n"
+    md.write_text("<!-- not-run -->\n```sh\ne2t info DST\n```\n")
+    with pytest.raises(mdblocks.MarkdownError, match="reason"):
+        mdblocks.blocks(md)
+    md.write_text('<!-- not-run "nothing": why -->\n```sh\ne2t info DST\n```\n')
+    with pytest.raises(mdblocks.MarkdownError, match="nothing"):
+        mdblocks.blocks(md)
+    md.write_text("```sh\ne2t info DST\n")
+    with pytest.raises(mdblocks.MarkdownError, match="never closed"):
+        mdblocks.blocks(md)
+
+
+@pytest.mark.parametrize("path", [p for p in DOCS if _runnable(p)], ids=_doc_id)
+def test_doc_blocks_run(path, workdir, monkeypatch):
+    """Each runnable block of the file runs and succeeds (python blocks of a file share
+    one namespace, in order)."""
+    w, url = workdir
+    blocks = _runnable(path)
+    _needs("\n".join(b.code for b in blocks))
+    _tiny_python(monkeypatch)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    ns: dict = {"__name__": "__doc_block__"}
+    for b in blocks:
+        if b.kind == "sh":
+            _run_sh(b, w, url)
+        else:
+            _run_python(b, ns, w, url)
+
+
+def test_cli_reference_is_current():
+    """docs/cli.md is what bench/tools/cli_doc.py makes of the parser (regenerate it
+    after adding a flag), and it names every flag of every command."""
+    sys.path.insert(0, str(ROOT / "bench" / "tools"))
+    try:
+        import cli_doc
+    finally:
+        sys.path.pop(0)
+    diff = cli_doc.stale()
+    assert diff is None, f"docs/cli.md is stale: run .venv/bin/python bench/tools/cli_doc.py\n{diff[:3000]}"
+    import argparse
+
+    from e2t.cli import build_parser
+
+    text = (ROOT / "docs" / "cli.md").read_text()
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, p in sub.choices.items():
+        assert f"## e2t {name}" in text
+        for a in p._actions:
+            for flag in a.option_strings:
+                if flag not in ("-h", "--help"):
+                    assert f"`{flag}`" in text, f"e2t {name} {flag} is not in docs/cli.md"
+
+
+def test_every_picture_has_the_command_that_makes_it():
+    """Each picture in README.md and docs/ is one of bench/docs_figures.py's, and the
+    command printed beside it in docs/pictures.md is the one that script runs (so
+    rerunning the script says which pictures are stale)."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import docs_figures
+    finally:
+        sys.path.pop(0)
+    shown = set()
+    for path in DOCS:
+        shown |= {Path(m).name for m in re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", path.read_text())}
+    assert shown and shown <= set(docs_figures.FIGURES), f"pictures without a command in bench/docs_figures.py: {shown - set(docs_figures.FIGURES)}"
+    text = " ".join((ROOT / "docs" / "pictures.md").read_text().split())
+    for name, cmd in docs_figures.FIGURES.items():
+        assert f"`{cmd}`" in text, f"docs/pictures.md does not print the command of {name}: {cmd}"
+    for cmd in docs_figures.DATA:
+        assert cmd.removesuffix(" --quiet") in text, f"docs/pictures.md does not print the data's command: {cmd}"
