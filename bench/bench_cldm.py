@@ -21,7 +21,8 @@
    samples, and the last latent positions with the padding re-noised or left free
    (a latent of 14 positions padded to 16).
 
-    .venv/bin/python bench/bench_cldm.py --store STORE --out DIR [--minutes 2] [--regressor-steps 300]
+    .venv/bin/python bench/bench_cldm.py --store STORE --out DIR [--minutes 2] [--lr 1e-4] [--prediction v_prediction]
+        [--regressor tds-small] [--regressor-steps 300] [--window 2000] [--windows 32] [--split test]
 
 4. On a store: `cldm-small` for `emg2tendon` trained by `fit_stages` (each stage
    capped at `--minutes` of wall time, validated, early-stopped, EMA), a small
@@ -150,7 +151,7 @@ def store_run(args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    model = cldm.fit_stages(args.store, t.name, out, "cldm-small", batch_size=32, progress=False, max_time={"minutes": args.minutes}, val_windows=256,
+    model = cldm.fit_stages(args.store, t.name, out, "cldm-small", batch_size=32, progress=False, max_time={"minutes": args.minutes}, val_windows=256, lr=args.lr,
                             config={"prediction": args.prediction} if args.prediction != "v_prediction" else None)  # fmt: skip
     print(f"cldm-small stages: {time.perf_counter() - t0:.0f} s; reports: {json.dumps({k: {kk: v for kk, v in r.items() if kk != 'history'} for k, r in model.stage_report.items()})}")
     t0 = time.perf_counter()
@@ -206,6 +207,7 @@ def main() -> None:
     ap.add_argument("--out", default="bench/out/cldm-store")
     ap.add_argument("--minutes", type=float, default=2.0, help="wall-time cap per CLDM stage")
     ap.add_argument("--prediction", default="v_prediction", choices=["v_prediction", "epsilon"])
+    ap.add_argument("--lr", type=float, default=1e-4, help="the CLDM stages' learning rate (the paper's 1e-4)")
     ap.add_argument("--regressor", default="tds-small")
     ap.add_argument("--regressor-steps", type=int, default=300)
     ap.add_argument("--window", type=int, default=2000)
