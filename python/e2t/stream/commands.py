@@ -39,6 +39,9 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     from e2t.stream.decoder import StreamError
     from e2t.stream.lsl import LslSink, LslSource, ReplaySource, run_stream
 
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))  # a step is a few small matrix products: more threads only wait on each other
     if (args.lsl_in is None) == (args.replay is None):
         raise StreamError("give one source: --lsl-in NAME (an LSL sEMG stream) or --replay STORE SESSION")
     if args.simulate and args.replay is None:
@@ -148,6 +151,7 @@ def add_commands(sub) -> None:
     st.add_argument("--log", default=None, metavar="CSV", help="write the stream log (per chunk: compute time, output age); e2t plot --stream-log draws it")
     st.add_argument("--simulate", default=None, metavar="OUT", help="with --replay: MyoHand driven by the streamed controls (or the streamed pose) beside the recorded pose, to OUT (.gif/.mp4/.png)")
     st.add_argument("--fps", type=float, default=25.0, help="--simulate's video frames per second (default 25)")
+    st.add_argument("--threads", type=int, default=1, help="torch threads for the decoder (default 1: one core)")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=_cmd_stream)
 
