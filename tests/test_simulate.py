@@ -254,6 +254,13 @@ def test_old_stores_open_and_say_what_is_missing(store_dir, tmp_path):
     name = st.sessions()[0]
     for a in sim.KEYFRAME_ARRAYS:
         shutil.rmtree(old / "sessions" / name / a)
+    import json
+
+    marker = old / "sessions" / name / "zarr.json"  # an older e2t's marker lists no such arrays
+    doc = json.loads(marker.read_text())
+    for a in sim.KEYFRAME_ARRAYS:
+        doc["attributes"]["e2t"]["arrays"].pop(a, None)
+    marker.write_text(json.dumps(doc))
     s = e2t.open_store(old).session(name)
     assert s.tendon.frames > 0  # it opens and reads
     with pytest.raises(sim.SimulateError, match="no stored start states.*Convert it again"):
