@@ -18,6 +18,8 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
+from threadpoolctl import threadpool_limits  # a dependency: imported here, a missing one fails at once
+
 from e2t import store as st
 from e2t.errors import E2TError, SourceError
 
@@ -96,8 +98,6 @@ def one_thread():
     settings. (e2t's conversion makes no BLAS call today, docs/distributed.md, "The same
     bits everywhere"; this keeps one added later from making the store depend on them.
     e2t's Rust core starts no threads; MuJoCo's mj_step is single-threaded.)"""
-    from threadpoolctl import threadpool_limits
-
     return threadpool_limits(limits=1)
 
 
