@@ -160,8 +160,9 @@ def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
 
 def construct(store: str, count: int = 25_000) -> None:
     """Dataset construction over `count` sessions: a store whose manifest has `count`
-    rows (copies of the given store's rows under new names; construction reads only the
-    root metadata and the manifest)."""
+    rows (copies of the given store's rows under new names, each with a copy of its
+    session's marker: construction reads the root metadata, the manifest and every
+    selected session's marker)."""
     import shutil
 
     import polars as pl
@@ -174,6 +175,9 @@ def construct(store: str, count: int = 25_000) -> None:
         reps = -(-count // m.height)
         rows = pl.concat([m.with_columns((pl.col("filename") + f"-copy{k}").alias("filename")) for k in range(reps)]).head(count)
         rows.write_parquet(big / "manifest.parquet")
+        for name in rows["filename"].to_list():
+            (big / "sessions" / name).mkdir(parents=True)
+            shutil.copy(Path(store) / "sessions" / name.rsplit("-copy", 1)[0] / "zarr.json", big / "sessions" / name / "zarr.json")
         for window in (2000, 10000):
             t = time.perf_counter()
             ds = WindowDataset(big, window=window)
