@@ -414,3 +414,19 @@ def test_a_reader_open_across_a_reconvert_never_mixes_versions(small_chunks, syn
     files.maps.clear()
     with pytest.raises(LoaderError, match=r"the store changed"):
         reading.read_batch(range(len(reading)))
+
+
+def test_remote_defaults_are_bounded_and_picklable():
+    """A hung read fails within 60 s by default (timeouts times tries, plus the pauses),
+    and the options travel to DataLoader workers."""
+    import pickle
+
+    from e2t.remote import DEFAULT_RETRIES, DEFAULT_TIMEOUT, http_options
+
+    so = http_options("https://host:8443/store.zarr", {"block_size": 0})
+    policy = pickle.loads(pickle.dumps(so))["get_client"].args[0]
+    assert (policy.connect, policy.read, policy.retries) == (*DEFAULT_TIMEOUT, DEFAULT_RETRIES)
+    assert policy.origin == ("https", "host", 8443) and policy.worst_case_s() == 46.5 <= 60
+    assert http_options("/local/store.zarr", None) is None  # not HTTP: untouched
+    with pytest.raises(ValueError, match="redirects"):
+        http_options("http://h/s", None, redirects="sometimes")
