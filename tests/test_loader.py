@@ -239,11 +239,11 @@ def test_local_shuffle_yields_every_window_once(store_dir):
 def fast_store_dir(synth_dir, tmp_path_factory):
     """The `fast` layout, in chunks of about 1,000 samples (6 per 3 s session), so that
     windows cross chunks."""
-    import e2t.store
+    import e2t.store.layout
 
     dst = tmp_path_factory.mktemp("loader-fast") / "store.zarr"
     with pytest.MonkeyPatch.context() as mp_:
-        mp_.setattr(e2t.store, "CHUNK_SAMPLES", 1024)
+        mp_.setattr(e2t.store.layout, "CHUNK_SAMPLES", 1024)  # the module _array_spec reads it from
         rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
     assert rep.failed == 0
     return dst
@@ -258,7 +258,7 @@ def test_fast_chunks_are_equal_and_barely_padded():
         n = -(-rows // chunk)
         assert chunk <= CHUNK_SAMPLES and n == -(-rows // CHUNK_SAMPLES)  # as many chunks as before
         assert shard == n * chunk and shard - rows < n  # padding: less than a row per chunk
-        assert spec["compressors"] is None
+        assert [type(c).__name__ for c in spec["compressors"]] == ["Crc32cCodec"]  # uncompressed: only the chunk checksum
 
 
 @pytest.fixture(scope="module")
@@ -287,14 +287,14 @@ def test_fast_layout_is_plain_zarr_and_recorded(fast_store_dir, blocks_store_dir
     for f, n_ch in (("emg", 16), ("joint_angles", 20)):
         meta = json.loads((fast_store_dir / "sessions" / name / f / "zarr.json").read_text())
         inner = meta["codecs"][0]["configuration"]["codecs"]
-        assert [c["name"] for c in inner] == ["transpose", "bytes"]  # uncompressed, channel-major
+        assert [c["name"] for c in inner] == ["transpose", "bytes", "crc32c"]  # uncompressed, channel-major, checksummed
         shard = fast_store_dir / "sessions" / name / f / "c" / "0" / "0"
         chunks = -(-src.emg.shape[0] // meta["codecs"][0]["configuration"]["chunk_shape"][0])
-        assert shard.stat().st_size == chunks * meta["codecs"][0]["configuration"]["chunk_shape"][0] * n_ch * 4 + 16 * chunks + 4
+        assert shard.stat().st_size == chunks * (meta["codecs"][0]["configuration"]["chunk_shape"][0] * n_ch * 4 + 4) + 16 * chunks + 4  # each chunk + its CRC32C, the index
     np.testing.assert_array_equal(zarr.open_group(fast_store_dir / "sessions" / name, mode="r")["emg"][:], src.emg)
     np.testing.assert_array_equal(zarr.open_group(fast_store_dir / "sessions" / name, mode="r")["joint_angles"][:], src.joint_angles)
     meta = json.loads((blocks_store_dir / "sessions" / name / "emg" / "zarr.json").read_text())
-    blosc = meta["codecs"][0]["configuration"]["codecs"][-1]["configuration"]
+    blosc = next(c for c in meta["codecs"][0]["configuration"]["codecs"] if c["name"] == "blosc")["configuration"]
     assert blosc["cname"] == "lz4hc" and blosc["blocksize"] == 8192
 
 
