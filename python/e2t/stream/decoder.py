@@ -165,6 +165,8 @@ class FastTdsRunner:
     its unfolded input (5-10x fewer microseconds than torch's convolutions on the few
     frames of a step, on one core); the same numbers as the step to float rounding."""
 
+    batched = True  # takes any whole number of strides at once, gives a frame per stride
+
     def __init__(self, step: TdsStep):
         from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, _Pointwise
 
@@ -217,7 +219,7 @@ class FastTdsRunner:
                 h = _layer_norm(mod.norm, y + buf[buf.shape[0] - n :])
         if self.head is not None:
             h = F.linear(h, *self.head)
-        return h[-1].numpy(), new
+        return h.numpy(), new
 
 
 class FrameStream:
@@ -250,8 +252,14 @@ class FrameStream:
         n = buf.shape[0] // self.stride
         outs, ks = [], []
         with torch.inference_mode():
-            for i in range(n):
-                y, self.state = self.runner(buf[i * self.stride : (i + 1) * self.stride], self.state)
+            if n and getattr(self.runner, "batched", False):  # all the chunk's strides in one pass
+                ys, self.state = self.runner(buf[: n * self.stride], self.state)
+            else:
+                ys = []
+                for i in range(n):
+                    y, self.state = self.runner(buf[i * self.stride : (i + 1) * self.stride], self.state)
+                    ys.append(y)
+            for y in ys:
                 if self.next_end >= self.left:
                     outs.append(y)
                     ks.append(self.frames)
