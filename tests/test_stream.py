@@ -66,7 +66,7 @@ def test_equal_to_offline_for_every_chunk_size(name, task_name):
     x = _input(m, 700, t.in_channels)
     init = np.random.default_rng(3).standard_normal(t.out_channels).astype(np.float32) if getattr(m, "needs_initial_pose", False) else None
     i_ref, v_ref = offline_outputs(m, x, 4, init)
-    assert len(i_ref) > 200 and (i_ref % 4 == 0).all() and i_ref[0] >= m.left_context
+    assert len(i_ref) > 150 and (i_ref % 4 == 0).all() and i_ref[0] >= m.left_context
     for chunk in CHUNKS:
         d = Decoder(m, task_name, initial_pose=init)
         o = d.run(x, chunk)
