@@ -27,6 +27,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -229,7 +230,9 @@ def _run_sh(block: mdblocks.Block, w: Path, url: str) -> None:
         words = cmd.split()
         if words[:1] == ["e2t"] and len(words) > 1 and words[1] in TINY_FLAGS:
             cmd += " " + " ".join(TINY_FLAGS[words[1]])
+        t0 = time.perf_counter()
         r = subprocess.run(["bash", "-c", cmd], cwd=w, env=env, capture_output=True, text=True, timeout=600)
+        print(f"{block.where}: {time.perf_counter() - t0:.1f} s: {cmd}")
         assert r.returncode == 0, f"{block.where}: `{cmd}` exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
 
 
@@ -241,7 +244,9 @@ def _run_python(block: mdblocks.Block, ns: dict, w: Path, url: str) -> None:
         r = subprocess.run([sys.executable, str(script)], cwd=w, capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, f"{block.where}: the script exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
         return
+    t0 = time.perf_counter()
     exec(compile(code, f"{block.path}:{block.line}", "exec"), ns)
+    print(f"{block.where}: {time.perf_counter() - t0:.1f} s (python)")
 
 
 def _runnable(path: Path) -> list[mdblocks.Block]:
