@@ -29,7 +29,7 @@
    regressor (`--regressor`, `e2t.train.fit`, `--regressor-steps` steps) and the
    training split's per-channel mean, scored (RMSE, MAE over valid samples) on the same
    `--windows` evenly spaced windows of `--window` samples of `--split`, the CLDM
-   with the mean of 1, 2, 4 and 8 samples. Stages already in DIR are reused.
+   with the mean of K samples for each K of `--samples` (1 2 4 8). Stages already in DIR are reused.
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def store_run(args) -> None:
     with torch.no_grad():
         if reg is not None:
             rows.append((f"{args.regressor} ({args.regressor_steps} steps)", score(reg.eval()(x).numpy())))
-        for k in (1, 2, 4, 8):
+        for k in args.samples:
             model.set_sampler("ddim", model.cfg.steps, seed=0, samples=k)
             rows.append((f"cldm-small ({args.prediction}), mean of {k}", score(model(x[..., left:]).numpy())))
     print(f"\n{args.split}: {len(idx)} windows of {args.window} samples\n")
@@ -213,6 +213,7 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=2000)
     ap.add_argument("--windows", type=int, default=32)
     ap.add_argument("--split", default="test")
+    ap.add_argument("--samples", type=int, nargs="+", default=[1, 2, 4, 8], help="the K of the CLDM's means of K samples scored")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
