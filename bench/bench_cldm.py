@@ -105,7 +105,7 @@ def toy(steps: int) -> None:
         return c, c.roll(1, dims=1)
 
     print(f"latent toy: {steps} training steps per target, held-out squared error (mean predictor: 1.0)\n")
-    print("| target | clip | DDIM steps | samples averaged | squared error | last 2 positions, padding re-noised | left free |")
+    print("| target | clip | DDIM steps | samples averaged | squared error (padding re-noised) | last 2 real positions, padding re-noised | left free |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for pred in ("v_prediction", "epsilon"):
         torch.manual_seed(0)
