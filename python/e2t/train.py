@@ -487,23 +487,29 @@ def _best_in_memory():
 def _last_checkpoint(path: Path):
     """A callback writing `path` (the run's ``last.ckpt``) at the end of every epoch
     (after its validation) and after the step that reaches the run's max_steps: that
-    step's model, optimizer, loop and loader position. (ModelCheckpoint(save_last=True) writes it at epoch ends only, and also at
-    the end of an epoch cut short by max_steps, in a state Lightning resumes from as if
-    that epoch were done: a run stopped mid-epoch resumed at the next one. A checkpoint
-    written at the step's end resumes mid-epoch.) The step's randomness needs no saved
-    state: it is seeded by (seed, step, rank), the window order and jitter by (seed,
-    epoch)."""
+    step's model, optimizer, loop and loader position, written to a temporary file and
+    renamed (a run killed while writing keeps the one before). (ModelCheckpoint's
+    save_last writes it at epoch ends only, and also at the end of an epoch cut short by
+    max_steps, in a state Lightning resumes from as if that epoch were done: a run
+    stopped mid-epoch resumed at the next one. A checkpoint written at the step's end
+    resumes mid-epoch.) The step's randomness needs no saved state: it is seeded by
+    (seed, step, rank), the window order and jitter by (seed, epoch)."""
     L = _lightning()
+
+    def save(trainer):
+        tmp = path.with_name(f".{path.name}.part")
+        trainer.save_checkpoint(tmp, weights_only=False)
+        if trainer.is_global_zero:
+            os.replace(tmp, path)
 
     class LastCheckpoint(L.Callback):
         def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
-            step = trainer.global_step
-            if 0 < trainer.max_steps <= step:
-                trainer.save_checkpoint(path, weights_only=False)
+            if 0 < trainer.max_steps <= trainer.global_step:
+                save(trainer)
 
         def on_train_epoch_end(self, trainer, module):
             if trainer.fit_loop.epoch_loop.batch_progress.current.processed >= trainer.num_training_batches:  # not an epoch cut by max_steps
-                trainer.save_checkpoint(path, weights_only=False)
+                save(trainer)
 
     return LastCheckpoint()
 
