@@ -61,8 +61,9 @@ LABELS = {"sensingdynamics": "SensingDynamics", "neuropose": "NeuroPose", "tds":
 REF_LABELS = {MEAN: "Mean of the training split (reference)", FLOOR: "Recorded controls, simulated (floor)"}
 NO_SIM = "n/a (needs e2t.simulate)"
 PRESETS = {
-    # 2 CPU cores: the small networks, windows and batches a tenth of emg2pose's, early stopping on val_loss
-    "cpu": {"window": 2000, "val_window": 4000, "batch_size": 16, "patience": 6, "epochs": 60, "max_steps": 600, "eval_window": 4000},
+    # 2 CPU cores: the small networks, windows of 1,000 + context (validation and test 2,000), batches of 16, and
+    # Adam at 3e-3 (emg2pose's 1e-3 needs thousands of steps to move a decoder scaled by 0.01), early stopping on val_loss
+    "cpu": {"window": 1000, "val_window": 2000, "batch_size": 16, "lr": 3e-3, "patience": 8, "epochs": 200, "max_steps": 1500, "eval_window": 2000},
 }
 
 
