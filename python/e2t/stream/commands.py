@@ -9,6 +9,16 @@ from pathlib import Path
 import numpy as np
 
 
+def _torch():
+    from e2t.errors import StreamError
+
+    try:
+        import torch
+    except ImportError:
+        raise StreamError("streaming needs PyTorch, which is not installed: pip install 'e2t[models,stream]'") from None
+    return torch
+
+
 def _decoder(args, initial_pose=None):
     from e2t.stream.decoder import Decoder
 
@@ -39,8 +49,7 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     from e2t.stream.decoder import StreamError
     from e2t.stream.lsl import LslSink, LslSource, ReplaySource, run_stream
 
-    import torch
-
+    torch = _torch()
     torch.set_num_threads(max(1, args.threads))  # a step is a few small matrix products: more threads only wait on each other
     if (args.lsl_in is None) == (args.replay is None):
         raise StreamError("give one source: --lsl-in NAME (an LSL sEMG stream) or --replay STORE SESSION")
@@ -99,7 +108,7 @@ def _simulate(args, dec, src, log) -> None:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    import torch
+    torch = _torch()
 
     from e2t.stream.decoder import Decoder, frame_step
     from e2t.stream.export import OnnxRunner, export_onnx
