@@ -346,7 +346,10 @@ def test_every_picture_has_the_command_that_makes_it():
     shown = set()
     for path in DOCS:
         shown |= {Path(m).name for m in re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", path.read_text())}
-    assert shown and shown <= set(docs_figures.FIGURES), f"pictures without a command in bench/docs_figures.py: {shown - set(docs_figures.FIGURES)}"
+    known = set(docs_figures.FIGURES) | set(docs_figures.MEASURED)
+    assert shown and shown <= known, f"pictures without a command in bench/docs_figures.py: {shown - known}"
+    for name, (page, cmd) in docs_figures.MEASURED.items():
+        assert cmd in " ".join((ROOT / page).read_text().split()), f"{page} does not print the command of {name}: {cmd}"
     text = " ".join((ROOT / "docs" / "pictures.md").read_text().split())
     for name, cmd in docs_figures.FIGURES.items():
         assert f"`{cmd}`" in text, f"docs/pictures.md does not print the command of {name}: {cmd}"
