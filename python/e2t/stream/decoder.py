@@ -499,7 +499,7 @@ class Decoder:
         self.step = frame_step(model)
         runner = None
         if backend == "onnx":
-            from e2t.stream.export import OnnxRunner
+            from e2t.stream.onnx_step import OnnxRunner
 
             runner = OnnxRunner.from_step(self.step, onnx_path)
         elif backend == "torch-modules":  # the step's own modules (what is exported), not the fast path

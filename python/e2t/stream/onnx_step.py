@@ -1,0 +1,70 @@
+"""An exported streaming step run by onnxruntime (one thread), in place of the torch
+step inside `Decoder(..., backend="onnx")`; the file's metadata checked first. The
+files are written by `e2t.stream.export`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from e2t.errors import StreamError
+
+
+def need(module: str, what: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise StreamError(f"{what} needs {module}, which is not installed: pip install 'e2t[stream]'") from None
+
+
+def read_metadata(path) -> dict:
+    onnx = need("onnx", "reading an ONNX step")
+    try:
+        m = onnx.load(str(path), load_external_data=False)
+    except Exception as e:  # onnx raises its own DecodeError and friends
+        raise StreamError(f"{path}: not a readable ONNX file ({e})") from None
+    meta = {p.key: json.loads(p.value) for p in m.metadata_props}
+    if meta.get("e2t") != "stream-step/1":
+        raise StreamError(f"{path}: not an e2t streaming step (written by e2t export)")
+    return meta
+
+
+class OnnxRunner:
+    """An exported step in onnxruntime (one thread): `(x (stride, channels), state) ->
+    (frame (features,), state)`, as `e2t.stream.decoder.TorchRunner`."""
+
+    def __init__(self, path, threads: int = 1):
+        ort = need("onnxruntime", "running an ONNX step")
+        self.path = Path(path)
+        self.meta = read_metadata(path)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = opts.inter_op_num_threads = int(threads)
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.shapes = [tuple(s) for s in self.meta["state_shapes"]]
+        self.names = [f"state{i}" for i in range(len(self.shapes))]
+        self.stride, self.left_context, self.in_channels = int(self.meta["stride"]), int(self.meta["left_context"]), int(self.meta["in_channels"])
+
+    @staticmethod
+    def from_step(step, path) -> OnnxRunner:
+        if path is None:
+            raise StreamError("backend='onnx' needs onnx_path (a file written by e2t export)")
+        r = OnnxRunner(path)
+        if (r.stride, r.left_context, r.in_channels, r.shapes) != (step.stride, step.left_context, step.in_channels, [tuple(s) for s in step.state_shapes]):
+            raise StreamError(f"{path}: exported from another network (stride {r.stride}, left context {r.left_context}, {r.in_channels} channels)")
+        return r
+
+    def initial_state(self):
+        return [np.zeros(s, np.float32) for s in self.shapes]
+
+    def __call__(self, x: np.ndarray, state):
+        feed = {"x": np.ascontiguousarray(x.T)[None], **dict(zip(self.names, state))}
+        out = self.session.run(None, feed)
+        return out[0][0, :, -1], out[1:]
+
+
+__all__ = ["OnnxRunner", "read_metadata", "need"]
