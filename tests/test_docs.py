@@ -10,7 +10,8 @@ copy of the store, ``SRC``, ``src`` and ``path/to/emg2pose`` the synthetic datas
 server of that folder (byte ranges honoured), ``/tmp/`` a folder inside it, and
 ``emg2tendon.pt``, ``tendon2pose.pt``, ``tendon.pt`` untrained small models of those
 tasks. Tiny settings (stated here, the same for every block): training runs 2 steps of
-600-sample windows (validation 1,000) in batches of 2, the CLDM's stages 1 step each,
+600-sample windows (validation 1,000) in batches of 2 (`e2t train`; `train.fit`: of 32,
+so that each step is an epoch, validated), the CLDM's stages 1 step each,
 evaluation windows are 1,000 samples, renders 2 frames a second of 80x60 pictures,
 syntheses 2 sessions of 1 s, conversions 1 session (`--limit 1`), benchmarks `--quick`
 with TDS-small and 1 step; `<!-- tiny: ... -->` notes in the Markdown say what else.
@@ -166,7 +167,7 @@ def _tiny_python(monkeypatch):
 
     @functools.wraps(fit)
     def tiny_fit(*a, **kw):
-        kw.update(max_steps=2, window=600, val_window=1000, batch_size=2, progress=False, accelerator="cpu")
+        kw.update(max_steps=2, window=600, val_window=1000, batch_size=32, progress=False, accelerator="cpu")  # an epoch a step: validated, a best.ckpt
         return fit(*a, **kw)
 
     monkeypatch.setattr(train, "fit", tiny_fit)
