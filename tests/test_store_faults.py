@@ -68,6 +68,44 @@ def one(tmp_path) -> tuple[Path, Path, str]:
 # Deliver 1: convert never destroys good data
 
 
+def failing_compute(session, preset="track", **params):
+    """compute_tendons, except that it raises, or kills its worker process when
+    E2T_TEST_KILL is set (a worker that dies: out of memory, a segfault)."""
+    if os.environ.get("E2T_TEST_KILL") == "1":
+        os.kill(os.getpid(), signal.SIGKILL)
+    raise RuntimeError("the new parameters do not converge")
+
+
+def _group_bytes(dst: Path, name: str) -> dict:
+    g = dst / "sessions" / name
+    return {str(p.relative_to(g)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(g.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("how", ["raises", "worker killed"])
+def test_a_rerun_that_fails_keeps_the_converted_version(one, monkeypatch, how):
+    """New parameters force a reconversion; the computation fails (an exception in
+    process, or the worker process SIGKILLed): the converted version, byte for byte,
+    and its manifest row stay, the failure is reported and in `rerun_error`."""
+    src, dst, name = one
+    before, row0 = _group_bytes(dst, name), row(dst, name)
+    if how == "worker killed":
+        monkeypatch.setenv("E2T_TEST_KILL", "1")
+    rep = convert(src, dst, workers=1 if how == "worker killed" else 0, keep_bits=12, progress=False, compute="test_store_faults:failing_compute")
+    assert rep.exit_code == 1 and [n for n, _ in rep.kept_failed] == [name], rep.table()
+    assert ("worker process died" if how == "worker killed" else "do not converge") in dict(rep.failures)[name]
+    assert _group_bytes(dst, name) == before
+    r = row(dst, name)
+    assert r["status"] == "ok" and r["write_id"] == row0["write_id"] and r["params_hash"] == row0["params_hash"]
+    assert r["rerun_error"] and "kept" in rep.table()
+    assert st.open_store(dst).session(name).samples == row0["samples"]
+    assert validate(dst).ok
+    assert "failed to convert again" in info(dst)
+    # a later run with the parameters that work converts it again and clears the note
+    monkeypatch.delenv("E2T_TEST_KILL", raising=False)
+    rep = convert(src, dst, workers=0, keep_bits=12, progress=False)
+    assert rep.converted == 1 and rep.exit_code == 0 and row(dst, name)["rerun_error"] is None
+
+
 def test_overwrite_while_another_convert_holds_the_lock_deletes_nothing(one):
     src, dst, name = one
     before = sorted(p.relative_to(dst) for p in dst.rglob("*"))

@@ -181,6 +181,7 @@ class ConvertReport:
     failures: list[tuple[str, str]] = field(default_factory=list)
     skips: list[tuple[str, str]] = field(default_factory=list)
     kept: list[tuple[str, str]] = field(default_factory=list)  # source unreadable: the converted version kept as it was
+    kept_failed: list[tuple[str, str]] = field(default_factory=list)  # the rerun failed: the converted version kept as it was
     source_problems: list[str] = field(default_factory=list)
     stopped: str | None = None
     manifest: pl.DataFrame | None = None
@@ -210,6 +211,12 @@ class ConvertReport:
             lines.append("")
             lines.append(f"failed ({len(self.failures)}):")
             lines.extend(f"  {n}: {e}" for n, e in self.failures)
+        if self.kept_failed:
+            lines.append("")
+            lines.append(f"the rerun failed, the converted version kept as it was ({len(self.kept_failed)}; manifest column rerun_error):")
+            lines.extend(f"  {n}" for n, _ in self.kept_failed[:20])
+            if len(self.kept_failed) > 20:
+                lines.append(f"  ... and {len(self.kept_failed) - 20} more")
         if self.kept:
             lines.append("")
             lines.append(f"source unreadable, the converted version kept as it was ({len(self.kept)}):")
@@ -281,6 +288,7 @@ def _refresh_meta(row: dict, meta: dict) -> dict:
     """A stored row with its metadata columns taken from the current metadata.csv."""
     r = dict(row)
     r["source_problem"] = None
+    r["rerun_error"] = None
     for k, v in meta.items():
         if k in ("path", "filename", "start", "end"):
             continue
@@ -434,7 +442,7 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
             "allow_external": bool(allow_external),
         }
         orow0 = old_rows.get(name)
-        if marker is not None and orow0 and orow0.get("status") == "ok" and orow0.get("params_hash") == marker.get("params_hash") and orow0.get("source_sha256") == (marker.get("source") or {}).get("sha256"):
+        if marker is not None and orow0 and orow0.get("status") in ("ok", "pending") and orow0.get("params_hash") == marker.get("params_hash") and orow0.get("source_sha256") == (marker.get("source") or {}).get("sha256"):
             keep[name] = orow0
         if marker is not None and marker.get("params_hash") == phash:
             msrc = marker.get("source") or {}
@@ -577,12 +585,16 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress, keep=None) -> in
         if status == "unreadable":
             kept = (keep or {}).get(name)
             if kept is not None:  # the converted version and its row stay as they were; the reason is reported
-                rows[name] = {**kept, "source_problem": res["error"]}
+                rows[name] = {**kept, "status": "ok", "error": None, "source_problem": res["error"]}
                 report.kept.append((name, res["error"]))
             else:
                 res = {**res, "row": st.manifest_row(t["row"], status="failed", error=res["error"], source={"path": t["path"]}, params=t["params"], phash=t["params_hash"])}
                 status = "failed"
-        if status == "failed" and res.get("invalidate"):
+        kept_failed = status == "failed" and (keep or {}).get(name) is not None
+        if kept_failed:  # the new version never replaced the old one: the old version and its row stay
+            rows[name] = {**keep[name], "status": "ok", "error": None, "rerun_error": res["error"]}
+            report.kept_failed.append((name, res["error"]))
+        elif status == "failed" and res.get("invalidate"):
             with contextlib.suppress(Exception):
                 st.invalidate_session(loc, name)
         if status == "unreadable":
@@ -597,7 +609,8 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress, keep=None) -> in
             report.converted += 1
             report.frames += res["frames"]
         else:
-            rows[name] = res["row"]
+            if not kept_failed:
+                rows[name] = res["row"]
             report.failed += 1
             report.failures.append((name, res["error"]))
             if strict and stop["why"] is None:

@@ -169,4 +169,12 @@ def info(url: str | os.PathLike, *, storage_options: dict | None = None, failure
             lines.append(f"  {r['filename']}: {r['source_problem']}")
         if kept.height > failures:
             lines.append(f"  ... and {kept.height - failures} more")
+    again = m.filter(pl.col("rerun_error").is_not_null()) if "rerun_error" in m.columns else m.clear()
+    if again.height:
+        lines.append("")
+        lines.append(f"the last run failed to convert again, the converted version kept ({again.height}):")
+        for r in again.head(failures).iter_rows(named=True):
+            lines.append(f"  {r['filename']}: {r['rerun_error']}")
+        if again.height > failures:
+            lines.append(f"  ... and {again.height - failures} more")
     return "\n".join(lines)

@@ -10,7 +10,6 @@ sessions pending. Used by the local worker pool (`e2t.pool`), the Dask pool
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import importlib
 import time
@@ -152,8 +151,7 @@ def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> 
         msg = _error_message(path, e)
         if isinstance(e, UnreadableSource):  # not read at all: an earlier converted version stays as it was
             return {"filename": name, "status": "unreadable", "error": msg, "frames": 0, "seconds": time.perf_counter() - t0}
-        if write_here and loc is not None:
-            with contextlib.suppress(Exception):
-                st.invalidate_session(loc, name)
+        # nothing is removed here: a new version is swapped in only when complete, so the
+        # old one is intact, and the driver decides (it keeps a converted version)
         row = st.manifest_row(meta_row, status="failed", error=msg, source=source, params=params, phash=phash)
-        return {"filename": name, "status": "failed", "row": row, "error": msg, "frames": 0, "seconds": time.perf_counter() - t0, "invalidate": not write_here}
+        return {"filename": name, "status": "failed", "row": row, "error": msg, "frames": 0, "seconds": time.perf_counter() - t0, "invalidate": True}

@@ -89,6 +89,7 @@ BASE_COLUMNS: dict[str, Any] = {
     "converted_at": pl.String,
     "write_id": pl.String,
     "source_problem": pl.String,  # set when a rerun could not read the source and kept this version
+    "rerun_error": pl.String,  # set when a rerun failed (worker died, new parameters failed) and kept this version
     "convert_seconds": pl.Float64,
 }
 PARAM_PREFIX = "param_"
