@@ -375,13 +375,6 @@ def test_mean_of_k_samples():
     assert C.from_description(C.describe(m)).samples == 3
 
 
-def test_electrode_roll_is_the_regressors_rotation():
-    from e2t.train import rotate_electrodes
-
-    x = torch.randn(9, 16, 5)
-    torch.testing.assert_close(C.roll_electrodes(x, torch.Generator().manual_seed(4)), rotate_electrodes(x, torch.Generator().manual_seed(4)), rtol=0, atol=0)
-
-
 class _Jittered(_Windows):
     """Toy windows with a loader's epoch interface: records the epochs it was set to."""
 

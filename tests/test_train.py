@@ -137,7 +137,9 @@ def test_descriptions_round_trip():
 def test_rotation_is_a_roll_by_minus_one_zero_or_one():
     x = torch.randn(64, 16, 5)
     g = torch.Generator().manual_seed(1)
-    y = train.rotate_electrodes(x, g)
+    from e2t.models.augment import rotate_electrodes
+
+    y = rotate_electrodes(x, g)
     shifts = torch.randint(-1, 2, (64,), generator=torch.Generator().manual_seed(1))
     for i in range(64):
         torch.testing.assert_close(y[i], torch.roll(x[i], int(shifts[i]), dims=0))

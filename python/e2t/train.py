@@ -296,16 +296,6 @@ def predict(model, x, target=None):
     return model(x)
 
 
-def rotate_electrodes(x, generator):
-    """emg2pose's `RotationAugmentation`: each window's channels rolled by a random
-    choice of -1, 0 or +1 positions (the band is a ring)."""
-    torch = _torch()
-    n, c, _ = x.shape
-    shift = torch.randint(-1, 2, (n,), generator=generator).to(x.device)
-    src = (torch.arange(c, device=x.device)[None, :] - shift[:, None]) % c  # out[i] = x[i - shift]
-    return torch.gather(x, 1, src[:, :, None].expand(-1, -1, x.shape[-1]))
-
-
 def _step_seed(seed: int, step: int, rank: int) -> int:
     return ((int(seed) * 1_000_003 + int(step)) * 1024 + int(rank)) % (2**63 - 1)
 
@@ -346,6 +336,8 @@ def _lit_classes():
         def training_step(self, batch, batch_idx):
             x, y, m = self._split(batch)
             if self.rotation:
+                from e2t.models.augment import rotate_electrodes
+
                 g = torch.Generator().manual_seed(_step_seed(self.seed, self.global_step, self.global_rank))
                 x = rotate_electrodes(x, g)
             loss = _loss(torch, self.t, self(x, y), y, m, self.loss)
@@ -862,7 +854,7 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
 
 __all__ = [
     "EpochSampler", "FitResult", "Recipe", "TrainError", "evaluate", "experiment", "experiments", "fit", "load",
-    "load_checkpoint", "predict", "rotate_electrodes", "save", "score", "train_network", "two_step",
+    "load_checkpoint", "predict", "save", "score", "train_network", "two_step",
 ]  # fmt: skip
 
 

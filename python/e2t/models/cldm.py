@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from e2t.models.augment import rotate_electrodes
 from e2t.models.autoencoder import Autoencoder1d, AutoencoderConfig
 
 MASK_OF = {"emg": None, "joint_angles": "no_ik_failure", "ctrl": "tendon_valid", "act": "tendon_valid"}
@@ -353,14 +354,6 @@ def _lightning():
     return pl
 
 
-def roll_electrodes(x, generator):
-    """emg2pose's `RotationAugmentation`, as the regressors' training applies it
-    (`e2t.train.rotate_electrodes`): each window's electrodes rolled by a random one
-    of -1, 0 or +1 positions around the band."""
-    shift = torch.randint(-1, 2, (x.shape[0],), generator=generator).tolist()
-    return torch.stack([torch.roll(w, s, dims=0) for w, s in zip(x, shift)])
-
-
 def reconstruction_sums(ae: Autoencoder1d, x, mask=None) -> dict:
     """Per channel, over the valid samples of a batch (in `mask`, finite), in the
     normalised units the autoencoder is trained in: the squared error of the
@@ -419,7 +412,7 @@ def _stage_modules():
             if not self.rotate:
                 return batch
             g = torch.Generator().manual_seed((self.seed * 1_000_003 + self.global_step) % (2**63 - 1))
-            return {**batch, **{k: roll_electrodes(batch[k], g) for k in self.rotate}}
+            return {**batch, **{k: rotate_electrodes(batch[k], g) for k in self.rotate}}
 
         def on_train_batch_end(self, outputs, batch, batch_idx):
             if self.ema is None:
@@ -811,5 +804,5 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
 
 
 __all__ = ["CONFIGS", "NETWORKS", "Cldm", "CldmConfig", "EpochOrder", "build", "describe", "fit_loaders", "fit_stages", "from_description",
-           "piece_starts", "piece_weights", "reconstruction_r2", "reconstruction_sums", "roll_electrodes", "train_autoencoder",
+           "piece_starts", "piece_weights", "reconstruction_r2", "reconstruction_sums", "train_autoencoder",
            "train_diffusion", "window_loader"]  # fmt: skip
