@@ -306,6 +306,42 @@ def test_reconvert_under_an_open_store_is_refused_by_write_id(one):
     assert st.open_store(dst).session(name).samples == 800  # opened again: the new version
 
 
+def test_a_session_opened_before_a_reconvert_never_reads_the_new_version(one):
+    """A StoredSession opened, then its session converted again: its next read is a
+    StoreError "the store changed", never the new version's values under the old row."""
+    src, dst, name = one
+    s = st.open_store(dst).session(name)
+    old = np.asarray(s.tendon.ctrl[:])
+    assert np.array_equal(np.asarray(s.emg[:100]), s.read(0.0, 0.05)["emg"])
+    rep = convert(src, dst, workers=0, progress=False, keep_bits=12)
+    assert rep.converted == 1
+    for read in (lambda: s.tendon.ctrl[:], lambda: s.emg[:100], lambda: s.read()):
+        with pytest.raises(st.StoreError, match="the store changed since it was opened"):
+            read()
+    new = np.asarray(st.open_store(dst).session(name).tendon.ctrl[:])
+    assert not np.array_equal(np.nan_to_num(new), np.nan_to_num(old))  # 12 kept bits: another version
+
+
+@pytest.mark.parametrize("fault", ["deleted", "emptied"])
+def test_a_missing_or_empty_shard_is_an_error_in_store_session_reads(one, fault):
+    """zarr-python reads a missing or empty shard as the fill value; the store's
+    session arrays refuse it, naming session, array and shard."""
+    src, dst, name = one
+    s = st.open_store(dst).session(name)
+    shard = next(p for p in (dst / "sessions" / name / "tendon" / "ctrl" / "c").rglob("*") if p.is_file())
+    if fault == "deleted":
+        shard.unlink()
+    else:
+        shard.write_bytes(b"")
+    with pytest.raises(st.StoreError, match=rf"array 'tendon/ctrl', shard 0: {'missing' if fault == 'deleted' else 'empty'}"):
+        s.tendon.ctrl[:10]
+    with pytest.raises(st.StoreError, match="tendon/ctrl"):
+        s.read()
+    with pytest.raises(st.StoreError, match="tendon/ctrl"):
+        np.asarray(s.tendon.ctrl)
+    assert np.asarray(s.emg[:10]).shape == (10, 16)  # the other arrays still read
+
+
 # ---------------------------------------------------------------------------
 # Deliver 4: the manifest and zarr.json checked before use
 

@@ -148,6 +148,16 @@ class Location:
     def is_empty(self) -> bool:
         return not [n for n in self.list_dir("") if n != LOCK]
 
+    def stored_size(self, key: str) -> int | None:
+        """The size of the one object (file) at `key`, None if there is none."""
+        p = self._path(key)
+        try:
+            if self.fs is None:
+                return os.path.getsize(p) if os.path.isfile(p) else None
+            return int(self.fs.size(p))
+        except (OSError, ValueError):
+            return None
+
     def size_bytes(self, key: str = "") -> int | None:
         """Bytes stored under `key` (None if the filesystem cannot say)."""
         p = self._path(key)

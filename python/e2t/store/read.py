@@ -18,21 +18,79 @@ from e2t.store.manifest import read_manifest
 from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key
 
 
+class CheckedArray:
+    """A session array as zarr-python reads it, with what zarr-python does not check:
+    zarr returns the fill value for a shard that is missing or empty (a deleted file, an
+    HTTP error read as "not found"), and reads whatever version is at the path now. So
+    each read first finds every shard file it touches present and non-empty, and after
+    the read the session's marker still the version this session was opened at (a
+    reconvert swaps a new version in). Either failing raises StoreError naming session,
+    array and shard. Attributes other than indexing are the zarr array's."""
+
+    def __init__(self, session: StoredSession, path: str, array):
+        self._s, self._path, self._a = session, path, array
+        self._rows = int((array.shards or array.chunks)[0]) if array.ndim else 1
+
+    def __getattr__(self, name):
+        return getattr(self._a, name)
+
+    def __len__(self) -> int:
+        return len(self._a)
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self[...], dtype=dtype)
+
+    def __repr__(self) -> str:
+        return f"CheckedArray({self._s.name!r}, {self._path!r}, shape={self._a.shape})"
+
+    def _shards(self, sel) -> range:
+        n = int(self._a.shape[0]) if self._a.ndim else 1
+        first = sel[0] if isinstance(sel, tuple) and sel else sel
+        if isinstance(first, slice) and first.step in (None, 1):
+            r0, r1, _ = first.indices(n)
+        elif isinstance(first, (int, np.integer)):
+            r0 = int(first) % n if n else 0
+            r1 = r0 + 1
+        else:  # fancy selections, Ellipsis: every shard
+            r0, r1 = 0, n
+        if r1 <= r0:
+            return range(0)
+        return range(r0 // self._rows, (r1 - 1) // self._rows + 1)
+
+    def __getitem__(self, sel):
+        s = self._s
+        loc = s.store.loc
+        base = f"{session_key(s.name)}/{self._path}"
+        for k in self._shards(sel):
+            key = f"{base}/{self._a.metadata.encode_chunk_key((k,) + (0,) * (self._a.ndim - 1))}"
+            size = loc.stored_size(key)
+            if not size:
+                raise StoreError(f"{loc.url}/{key}", f"session {s.name!r}, array {self._path!r}, shard {k}: {'missing' if size is None else 'empty'} (the store's data is incomplete; e2t never leaves a chunk unwritten)")
+        out = self._a[sel]
+        s.check_version()
+        return out
+
+
 class TendonArrays:
     """The 500 Hz arrays of a stored session (zarr arrays: slicing reads only the chunks
     it needs)."""
 
-    def __init__(self, group, attrs: dict):
+    def __init__(self, group, attrs: dict, session: StoredSession | None = None):
         self._g = group
         self.attrs = attrs
-        self.ctrl = group["ctrl"]
-        self.act = group["act"]
-        self.joint_angles = group["joint_angles"]
-        self.status = group["status"]
-        self.valid = group["valid"]
-        self._time = group["time"] if attrs["time"]["storage"] == "array" else None
+
+        def arr(name: str):
+            a = group[name]
+            return a if session is None else CheckedArray(session, f"tendon/{name}", a)
+
+        self.ctrl = arr("ctrl")
+        self.act = arr("act")
+        self.joint_angles = arr("joint_angles")
+        self.status = arr("status")
+        self.valid = arr("valid")
+        self._time = arr("time") if attrs["time"]["storage"] == "array" else None
         try:  # stores made before it existed have no per-frame tracking error
-            self.tracking_error = group["tracking_error"]
+            self.tracking_error = arr("tracking_error")
         except KeyError:
             self.tracking_error = None
 
@@ -69,13 +127,23 @@ class StoredSession:
         self.row = row
         self.attrs = attrs
         self._g = group
-        self.emg = group["emg"]
-        self.joint_angles = group["joint_angles"]
-        self.ik_valid = group["ik_valid"]
-        self._time = group["time"] if attrs["time"]["storage"] == "array" else None
+        self.emg = CheckedArray(self, "emg", group["emg"])
+        self.joint_angles = CheckedArray(self, "joint_angles", group["joint_angles"])
+        self.ik_valid = CheckedArray(self, "ik_valid", group["ik_valid"])
+        self._time = CheckedArray(self, "time", group["time"]) if attrs["time"]["storage"] == "array" else None
         tg = group["tendon"]
-        self.tendon = TendonArrays(tg, tg.attrs["e2t"])
+        self.tendon = TendonArrays(tg, tg.attrs["e2t"], self)
         self._time_cache: np.ndarray | None = None
+
+    def check_version(self) -> None:
+        """The session's group is still the version this session was opened at (same
+        ``write_id``, complete); StoreError "the store changed" otherwise."""
+        loc = self.store.loc
+        marker = parse_marker(loc.read_bytes(f"{session_key(self.name)}/zarr.json"))
+        if marker is None:
+            raise StoreError(self.store.url, f"session {self.name!r}: the store changed since it was opened (its group is gone or incomplete: a convert running?); open the store again")
+        if marker.get("write_id") != self.attrs.get("write_id"):
+            raise StoreError(self.store.url, f"session {self.name!r}: the store changed since it was opened (its group is version {marker.get('write_id')}, this session was opened at {self.attrs.get('write_id')}); open the store again")
 
     # metadata
     @property
