@@ -740,7 +740,7 @@ class WindowDataset:
         if not rows.height:
             return rows
         names = rows["filename"].to_list()
-        markers = read_markers(st.loc, names)
+        markers = read_markers(st.loc, names, keep=("write_id", "params_hash", "source"))
         wid = rows["write_id"].to_list() if "write_id" in rows.columns else [None] * len(names)
         keep, left = [], []
         for name, w, row in zip(names, wid, rows.select("params_hash", "source_sha256").iter_rows() if {"params_hash", "source_sha256"} <= set(rows.columns) else [(None, None)] * len(names)):

@@ -3,9 +3,12 @@ attributes, session names and the temporary files an interrupted run leaves."""
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import re
+
+import orjson
 
 from e2t.store.common import MANIFEST, SESSION_FORMAT, SESSIONS, StoreError
 from e2t.store.location import Location
@@ -16,9 +19,12 @@ def _e2t_attrs(raw: bytes | None) -> dict | None:
     if raw is None:
         return None
     try:
-        doc = json.loads(raw)
-    except ValueError:
-        return None
+        doc = orjson.loads(raw)  # 5-6x json's speed on these float-heavy documents
+    except ValueError:  # orjson is strict JSON; zarr-python may write NaN or Infinity
+        try:
+            doc = json.loads(raw)
+        except ValueError:
+            return None
     e = (doc.get("attributes") or {}).get("e2t") if isinstance(doc, dict) else None
     return e if isinstance(e, dict) else None
 
@@ -70,10 +76,24 @@ def parse_marker(raw: bytes | None) -> dict | None:
     return e
 
 
-def read_markers(loc: Location, names: list[str]) -> dict[str, dict | None]:
-    """The completeness markers of many sessions (None: absent or incomplete)."""
+def read_markers(loc: Location, names: list[str], keep: tuple[str, ...] | None = None) -> dict[str, dict | None]:
+    """The completeness markers of many sessions (None: absent or incomplete); with
+    `keep`, only those keys of each (what a reader checks: the whole markers of 25,000
+    sessions hold millions of objects). Parsed with the cyclic garbage collector paused:
+    it would walk every object parsed so far again and again (measured: 2.2x the time
+    over 25,000 markers)."""
     raw = loc.read_many([f"{session_key(n)}/zarr.json" for n in names])
-    return {n: parse_marker(raw[f"{session_key(n)}/zarr.json"]) for n in names}
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        out = {}
+        for n in names:
+            m = parse_marker(raw.pop(f"{session_key(n)}/zarr.json", None))
+            out[n] = m if m is None or keep is None else {k: m[k] for k in keep if k in m}
+        return out
+    finally:
+        if was:
+            gc.enable()
 
 
 def is_temp_name(name: str, base: str = SESSIONS) -> bool:
