@@ -143,8 +143,15 @@ def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
     zarr's per-call overhead is milliseconds, which tiny sessions would feel)."""
     import asyncio
 
+    from numcodecs import blosc
     from zarr.api.asynchronous import create_array
     from zarr.core.sync import sync
+
+    # Blosc on one thread per call: its multi-threaded compression writes the blocks in
+    # the order its threads finish them, so the stored bytes (and `stored_bytes`) would
+    # differ from run to run and between the driver and the workers. A module setting
+    # of numcodecs (the context API: thread-safe); decoding is unaffected.
+    blosc.use_threads = False
 
     async def one(path: str, x: np.ndarray) -> None:
         a = await create_array(
