@@ -38,7 +38,7 @@ import polars as pl
 
 from e2t import store as st
 from e2t.errors import E2TError, SourceError
-from e2t.info import _group_table, info
+from e2t.info import _group_table, info, section
 from e2t.myohand import SAMPLE_RATE
 from e2t.pool import Pool, _pool_size, default_workers
 from e2t.session_task import (
@@ -207,34 +207,11 @@ class ConvertReport:
         if self.manifest is not None and self.manifest.height and self.names:
             lines.append("")
             lines.append(_group_table(self.manifest.filter(pl.col("filename").is_in(self.names))))
-        if self.failures:
-            lines.append("")
-            lines.append(f"failed ({len(self.failures)}):")
-            lines.extend(f"  {n}: {e}" for n, e in self.failures)
-        if self.kept_failed:
-            lines.append("")
-            lines.append(f"the rerun failed, the converted version kept as it was ({len(self.kept_failed)}; manifest column rerun_error):")
-            lines.extend(f"  {n}" for n, _ in self.kept_failed[:20])
-            if len(self.kept_failed) > 20:
-                lines.append(f"  ... and {len(self.kept_failed) - 20} more")
-        if self.kept:
-            lines.append("")
-            lines.append(f"source unreadable, the converted version kept as it was ({len(self.kept)}):")
-            lines.extend(f"  {n}: {e}" for n, e in self.kept[:20])
-            if len(self.kept) > 20:
-                lines.append(f"  ... and {len(self.kept) - 20} more")
-        if self.skips:
-            lines.append("")
-            lines.append(f"skipped ({len(self.skips)}):")
-            lines.extend(f"  {n}: {e}" for n, e in self.skips[:20])
-            if len(self.skips) > 20:
-                lines.append(f"  ... and {len(self.skips) - 20} more")
-        if self.source_problems:
-            lines.append("")
-            lines.append(f"source problems ({len(self.source_problems)}), not converted:")
-            lines.extend(f"  {p}" for p in self.source_problems[:20])
-            if len(self.source_problems) > 20:
-                lines.append(f"  ... and {len(self.source_problems) - 20} more")
+        lines += section("failed", [f"{n}: {e}" for n, e in self.failures], None)
+        lines += section("the rerun failed, the converted version kept as it was (manifest column rerun_error)", [n for n, _ in self.kept_failed])
+        lines += section("source unreadable, the converted version kept as it was", [f"{n}: {e}" for n, e in self.kept])
+        lines += section("skipped", [f"{n}: {e}" for n, e in self.skips])
+        lines += section("source problems, not converted", list(self.source_problems))
         if self.pending:
             lines.append("")
             lines.append(f"{self.pending} session(s) were not finished: run the same command again to finish them")

@@ -25,6 +25,16 @@ def _fmt_table(header: list[str], rows: list[list[Any]], left: int = 2) -> str:
     return "\n".join(out)
 
 
+def section(title: str, items: list[str], limit: int | None = 20) -> list[str]:
+    """A report's listing: a blank line, ``title (count):``, the first `limit` items
+    indented, and how many more; nothing for no items."""
+    if not items:
+        return []
+    shown = items if limit is None else items[:limit]
+    more = [f"  ... and {len(items) - len(shown)} more"] if len(items) > len(shown) else []
+    return ["", f"{title} ({len(items)}):", *(f"  {x}" for x in shown), *more]
+
+
 def _group_table(df: pl.DataFrame) -> str:
     """Sessions and hours by split and generalization, by status."""
     if df.height == 0:
@@ -154,27 +164,11 @@ def info(url: str | os.PathLike, *, storage_options: dict | None = None, failure
         vers = ok["e2t_version"].unique().to_list()
         lines.append(f"e2t version(s): {', '.join(str(v) for v in vers)}")
     bad = m.filter(pl.col("status").is_in(["failed", "skipped"]))
-    if bad.height:
-        lines.append("")
-        lines.append(f"failures and skips ({bad.height}):")
-        for r in bad.head(failures).iter_rows(named=True):
-            lines.append(f"  {r['status']}: {r['filename']}: {r['error']}")
-        if bad.height > failures:
-            lines.append(f"  ... and {bad.height - failures} more")
-    kept = m.filter(pl.col("source_problem").is_not_null()) if "source_problem" in m.columns else m.clear()
-    if kept.height:
-        lines.append("")
-        lines.append(f"source unreadable at the last run, the converted version kept ({kept.height}):")
-        for r in kept.head(failures).iter_rows(named=True):
-            lines.append(f"  {r['filename']}: {r['source_problem']}")
-        if kept.height > failures:
-            lines.append(f"  ... and {kept.height - failures} more")
-    again = m.filter(pl.col("rerun_error").is_not_null()) if "rerun_error" in m.columns else m.clear()
-    if again.height:
-        lines.append("")
-        lines.append(f"the last run failed to convert again, the converted version kept ({again.height}):")
-        for r in again.head(failures).iter_rows(named=True):
-            lines.append(f"  {r['filename']}: {r['rerun_error']}")
-        if again.height > failures:
-            lines.append(f"  ... and {again.height - failures} more")
+    lines += section("failures and skips", [f"{r['status']}: {r['filename']}: {r['error']}" for r in bad.iter_rows(named=True)], failures)
+    for col, title in (
+        ("source_problem", "source unreadable at the last run, the converted version kept"),
+        ("rerun_error", "the last run failed to convert again, the converted version kept"),
+    ):
+        kept = m.filter(pl.col(col).is_not_null()) if col in m.columns else m.clear()
+        lines += section(title, [f"{r['filename']}: {r[col]}" for r in kept.iter_rows(named=True)], failures)
     return "\n".join(lines)
