@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import http.server
+import os
 import shutil
 from pathlib import Path
 
@@ -74,3 +76,36 @@ def write_h5(path: Path, n: int = 400, *, angle_dtype="<f4", emg_dtype="<f4", ti
             if v is not None:
                 g.attrs[k] = v
     return path
+
+
+class RangeHandler(http.server.SimpleHTTPRequestHandler):
+    """A static file server on a folder (``functools.partial(RangeHandler,
+    directory=...)``) that honours byte ranges, as object storage, nginx or a CDN do:
+    ``bytes=a-b``, ``bytes=a-`` and ``bytes=-n``. Quiet."""
+
+    def log_message(self, *args):
+        pass
+
+    def send_head(self):
+        rng = self.headers.get("Range")
+        path = self.translate_path(self.path)
+        if not rng or not os.path.isfile(path):
+            return super().send_head()
+        size = os.path.getsize(path)
+        a, b = rng.split("=", 1)[1].split("-")
+        start, end = (max(0, size - int(b)), size - 1) if a == "" else (int(a), min(int(b) if b else size - 1, size - 1))
+        f = open(path, "rb")  # noqa: SIM115 (closed by the server)
+        f.seek(start)
+        self.send_response(206)
+        self.send_header("Content-Type", "application/octet-stream")
+        self.send_header("Content-Range", f"bytes {start}-{end}/{size}")
+        self.send_header("Content-Length", str(end - start + 1))
+        self.end_headers()
+        self._left = end - start + 1
+        return f
+
+    def copyfile(self, source, outputfile):
+        n = getattr(self, "_left", None)
+        if n is None:
+            return super().copyfile(source, outputfile)
+        outputfile.write(source.read(n))

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import RangeHandler
 import mdblocks
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,38 +62,6 @@ def _doc_id(path: Path) -> str:
 
 # ---------------------------------------------------------------------------
 # the data the docs' placeholders name
-
-
-class _RangeHandler(http.server.SimpleHTTPRequestHandler):
-    """A static server that honours byte ranges (what object storage does)."""
-
-    def log_message(self, *args):
-        pass
-
-    def send_head(self):
-        rng = self.headers.get("Range")
-        path = self.translate_path(self.path)
-        if not rng or not os.path.isfile(path):
-            return super().send_head()
-        m = re.match(r"bytes=(\d*)-(\d*)", rng)
-        size = os.path.getsize(path)
-        a = int(m.group(1)) if m.group(1) else max(0, size - int(m.group(2)))
-        b = min(int(m.group(2)), size - 1) if m.group(1) and m.group(2) else size - 1
-        f = open(path, "rb")  # noqa: SIM115 (closed by the server)
-        f.seek(a)
-        self.send_response(206)
-        self.send_header("Content-Type", "application/octet-stream")
-        self.send_header("Content-Range", f"bytes {a}-{b}/{size}")
-        self.send_header("Content-Length", str(b - a + 1))
-        self.end_headers()
-        self._left = b - a + 1
-        return f
-
-    def copyfile(self, source, outputfile):
-        n = getattr(self, "_left", None)
-        if n is None:
-            return super().copyfile(source, outputfile)
-        outputfile.write(source.read(n))
 
 
 @pytest.fixture(scope="session")
@@ -134,7 +103,7 @@ def workdir(doc_data, tmp_path, monkeypatch):
         shutil.copy(pt, w / pt.name)
     (w / "tmp").mkdir()
     monkeypatch.chdir(w)
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_RangeHandler, directory=str(w)))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(RangeHandler, directory=str(w)))
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     yield w, f"http://127.0.0.1:{server.server_address[1]}/"

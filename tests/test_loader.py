@@ -5,13 +5,13 @@ from __future__ import annotations
 import functools
 import http.server
 import multiprocessing as mp
-import os
 import pickle
 import threading
 
 import numpy as np
 import pytest
 
+from conftest import RangeHandler
 import e2t
 from e2t.convert import convert
 from e2t.loader import WindowDataset, collate
@@ -140,42 +140,9 @@ def test_torch_dataloader(store_dir):
     assert sorted(seen) == list(range(len(ds)))
 
 
-class _RangeHandler(http.server.SimpleHTTPRequestHandler):
-    """A static file server that honours byte ranges (as nginx or any CDN does)."""
-
-    def log_message(self, *args):
-        pass
-
-    def send_head(self):
-        rng = self.headers.get("Range")
-        path = self.translate_path(self.path)
-        if not rng or not os.path.isfile(path):
-            return super().send_head()
-        size = os.path.getsize(path)
-        spec = rng.split("=", 1)[1]
-        a, b = spec.split("-")
-        start, end = (size - int(b), size - 1) if a == "" else (int(a), int(b) if b else size - 1)
-        end = min(end, size - 1)
-        f = open(path, "rb")
-        f.seek(start)
-        self.send_response(206)
-        self.send_header("Content-Type", "application/octet-stream")
-        self.send_header("Content-Range", f"bytes {start}-{end}/{size}")
-        self.send_header("Content-Length", str(end - start + 1))
-        self.end_headers()
-        self._remaining = end - start + 1
-        return f
-
-    def copyfile(self, source, outputfile):
-        n = getattr(self, "_remaining", None)
-        if n is None:
-            return super().copyfile(source, outputfile)
-        outputfile.write(source.read(n))
-
-
 def test_over_http(store_dir):
     pytest.importorskip("aiohttp")
-    handler = functools.partial(_RangeHandler, directory=str(store_dir))
+    handler = functools.partial(RangeHandler, directory=str(store_dir))
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -198,7 +165,7 @@ def test_over_http_every_read_path(layout, fast_store_dir, blocks_store_dir):
     uncompressed, used as they come): the windows equal the local ones."""
     pytest.importorskip("aiohttp")
     fast_store_dir = fast_store_dir if layout == "fast" else blocks_store_dir
-    handler = functools.partial(_RangeHandler, directory=str(fast_store_dir))
+    handler = functools.partial(RangeHandler, directory=str(fast_store_dir))
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:

@@ -17,6 +17,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from conftest import RangeHandler
 import e2t.store.layout
 from e2t.convert import convert
 from e2t.errors import E2TError
@@ -271,10 +272,7 @@ def _make_server(root: Path, mode: str = "ok", *, ranges: bool = True, redirect_
     hits: list[str] = []
     stop = threading.Event()
 
-    class Handler(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, *a):  # quiet
-            pass
-
+    class Handler(RangeHandler):
         def send_head(self):
             hits.append(self.path)
             data = "/c/" in self.path
@@ -290,31 +288,9 @@ def _make_server(root: Path, mode: str = "ok", *, ranges: bool = True, redirect_
                 self.send_header("Content-Length", "0")
                 self.end_headers()
                 return None
-            rng = self.headers.get("Range") if ranges else None
-            if not rng:
-                return super().send_head()
-            path = self.translate_path(self.path)
-            try:
-                f = open(path, "rb")
-            except OSError:
-                self.send_error(404)
-                return None
-            size = Path(path).stat().st_size
-            a, b = rng.split("=", 1)[1].split("-")
-            start, end = (size - int(b), size - 1) if a == "" else (int(a), min(int(b) if b else size - 1, size - 1))
-            self.send_response(206)
-            self.send_header("Content-Range", f"bytes {start}-{end}/{size}")
-            self.send_header("Content-Length", str(end - start + 1))
-            self.end_headers()
-            f.seek(start)
-            self._left = end - start + 1
-            return f
-
-        def copyfile(self, source, outputfile):
-            n = getattr(self, "_left", None)
-            if n is None:
-                return super().copyfile(source, outputfile)
-            outputfile.write(source.read(n))
+            if not ranges:  # a server that ignores Range: whole files
+                return http.server.SimpleHTTPRequestHandler.send_head(self)
+            return super().send_head()
 
     srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
     srv.daemon_threads = True
