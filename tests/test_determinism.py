@@ -63,7 +63,7 @@ def _convert(src: Path, out: Path, env: dict[str, str], *workers: int) -> Path:
     out.mkdir(parents=True)
     script = out / "convert_here.py"
     script.write_text(_SCRIPT)
-    clean = {k: v for k, v in os.environ.items() if k not in _THREADS and k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "GLIBC_TUNABLES")}
+    clean = {k: v for k, v in os.environ.items() if k not in _THREADS and k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "GLIBC_TUNABLES", "MUJOCO_GL", "PYOPENGL_PLATFORM")}
     p = subprocess.run([sys.executable, "-W", "ignore", str(script), str(src), str(out), *map(str, workers)], env={**clean, **env}, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     return out
@@ -71,8 +71,13 @@ def _convert(src: Path, out: Path, env: dict[str, str], *workers: int) -> Path:
 
 @pytest.fixture(scope="module")
 def native(src, tmp_path_factory) -> Path:
-    """In-process and by a pool of 2 workers, at 2 threads, this CPU's own kernels."""
-    return _convert(src, tmp_path_factory.mktemp("det") / "native", _threads(2), 0, 2)
+    """In-process and by a pool of 2 workers, at 2 threads, this CPU's own kernels; with
+    MUJOCO_GL=osmesa where OSMesa is there (what e2t.render sets: GL loaded beside the
+    store's compressors must not change the stored bytes)."""
+    import ctypes.util
+
+    gl = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"} if ctypes.util.find_library("OSMesa") else {}
+    return _convert(src, tmp_path_factory.mktemp("det") / "native", {**_threads(2), **gl}, 0, 2)
 
 
 def test_in_process_and_pool_at_1_and_2_threads_and_other_cpu_kernels_are_bitwise_equal(src, native, tmp_path):

@@ -106,15 +106,22 @@ class Pool:
         # one thread per worker: parallelism is across processes (BLAS/OpenMP pools would
         # oversubscribe). Results do not depend on it: each task pins its own thread pools
         # (e2t.session_task.one_thread) and the conversion makes no BLAS call.
-        saved = {k: os.environ.get(k) for k in _SINGLE_THREAD}
+        # No GL in the workers (they never render): with MUJOCO_GL=osmesa, `import mujoco`
+        # loads libOSMesa, which brings the system's libzstd into the global symbol scope,
+        # and Blosc's own zstd calls then bind to that library: valid but other bytes
+        # (measured: 216,002 instead of 217,659 for the same EMG chunk).
+        saved = {k: os.environ.get(k) for k in (*_SINGLE_THREAD, "MUJOCO_GL")}
         for k, v in _SINGLE_THREAD.items():
             os.environ.setdefault(k, v)
+        os.environ["MUJOCO_GL"] = "disable"
         try:
             return _Worker(self.ctx, self.init)
         finally:
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
+                elif k == "MUJOCO_GL":
+                    os.environ[k] = v
 
     def run(self, tasks: list[dict], stop: Callable[[], bool] = lambda: False):
         queue = deque(tasks)
