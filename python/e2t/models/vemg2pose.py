@@ -136,6 +136,24 @@ class StatefulPose(nn.Module):
             return self.head(out[:, 0]), hidden
         return self.head(inputs), None
 
+    @property
+    def position_steps(self) -> int:
+        """Rollout steps that predict positions before velocities take over."""
+        cfg = self.config
+        return round(cfg.num_position_steps * cfg.rollout_hz / cfg.sample_hz)
+
+    def next_state(self, o: torch.Tensor, state: torch.Tensor, t: int) -> torch.Tensor:
+        """The decoder's state after its output `o` at rollout step `t` (the forward
+        pass and the streaming decoder step through this one rule)."""
+        cfg = self.config
+        if self.bounded:  # muscle controls: a sigmoid instead of the scale
+            return torch.sigmoid(o)
+        o = o * cfg.scale
+        if cfg.num_position_steps:
+            pos, vel = o.split(self.out_channels, dim=-1)
+            return pos if t < self.position_steps else state + vel
+        return state + o if cfg.predict_vel else o
+
     def forward(self, x: torch.Tensor, initial: torch.Tensor | None = None) -> torch.Tensor:
         cfg = self.config
         n, _, length = x.shape
@@ -151,22 +169,12 @@ class StatefulPose(nn.Module):
         feats = self.net(x)
         steps = max(1, round(n_out / cfg.sample_hz * cfg.rollout_hz))
         feats = F.interpolate(feats, size=steps, mode="linear", align_corners=True) if feats.shape[-1] > 1 else feats.expand(-1, -1, steps)
-        position_steps = round(cfg.num_position_steps * cfg.rollout_hz / cfg.sample_hz)
         hidden = None
         preds = []
         for t in range(steps):
             inputs = torch.cat([feats[:, :, t], state], dim=-1) if cfg.state_condition else feats[:, :, t]
             o, hidden = self._decode(inputs, hidden)
-            if self.bounded:  # muscle controls: a sigmoid instead of the scale
-                state = torch.sigmoid(o)
-                preds.append(state)
-                continue
-            o = o * cfg.scale
-            if cfg.num_position_steps:
-                pos, vel = o.split(self.out_channels, dim=-1)
-                state = pos if t < position_steps else state + vel
-            else:
-                state = state + o if cfg.predict_vel else o
+            state = self.next_state(o, state, t)
             preds.append(state)
         y = torch.stack(preds, dim=-1)
         return F.interpolate(y, size=n_out, mode="linear", align_corners=True) if steps > 1 else y.expand(-1, -1, n_out)

@@ -366,7 +366,6 @@ class _Rollout:
             raise StreamError(f"a rollout every {R} samples: the streaming decoder needs a whole number")
         self.R = int(round(R))
         self.first = -(-self.left // every) * every
-        self.position_steps = round(cfg.num_position_steps * cfg.rollout_hz / cfg.sample_hz)
         if cfg.provide_initial_pose and initial is None:
             raise StreamError("this model starts from the true pose at its first output sample: pass initial_pose")
         self.initial = None if initial is None else torch.as_tensor(np.asarray(initial, np.float32)).reshape(1, -1)
@@ -392,20 +391,8 @@ class _Rollout:
         m, cfg = self.model, self.cfg
         f = torch.from_numpy(np.ascontiguousarray(feat, dtype=np.float32))[None]
         inputs = torch.cat([f, self.state], dim=-1) if cfg.state_condition else f
-        if hasattr(m, "_decode"):
-            o, self.hidden = m._decode(inputs, self.hidden)
-        else:  # the LSTM decoder of an e2t before the MLP one
-            out, self.hidden = m.lstm(inputs[:, None], self.hidden)
-            o = m.head(out[:, 0])
-        if m.bounded:
-            self.state = torch.sigmoid(o)
-        else:
-            o = o * cfg.scale
-            if cfg.num_position_steps:
-                pos, vel = o.split(m.out_channels, dim=-1)
-                self.state = pos if self.i < self.position_steps else self.state + vel
-            else:
-                self.state = self.state + o if cfg.predict_vel else o
+        o, self.hidden = m._decode(inputs, self.hidden)
+        self.state = m.next_state(o, self.state, self.i)
 
     def _frame_needed(self, i: int) -> int:
         return -(-(i * self.R) // self.S)
@@ -686,24 +673,11 @@ def _offline_rollout(model, x, every, initial_pose):
         state = torch.as_tensor(np.asarray(initial_pose, np.float32)).reshape(1, -1)
     else:
         state = torch.zeros(1, model.out_channels)
-    position_steps = round(cfg.num_position_steps * cfg.rollout_hz / cfg.sample_hz)
     hidden, preds = None, []
     for t in range(steps):
         inputs = torch.cat([g[:, t][None], state], dim=-1) if cfg.state_condition else g[:, t][None]
-        if hasattr(model, "_decode"):
-            o, hidden = model._decode(inputs, hidden)
-        else:
-            out, hidden = model.lstm(inputs[:, None], hidden)
-            o = model.head(out[:, 0])
-        if model.bounded:
-            state = torch.sigmoid(o)
-        else:
-            o = o * cfg.scale
-            if cfg.num_position_steps:
-                pos, vel = o.split(model.out_channels, dim=-1)
-                state = pos if t < position_steps else state + vel
-            else:
-                state = state + o if cfg.predict_vel else o
+        o, hidden = model._decode(inputs, hidden)
+        state = model.next_state(o, state, t)
         preds.append(state[0])
     y = torch.stack(preds, dim=-1)[None]  # (1, out, steps): step i at sample i*R
     n = (steps - 1) * R + 1
