@@ -168,6 +168,82 @@ def test_hold_mode_has_no_lookahead_and_the_frames_are_exact():
                 np.testing.assert_allclose(v, v_ref[j], atol=1e-5)  # the held frame is the offline one
 
 
+def _stride80_pose_model(seed=0):
+    """A small StatefulPose (the MLP decoder, controls) whose TDS stride (80 samples) is
+    longer than its rollout step (40), as the full TDS's: a rollout step between two
+    frames needs the later frame."""
+    from e2t.models.tds import ConvSpec, StageSpec, TdsConfig
+    from e2t.models.vemg2pose import StatefulConfig, StatefulPose
+
+    tds = TdsConfig(
+        convs=(ConvSpec(8, 5, 5), ConvSpec(8, 2, 2)),
+        stages=(StageSpec(4, 4, 1, 2, 4, 3), StageSpec(2, 2, 1, 2, 4, 3, out_channels=8)),
+    )  # fmt: skip
+    cfg = StatefulConfig(tds=tds, decoder="mlp", mlp=(16,), predict_vel=False, provide_initial_pose=False)
+    torch.manual_seed(seed)
+    m = StatefulPose(16, 39, cfg, bounded=True).eval()
+    with torch.no_grad():
+        for q in m.parameters():
+            q.add_(0.05 * torch.randn(q.shape))
+    assert m.net.stride == 80 and round(cfg.sample_hz / cfg.rollout_hz) == 40
+    return m
+
+
+def test_hold_mode_of_a_rollout_slower_than_its_steps_has_no_lookahead():
+    """hold: every output is out when its own sample is in (chunks of 1), and it is the
+    offline rollout's value at the last step its samples give (a step between two
+    frames waits for the later frame: the step before it); interpolate: the offline
+    outputs, waiting for that frame. The same for every chunk size."""
+    m = _stride80_pose_model()
+    left, S, R = m.left_context, 80, 40
+    x = _input(m, 900, 16)
+    i_ref, v_ref = offline_outputs(m, x, 1)  # every sample from the left context on
+    assert i_ref[0] == left
+    d = Decoder(m, "emg2tendon", mode="hold")
+    assert d.lookahead == 0
+    held = []
+    for i in range(len(x)):
+        o = d.push(x[i : i + 1])
+        assert all(idx == i for idx in o.index)
+        held.append(o)
+    idx = np.concatenate([o.index for o in held])
+    vals = np.concatenate([o.values for o in held])
+    assert len(idx) > 150 and (np.diff(idx) == 4).all()
+    step = np.minimum((idx - left) // R, ((idx - left) // S) * S // R)  # the last step the samples up to idx give
+    assert (step < (idx - left) // R).any()  # some outputs do hold an earlier step
+    np.testing.assert_allclose(vals, v_ref[step * R], atol=1e-5)
+    for chunk in (7, 40):
+        o = Decoder(m, "emg2tendon", mode="hold").run(x, chunk)
+        np.testing.assert_array_equal(o.index, idx[: len(o)])
+        np.testing.assert_allclose(o.values, vals[: len(o)], atol=1e-6)
+    i4, v4 = offline_outputs(m, x, 4)
+    for chunk in (1, 40):
+        o = Decoder(m, "emg2tendon").run(x, chunk)
+        n = min(len(o), len(i4))
+        np.testing.assert_array_equal(o.index[:n], i4[:n])
+        np.testing.assert_allclose(o.values[:n], v4[:n], atol=1e-5)
+    # interpolate: the output just after a frame's sample waits for the next frame
+    assert Decoder(m, "emg2tendon").lookahead == S - ((-left) % 4 or 4) > R
+
+
+def test_streaming_runner_with_partial_sums_equals_the_step():
+    """The column-by-column runner, its strided convolutions summing their windows'
+    taps ahead (every one, partial_weights=0), gives the step's frames (the step's own
+    modules fed a stride at a time) for chunks of any length."""
+    from e2t.stream.decoder import FrameStream, StreamingTdsRunner, TorchRunner, frame_step
+
+    m = _model("tds-small", "emg2tendon")
+    step = frame_step(m)
+    x = _input(m, 600, 16)
+    ref, _ = FrameStream(step, TorchRunner(step)).push(x)
+    assert len(ref) > 20
+    for chunk in (1, 7, 40):
+        fs = FrameStream(step, StreamingTdsRunner(step, partial_weights=0))
+        assert fs.runner.partial  # the partial sums are in use
+        got = np.concatenate([f for f, _ in (fs.push(x[i : i + chunk]) for i in range(0, len(x), chunk)) if len(f)])
+        np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=f"chunk {chunk}")
+
+
 def test_interpolate_mode_lookahead_is_what_it_states():
     for name, tn in (("tds-linear-small", "emg2tendon"), ("tds-small", "emg2tendon"), ("vemg2pose-regression-small", "emg2pose")):
         m = _model(name, tn)

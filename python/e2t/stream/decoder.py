@@ -156,70 +156,159 @@ class TorchRunner:
         return y[0, :, -1].numpy(), state
 
 
-def _layer_norm(norm: nn.LayerNorm, h: torch.Tensor) -> torch.Tensor:
-    return torch.nn.functional.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+class _Rows:
+    """Time-major rows (time, features) of one layer's input: appended at the end,
+    dropped from the front, compacted (one copy) when the end reaches the capacity.
+    Starts with `keep` zero rows (the layer's zero left context, as `TdsStep`'s state)."""
+
+    def __init__(self, width: int, keep: int):
+        self.width, self.keep = int(width), int(keep)
+        self.buf = torch.zeros(max(64, 4 * (self.keep + 8)), self.width)
+        self.lo, self.hi = 0, self.keep
+
+    def append(self, rows: torch.Tensor) -> None:
+        m, n = rows.shape[0], self.hi - self.lo
+        if self.hi + m > self.buf.shape[0]:
+            if 2 * (n + m) > self.buf.shape[0]:
+                new = torch.empty(2 * (n + m), self.width)
+                new[:n] = self.buf[self.lo : self.hi]
+                self.buf = new
+            else:
+                self.buf[:n] = self.buf[self.lo : self.hi].clone()
+            self.lo, self.hi = 0, n
+        self.buf[self.hi : self.hi + m] = rows
+        self.hi += m
+
+    def windows(self, k: int, s: int) -> tuple[torch.Tensor, int]:
+        """The complete windows of k rows at stride s from the front, as a (q, k*width)
+        strided view (tap-major: row j is rows j*s .. j*s+k-1 end to end), and q; the
+        rows no later window needs are dropped."""
+        n = self.hi - self.lo
+        if n < k:
+            return self.buf[:0], 0
+        q = (n - k) // s + 1
+        u = self.buf.as_strided((q, k * self.width), (s * self.width, 1), self.lo * self.width)
+        self.lo += q * s
+        return u, q
 
 
-class FastTdsRunner:
-    """A `TdsStep` computed time-major with each convolution as one matrix product over
-    its unfolded input (5-10x fewer microseconds than torch's convolutions on the few
-    frames of a step, on one core); the same numbers as the step to float rounding."""
+PARTIAL_WEIGHTS = 1 << 19  # a strided convolution of this many weights sums the taps that are in ahead of its window's last rows
 
-    batched = True  # takes any whole number of strides at once, gives a frame per stride
 
-    def __init__(self, step: TdsStep):
+class StreamingTdsRunner:
+    """A `TdsStep` computed column by column as the samples arrive: every layer keeps
+    its input rows (time-major) and computes each of its output columns as soon as the
+    column's window is complete, so a hop shorter than the network's stride computes
+    the early layers' columns in the hop their samples arrive instead of all of a
+    frame's work in the frame's hop; and a push that completes no frame sums, for
+    each strided convolution of at least `partial_weights` weights, the taps of its
+    next window whose rows are in (the full TDS's last two: the hop that completes a
+    frame does the rest). A convolution is one `addmm` over its windows (a strided view
+    of its input rows, the weights reordered tap-major); the same numbers as the step
+    to float rounding. `push(x (n, channels))` -> the frames completed (k, features),
+    frame by frame those of `TdsStep` fed the same samples a stride at a time from its
+    zero state."""
+
+    incremental = True
+
+    def __init__(self, step: TdsStep, partial_weights: int = PARTIAL_WEIGHTS):
         from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, _Pointwise
 
-        self.step = step
-        self.ops = []
+        self.step, self.partial_weights = step, int(partial_weights)
+        self.plan = []  # (kind, params): built once; push walks it
         for layer, spec in zip(step.layers, step.specs):
             if isinstance(layer, ConvBlock):
-                w = layer.conv.weight.detach()
-                self.ops.append(("conv", spec, w.reshape(w.shape[0], -1).contiguous(), layer.conv.bias.detach(), layer.norm))
+                k, s = spec
+                w = layer.conv.weight.detach()  # (out, in, k)
+                wt = w.permute(0, 2, 1).reshape(w.shape[0], -1).contiguous().t()  # (k*in, out), tap-major rows
+                self.plan.append(("conv", (k, s, int(w.shape[1]), wt, layer.conv.bias.detach(), _ln(layer.norm))))
             elif isinstance(layer, TdsConvBlock):
-                w = layer.conv.weight.detach()  # (ch, ch, 1, k)
-                self.ops.append(("tds", spec, w.reshape(w.shape[0], -1).contiguous(), layer.conv.bias.detach(), layer))
+                k = spec[0]
+                ch, width = int(layer.channels), int(layer.width)
+                w = layer.conv.weight.detach()[:, :, 0]  # (ch_out, ch_in, k)
+                wt = w.permute(0, 2, 1).reshape(ch, -1).contiguous().t()  # (k*ch_in, ch_out)
+                self.plan.append(("tds", (k, ch, width, wt, layer.conv.bias.detach(), _ln(layer.norm))))
             elif isinstance(layer, TdsFcBlock):
-                self.ops.append(("fc", None, layer, None, None))
+                p = (layer.fc1.weight.detach().t(), layer.fc1.bias.detach(), layer.fc2.weight.detach().t(), layer.fc2.bias.detach(), _ln(layer.norm))
+                self.plan.append(("fc", p))
             elif isinstance(layer, _Pointwise):
-                self.ops.append(("linear", None, layer.linear.weight.detach(), layer.linear.bias.detach(), None))
+                self.plan.append(("linear", (layer.linear.weight.detach().t(), layer.linear.bias.detach())))
             else:
                 raise StreamError(f"a TDS layer the streaming decoder does not know: {type(layer).__name__}")
-        head = step.head
-        self.head = None if head is None else (head.weight.detach()[:, :, 0].contiguous(), head.bias.detach())
+        if step.head is not None:
+            self.plan.append(("linear", (step.head.weight.detach()[:, :, 0].t(), step.head.bias.detach())))
+        self.reset()
 
-    def initial_state(self):
-        return [torch.zeros(s[2], s[1]) for s in self.step.state_shapes]
-
-    def __call__(self, x: np.ndarray, state):
-        from torch.nn import functional as F
-
-        h = torch.from_numpy(x)  # (stride, channels)
-        new, i = [], 0
-        for kind, spec, w, b, mod in self.ops:
-            if kind == "fc":
-                h = w.norm(h + w.fc2(F.relu(w.fc1(h))))
-                continue
-            if kind == "linear":
-                h = F.linear(h, w, b)
-                continue
-            k, s = spec
-            buf = torch.cat([state[i], h], dim=0)
-            new.append(buf[buf.shape[0] - (k - s) :])
-            i += 1
+    def reset(self) -> None:
+        self.rows = []  # per convolution its input rows, from its zero left context
+        self.partial: dict[int, list] = {}
+        for kind, p in self.plan:
             if kind == "conv":
-                u = buf.unfold(0, k, s)  # (n, C, k)
-                h = _layer_norm(mod, F.relu(F.linear(u.reshape(u.shape[0], -1), w, b)))
+                k, s, c = p[:3]
+                self.rows.append(_Rows(c, k - s))
+                if s > 1 and p[3].numel() >= self.partial_weights:
+                    self.partial[len(self.rows) - 1] = [None, 0]  # (the sum so far, the taps in it)
+            elif kind == "tds":
+                k, ch, width = p[:3]
+                self.rows.append(_Rows(ch * width, k - 1))
             else:
-                ch, width = mod.channels, mod.width
-                u = buf.reshape(buf.shape[0], ch, width).unfold(0, k, 1)  # (n, ch, width, k)
-                n = u.shape[0]
-                y = F.linear(u.permute(0, 2, 1, 3).reshape(n * width, ch * k), w, b)  # (n * width, ch)
-                y = F.relu(y).reshape(n, width, ch).transpose(1, 2).reshape(n, ch * width)
-                h = _layer_norm(mod.norm, y + buf[buf.shape[0] - n :])
-        if self.head is not None:
-            h = F.linear(h, *self.head)
-        return h.numpy(), new
+                self.rows.append(None)
+
+    def _ahead(self) -> np.ndarray:
+        """A push that completes no frame sums, for each large strided convolution, the
+        taps of its next window whose rows are in (so that the push completing the
+        frame has only the rest to do); returns no frames."""
+        for j, part in self.partial.items():
+            rows, (_, _, c, wt, b, _) = self.rows[j], self.plan[j][1]
+            n = rows.hi - rows.lo
+            if n > part[1]:
+                seg, ws = rows.buf[rows.lo + part[1] : rows.hi].reshape(1, -1), wt[part[1] * c : n * c]
+                part[0] = torch.addmm(b, seg, ws) if part[0] is None else part[0].addmm_(seg, ws)
+                part[1] = n
+        return _NO_FRAMES
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        F = torch.nn.functional
+        h = torch.from_numpy(x)
+        for j, ((kind, p), rows) in enumerate(zip(self.plan, self.rows)):
+            if kind == "conv":
+                k, s, c, wt, b, ln = p
+                rows.append(h)
+                u, q = rows.windows(k, s)
+                part = self.partial.get(j)
+                if q == 0:
+                    return self._ahead()
+                if part is not None and part[0] is not None:
+                    y = part[0].addmm_(u[:1, part[1] * c :], wt[part[1] * c :])
+                    if q > 1:
+                        y = torch.cat([y, torch.addmm(b, u[1:], wt)])
+                    part[0], part[1] = None, 0
+                else:
+                    y = torch.addmm(b, u, wt)
+                h = F.layer_norm(y.relu_(), *ln)
+            elif kind == "tds":
+                k, ch, width, wt, b, ln = p
+                rows.append(h)
+                u, q = rows.windows(k, 1)
+                if q == 0:
+                    return self._ahead()
+                f = ch * width
+                a = u.reshape(q, k, ch, width).permute(0, 3, 1, 2).reshape(q * width, k * ch)
+                y = torch.addmm(b, a, wt).relu_().reshape(q, width, ch).transpose(1, 2).reshape(q, f)
+                h = F.layer_norm(y.add_(u[:, (k - 1) * f :]), *ln)
+            elif kind == "fc":
+                w1, b1, w2, b2, ln = p
+                h = F.layer_norm(torch.addmm(b2, torch.addmm(b1, h, w1).relu_(), w2).add_(h), *ln)
+            else:
+                h = torch.addmm(p[1], h, p[0])
+        return h.numpy()
+
+
+def _ln(norm: nn.LayerNorm) -> tuple:
+    return (tuple(norm.normalized_shape), norm.weight.detach(), norm.bias.detach(), norm.eps)
+
+
+_NO_FRAMES = np.zeros((0, 0), np.float32)
 
 
 class FrameStream:
@@ -231,44 +320,53 @@ class FrameStream:
     def __init__(self, step: nn.Module, runner=None):
         self.step = step
         if runner is None:
-            runner = FastTdsRunner(step) if isinstance(step, TdsStep) else TorchRunner(step)
-        self.runner = runner  # (x (stride, channels), state) -> (frame, state)
+            runner = StreamingTdsRunner(step) if isinstance(step, TdsStep) else TorchRunner(step)
+        self.runner = runner  # incremental: push(samples) -> frames; else (x (stride, channels), state) -> (frame, state)
+        self.incremental = bool(getattr(runner, "incremental", False))
         self.left, self.stride, self.channels = int(step.left_context), int(step.stride), int(step.in_channels)
         self.reset()
 
     def reset(self) -> None:
-        self.state = self.runner.initial_state()
         e0 = self.left % self.stride
-        self.pending = np.zeros((self.stride - 1 - e0, self.channels), dtype=np.float32)
-        self.next_end = e0  # the sample index the next step ends at
+        prefix = np.zeros((self.stride - 1 - e0, self.channels), dtype=np.float32)
+        self.next_end = e0  # the sample index the next frame ends at
         self.frames = 0  # kept frames so far
+        if self.incremental:
+            self.runner.reset()
+            with torch.inference_mode():
+                self.runner.push(prefix)  # less than a stride: no frame
+            self.pending = prefix[:0]
+        else:
+            self.state = self.runner.initial_state()
+            self.pending = prefix
 
     def push(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x (n, channels) -> (frames (k, features) float32, their frame numbers (k,))."""
         x = np.asarray(x, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.channels:
             raise StreamError(f"a chunk must be (samples, {self.channels}); got {x.shape}")
-        buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
-        n = buf.shape[0] // self.stride
-        outs, ks = [], []
         with torch.inference_mode():
-            if n and getattr(self.runner, "batched", False):  # all the chunk's strides in one pass
-                ys, self.state = self.runner(buf[: n * self.stride], self.state)
+            if self.incremental:
+                ys = self.runner.push(x if x.flags.writeable and x.flags.c_contiguous else np.array(x))
             else:
+                buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
+                n = buf.shape[0] // self.stride
                 ys = []
                 for i in range(n):
                     y, self.state = self.runner(buf[i * self.stride : (i + 1) * self.stride], self.state)
                     ys.append(y)
-            for y in ys:
-                if self.next_end >= self.left:
-                    outs.append(y)
-                    ks.append(self.frames)
-                    self.frames += 1
-                self.next_end += self.stride
-        self.pending = np.array(buf[n * self.stride :], dtype=np.float32)
-        if not outs:
-            return np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
-        return np.stack(outs).astype(np.float32, copy=False), np.asarray(ks, np.int64)
+                self.pending = np.array(buf[n * self.stride :], dtype=np.float32)
+        skip = 0
+        for _ in range(len(ys)):
+            if self.next_end < self.left:
+                skip += 1
+            self.next_end += self.stride
+        if skip == len(ys):
+            return _NO_FRAMES, np.zeros(0, np.int64)
+        outs = np.asarray(ys[skip:] if skip else ys, dtype=np.float32)
+        ks = np.arange(self.frames, self.frames + len(outs), dtype=np.int64)
+        self.frames += len(outs)
+        return outs, ks
 
 
 # ---------------------------------------------------------------------------
@@ -297,7 +395,8 @@ class _FrameOutputs:
     """Frames f_k at samples left + k*stride -> outputs at samples left + j*every:
     linear interpolation between neighbouring frames (`interpolate`, as the offline
     network's align-corners interpolation on a window of left + stride*m + 1 samples)
-    or the last frame held (`hold`: no look-ahead)."""
+    or the last frame held (`hold`: no look-ahead). A push's outputs are computed
+    together (numpy, element by element the same as one at a time)."""
 
     def __init__(self, left: int, stride: int, every: int, mode: str, bounded: bool):
         self.left, self.S, self.E, self.mode, self.bounded = left, stride, every, mode, bounded
@@ -305,43 +404,35 @@ class _FrameOutputs:
         self.reset()
 
     def reset(self):
-        self.frames: list[np.ndarray] = []  # from frame number k0 on
+        self.frames: np.ndarray | None = None  # rows from frame number k0 on
         self.k0 = 0
         self.j = 0  # next output number
         self.n_frames = 0
 
     def add_frames(self, frames: np.ndarray):
-        for f in frames:
-            self.frames.append(f)
-            self.n_frames += 1
+        self.frames = np.array(frames, np.float32) if self.frames is None or not len(self.frames) else np.concatenate([self.frames, frames])
+        self.n_frames += len(frames)
 
-    def take(self, samples_seen: int) -> tuple[list[int], list[np.ndarray]]:
-        idx, vals = [], []
-        while True:
-            o = self.first + self.j * self.E
-            rel = o - self.left
-            k, r = divmod(rel, self.S)
-            if self.mode == "hold":
-                if o >= samples_seen or k >= self.n_frames:
-                    break
-                v = self.frames[k - self.k0]
-            else:
-                need = k if r == 0 else k + 1
-                if need >= self.n_frames:
-                    break
-                if r == 0:
-                    v = self.frames[k - self.k0]
-                else:
-                    w = np.float32(r / self.S)
-                    v = (1 - w) * self.frames[k - self.k0] + w * self.frames[k + 1 - self.k0]
-            idx.append(o)
-            vals.append(_sigmoid(v) if self.bounded else v)
-            self.j += 1
+    def take(self, samples_seen: int) -> tuple[np.ndarray, np.ndarray]:
+        o = _candidates(self.first + self.j * self.E, self.E, samples_seen)
+        k, r = np.divmod(o - self.left, self.S)
+        ready = (k if self.mode == "hold" else k + (r > 0)) < self.n_frames
+        n = int(ready.sum())  # a prefix: the outputs come in order
+        if n == 0:
+            return o[:0], _NO_VALUES
+        o, k, r = o[:n], k[:n] - self.k0, r[:n]
+        f = self.frames
+        if self.mode == "hold":
+            v = f[k]
+        else:
+            w = (r / self.S).astype(np.float32)[:, None]
+            v = (1 - w) * f[k] + w * f[np.minimum(k + 1, len(f) - 1)]  # w = 0 where k + 1 is not in yet
+        self.j += n
         keep = (self.first + self.j * self.E - self.left) // self.S  # the first frame a later output needs
         if keep > self.k0:
-            del self.frames[: keep - self.k0]
+            self.frames = f[keep - self.k0 :]
             self.k0 = keep
-        return idx, vals
+        return o, (_sigmoid(v) if self.bounded else v)
 
     def needed(self, o: int) -> int:
         """The input sample whose arrival completes output sample o."""
@@ -351,11 +442,24 @@ class _FrameOutputs:
         return self.left + (k if r == 0 else k + 1) * self.S
 
 
+_NO_VALUES = np.zeros((0, 0), np.float32)
+
+
+def _candidates(o0: int, every: int, samples_seen: int) -> np.ndarray:
+    """The output samples from o0 on (every `every`) among the samples seen."""
+    n = (samples_seen - 1 - o0) // every + 1 if samples_seen > o0 else 0
+    return o0 + every * np.arange(n, dtype=np.int64)
+
+
 class _Rollout:
     """A `StatefulPose` decoder (LSTM or MLP fed its previous output) rolled out on a
     fixed grid: step i at sample left + i*R (R = sample_hz / rollout_hz), its features
-    interpolated from the TDS frames at coordinate i*R/stride; outputs at samples
-    left + j*every interpolated between steps."""
+    interpolated from the TDS frames at coordinate i*R/stride (step i waits for frame
+    ceil(i*R/stride)); outputs at samples left + j*every interpolated between steps
+    (`interpolate`), or (`hold`) the last step that the samples up to the output's own
+    give: min(i, floor(k*stride/R)) with k the last frame in (where the stride exceeds
+    R, as the full TDS's 80 samples to 40, the steps between two frames wait for the
+    next frame: a hold output shows the last step at or before its frame)."""
 
     def __init__(self, model, every: int, mode: str, initial=None):
         cfg = model.config
@@ -371,64 +475,80 @@ class _Rollout:
         self.initial = None if initial is None else torch.as_tensor(np.asarray(initial, np.float32)).reshape(1, -1)
         if self.initial is not None and self.initial.shape[1] != model.out_channels:
             raise StreamError(f"the initial pose has {self.initial.shape[1]} values; the model gives {model.out_channels}")
+        self.mlp = _mlp_plan(model.head) if cfg.decoder == "mlp" else None  # the LSTM steps through its own module
         self.reset()
 
     def reset(self):
-        self.feats: dict[int, np.ndarray] = {}
+        self.feats: list[np.ndarray] = []  # frames from number f0 on
+        self.f0 = 0
         self.n_frames = 0
         self.i = 0  # next step
-        self.states: dict[int, np.ndarray] = {}
+        self.states: list[np.ndarray] = []  # step states from step s0 on
+        self.s0 = 0
         self.state = self.initial.clone() if self.initial is not None else torch.zeros(1, self.model.out_channels)
         self.hidden = None
         self.j = 0
 
     def add_frames(self, frames: np.ndarray):
-        for f in frames:
-            self.feats[self.n_frames] = f
-            self.n_frames += 1
+        self.feats.extend(frames)
+        self.n_frames += len(frames)
 
     def _step(self, feat: np.ndarray):
         m, cfg = self.model, self.cfg
         f = torch.from_numpy(np.ascontiguousarray(feat, dtype=np.float32))[None]
         inputs = torch.cat([f, self.state], dim=-1) if cfg.state_condition else f
-        o, self.hidden = m._decode(inputs, self.hidden)
+        if self.mlp is not None:
+            o = _run_mlp(self.mlp, inputs)
+        else:
+            o, self.hidden = m._decode(inputs, self.hidden)
         self.state = m.next_state(o, self.state, self.i)
 
     def _frame_needed(self, i: int) -> int:
         return -(-(i * self.R) // self.S)
 
+    def _hold_step(self, o: np.ndarray, i: np.ndarray) -> np.ndarray:
+        return np.minimum(i, ((o - self.left) // self.S) * self.S // self.R)
+
     def take(self, samples_seen: int):
         with torch.inference_mode():
             while self._frame_needed(self.i) < self.n_frames:
-                num = self.i * self.R
-                k, r = divmod(num, self.S)
-                feat = self.feats[k] if r == 0 else (1 - np.float32(r / self.S)) * self.feats[k] + np.float32(r / self.S) * self.feats[k + 1]
+                k, r = divmod(self.i * self.R, self.S)
+                fk = self.feats[k - self.f0]
+                feat = fk if r == 0 else (1 - np.float32(r / self.S)) * fk + np.float32(r / self.S) * self.feats[k + 1 - self.f0]
                 self._step(feat)
-                self.states[self.i] = self.state[0].numpy().copy()
+                self.states.append(self.state[0].numpy().copy())
                 self.i += 1
-        idx, vals = [], []
-        while True:
-            o = self.first + self.j * self.E
-            i, r = divmod(o - self.left, self.R)
-            if self.mode == "hold":
-                if o >= samples_seen or i >= self.i:
-                    break
-                v = self.states[i]
-            else:
-                if (i if r == 0 else i + 1) >= self.i:
-                    break
-                v = self.states[i] if r == 0 else (1 - np.float32(r / self.R)) * self.states[i] + np.float32(r / self.R) * self.states[i + 1]
-            idx.append(o)
-            vals.append(v)
-            self.j += 1
+        o = _candidates(self.first + self.j * self.E, self.E, samples_seen)
+        i, r = np.divmod(o - self.left, self.R)
+        if self.mode == "hold":
+            i, r = self._hold_step(o, i), np.zeros_like(r)
+            ready = i < self.i
+        else:
+            ready = i + (r > 0) < self.i
+        n = int(ready.sum())
+        if n:
+            o, i, r = o[:n], i[:n] - self.s0, r[:n]
+            st = self.states
+            lo, hi = int(i[0]), min(int(i[-1]) + 2, len(st))
+            s = np.stack(st[lo:hi])
+            w = (r / self.R).astype(np.float32)[:, None]
+            v = (1 - w) * s[i - lo] + w * s[np.minimum(i + 1 - lo, hi - lo - 1)]  # w = 0 where step i + 1 is not in yet
+            self.j += n
+        else:
+            o, v = o[:0], _NO_VALUES
         # forget what no later output needs
-        lo_step = (self.first + self.j * self.E - self.left) // self.R
-        for d in [s for s in self.states if s < lo_step - 1]:
-            del self.states[d]
+        nxt = self.first + self.j * self.E
+        lo_step = (nxt - self.left) // self.R
+        if self.mode == "hold":
+            lo_step = int(self._hold_step(np.int64(nxt), np.int64(lo_step)))
+        if lo_step - 1 > self.s0:
+            del self.states[: lo_step - 1 - self.s0]
+            self.s0 = lo_step - 1
         lo_frame = (self.i * self.R) // self.S
-        for d in [f for f in self.feats if f < lo_frame - 1]:
-            del self.feats[d]
-        return idx, vals
+        if lo_frame - 1 > self.f0:
+            del self.feats[: lo_frame - 1 - self.f0]
+            self.f0 = lo_frame - 1
+        return o, v
 
     def needed(self, o: int) -> int:
         i, r = divmod(o - self.left, self.R)
@@ -436,6 +556,34 @@ class _Rollout:
             return o
         last = i if r == 0 else i + 1
         return self.left + self._frame_needed(last) * self.S
+
+
+def _mlp_plan(head: nn.Sequential) -> list:
+    """The MLP decoder's layers as (op, parameters), run by `_run_mlp` without the
+    modules' call overhead (the same operations as `head(inputs)`)."""
+    plan = []
+    for layer in head:
+        if isinstance(layer, nn.Linear):
+            plan.append(("linear", (layer.bias.detach(), layer.weight.detach().t())))
+        elif isinstance(layer, nn.LayerNorm):
+            plan.append(("ln", _ln(layer)))
+        elif isinstance(layer, nn.LeakyReLU):
+            plan.append(("leaky", float(layer.negative_slope)))
+        else:
+            raise StreamError(f"a layer of the MLP decoder the streaming decoder does not know: {type(layer).__name__}")
+    return plan
+
+
+def _run_mlp(plan: list, h: torch.Tensor) -> torch.Tensor:
+    F = torch.nn.functional
+    for op, p in plan:
+        if op == "linear":
+            h = torch.addmm(p[0], h, p[1])
+        elif op == "ln":
+            h = F.layer_norm(h, *p)
+        else:
+            h = F.leaky_relu_(h, p)
+    return h
 
 
 def _task_of(model, task_name: str | None):
@@ -595,14 +743,13 @@ class Decoder:
             if len(frames):
                 self.out.add_frames(frames)
         self.samples += x.shape[0]
-        idx, vals = self.out.take(self.samples)
-        idx_a = np.asarray(idx, np.int64)
-        t = self._times[idx_a - self._times_from] if len(idx_a) else np.zeros(0)
+        idx, v = self.out.take(self.samples)
+        t = self._times[idx - self._times_from] if len(idx) else np.zeros(0)
         keep_from = self.out.first + self.out.j * self.every  # the next output's sample
         drop = min(max(0, keep_from - self._times_from), len(self._times))
         self._times, self._times_from = self._times[drop:], self._times_from + drop
-        v = np.stack(vals).astype(np.float32) if vals else np.zeros((0, self.out_channels), np.float32)
-        return Output(idx_a, t, v)
+        v = v.astype(np.float32, copy=False) if len(idx) else np.zeros((0, self.out_channels), np.float32)
+        return Output(idx, t, v)
 
     def run(self, x, chunk: int = 40, times=None) -> Output:
         """The whole of x (n, in_channels) pushed in chunks of `chunk` samples."""
