@@ -384,7 +384,7 @@ def test_lsl_end_to_end(synth_store, tendon_ckpt, tmp_path):
     seconds = 1.5
     th = replay_to_lsl(synth_store, name, src_name, speed=0, seconds=seconds)
     rc = {}
-    cmd = ["stream", str(tendon_ckpt), "--lsl-in", src_name, "--lsl-out", out_name, "--wait-consumer", "15", "--idle", "2", "--timeout", "15", "--quiet", "--log", str(tmp_path / "log.csv")]
+    cmd = ["stream", str(tendon_ckpt), "--lsl-in", src_name, "--lsl-out", out_name, "--mode", "interpolate", "--wait-consumer", "15", "--idle", "2", "--timeout", "15", "--quiet", "--log", str(tmp_path / "log.csv")]
     worker = threading.Thread(target=lambda: rc.setdefault("rc", main(cmd)), daemon=True)
     worker.start()
     found = lsl.resolve_byprop("name", out_name, 1, 20)
@@ -411,6 +411,26 @@ def test_lsl_end_to_end(synth_store, tendon_ckpt, tmp_path):
     offline_times = th.source.t0 + i_ref / 2000.0
     assert np.max(np.abs(np.asarray(ts[: len(i_ref)]) - offline_times)) < 1e-3
     assert (tmp_path / "log.csv").is_file()
+
+
+def test_paced_replay_gives_a_late_consumer_the_chunks_due():
+    """A consumer slower than the pacing gets the whole chunks due at once (as an LSL
+    inlet would), every sample once, in order, with its own time; one that keeps up
+    gets one chunk at a time."""
+    from e2t.stream.lsl import paced_chunks
+
+    x = np.arange(4000 * 2, dtype=np.float32).reshape(4000, 2)
+    got = []
+    for c, t in paced_chunks(x, 10.0, 50.0, 40):  # a 40-sample chunk due every 0.4 ms
+        got.append((c, t))
+        time.sleep(0.004)
+    sizes = [len(c) for c, _ in got]
+    assert max(sizes) > 40 and all(s % 40 == 0 for s in sizes[:-1])
+    np.testing.assert_array_equal(np.concatenate([c for c, _ in got]), x)
+    np.testing.assert_allclose(np.concatenate([t for _, t in got]), 10.0 + np.arange(4000) / 2000.0)
+    t0 = time.perf_counter()
+    assert [len(c) for c, _ in paced_chunks(x[:400], 0.0, 10.0, 40)] == [40] * 10  # keeping up: paced, a chunk at a time
+    assert time.perf_counter() - t0 >= 400 / 2000 / 10 * 0.9
 
 
 def test_replay_simulate_and_the_log_plot(synth_store, tendon_ckpt, tmp_path, capsys):

@@ -152,7 +152,7 @@ def add_commands(sub) -> None:
     st.add_argument("--start", type=float, default=0.0, help="--replay from this many seconds into the session")
     st.add_argument("--seconds", type=float, default=None, help="stop after this many seconds of samples")
     st.add_argument("--output-hz", type=float, default=500.0, help="outputs per second, 2000 / a whole number (default 500)")
-    st.add_argument("--mode", choices=("interpolate", "hold"), default="interpolate", help="interpolate: the offline outputs (look-ahead up to one frame); hold: the last frame (none)")
+    st.add_argument("--mode", choices=("hold", "interpolate"), default="hold", help="hold (default): each output from the samples up to its own, the last frame held (no look-ahead); interpolate: the offline outputs (a look-ahead of up to one frame)")
     st.add_argument("--onnx", default=None, metavar="FILE", help="run the step in onnxruntime from this file (e2t export)")
     st.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for --lsl-in to appear (default 10)")
     st.add_argument("--idle", type=float, default=2.0, help="stop after this many seconds without a sample from --lsl-in (default 2)")

@@ -414,25 +414,26 @@ class _FrameOutputs:
         self.n_frames += len(frames)
 
     def take(self, samples_seen: int) -> tuple[np.ndarray, np.ndarray]:
-        o = _candidates(self.first + self.j * self.E, self.E, samples_seen)
-        k, r = np.divmod(o - self.left, self.S)
-        ready = (k if self.mode == "hold" else k + (r > 0)) < self.n_frames
-        n = int(ready.sum())  # a prefix: the outputs come in order
+        ks, ws = [], []  # per ready output: its frame (from k0) and the weight of the next
+        o = self.first + self.j * self.E
+        while o < samples_seen:
+            k, r = divmod(o - self.left, self.S)
+            if (k if self.mode == "hold" or r == 0 else k + 1) >= self.n_frames:
+                break
+            ks.append(k - self.k0)
+            ws.append(0.0 if self.mode == "hold" else r / self.S)
+            o += self.E
+        n = len(ks)
         if n == 0:
-            return o[:0], _NO_VALUES
-        o, k, r = o[:n], k[:n] - self.k0, r[:n]
-        f = self.frames
-        if self.mode == "hold":
-            v = f[k]
-        else:
-            w = (r / self.S).astype(np.float32)[:, None]
-            v = (1 - w) * f[k] + w * f[np.minimum(k + 1, len(f) - 1)]  # w = 0 where k + 1 is not in yet
+            return _NO_INDEX, _NO_VALUES
+        idx = self.first + self.E * np.arange(self.j, self.j + n, dtype=np.int64)
+        v = _lerp(self.frames, ks, ws)
         self.j += n
         keep = (self.first + self.j * self.E - self.left) // self.S  # the first frame a later output needs
         if keep > self.k0:
-            self.frames = f[keep - self.k0 :]
+            self.frames = self.frames[keep - self.k0 :]
             self.k0 = keep
-        return o, (_sigmoid(v) if self.bounded else v)
+        return idx, (_sigmoid(v) if self.bounded else v)
 
     def needed(self, o: int) -> int:
         """The input sample whose arrival completes output sample o."""
@@ -445,10 +446,18 @@ class _FrameOutputs:
 _NO_VALUES = np.zeros((0, 0), np.float32)
 
 
-def _candidates(o0: int, every: int, samples_seen: int) -> np.ndarray:
-    """The output samples from o0 on (every `every`) among the samples seen."""
-    n = (samples_seen - 1 - o0) // every + 1 if samples_seen > o0 else 0
-    return o0 + every * np.arange(n, dtype=np.int64)
+_NO_INDEX = np.zeros(0, np.int64)
+
+
+def _lerp(rows, ks: list, ws: list) -> np.ndarray:
+    """(1 - w) * rows[k] + w * rows[k + 1] per (k, w), in float32 (rows[k] where w is 0)."""
+    k = np.asarray(ks)
+    if not any(ws):
+        return np.asarray(rows[k[0] : k[-1] + 1])[k - k[0]] if isinstance(rows, list) else rows[k]
+    lo, hi = int(k[0]), min(int(k[-1]) + 2, len(rows))
+    s = np.asarray(rows[lo:hi])
+    w = np.asarray(ws, np.float32)[:, None]
+    return (1 - w) * s[k - lo] + w * s[np.minimum(k + 1 - lo, hi - lo - 1)]
 
 
 class _Rollout:
@@ -506,9 +515,6 @@ class _Rollout:
     def _frame_needed(self, i: int) -> int:
         return -(-(i * self.R) // self.S)
 
-    def _hold_step(self, o: np.ndarray, i: np.ndarray) -> np.ndarray:
-        return np.minimum(i, ((o - self.left) // self.S) * self.S // self.R)
-
     def take(self, samples_seen: int):
         with torch.inference_mode():
             while self._frame_needed(self.i) < self.n_frames:
@@ -518,29 +524,28 @@ class _Rollout:
                 self._step(feat)
                 self.states.append(self.state[0].numpy().copy())
                 self.i += 1
-        o = _candidates(self.first + self.j * self.E, self.E, samples_seen)
-        i, r = np.divmod(o - self.left, self.R)
-        if self.mode == "hold":
-            i, r = self._hold_step(o, i), np.zeros_like(r)
-            ready = i < self.i
-        else:
-            ready = i + (r > 0) < self.i
-        n = int(ready.sum())
+        steps, ws = [], []  # per ready output: its step (from s0) and the weight of the next
+        o = self.first + self.j * self.E
+        while o < samples_seen:
+            i, r = divmod(o - self.left, self.R)
+            if self.mode == "hold":
+                i, r = min(i, (o - self.left) // self.S * self.S // self.R), 0
+            if (i if r == 0 else i + 1) >= self.i:
+                break
+            steps.append(i - self.s0)
+            ws.append(r / self.R)
+            o += self.E
+        n = len(steps)
         if n:
-            o, i, r = o[:n], i[:n] - self.s0, r[:n]
-            st = self.states
-            lo, hi = int(i[0]), min(int(i[-1]) + 2, len(st))
-            s = np.stack(st[lo:hi])
-            w = (r / self.R).astype(np.float32)[:, None]
-            v = (1 - w) * s[i - lo] + w * s[np.minimum(i + 1 - lo, hi - lo - 1)]  # w = 0 where step i + 1 is not in yet
+            o, v = self.first + self.E * np.arange(self.j, self.j + n, dtype=np.int64), _lerp(self.states, steps, ws)
             self.j += n
         else:
-            o, v = o[:0], _NO_VALUES
+            o, v = _NO_INDEX, _NO_VALUES
         # forget what no later output needs
         nxt = self.first + self.j * self.E
         lo_step = (nxt - self.left) // self.R
         if self.mode == "hold":
-            lo_step = int(self._hold_step(np.int64(nxt), np.int64(lo_step)))
+            lo_step = min(lo_step, (nxt - self.left) // self.S * self.S // self.R)
         if lo_step - 1 > self.s0:
             del self.states[: lo_step - 1 - self.s0]
             self.s0 = lo_step - 1

@@ -4,7 +4,8 @@ session replayed as the source, and the stream log.
 - `LslSource(name)`: an LSL inlet on a 16-channel (the model's input channels) 2 kHz
   stream, found by name; chunks come with their LSL timestamps.
 - `ReplaySource(store, session, speed)`: a stored session's sEMG in chunks, paced at
-  `speed` times real time (0: as fast as it goes), stamped `t0 + i / 2000`.
+  `speed` times real time (0: as fast as it goes), stamped `t0 + i / 2000`; a consumer
+  that falls behind gets the chunks due at once (`paced_chunks`).
 - `replay_to_lsl(store, session, name, speed)`: the same published as an LSL stream (a
   wristband without hardware).
 - `LslSink(name, channels, rate)`: an LSL outlet for the outputs, each sample pushed
@@ -75,17 +76,28 @@ class ReplaySource:
         self.t0: float | None = None
 
     def __iter__(self):
-        t0 = self.t0 = clock()
-        wall0 = time.perf_counter()
-        n = len(self.emg)
-        for i in range(0, n, self.chunk):
-            j = min(n, i + self.chunk)
-            if self.speed > 0:  # the chunk is due when its last sample has been recorded
-                due = wall0 + j / SAMPLE_HZ / self.speed
-                wait = due - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
-            yield self.emg[i:j], t0 + np.arange(i, j) / SAMPLE_HZ
+        self.t0 = clock()
+        yield from paced_chunks(self.emg, self.t0, self.speed, self.chunk)
+
+
+def paced_chunks(x: np.ndarray, t0: float, speed: float, chunk: int):
+    """x (n, channels) in chunks of `chunk` samples stamped t0 + i / 2000, paced at
+    `speed` x real time (0: unpaced): a chunk is due when its last sample has been
+    recorded, and a consumer that has fallen behind gets every whole chunk due by then
+    at once (as an LSL inlet's pull_chunk gives every sample that has arrived)."""
+    wall0 = time.perf_counter()
+    n, i = len(x), 0
+    while i < n:
+        j = min(n, i + chunk)
+        if speed > 0:
+            wait = wall0 + j / SAMPLE_HZ / speed - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            else:  # behind: the chunks due by now
+                due = int((time.perf_counter() - wall0) * speed * SAMPLE_HZ)
+                j = min(n, max(j, i + (due - i) // chunk * chunk))
+        yield x[i:j], t0 + np.arange(i, j) / SAMPLE_HZ
+        i = j
 
 
 class LslSource:
@@ -249,9 +261,9 @@ def run_stream(decoder: Decoder, source, sink: LslSink | None = None, *, keep: b
             bar.update(len(x))
     bar.close()
     log.wall_s = time.perf_counter() - t_start
-    if log.samples:
-        log.hop_ms = float(np.median(log.samples)) / SAMPLE_HZ * 1e3
+    if log.samples:  # the source's chunk (a paced replay that fell behind hands over several at once)
+        log.hop_ms = float(getattr(source, "chunk", None) or np.median(log.samples)) / SAMPLE_HZ * 1e3
     return log
 
 
-__all__ = ["LslSink", "LslSource", "ReplaySource", "StreamLog", "clock", "pylsl", "read_log", "replay_to_lsl", "run_stream"]
+__all__ = ["LslSink", "LslSource", "ReplaySource", "StreamLog", "clock", "paced_chunks", "pylsl", "read_log", "replay_to_lsl", "run_stream"]
