@@ -310,26 +310,43 @@ def test_from_checkpoint_weights_only(tmp_path):
 # ONNX
 
 
-@pytest.mark.parametrize("name", ["tds-linear-small", "tds-small", "sensingdynamics-small"])
-def test_onnx_step_equals_torch(name, tmp_path):
+@pytest.mark.parametrize(
+    "name,task_name",
+    [("tds-linear-small", "emg2tendon"), ("tds-small", "emg2tendon"), ("sensingdynamics-small", "emg2tendon"), ("vemg2pose-small", "emg2pose"), ("vemg2pose-regression-small", "emg2pose")],
+)  # fmt: skip
+def test_onnx_step_equals_torch(name, task_name, tmp_path):
+    """The exported frame step, and for the stateful decoders (the MLP of tds, the LSTM
+    of vemg2pose, positions then velocities) the decoder step beside it, run by
+    onnxruntime: the torch decoder's outputs to 1e-4."""
     pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
     pytest.importorskip("onnxruntime", reason="running the exported step needs onnxruntime (the stream extra)")
-    from e2t.stream.export import export_onnx, read_metadata
+    from e2t.stream.export import decoder_path, export_onnx, read_metadata
 
-    m = _model(name, "emg2tendon")
+    t = task(task_name)
+    m = _model(name, task_name)
     p = export_onnx(m, tmp_path / "step.onnx")
     meta = read_metadata(p)
     assert meta["left_context"] == m.left_context
+    stateful = name.startswith(("tds-small", "vemg2pose"))
+    assert decoder_path(p).is_file() == stateful and (meta.get("decoder") == "step.decoder.onnx") == stateful
+    init = np.random.default_rng(3).standard_normal(t.out_channels).astype(np.float32) if getattr(m, "needs_initial_pose", False) else None
     x = _input(m, 700, 16)
-    a = Decoder(m, "emg2tendon").run(x, 40)
-    b = Decoder(m, "emg2tendon", backend="onnx", onnx_path=p).run(x, 40)
-    c = Decoder(m, "emg2tendon", backend="torch-modules").run(x, 40)
+    a = Decoder(m, task_name, initial_pose=init).run(x, 40)
+    d = Decoder(m, task_name, initial_pose=init, backend="onnx", onnx_path=p)
+    assert (getattr(d.out, "onnx", None) is not None) == stateful  # the decoder step runs in onnxruntime too
+    b = d.run(x, 40)
+    c = Decoder(m, task_name, initial_pose=init, backend="torch-modules").run(x, 40)
     np.testing.assert_array_equal(a.index, b.index)
     np.testing.assert_allclose(b.values, a.values, atol=1e-4)
     np.testing.assert_allclose(c.values, a.values, atol=1e-5)
+    assert np.ptp(a.values, axis=0).max() > 1e-3
     other = _model("tds-linear-small", "tendon2pose")
     with pytest.raises(StreamError, match="another network"):
         Decoder(other, "tendon2pose", backend="onnx", onnx_path=p)
+    if stateful:
+        decoder_path(p).unlink()
+        with pytest.raises(StreamError, match="decoder step file is missing"):
+            Decoder(m, task_name, initial_pose=init, backend="onnx", onnx_path=p)
 
 
 def test_export_command(tmp_path, capsys):
@@ -341,9 +358,9 @@ def test_export_command(tmp_path, capsys):
     p = save(_model("tds-small", "emg2tendon"), tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
     assert main(["export", str(p), "--onnx", str(tmp_path / "m.onnx")]) == 0
     out = capsys.readouterr().out
-    assert "onnxruntime vs torch max |diff|" in out and (tmp_path / "m.onnx").is_file()
-    diff = float(out.split("max |diff| ")[1].split()[0])
-    assert diff <= 1e-4
+    assert "onnxruntime vs torch max |diff|" in out and (tmp_path / "m.onnx").is_file() and (tmp_path / "m.decoder.onnx").is_file()
+    diffs = [float(s.split()[0]) for s in out.split("max |diff| ")[1:]]
+    assert len(diffs) == 2 and max(diffs) <= 1e-4  # the frame step and the decoder step
 
 
 # ---------------------------------------------------------------------------

@@ -129,10 +129,37 @@ def _cmd_export(args: argparse.Namespace) -> int:
             worst = max(worst, float(np.abs(yt[0, :, -1].numpy() - yo).max()))
     d = Decoder(model, name)
     print(f"wrote {path}: the {name} model's streaming step ({step.stride} samples in, one frame out, {len(step.state_shapes)} state tensors; left context {step.left_context} samples, look-ahead {d.lookahead} at 500 Hz); onnxruntime vs torch max |diff| {worst:.2e}")
+    if r.meta.get("decoder"):
+        dworst = _check_decoder_step(model, r.rollout_runner(), rng)
+        print(f"wrote {r.rollout_runner().path}: its decoder step (features and the previous output in, the next out, every {d.out.R} samples); onnxruntime vs torch max |diff| {dworst:.2e} over 30 chained steps")
+        worst = max(worst, dworst)
     if worst > 1e-4:
         print("e2t export: error: onnxruntime's frames differ from torch's by more than 1e-4", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_decoder_step(model, runner, rng) -> float:
+    """torch's `RolloutStep` and onnxruntime's on the same random features, each fed its
+    own previous state, over 30 steps (positions first where the model has them)."""
+    import torch
+
+    from e2t.stream.decoder import RolloutStep
+
+    rs = RolloutStep(model).eval()
+    st_t = st_o = torch.zeros(1, rs.out_channels)
+    hid_t, hid_o = rs.initial_hidden(), None
+    worst = 0.0
+    with torch.inference_mode():
+        for t in range(30):
+            fa, fb = (torch.from_numpy(rng.standard_normal((1, rs.features)).astype(np.float32)) for _ in range(2))
+            w = float(t % 2) / 2
+            pos = t < model.position_steps
+            st_t, *hid_t = rs(fa, fb, torch.full((1, 1), w), st_t, torch.full((1, 1), float(pos)), *hid_t)
+            st_o, hid_o = runner(fa.numpy(), fb.numpy(), w, st_o, pos, hid_o)
+            worst = max(worst, float(np.abs(st_t.numpy() - st_o).max()))
+            st_o = torch.from_numpy(np.asarray(st_o))
+    return worst
 
 
 def add_commands(sub) -> None:

@@ -110,6 +110,36 @@ class _SensingDynamicsFrame(nn.Module):
         return self.model.mlp(f.flatten(1, 2).transpose(1, 2)).transpose(1, 2)
 
 
+class RolloutStep(nn.Module):
+    """One step of a `StatefulPose`'s decoder (the MLP or LSTM fed its previous output)
+    as a module: `forward(fa, fb, w, state, position, *hidden)` -> `(state, *hidden)`.
+    The step's features are `(1 - w) * fa + w * fb` (the TDS frames either side of its
+    coordinate); `position` is 1.0 for the steps that predict positions (the first
+    `position_steps`), else 0.0 (the model's `next_state` both ways, one kept: exact);
+    `hidden` the LSTM's (h, c), (layers, 1, hidden) each. Exported to ONNX by `e2t
+    export` beside the frame step, so that a runtime without Python runs the whole model."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+        cfg = model.config
+        self.lstm = cfg.decoder == "lstm"
+        self.hidden_shape = (int(cfg.layers), 1, int(cfg.hidden)) if self.lstm else None
+        self.features, self.out_channels = int(model.net.out_features), int(model.out_channels)
+
+    def initial_hidden(self) -> list[torch.Tensor]:
+        return [torch.zeros(self.hidden_shape), torch.zeros(self.hidden_shape)] if self.lstm else []
+
+    def forward(self, fa, fb, w, state, position, *hidden):
+        m = self.model
+        feat = (1 - w) * fa + w * fb
+        inputs = torch.cat([feat, state], dim=-1) if m.config.state_condition else feat
+        o, hid = m._decode(inputs, (hidden[0], hidden[1]) if self.lstm else None)
+        late = m.next_state(o, state, m.position_steps)  # the rule after the position steps
+        nxt = position * m.next_state(o, state, 0) + (1 - position) * late if m.position_steps else late
+        return (nxt, *hid) if self.lstm else (nxt,)
+
+
 def frame_step(model) -> nn.Module:
     """The step of a network's frame stage (before any interpolation, sigmoid or
     stateful decoder): a `TdsStep` or `WindowStep`."""
@@ -470,7 +500,7 @@ class _Rollout:
     R, as the full TDS's 80 samples to 40, the steps between two frames wait for the
     next frame: a hold output shows the last step at or before its frame)."""
 
-    def __init__(self, model, every: int, mode: str, initial=None):
+    def __init__(self, model, every: int, mode: str, initial=None, onnx=None):
         cfg = model.config
         self.model, self.cfg, self.E, self.mode = model, cfg, every, mode
         self.left, self.S = int(model.left_context), int(model.net.stride)
@@ -485,6 +515,7 @@ class _Rollout:
         if self.initial is not None and self.initial.shape[1] != model.out_channels:
             raise StreamError(f"the initial pose has {self.initial.shape[1]} values; the model gives {model.out_channels}")
         self.mlp = _mlp_plan(model.head) if cfg.decoder == "mlp" else None  # the LSTM steps through its own module
+        self.onnx = onnx  # an OnnxRolloutRunner: the step in onnxruntime
         self.reset()
 
     def reset(self):
@@ -502,8 +533,12 @@ class _Rollout:
         self.feats.extend(frames)
         self.n_frames += len(frames)
 
-    def _step(self, feat: np.ndarray):
+    def _step(self, fk: np.ndarray, fk1: np.ndarray | None, w: float):
         m, cfg = self.model, self.cfg
+        if self.onnx is not None:
+            self.state, self.hidden = self.onnx(fk, fk if fk1 is None else fk1, w, self.state, self.i < m.position_steps, self.hidden)
+            return
+        feat = fk if fk1 is None else (1 - np.float32(w)) * fk + np.float32(w) * fk1
         f = torch.from_numpy(np.ascontiguousarray(feat, dtype=np.float32))[None]
         inputs = torch.cat([f, self.state], dim=-1) if cfg.state_condition else f
         if self.mlp is not None:
@@ -519,10 +554,8 @@ class _Rollout:
         with torch.inference_mode():
             while self._frame_needed(self.i) < self.n_frames:
                 k, r = divmod(self.i * self.R, self.S)
-                fk = self.feats[k - self.f0]
-                feat = fk if r == 0 else (1 - np.float32(r / self.S)) * fk + np.float32(r / self.S) * self.feats[k + 1 - self.f0]
-                self._step(feat)
-                self.states.append(self.state[0].numpy().copy())
+                self._step(self.feats[k - self.f0], self.feats[k + 1 - self.f0] if r else None, r / self.S)
+                self.states.append(np.array(self.state[0], np.float32))
                 self.i += 1
         steps, ws = [], []  # per ready output: its step (from s0) and the weight of the next
         o = self.first + self.j * self.E
@@ -649,7 +682,8 @@ class Decoder:
         self.frames = FrameStream(self.step, runner)
         self.left = int(model.left_context)
         if isinstance(model, StatefulPose):
-            self.out = _Rollout(model, self.every, mode, initial_pose)
+            onnx_rollout = runner.rollout_runner() if backend == "onnx" else None
+            self.out = _Rollout(model, self.every, mode, initial_pose, onnx_rollout)
         else:
             if isinstance(model, Regressor) and initial_pose is not None:
                 raise StreamError("this model does not take an initial pose")
@@ -838,4 +872,4 @@ def _offline_rollout(model, x, every, initial_pose):
     return left + j, y[j]
 
 
-__all__ = ["Decoder", "FrameStream", "Output", "StreamError", "TdsStep", "WindowStep", "frame_step", "offline_outputs"]
+__all__ = ["Decoder", "FrameStream", "Output", "RolloutStep", "StreamError", "TdsStep", "WindowStep", "frame_step", "offline_outputs"]

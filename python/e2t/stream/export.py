@@ -22,32 +22,25 @@ from e2t.stream.onnx_step import OnnxRunner, read_metadata  # re-exported: the w
 from e2t.stream.onnx_step import need as _need
 
 
-def export_onnx(model, path, opset: int = 17) -> Path:
-    """Write the streaming frame step of `model` to `path` (ONNX); returns the path."""
-    import torch
-
-    _need("onnx", "ONNX export")
-    step = frame_step(model).eval()
-    x = torch.zeros(1, step.in_channels, step.stride)
-    state = step.initial_state()
-    names = [f"state{i}" for i in range(len(state))]
+def decoder_path(path) -> Path:
+    """Where `export_onnx` writes a stateful decoder's decoder step: beside the frame
+    step, `NAME.decoder.onnx` for `NAME.onnx`."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    return path.with_name(f"{path.stem}.decoder.onnx")
+
+
+def _export(module, args, path: Path, inputs: list[str], outputs: list[str], meta: dict, opset: int) -> Path:
     import warnings
 
+    import torch
+
+    onnx = _need("onnx", "ONNX export")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(
-            step, (x, *state), str(tmp), input_names=["x", *names], output_names=["frame", *(n + "_out" for n in names)],
-            opset_version=opset, dynamo=False, do_constant_folding=True,
-        )  # fmt: skip
-    onnx = _need("onnx", "ONNX export")
+        torch.onnx.export(module, args, str(tmp), input_names=inputs, output_names=outputs, opset_version=opset, dynamo=False, do_constant_folding=True)
     m = onnx.load(str(tmp))
-    meta = {
-        "e2t": "stream-step/1", "left_context": step.left_context, "stride": step.stride, "in_channels": step.in_channels,
-        "state_shapes": [list(s) for s in step.state_shapes], "network": type(model).__name__,
-    }  # fmt: skip
     for k, v in meta.items():
         p = m.metadata_props.add()
         p.key, p.value = k, json.dumps(v)
@@ -56,4 +49,36 @@ def export_onnx(model, path, opset: int = 17) -> Path:
     return path
 
 
-__all__ = ["OnnxRunner", "export_onnx", "read_metadata"]
+def export_onnx(model, path, opset: int = 17) -> Path:
+    """Write the streaming frame step of `model` to `path` (ONNX), and for a stateful
+    decoder (`StatefulPose`) its decoder step to `decoder_path(path)`; returns `path`."""
+    import torch
+
+    from e2t.models.vemg2pose import StatefulPose
+    from e2t.stream.decoder import RolloutStep
+
+    _need("onnx", "ONNX export")
+    path = Path(path)
+    step = frame_step(model).eval()
+    x = torch.zeros(1, step.in_channels, step.stride)
+    state = step.initial_state()
+    names = [f"state{i}" for i in range(len(state))]
+    meta = {
+        "e2t": "stream-step/1", "left_context": step.left_context, "stride": step.stride, "in_channels": step.in_channels,
+        "state_shapes": [list(s) for s in step.state_shapes], "network": type(model).__name__,
+    }  # fmt: skip
+    if isinstance(model, StatefulPose):
+        rs = RolloutStep(model).eval()
+        cfg = model.config
+        args = (torch.zeros(1, rs.features), torch.zeros(1, rs.features), torch.zeros(1, 1), torch.zeros(1, rs.out_channels), torch.zeros(1, 1), *rs.initial_hidden())
+        hid = ["h", "c"] if rs.lstm else []
+        dmeta = {
+            "e2t": "stream-decoder/1", "features": rs.features, "out_channels": rs.out_channels, "hidden_shape": list(rs.hidden_shape) if rs.lstm else None,
+            "rollout_every": int(round(cfg.sample_hz / cfg.rollout_hz)), "position_steps": int(model.position_steps), "frame_stride": step.stride,
+        }  # fmt: skip
+        dp = _export(rs, args, decoder_path(path), ["fa", "fb", "w", "state", "position", *hid], ["state_out", *(h + "_out" for h in hid)], dmeta, opset)
+        meta["decoder"] = dp.name
+    return _export(step, (x, *state), path, ["x", *names], ["frame", *(n + "_out" for n in names)], meta, opset)
+
+
+__all__ = ["OnnxRunner", "decoder_path", "export_onnx", "read_metadata"]
