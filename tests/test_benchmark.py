@@ -182,3 +182,20 @@ def test_presets_budget_and_curves_checked(tmp_path):
     got = benchmark.learning_curves(tmp_path / "out", tmp_path / "out" / "curves.png")
     assert got is not None and got.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert benchmark.learning_curves(tmp_path / "empty", tmp_path / "c.png") is None  # nothing trained: no figure
+
+
+def test_budget_is_split_over_regressors_and_cldm_stages(tmp_path):
+    """--budget counts each regressor still to train once and each CLDM stage once: a
+    diffusion model per task and each autoencoder its tasks share (EMG, controls, joint
+    angles) once; what is on disk already is not counted."""
+    nets = ("tds-small", "cldm-small")
+    # tds-small: emg2tendon, emg2pose, tendon2pose; cldm-small: 3 diffusion models + 3 autoencoders
+    assert benchmark._stages_to_train(tmp_path, nets) == 3 + 3 + 3
+    cl = tmp_path / "runs" / "cldm" / "cldm-small"
+    cl.mkdir(parents=True)
+    (cl / "ae-emg-cldm-small.pt").write_bytes(b"")
+    (tmp_path / "models" / "emg2pose").mkdir(parents=True)
+    (tmp_path / "models" / "emg2pose" / "tds-small.pt").write_bytes(b"")
+    assert benchmark._stages_to_train(tmp_path, nets) == 2 + 3 + 2
+    (tmp_path / "models" / "emg2pose" / "cldm-small.pt").write_bytes(b"")
+    assert benchmark._stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles

@@ -165,9 +165,16 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
     if bar is not None:
         bar.set_postfix_str(f"training {task_name} {network}")
     kw = _train_kw(network, task_name, plan)
-    if plan.max_time_s and not network.startswith("cldm"):
+    run_dir = plan.out / "runs" / task_name / network
+    if network.startswith("cldm"):
+        # one folder for every task's CLDM: an autoencoder (EMG, controls, joint angles) is trained once and shared by
+        # the tasks of its signal; each stage gets one model's share of the budget
+        run_dir = plan.out / "runs" / "cldm" / network
+        if plan.max_time_s:
+            kw["stage_seconds"] = plan.max_time_s
+    elif plan.max_time_s:
         kw["callbacks"] = (_timer(plan.max_time_s),)
-    res = train.train_network(plan.store, task_name, network, plan.out / "runs" / task_name / network, progress=False, **kw)
+    res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
     if res.is_global_zero:
         train.save(res, path, task_name, network=network)
         _note_loss(plan, task_name, network, res)
@@ -577,13 +584,14 @@ def run(
         kw.update(p)
         if steps is not None:
             kw["max_steps"] = steps
+        elif budget_minutes is not None:
+            kw.pop("max_steps")  # the budget bounds the training, with early stopping
     elif steps is not None:
         kw["max_steps"] = steps
     if budget_minutes is not None:
         if not budget_minutes > 0:
             raise BenchmarkError(f"--budget must be > 0 minutes, got {budget_minutes}")
-        todo = _models_to_train(out, nets)
-        per = budget_minutes * 60.0 / max(1, len(todo))
+        per = budget_minutes * 60.0 / max(1, _stages_to_train(out, nets))
         kw["max_time_s"] = per
     dev = None
     try:
@@ -640,6 +648,21 @@ def _models_to_train(out: Path, nets) -> list[tuple[str, str]]:
         need.add(("tendon2pose", n))
         need.add(("emg2tendon", _first_step(n)))
     return sorted(p for p in need if not (out / "models" / p[0] / f"{p[1]}.pt").is_file())
+
+
+def _stages_to_train(out: Path, nets) -> int:
+    """What `--budget` is split over: each regressor still to train, and each stage of
+    the CLDMs still to train (a diffusion model per task, and each autoencoder its
+    tasks share, once)."""
+    todo = _models_to_train(out, nets)
+    n = sum(1 for _, net in todo if not net.startswith("cldm"))
+    signals = {"emg2tendon": ("emg", "ctrl"), "emg2pose": ("emg", "joint_angles"), "tendon2pose": ("ctrl", "joint_angles")}
+    for net in {net for _, net in todo if net.startswith("cldm")}:
+        tasks = [t for t, m in todo if m == net]
+        aes = {f for t in tasks for f in signals[t]}
+        done = {f for f in aes if (out / "runs" / "cldm" / net / f"ae-{f}-{net}.pt").is_file()}
+        n += len(tasks) + len(aes - done)
+    return n
 
 
 def _timer(seconds: float):

@@ -821,10 +821,11 @@ def experiment(name: str) -> dict:
 RECIPE_KEYS = tuple(f.name for f in dataclasses.fields(Recipe))
 
 
-def train_network(store, task_name: str, network: str, out_dir, *, resume: bool = True, **kwargs) -> FitResult:
+def train_network(store, task_name: str, network: str, out_dir, *, resume: bool = True, stage_seconds: float | None = None, **kwargs) -> FitResult:
     """Train `network` for `task_name` with its run directory in `out_dir` (resuming from
     its last checkpoint there when `resume` and one exists). CLDM networks are trained
-    by `e2t.models.cldm.fit_stages` when that exists."""
+    by `e2t.models.cldm.fit_stages` when that exists; `stage_seconds` bounds each of
+    their stages' training time (Lightning's `max_time`)."""
     out = Path(out_dir)
     if network.startswith("cldm"):
         from e2t.models import cldm_available
@@ -841,6 +842,8 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
                 trainer_kwargs["precision"] = _precision(kwargs.get("precision"), kwargs.get("accelerator", "auto"))
                 if not steps and "epochs" in kwargs:
                     trainer_kwargs["max_epochs"] = int(kwargs["epochs"])
+                if stage_seconds:
+                    trainer_kwargs["max_time"] = {"seconds": float(stage_seconds)}
                 got = cldm.fit_stages(store, task_name, out, network, **ck, **trainer_kwargs)
                 if isinstance(got, FitResult):
                     return got
