@@ -555,7 +555,8 @@ class _Rollout:
             while self._frame_needed(self.i) < self.n_frames:
                 k, r = divmod(self.i * self.R, self.S)
                 self._step(self.feats[k - self.f0], self.feats[k + 1 - self.f0] if r else None, r / self.S)
-                self.states.append(np.array(self.state[0], np.float32))
+                s = self.state[0]
+                self.states.append(s.numpy().copy() if isinstance(s, torch.Tensor) else np.array(s, np.float32))
                 self.i += 1
         steps, ws = [], []  # per ready output: its step (from s0) and the weight of the next
         o = self.first + self.j * self.E
