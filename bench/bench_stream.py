@@ -1,13 +1,17 @@
 """The streaming decoder's compute per hop on one CPU core, per network (full and small).
 
 For each network: hops of 10 ms and 20 ms of 2 kHz sEMG pushed into `e2t.stream.Decoder`
-(torch, one thread; and onnxruntime, one thread, where the step exports), after the
-left context has filled; the median and p99 of the time per push, and the algorithmic
-latency: the hop plus the decoder's look-ahead (interpolate mode: the offline outputs;
-hold mode: none). Then the replay throughput: a session's worth of sEMG through the
-full-size TDS emg2tendon decoder in 20 ms chunks and out through a real LSL outlet
-(`run_stream`), as a multiple of real time. Untrained weights (time does not depend on
-them). Prints a markdown table (docs/stream.md holds one).
+(torch, one thread; and onnxruntime, one thread, where the step exports: the frame step
+and, for the stateful decoders, the decoder step), after the left context has filled;
+the median, mean and p99 of the CPU time per push (a frame comes every stride, so the
+hops that complete one and those that do not make two groups: the p99 is the former),
+and the algorithmic latency: the hop plus the decoder's look-ahead (interpolate mode:
+the offline outputs; hold mode: none). Then the replay throughput: 30 s of sEMG through
+the full-size TDS emg2tendon decoder (hold mode, torch and ONNX) in 20 ms chunks out
+through a real LSL outlet (`run_stream`), unpaced and paced at 20x real time (a
+decoder that falls behind is handed the chunks due at once, as an LSL inlet hands it
+every sample that has arrived), as a multiple of real time. Untrained weights (time
+does not depend on them). Prints a markdown table (docs/stream.md holds one).
 
     python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--no-onnx] [--no-lsl]
 """
@@ -83,8 +87,8 @@ def main() -> None:
     print()
     print("CPU time of the decoding thread per hop (ms); wall: the same hops' wall-clock time")
     print()
-    print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch p99 | ONNX median | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch mean | torch p99 | ONNX median | ONNX mean | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     rng = np.random.default_rng(0)
     tmp = tempfile.mkdtemp(prefix="e2t-bench-stream-")
     for name in args.networks.split(","):
@@ -107,12 +111,12 @@ def main() -> None:
             a = time_hops(dec, x, hop, warm, args.hops)
             w = time_hops(dec, x, hop, warm, args.hops, clock=time.perf_counter)
             o = time_hops(onnx_dec, x, hop, warm, args.hops) if onnx_dec is not None else None
-            on = f"{np.median(o):.3f} | {np.percentile(o, 99):.3f}" if o is not None else "- | -"
+            on = f"{np.median(o):.3f} | {o.mean():.3f} | {np.percentile(o, 99):.3f}" if o is not None else "- | - | -"
             hop_ms = hop / 2.0
-            print(f"| {name} | {tn} | {count_parameters(m):,} | {dec.stride / 2:g} ms | {mflop:.1f} | {hop_ms:g} ms | {np.median(a):.3f} | {np.percentile(a, 99):.3f} | {on} | {np.percentile(w, 99):.3f} | {look:.1f} | {hop_ms + look:.1f} / {hop_ms:.1f} |", flush=True)
+            print(f"| {name} | {tn} | {count_parameters(m):,} | {dec.stride / 2:g} ms | {mflop:.1f} | {hop_ms:g} ms | {np.median(a):.3f} | {a.mean():.3f} | {np.percentile(a, 99):.3f} | {on} | {np.percentile(w, 99):.3f} | {look:.1f} | {hop_ms + look:.1f} / {hop_ms:.1f} |", flush=True)
     print()
     if not args.no_lsl:
-        from e2t.stream.lsl import LslSink, pylsl, run_stream
+        from e2t.stream.lsl import LslSink, paced_chunks, pylsl, run_stream
 
         try:
             pylsl()
@@ -122,15 +126,25 @@ def main() -> None:
         m = build("tds", task("emg2tendon")).eval()
         seconds = 30.0
         x = rng.standard_normal((int(seconds * 2000), 16)).astype(np.float32)
-        chunks = [(x[i : i + 40], 100.0 + np.arange(i, min(i + 40, len(x))) / 2000.0) for i in range(0, len(x), 40)]
-        sink = LslSink(f"e2t-bench-{os.getpid()}", 39, 500.0)
-        c0 = time.process_time()
-        log = run_stream(Decoder(m, "emg2tendon"), chunks, sink, keep=False)
-        cpu = time.process_time() - c0
-        print(
-            f"replay, full-size TDS emg2tendon, 20 ms chunks out through an LSL outlet: {seconds:g} s of sEMG in {log.wall_s:.2f} s wall "
-            f"= {seconds / log.wall_s:.1f}x real time; {cpu:.2f} s of CPU (all threads) = {seconds / cpu:.1f}x real time per core"
-        )
+        backends = [("torch", {})]
+        if onnx_ok:
+            from e2t.stream.export import export_onnx
+
+            backends.append(("ONNX", {"backend": "onnx", "onnx_path": export_onnx(m, os.path.join(tmp, "replay-tds.onnx"))}))
+        for label, kw in backends:
+            for speed in (0.0, 20.0):
+                # a paced replay hands a decoder that fell behind the chunks due at once (as LSL does): at 20x it keeps up if it can
+                chunks = paced_chunks(x, 100.0, speed, 40)
+                sink = LslSink(f"e2t-bench-{os.getpid()}-{label}-{speed:g}", 39, 500.0)
+                c0 = time.process_time()
+                log = run_stream(Decoder(m, "emg2tendon", mode="hold", **kw), chunks, sink, keep=False)
+                cpu = time.process_time() - c0
+                pace = "unpaced" if not speed else f"paced at {speed:g}x"
+                print(
+                    f"replay, full-size TDS emg2tendon ({label}, hold), 20 ms chunks {pace} out through an LSL outlet: {seconds:g} s of sEMG in {log.wall_s:.2f} s wall "
+                    f"= {seconds / log.wall_s:.1f}x real time ({len(log.samples)} pushes); {cpu:.2f} s of CPU (all threads) = {seconds / cpu:.1f}x real time per core",
+                    flush=True,
+                )
         print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
 

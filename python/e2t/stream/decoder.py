@@ -514,7 +514,9 @@ class _Rollout:
         self.initial = None if initial is None else torch.as_tensor(np.asarray(initial, np.float32)).reshape(1, -1)
         if self.initial is not None and self.initial.shape[1] != model.out_channels:
             raise StreamError(f"the initial pose has {self.initial.shape[1]} values; the model gives {model.out_channels}")
-        self.mlp = _mlp_plan(model.head) if cfg.decoder == "mlp" else None  # the LSTM steps through its own module
+        self.mlp = _mlp_plan(model.head) if cfg.decoder == "mlp" else None
+        self.lstm = _lstm_plan(model.lstm) if cfg.decoder == "lstm" else None
+        self.lstm_head = _mlp_plan(model.head) if cfg.decoder == "lstm" else None  # LeakyReLU, Linear
         self.onnx = onnx  # an OnnxRolloutRunner: the step in onnxruntime
         self.reset()
 
@@ -544,7 +546,8 @@ class _Rollout:
         if self.mlp is not None:
             o = _run_mlp(self.mlp, inputs)
         else:
-            o, self.hidden = m._decode(inputs, self.hidden)
+            h, self.hidden = _run_lstm(self.lstm, inputs, self.hidden)
+            o = _run_mlp(self.lstm_head, h)
         self.state = m.next_state(o, self.state, self.i)
 
     def _frame_needed(self, i: int) -> int:
@@ -611,6 +614,34 @@ def _mlp_plan(head: nn.Sequential) -> list:
         else:
             raise StreamError(f"a layer of the MLP decoder the streaming decoder does not know: {type(layer).__name__}")
     return plan
+
+
+def _lstm_plan(lstm: nn.LSTM) -> list:
+    """The LSTM's layers as (W_ih^T, W_hh^T, b_ih + b_hh), run a step at a time by
+    `_run_lstm` (torch's LSTM module takes ~15x longer for one step on one core)."""
+    if lstm.bidirectional or getattr(lstm, "proj_size", 0):
+        raise StreamError("a bidirectional or projected LSTM does not stream")
+    return [
+        (getattr(lstm, f"weight_ih_l{k}").detach().t(), getattr(lstm, f"weight_hh_l{k}").detach().t(), (getattr(lstm, f"bias_ih_l{k}") + getattr(lstm, f"bias_hh_l{k}")).detach())
+        for k in range(lstm.num_layers)
+    ]  # fmt: skip
+
+
+def _run_lstm(plan: list, x: torch.Tensor, hidden):
+    """One LSTM step (gates i, f, g, o as torch's LSTM): x (1, in), hidden (h, c) each
+    (layers, 1, hidden) or None (zeros) -> (the last layer's h (1, hidden), (h, c))."""
+    if hidden is None:
+        z = torch.zeros(len(plan), 1, plan[0][1].shape[0])
+        hidden = (z, z)
+    h0, c0 = (torch.as_tensor(np.asarray(t)) if not isinstance(t, torch.Tensor) else t for t in hidden)
+    hs, cs = [], []
+    for k, (wi, wh, b) in enumerate(plan):
+        i, f, g, o = torch.addmm(b, x, wi).addmm_(h0[k], wh).chunk(4, 1)
+        c = torch.sigmoid(f).mul_(c0[k]).add_(torch.sigmoid(i).mul_(torch.tanh(g)))
+        x = torch.sigmoid(o).mul_(torch.tanh(c))
+        hs.append(x)
+        cs.append(c)
+    return x, (torch.stack(hs), torch.stack(cs))
 
 
 def _run_mlp(plan: list, h: torch.Tensor) -> torch.Tensor:
