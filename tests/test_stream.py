@@ -80,6 +80,29 @@ def test_equal_to_offline_for_every_chunk_size(name, task_name):
     assert np.ptp(v_ref, axis=0).max() > 1e-3  # the outputs move: the comparison sees something
 
 
+def test_two_layer_lstm_equals_offline():
+    """The LSTM stepped layer by layer (as vemg2pose's two layers) gives the offline
+    rollout of torch's LSTM module."""
+    import dataclasses
+
+    from e2t.models.vemg2pose import StatefulConfig, StatefulPose
+
+    torch.manual_seed(0)
+    m = StatefulPose(16, 20, dataclasses.replace(StatefulConfig.small(), layers=2)).eval()
+    with torch.no_grad():
+        for q in m.parameters():
+            q.add_(0.1 * torch.randn(q.shape))
+    x = _input(m, 700, 16)
+    init = np.random.default_rng(3).standard_normal(20).astype(np.float32)
+    i_ref, v_ref = offline_outputs(m, x, 4, init)
+    for chunk in (1, 40):
+        o = Decoder(m, "emg2pose", initial_pose=init).run(x, chunk)
+        n = min(len(o), len(i_ref))
+        assert n >= len(i_ref) - 1
+        np.testing.assert_allclose(o.values[:n], v_ref[:n], atol=1e-5)
+    assert np.ptp(v_ref, axis=0).max() > 1e-3
+
+
 def test_frame_networks_offline_is_their_forward():
     """The oracle of the frame networks is their own forward pass on the whole input:
     the decoder's output at sample o is model(x)[o - left] (an aligned window)."""
