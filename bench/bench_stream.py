@@ -87,8 +87,8 @@ def main() -> None:
     print()
     print("CPU time of the decoding thread per hop (ms); wall: the same hops' wall-clock time")
     print()
-    print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch mean | torch p99 | ONNX median | ONNX mean | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch mean | torch p99 | torch p99, a frame's work in one hop | ONNX median | ONNX mean | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
+    print("| --- | --- |" + " ---: |" * 14)
     rng = np.random.default_rng(0)
     tmp = tempfile.mkdtemp(prefix="e2t-bench-stream-")
     for name in args.networks.split(","):
@@ -99,6 +99,7 @@ def main() -> None:
         warm = m.left_context + 400
         x = rng.standard_normal((warm + args.hops * 40 + 40, t.in_channels)).astype(np.float32)
         dec = Decoder(m, tn, initial_pose=init)
+        whole = Decoder(m, tn, initial_pose=init, spread=False)  # the TDS's work for a frame all in the hop completing it
         onnx_dec = None
         if onnx_ok:
             from e2t.stream.export import export_onnx
@@ -110,10 +111,11 @@ def main() -> None:
         for hop in (20, 40):
             a = time_hops(dec, x, hop, warm, args.hops)
             w = time_hops(dec, x, hop, warm, args.hops, clock=time.perf_counter)
+            b = time_hops(whole, x, hop, warm, args.hops)
             o = time_hops(onnx_dec, x, hop, warm, args.hops) if onnx_dec is not None else None
             on = f"{np.median(o):.3f} | {o.mean():.3f} | {np.percentile(o, 99):.3f}" if o is not None else "- | - | -"
             hop_ms = hop / 2.0
-            print(f"| {name} | {tn} | {count_parameters(m):,} | {dec.stride / 2:g} ms | {mflop:.1f} | {hop_ms:g} ms | {np.median(a):.3f} | {a.mean():.3f} | {np.percentile(a, 99):.3f} | {on} | {np.percentile(w, 99):.3f} | {look:.1f} | {hop_ms + look:.1f} / {hop_ms:.1f} |", flush=True)
+            print(f"| {name} | {tn} | {count_parameters(m):,} | {dec.stride / 2:g} ms | {mflop:.1f} | {hop_ms:g} ms | {np.median(a):.3f} | {a.mean():.3f} | {np.percentile(a, 99):.3f} | {np.percentile(b, 99):.3f} | {on} | {np.percentile(w, 99):.3f} | {look:.1f} | {hop_ms + look:.1f} / {hop_ms:.1f} |", flush=True)
     print()
     if not args.no_lsl:
         from e2t.stream.lsl import LslSink, paced_chunks, pylsl, run_stream

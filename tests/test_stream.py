@@ -252,7 +252,8 @@ def test_hold_mode_of_a_rollout_slower_than_its_steps_has_no_lookahead():
 def test_streaming_runner_with_partial_sums_equals_the_step():
     """The column-by-column runner, its strided convolutions summing their windows'
     taps ahead (every one, partial_weights=0), gives the step's frames (the step's own
-    modules fed a stride at a time) for chunks of any length."""
+    modules fed a stride at a time) for chunks of any length; so does it given whole
+    strides only (spread=False)."""
     from e2t.stream.decoder import FrameStream, StreamingTdsRunner, TorchRunner, frame_step
 
     m = _model("tds-small", "emg2tendon")
@@ -265,6 +266,9 @@ def test_streaming_runner_with_partial_sums_equals_the_step():
         assert fs.runner.partial  # the partial sums are in use
         got = np.concatenate([f for f, _ in (fs.push(x[i : i + chunk]) for i in range(0, len(x), chunk)) if len(f)])
         np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=f"chunk {chunk}")
+        whole = FrameStream(step, StreamingTdsRunner(step), spread=False)  # a frame's work all in the push completing it
+        got = np.concatenate([f for f, _ in (whole.push(x[i : i + chunk]) for i in range(0, len(x), chunk)) if len(f)])
+        np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=f"chunk {chunk}, not spread")
 
 
 def test_interpolate_mode_lookahead_is_what_it_states():

@@ -347,12 +347,14 @@ class FrameStream:
     frames before the left context has filled are dropped. The state starts at zeros
     and the samples before the first at zeros, which no kept frame sees."""
 
-    def __init__(self, step: nn.Module, runner=None):
+    def __init__(self, step: nn.Module, runner=None, spread: bool = True):
         self.step = step
         if runner is None:
             runner = StreamingTdsRunner(step) if isinstance(step, TdsStep) else TorchRunner(step)
         self.runner = runner  # incremental: push(samples) -> frames; else (x (stride, channels), state) -> (frame, state)
+        # spread=False: an incremental runner is given whole strides only (a frame's work all in the push that completes it)
         self.incremental = bool(getattr(runner, "incremental", False))
+        self.spread = bool(spread) and self.incremental
         self.left, self.stride, self.channels = int(step.left_context), int(step.stride), int(step.in_channels)
         self.reset()
 
@@ -361,11 +363,14 @@ class FrameStream:
         prefix = np.zeros((self.stride - 1 - e0, self.channels), dtype=np.float32)
         self.next_end = e0  # the sample index the next frame ends at
         self.frames = 0  # kept frames so far
-        if self.incremental:
+        if self.spread:
             self.runner.reset()
             with torch.inference_mode():
                 self.runner.push(prefix)  # less than a stride: no frame
             self.pending = prefix[:0]
+        elif self.incremental:
+            self.runner.reset()
+            self.pending = prefix
         else:
             self.state = self.runner.initial_state()
             self.pending = prefix
@@ -376,8 +381,13 @@ class FrameStream:
         if x.ndim != 2 or x.shape[1] != self.channels:
             raise StreamError(f"a chunk must be (samples, {self.channels}); got {x.shape}")
         with torch.inference_mode():
-            if self.incremental:
+            if self.spread:
                 ys = self.runner.push(x if x.flags.writeable and x.flags.c_contiguous else np.array(x))
+            elif self.incremental:
+                buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
+                n = buf.shape[0] // self.stride
+                ys = self.runner.push(np.array(buf[: n * self.stride])) if n else _NO_FRAMES
+                self.pending = np.array(buf[n * self.stride :], dtype=np.float32)
             else:
                 buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
                 n = buf.shape[0] // self.stride
@@ -677,11 +687,13 @@ class Decoder:
     `Decoder.from_checkpoint(path, then=None)`; `Decoder.chain(first, second)` for the
     two-step sEMG -> controls -> pose regression (the first's 2 kHz outputs fed to the
     second). `initial_pose`: the true pose at the first output sample, for the
-    tracking models (`needs_initial_pose`). `backend="onnx"` runs the frame step in
-    onnxruntime (`e2t.stream.export`).
+    tracking models (`needs_initial_pose`). `backend="onnx"` runs the frame step (and
+    a stateful decoder's step) in onnxruntime (`e2t.stream.export`). `spread=False`:
+    the TDS's work for a frame all in the push that completes the frame (for
+    comparison; by default each layer computes its columns as their samples arrive).
     """
 
-    def __init__(self, model, task_name: str | None = None, *, output_hz: float = 500.0, mode: str = "interpolate", initial_pose=None, backend: str = "torch", onnx_path=None):
+    def __init__(self, model, task_name: str | None = None, *, output_hz: float = 500.0, mode: str = "interpolate", initial_pose=None, backend: str = "torch", onnx_path=None, spread: bool = True):
         from e2t.models.tds import Regressor
         from e2t.models.vemg2pose import StatefulPose
 
@@ -695,8 +707,8 @@ class Decoder:
         self.in_channels, self.out_channels = int(model.in_channels), int(model.out_channels)
         self.inner: Decoder | None = None
         if type(model).__name__ == "Chain":
-            self.inner = Decoder(model.first, output_hz=SAMPLE_HZ, mode=mode, backend=backend)
-            self.outer = Decoder(model.second, output_hz=output_hz, mode=mode, initial_pose=initial_pose, backend=backend)
+            self.inner = Decoder(model.first, output_hz=SAMPLE_HZ, mode=mode, backend=backend, spread=spread)
+            self.outer = Decoder(model.second, output_hz=output_hz, mode=mode, initial_pose=initial_pose, backend=backend, spread=spread)
             self.left = int(model.left_context)
             self._t0 = None
             return
@@ -711,7 +723,7 @@ class Decoder:
             runner = TorchRunner(self.step)
         elif backend != "torch":
             raise StreamError(f"backend must be 'torch', 'torch-modules' or 'onnx', got {backend!r}")
-        self.frames = FrameStream(self.step, runner)
+        self.frames = FrameStream(self.step, runner, spread)
         self.left = int(model.left_context)
         if isinstance(model, StatefulPose):
             onnx_rollout = runner.rollout_runner() if backend == "onnx" else None
