@@ -134,7 +134,7 @@ def main() -> None:
 
             backends.append(("ONNX", {"backend": "onnx", "onnx_path": export_onnx(m, os.path.join(tmp, "replay-tds.onnx"))}))
         for label, kw in backends:
-            for speed in (0.0, 20.0):
+            for speed in (0.0, 20.0, 40.0):
                 # a paced replay hands a decoder that fell behind the chunks due at once (as LSL does): at 20x it keeps up if it can
                 chunks = paced_chunks(x, 100.0, speed, 40)
                 sink = LslSink(f"e2t-bench-{os.getpid()}-{label}-{speed:g}", 39, 500.0)

@@ -251,22 +251,22 @@ class StreamingTdsRunner:
                 k, s = spec
                 w = layer.conv.weight.detach()  # (out, in, k)
                 wt = w.permute(0, 2, 1).reshape(w.shape[0], -1).contiguous().t()  # (k*in, out), tap-major rows
-                self.plan.append(("conv", (k, s, int(w.shape[1]), wt, layer.conv.bias.detach(), _ln(layer.norm))))
+                self.plan.append(("conv", (k, s, int(w.shape[1]), wt, layer.conv.bias.detach()[None], _ln(layer.norm))))
             elif isinstance(layer, TdsConvBlock):
                 k = spec[0]
                 ch, width = int(layer.channels), int(layer.width)
                 w = layer.conv.weight.detach()[:, :, 0]  # (ch_out, ch_in, k)
                 wt = w.permute(0, 2, 1).reshape(ch, -1).contiguous().t()  # (k*ch_in, ch_out)
-                self.plan.append(("tds", (k, ch, width, wt, layer.conv.bias.detach(), _ln(layer.norm))))
+                self.plan.append(("tds", (k, ch, width, wt, layer.conv.bias.detach()[None], _ln(layer.norm))))
             elif isinstance(layer, TdsFcBlock):
-                p = (layer.fc1.weight.detach().t(), layer.fc1.bias.detach(), layer.fc2.weight.detach().t(), layer.fc2.bias.detach(), _ln(layer.norm))
+                p = (layer.fc1.weight.detach().t(), layer.fc1.bias.detach()[None], layer.fc2.weight.detach().t(), layer.fc2.bias.detach()[None], _ln(layer.norm))
                 self.plan.append(("fc", p))
             elif isinstance(layer, _Pointwise):
-                self.plan.append(("linear", (layer.linear.weight.detach().t(), layer.linear.bias.detach())))
+                self.plan.append(("linear", (layer.linear.weight.detach().t(), layer.linear.bias.detach()[None])))
             else:
                 raise StreamError(f"a TDS layer the streaming decoder does not know: {type(layer).__name__}")
         if step.head is not None:
-            self.plan.append(("linear", (step.head.weight.detach()[:, :, 0].t(), step.head.bias.detach())))
+            self.plan.append(("linear", (step.head.weight.detach()[:, :, 0].t(), step.head.bias.detach()[None])))
         self.reset()
 
     def reset(self) -> None:
@@ -298,7 +298,6 @@ class StreamingTdsRunner:
         return _NO_FRAMES
 
     def push(self, x: np.ndarray) -> np.ndarray:
-        F = torch.nn.functional
         h = torch.from_numpy(x)
         for j, ((kind, p), rows) in enumerate(zip(self.plan, self.rows)):
             if kind == "conv":
@@ -315,7 +314,7 @@ class StreamingTdsRunner:
                     part[0], part[1] = None, 0
                 else:
                     y = torch.addmm(b, u, wt)
-                h = F.layer_norm(y.relu_(), *ln)
+                h = torch.layer_norm(y.relu_(), *ln)
             elif kind == "tds":
                 k, ch, width, wt, b, ln = p
                 rows.append(h)
@@ -325,17 +324,18 @@ class StreamingTdsRunner:
                 f = ch * width
                 a = u.reshape(q, k, ch, width).permute(0, 3, 1, 2).reshape(q * width, k * ch)
                 y = torch.addmm(b, a, wt).relu_().reshape(q, width, ch).transpose(1, 2).reshape(q, f)
-                h = F.layer_norm(y.add_(u[:, (k - 1) * f :]), *ln)
+                h = torch.layer_norm(y.add_(u[:, (k - 1) * f :]), *ln)
             elif kind == "fc":
                 w1, b1, w2, b2, ln = p
-                h = F.layer_norm(torch.addmm(b2, torch.addmm(b1, h, w1).relu_(), w2).add_(h), *ln)
+                h = torch.layer_norm(torch.addmm(b2, torch.addmm(b1, h, w1).relu_(), w2).add_(h), *ln)
             else:
                 h = torch.addmm(p[1], h, p[0])
         return h.numpy()
 
 
 def _ln(norm: nn.LayerNorm) -> tuple:
-    return (tuple(norm.normalized_shape), norm.weight.detach(), norm.bias.detach(), norm.eps)
+    """torch.layer_norm's arguments after the input (the op itself: no Python wrapper per call)."""
+    return (tuple(norm.normalized_shape), norm.weight.detach(), norm.bias.detach(), float(norm.eps), False)
 
 
 _NO_FRAMES = np.zeros((0, 0), np.float32)
@@ -616,7 +616,7 @@ def _mlp_plan(head: nn.Sequential) -> list:
     plan = []
     for layer in head:
         if isinstance(layer, nn.Linear):
-            plan.append(("linear", (layer.bias.detach(), layer.weight.detach().t())))
+            plan.append(("linear", (layer.bias.detach()[None], layer.weight.detach().t())))
         elif isinstance(layer, nn.LayerNorm):
             plan.append(("ln", _ln(layer)))
         elif isinstance(layer, nn.LeakyReLU):
@@ -632,7 +632,7 @@ def _lstm_plan(lstm: nn.LSTM) -> list:
     if lstm.bidirectional or getattr(lstm, "proj_size", 0):
         raise StreamError("a bidirectional or projected LSTM does not stream")
     return [
-        (getattr(lstm, f"weight_ih_l{k}").detach().t(), getattr(lstm, f"weight_hh_l{k}").detach().t(), (getattr(lstm, f"bias_ih_l{k}") + getattr(lstm, f"bias_hh_l{k}")).detach())
+        (getattr(lstm, f"weight_ih_l{k}").detach().t(), getattr(lstm, f"weight_hh_l{k}").detach().t(), (getattr(lstm, f"bias_ih_l{k}") + getattr(lstm, f"bias_hh_l{k}")).detach()[None])
         for k in range(lstm.num_layers)
     ]  # fmt: skip
 
@@ -660,7 +660,7 @@ def _run_mlp(plan: list, h: torch.Tensor) -> torch.Tensor:
         if op == "linear":
             h = torch.addmm(p[0], h, p[1])
         elif op == "ln":
-            h = F.layer_norm(h, *p)
+            h = torch.layer_norm(h, *p)
         else:
             h = F.leaky_relu_(h, p)
     return h
