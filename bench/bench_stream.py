@@ -8,9 +8,10 @@ hops that complete one and those that do not make two groups: the p99 is the for
 and the algorithmic latency: the hop plus the decoder's look-ahead (interpolate mode:
 the offline outputs; hold mode: none). Then the replay throughput: 30 s of sEMG through
 the full-size TDS emg2tendon decoder (hold mode, torch and ONNX) in 20 ms chunks out
-through a real LSL outlet (`run_stream`), unpaced and paced at 20x real time (a
-decoder that falls behind is handed the chunks due at once, as an LSL inlet hands it
-every sample that has arrived), as a multiple of real time. Untrained weights (time
+through a real LSL outlet (`run_stream`), unpaced and paced at 20x and 40x real time
+(a decoder that falls behind is handed the chunks due at once, as an LSL inlet hands
+it every sample that has arrived: paced, it keeps up if the wall time is the
+session's over the speed), as a multiple of real time. Untrained weights (time
 does not depend on them). Prints a markdown table (docs/stream.md holds one).
 
     python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--no-onnx] [--no-lsl]
