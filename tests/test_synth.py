@@ -199,3 +199,21 @@ def test_the_command_line_works_without_pytorch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_users_share_one_anatomy():
+    """Every user's EMG mixing has the muscles where one anatomy puts them: two users'
+    mixings agree far more than two anatomies would (each muscle's strongest electrode
+    within one electrode of the other user's, for most muscles), yet they differ (the
+    band's rotation, each muscle's size, each electrode's contact)."""
+    nu = 39
+    users = [f"{k:06x}" for k in (0x1A2B3C, 0x00FF10, 0xABCDEF, 0x123456)]
+    mix = [user_mixing(u, nu) for u in users]
+    for a in mix:
+        assert a.shape == (16, nu) and (a >= 0).all() and np.allclose(a.sum(axis=1), 1.0)
+    for i in range(len(mix)):
+        for j in range(i + 1, len(mix)):
+            a, b = mix[i], mix[j]
+            assert np.abs(a - b).max() > 1e-3  # not the same user
+            d = np.abs(((a.argmax(0) - b.argmax(0)) + 8) % 16 - 8)  # electrodes apart, around the ring
+            assert (d <= 1).mean() > 0.8, d

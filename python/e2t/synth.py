@@ -14,7 +14,10 @@ The simulated MyoHand joints are mapped to emg2pose order by name (the joint map
 brought to 2 kHz by cubic Hermite interpolation from the simulated positions and
 velocities, and written as float32 (as the real files appear to have). IK failures are
 runs of all-zero frames. EMG is band-limited noise whose amplitude follows the muscle
-activations through a per-user mixing matrix, so EMG genuinely predicts the controls.
+activations through a per-user mixing matrix, so EMG genuinely predicts the controls:
+the muscles lie around the forearm where one anatomy puts them, moved a little per
+user, and each user's band sits rotated by up to one electrode (emg2pose's rotation
+augmentation assumes as much), so a decoder can carry over from user to user.
 
 Next to the dataset, ``ground_truth/<filename>.npz`` holds the applied controls, the
 activations, the 500 Hz joint trajectory and the initial state (see `write_session`).
@@ -35,6 +38,7 @@ from e2t.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE, JointMap, load_m
 
 STAGES = ("HandOpenClose", "FingerTaps", "ThumbSwipes", "Counting", "FreeForm", "PinchGrasp")
 GROUND_TRUTH = "ground_truth"
+MUSCLE_ANGLE_SEED = 39  # where each MyoHand muscle lies around the forearm, the same for every user
 _DAY = 86400
 
 
@@ -275,12 +279,16 @@ def _bandlimited_noise(rng: np.random.Generator, n: int, channels: int, lo: floa
 
 def user_mixing(user: str, nu: int) -> np.ndarray:
     """A user's (16, nu) non-negative mixing of muscle activations into EMG amplitude:
-    each electrode picks up the muscles nearest to it around the forearm."""
+    each electrode picks up the muscles nearest to it around the forearm. The muscles
+    lie where the anatomy puts them (one layout for everyone, `MUSCLE_ANGLE_SEED`),
+    moved by a few degrees per user; the band sits rotated by up to one electrode;
+    each muscle's size and each electrode's contact vary by user."""
+    anatomy = np.random.default_rng(MUSCLE_ANGLE_SEED).uniform(0, 2 * np.pi, nu)
     rng = np.random.default_rng(int(user, 16))
-    angle_ch = np.linspace(0, 2 * np.pi, EMG_CHANNELS, endpoint=False) + rng.uniform(0, 0.4)
-    angle_mu = rng.uniform(0, 2 * np.pi, nu)
+    angle_ch = np.linspace(0, 2 * np.pi, EMG_CHANNELS, endpoint=False) + rng.uniform(0, 2 * np.pi / EMG_CHANNELS)
+    angle_mu = anatomy + rng.normal(0.0, 0.1, nu)
     dist = np.abs(np.angle(np.exp(1j * (angle_ch[:, None] - angle_mu[None, :]))))
-    w = np.exp(-((dist / 0.6) ** 2)) * rng.uniform(0.5, 1.5, (EMG_CHANNELS, nu))
+    w = np.exp(-((dist / 0.6) ** 2)) * rng.uniform(0.7, 1.3, nu)[None, :] * rng.uniform(0.8, 1.2, EMG_CHANNELS)[:, None]
     return w / w.sum(axis=1, keepdims=True)
 
 
