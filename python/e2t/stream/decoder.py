@@ -391,10 +391,13 @@ class FrameStream:
             else:
                 buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
                 n = buf.shape[0] // self.stride
-                ys = []
-                for i in range(n):
-                    y, self.state = self.runner(buf[i * self.stride : (i + 1) * self.stride], self.state)
-                    ys.append(y)
+                if n and getattr(self.runner, "batched", False):  # the chunk's whole strides in one call
+                    ys, self.state = self.runner(buf[: n * self.stride], self.state)
+                else:
+                    ys = []
+                    for i in range(n):
+                        y, self.state = self.runner(buf[i * self.stride : (i + 1) * self.stride], self.state)
+                        ys.append(y)
                 self.pending = np.array(buf[n * self.stride :], dtype=np.float32)
         skip = 0
         for _ in range(len(ys)):

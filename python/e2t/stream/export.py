@@ -3,7 +3,8 @@
 `export_onnx(model, path)` writes the frame step of a streaming model (`e2t.stream.
 decoder.frame_step`): inputs `x` (1, in_channels, stride) and `state0..` (the
 per-layer left context), outputs `frame` (1, features, 1) and `state0_out..` (the
-new state, the same shapes). The graph's metadata holds what a runtime needs to feed
+new state, the same shapes); a TDS step (metadata `batched`) takes any whole number n
+of strides at once, `x` (1, in_channels, n * stride) -> `frame` (1, features, n). The graph's metadata holds what a runtime needs to feed
 it (`left_context`, `stride`, `in_channels`, the state shapes). For a TDS read-out or
 SensingDynamics the frame is the network's output before its interpolation (and the
 sigmoid of muscle controls); for the stateful decoders (`StatefulPose`) it is the TDS
@@ -17,7 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from e2t.stream.decoder import frame_step
+from e2t.stream.decoder import TdsStep, frame_step
 from e2t.stream.onnx_step import OnnxRunner, read_metadata  # re-exported: the writer and its reader in one place
 from e2t.stream.onnx_step import need as _need
 
@@ -29,7 +30,7 @@ def decoder_path(path) -> Path:
     return path.with_name(f"{path.stem}.decoder.onnx")
 
 
-def _export(module, args, path: Path, inputs: list[str], outputs: list[str], meta: dict, opset: int) -> Path:
+def _export(module, args, path: Path, inputs: list[str], outputs: list[str], meta: dict, opset: int, dynamic_axes=None) -> Path:
     import warnings
 
     import torch
@@ -39,7 +40,7 @@ def _export(module, args, path: Path, inputs: list[str], outputs: list[str], met
     tmp = path.with_name(f".{path.name}.tmp")
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, str(tmp), input_names=inputs, output_names=outputs, opset_version=opset, dynamo=False, do_constant_folding=True)
+        torch.onnx.export(module, args, str(tmp), input_names=inputs, output_names=outputs, opset_version=opset, dynamo=False, do_constant_folding=True, dynamic_axes=dynamic_axes)
     m = onnx.load(str(tmp))
     for k, v in meta.items():
         p = m.metadata_props.add()
@@ -78,7 +79,11 @@ def export_onnx(model, path, opset: int = 17) -> Path:
         }  # fmt: skip
         dp = _export(rs, args, decoder_path(path), ["fa", "fb", "w", "state", "position", *hid], ["state_out", *(h + "_out" for h in hid)], dmeta, opset)
         meta["decoder"] = dp.name
-    return _export(step, (x, *state), path, ["x", *names], ["frame", *(n + "_out" for n in names)], meta, opset)
+    # a TDS step takes any whole number of strides at once (n frames out); a window step one stride
+    batched = isinstance(step, TdsStep)
+    meta["batched"] = batched
+    axes = {"x": {2: "samples"}, "frame": {2: "frames"}} if batched else None
+    return _export(step, (x, *state), path, ["x", *names], ["frame", *(n + "_out" for n in names)], meta, opset, axes)
 
 
 __all__ = ["OnnxRunner", "decoder_path", "export_onnx", "read_metadata"]

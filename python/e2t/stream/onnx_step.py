@@ -35,7 +35,9 @@ def read_metadata(path, kind: str = "stream-step/1") -> dict:
 
 class OnnxRunner:
     """An exported step in onnxruntime (one thread): `(x (stride, channels), state) ->
-    (frame (features,), state)`, as `e2t.stream.decoder.TorchRunner`."""
+    (frame (features,), state)`, as `e2t.stream.decoder.TorchRunner`; a `batched` step
+    (a TDS) takes n whole strides, `(x (n * stride, channels), state) -> (frames (n,
+    features), state)`."""
 
     def __init__(self, path, threads: int = 1):
         ort = need("onnxruntime", "running an ONNX step")
@@ -48,6 +50,7 @@ class OnnxRunner:
         self.shapes = [tuple(s) for s in self.meta["state_shapes"]]
         self.names = [f"state{i}" for i in range(len(self.shapes))]
         self.stride, self.left_context, self.in_channels = int(self.meta["stride"]), int(self.meta["left_context"]), int(self.meta["in_channels"])
+        self.batched = bool(self.meta.get("batched", False))  # any whole number of strides in one call
 
     @staticmethod
     def from_step(step, path) -> OnnxRunner:
@@ -71,7 +74,7 @@ class OnnxRunner:
     def __call__(self, x: np.ndarray, state):
         feed = {"x": np.ascontiguousarray(x.T)[None], **dict(zip(self.names, state))}
         out = self.session.run(None, feed)
-        return out[0][0, :, -1], out[1:]
+        return (out[0][0].T if self.batched else out[0][0, :, -1]), out[1:]
 
 
 class OnnxRolloutRunner:
