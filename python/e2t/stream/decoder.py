@@ -256,8 +256,8 @@ class StreamingTdsRunner:
                 k = spec[0]
                 ch, width = int(layer.channels), int(layer.width)
                 w = layer.conv.weight.detach()[:, :, 0]  # (ch_out, ch_in, k)
-                wt = w.permute(0, 2, 1).reshape(ch, -1).contiguous().t()  # (k*ch_in, ch_out)
-                self.plan.append(("tds", (k, ch, width, wt, layer.conv.bias.detach()[None], _ln(layer.norm))))
+                wk = w.permute(0, 2, 1).reshape(ch, -1).contiguous()  # (ch_out, k*ch_in), tap-major: a window's rows (k, ch_in, width) are (k*ch_in, width) as they lie
+                self.plan.append(("tds", (k, ch, width, wk, layer.conv.bias.detach()[:, None], _ln(layer.norm))))
             elif isinstance(layer, TdsFcBlock):
                 p = (layer.fc1.weight.detach().t(), layer.fc1.bias.detach()[None], layer.fc2.weight.detach().t(), layer.fc2.bias.detach()[None], _ln(layer.norm))
                 self.plan.append(("fc", p))
@@ -316,15 +316,18 @@ class StreamingTdsRunner:
                     y = torch.addmm(b, u, wt)
                 h = torch.layer_norm(y.relu_(), *ln)
             elif kind == "tds":
-                k, ch, width, wt, b, ln = p
+                k, ch, width, wk, b, ln = p
                 rows.append(h)
-                u, q = rows.windows(k, 1)
+                lo = rows.lo
+                _, q = rows.windows(k, 1)
                 if q == 0:
                     return self._ahead()
                 f = ch * width
-                a = u.reshape(q, k, ch, width).permute(0, 3, 1, 2).reshape(q * width, k * ch)
-                y = torch.addmm(b, a, wt).relu_().reshape(q, width, ch).transpose(1, 2).reshape(q, f)
-                h = torch.layer_norm(y.add_(u[:, (k - 1) * f :]), *ln)
+                if q == 1:  # (ch_out, k*ch_in) @ (k*ch_in, width): the window as it lies
+                    y = torch.addmm(b, wk, rows.buf[lo : lo + k].view(k * ch, width))
+                else:
+                    y = torch.matmul(wk, rows.buf.as_strided((q, k * ch, width), (f, width, 1), lo * f)).add_(b)
+                h = torch.layer_norm(y.relu_().reshape(q, f).add_(rows.buf[lo + k - 1 : lo + k - 1 + q]), *ln)
             elif kind == "fc":
                 w1, b1, w2, b2, ln = p
                 h = torch.layer_norm(torch.addmm(b2, torch.addmm(b1, h, w1).relu_(), w2).add_(h), *ln)
