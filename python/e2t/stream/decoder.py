@@ -348,7 +348,10 @@ class FrameStream:
     """Feeds a step samples of any chunk length. Frame k stands for input sample
     `left_context + k * stride` (its last one), as the offline network's frame k does;
     frames before the left context has filled are dropped. The state starts at zeros
-    and the samples before the first at zeros, which no kept frame sees."""
+    and the samples before the first at zeros, which no kept frame sees. With an
+    incremental runner (spread), a push that completes a frame gives it the samples up
+    to that frame's last one and keeps the rest for the next push (they belong to the
+    next frame: the hop that completes a frame does no more than it must)."""
 
     def __init__(self, step: nn.Module, runner=None, spread: bool = True):
         self.step = step
@@ -366,6 +369,7 @@ class FrameStream:
         prefix = np.zeros((self.stride - 1 - e0, self.channels), dtype=np.float32)
         self.next_end = e0  # the sample index the next frame ends at
         self.frames = 0  # kept frames so far
+        self.seen = 0  # samples given to the runner (spread), from the first real one
         if self.spread:
             self.runner.reset()
             with torch.inference_mode():
@@ -385,7 +389,14 @@ class FrameStream:
             raise StreamError(f"a chunk must be (samples, {self.channels}); got {x.shape}")
         with torch.inference_mode():
             if self.spread:
-                ys = self.runner.push(x if x.flags.writeable and x.flags.c_contiguous else np.array(x))
+                # a push that completes a frame gives the runner the samples up to the last frame's own;
+                # the rest wait for the next push (no output needs them before the next frame)
+                buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
+                end = self.seen + len(buf)  # samples in, counting those pending
+                last = self.next_end + (end - 1 - self.next_end) // self.stride * self.stride if end > self.next_end else -1
+                cut = len(buf) if last < 0 else last + 1 - self.seen
+                ys = self.runner.push(np.array(buf[:cut]) if cut < len(buf) or not (buf.flags.writeable and buf.flags.c_contiguous) else buf)
+                self.pending, self.seen = np.array(buf[cut:], np.float32), self.seen + cut
             elif self.incremental:
                 buf = np.concatenate([self.pending, x], axis=0) if len(self.pending) else x
                 n = buf.shape[0] // self.stride
