@@ -473,8 +473,8 @@ def test_paced_replay_gives_a_late_consumer_the_chunks_due():
     np.testing.assert_array_equal(np.concatenate([c for c, _ in got]), x)
     np.testing.assert_allclose(np.concatenate([t for _, t in got]), 10.0 + np.arange(4000) / 2000.0)
     t0 = time.perf_counter()
-    assert [len(c) for c, _ in paced_chunks(x[:400], 0.0, 10.0, 40)] == [40] * 10  # keeping up: paced, a chunk at a time
-    assert time.perf_counter() - t0 >= 400 / 2000 / 10 * 0.9
+    assert [len(c) for c, _ in paced_chunks(x[:200], 0.0, 2.0, 40)] == [40] * 5  # keeping up (10 ms a chunk): paced, one at a time
+    assert time.perf_counter() - t0 >= 200 / 2000 / 2 * 0.9
 
 
 def test_replay_simulate_and_the_log_plot(synth_store, tendon_ckpt, tmp_path, capsys):
