@@ -2,8 +2,8 @@
 
 - `e2t.stream.decoder`: `Decoder` (a chunk of any length in, the outputs it completes
   out, equal to the offline model's), the exportable per-stride steps, `offline_outputs`.
-- `e2t.stream.export`: the step as ONNX (state in, state out); `e2t.stream.onnx_step`
-  runs such a file in onnxruntime.
+- `e2t.stream.export`: the steps as ONNX (state in, state out: the frame step and a
+  stateful decoder's step); `e2t.stream.onnx_step` runs such files in onnxruntime.
 - `e2t.stream.lsl`: Lab Streaming Layer in and out, replay of a stored session, the
   stream log; `e2t stream` and `e2t export` (`e2t.stream.commands`).
 

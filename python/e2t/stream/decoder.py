@@ -2,12 +2,13 @@
 
 A network of `e2t.models` is cut into a *step* that takes exactly one network stride
 of new samples and the per-layer left context as state, and gives one frame
-(`FrameStep`, `TdsStep`, `WindowStep`: plain `torch.nn` modules, exportable to ONNX);
-`FrameStream` feeds it samples of any chunk length; `Decoder` turns frames into the
-offline model's outputs at the output rate (interpolating between frames as the
-offline model does, or holding the last frame), and runs the stateful decoders
-(`StatefulPose`: the LSTM of vemg2pose, the MLP fed its previous output of e2t's tds)
-step by step with their state kept between calls.
+(`TdsStep`, `WindowStep`: plain `torch.nn` modules, exportable to ONNX; a TDS is run
+in torch column by column as its samples arrive, `StreamingTdsRunner`, the same
+numbers); `FrameStream` feeds it samples of any chunk length; `Decoder` turns frames
+into the offline model's outputs at the output rate (interpolating between frames as
+the offline model does, or holding the last frame), and runs the stateful decoders
+(`StatefulPose`: the LSTM of vemg2pose, the MLP fed its previous output of e2t's tds;
+`RolloutStep` their exportable step) step by step with their state kept between calls.
 """
 
 from __future__ import annotations
