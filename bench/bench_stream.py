@@ -14,7 +14,7 @@ it every sample that has arrived: paced, it keeps up if the wall time is the
 session's over the speed), as a multiple of real time. Untrained weights (time
 does not depend on them). Prints a markdown table (docs/stream.md holds one).
 
-    python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--no-onnx] [--no-lsl]
+    python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--no-onnx] [--no-lsl] [--baseline OLD_DECODER_PY]
 """
 
 from __future__ import annotations
@@ -68,12 +68,49 @@ def step_mflop(model) -> float:
     return fc.get_total_flops() / 1e6
 
 
+def compare_baseline(path: str, hops: int, blocks: int = 6) -> None:
+    """The full TDS emg2tendon's CPU time per hop, this decoder and the one of an
+    earlier revision's decoder module (`path`), in alternating blocks of hops in one
+    process (the same machine state for both); split into the hops that complete a
+    frame and those that do not."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("e2t_stream_decoder_baseline", path)
+    base = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(base)
+    m = build("tds", task("emg2tendon")).eval()
+    per = max(1, hops // blocks)
+    print(f"\nagainst the baseline {path}: the full TDS emg2tendon, {blocks} alternating blocks of {per} hops each (CPU ms per hop)\n")
+    print("| decoder | hop | median | mean | p99 | frame hops: median | frame hops: p99 | other hops: median |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for hop in (20, 40):
+        x = np.random.default_rng(1).standard_normal((m.left_context + 400 + 2 * blocks * per * hop, 16)).astype(np.float32)
+        decs = {"baseline": base.Decoder(m, "emg2tendon"), "this": Decoder(m, "emg2tendon")}
+        res: dict[str, tuple[list, list]] = {k: ([], []) for k in decs}
+        with torch.inference_mode():
+            for blk in range(2 * blocks):
+                for name, d in (list(decs.items()) if blk % 2 else list(decs.items())[::-1]):
+                    if blk < 2:
+                        d.run(x[: m.left_context + 400], hop)
+                    for k in range(per):
+                        i = m.left_context + 400 + ((blk // 2) * per + k) * hop
+                        n0 = d.frames.frames
+                        t0 = time.thread_time()
+                        d.push(x[i : i + hop])
+                        res[name][d.frames.frames > n0].append((time.thread_time() - t0) * 1e3)
+        for name, (other, frame) in res.items():
+            a = np.asarray(other + frame)
+            print(f"| {name} | {hop / 2:g} ms | {np.median(a):.3f} | {a.mean():.3f} | {np.percentile(a, 99):.3f} | {np.median(frame):.3f} | {np.percentile(frame, 99):.3f} | {np.median(other):.3f} |", flush=True)
+    print()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--hops", type=int, default=300, help="timed hops per network and hop size (default 300)")
     ap.add_argument("--networks", default=",".join(NETWORKS))
     ap.add_argument("--no-onnx", action="store_true")
     ap.add_argument("--no-lsl", action="store_true")
+    ap.add_argument("--baseline", default=None, metavar="DECODER_PY", help="an earlier revision's e2t/stream/decoder.py (git show REV:python/e2t/stream/decoder.py > FILE): its full TDS decoder timed against this one, interleaved in one process")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -85,6 +122,8 @@ def main() -> None:
         except ImportError:
             onnx_ok = False
     print(f"one thread; load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {args.hops} hops each")
+    if args.baseline:
+        compare_baseline(args.baseline, args.hops)
     print()
     print("CPU time of the decoding thread per hop (ms); wall: the same hops' wall-clock time")
     print()
