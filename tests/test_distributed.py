@@ -131,8 +131,14 @@ def test_local_scheduler_matches_the_in_process_run_bitwise(src, tmp_path):
     shutil.rmtree(a)
 
 
-def test_unreachable_scheduler_is_a_clear_error(src, tmp_path):
+def test_unreachable_scheduler_is_a_clear_error(src, tmp_path, monkeypatch):
+    import functools
+
+    import e2t.distributed
     from e2t.errors import E2TError
 
+    # the client's connect timeout (30 s by default) cut to 2 s: the error is the same, the wait shorter
+    init = e2t.distributed.DaskPool.__init__
+    monkeypatch.setattr(e2t.distributed.DaskPool, "__init__", functools.partialmethod(init, timeout=2.0))
     with pytest.raises(E2TError, match="Dask scheduler"):
         convert(src, tmp_path / "x.zarr", scheduler=f"tcp://127.0.0.1:{_free_port()}", progress=False)
