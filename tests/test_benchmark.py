@@ -182,6 +182,8 @@ def test_presets_budget_and_curves_checked(tmp_path):
     got = benchmark.learning_curves(tmp_path / "out", tmp_path / "out" / "curves.png")
     assert got is not None and got.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert benchmark.learning_curves(tmp_path / "empty", tmp_path / "c.png") is None  # nothing trained: no figure
+    (tmp_path / "bare" / "runs" / "cldm" / "cldm-small").mkdir(parents=True)  # the CLDMs' stages keep no CSV log
+    assert benchmark.learning_curves(tmp_path / "bare", tmp_path / "c.png") is None  # so no empty panel
 
 
 def test_budget_is_split_over_regressors_and_cldm_stages(tmp_path):

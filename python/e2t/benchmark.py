@@ -490,7 +490,9 @@ def learning_curves(out: Path, path: Path) -> Path | None:
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    tasks_ = sorted(p.name for p in (out / "runs").iterdir() if p.is_dir()) if (out / "runs").is_dir() else []
+    runs = out / "runs"
+    # a panel per task with a CSV log (runs/cldm/, the CLDMs' stages, keeps none)
+    tasks_ = sorted(p.name for p in runs.iterdir() if p.is_dir() and next(p.rglob("metrics.csv"), None)) if runs.is_dir() else []
     if not tasks_:
         return None
     fig, axes = plt.subplots(1, len(tasks_), figsize=(4.6 * len(tasks_), 3.6), squeeze=False)
