@@ -656,12 +656,13 @@ def _stages_to_train(out: Path, nets) -> int:
     """What `--budget` is split over: each regressor still to train, and each stage of
     the CLDMs still to train (a diffusion model per task, and each autoencoder its
     tasks share, once)."""
+    from e2t.tasks import task
+
     todo = _models_to_train(out, nets)
     n = sum(1 for _, net in todo if not net.startswith("cldm"))
-    signals = {"emg2tendon": ("emg", "ctrl"), "emg2pose": ("emg", "joint_angles"), "tendon2pose": ("ctrl", "joint_angles")}
     for net in {net for _, net in todo if net.startswith("cldm")}:
         tasks = [t for t, m in todo if m == net]
-        aes = {f for t in tasks for f in signals[t]}
+        aes = {f for t in tasks for f in (task(t).input, task(t).target)}
         done = {f for f in aes if (out / "runs" / "cldm" / net / f"ae-{f}-{net}.pt").is_file()}
         n += len(tasks) + len(aes - done)
     return n
