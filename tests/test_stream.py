@@ -390,6 +390,61 @@ def test_export_command(tmp_path, capsys):
     assert len(diffs) == 2 and max(diffs) <= 1e-4  # the frame step and the decoder step
 
 
+def _stride80_lstm_model(seed=0):
+    """A small vemg2pose (a two-layer LSTM, started from the true pose, positions then
+    velocities) whose TDS stride is two rollout steps, as the full-size networks'."""
+    from e2t.models.tds import ConvSpec, StageSpec, TdsConfig
+    from e2t.models.vemg2pose import StatefulConfig, StatefulPose
+
+    tds = TdsConfig(convs=(ConvSpec(8, 5, 5), ConvSpec(8, 2, 2)), stages=(StageSpec(4, 4, 1, 2, 4, 3), StageSpec(2, 2, 1, 2, 4, 3, out_channels=8)))
+    cfg = StatefulConfig(tds=tds, hidden=16, layers=2, provide_initial_pose=True, num_position_steps=200)
+    torch.manual_seed(seed)
+    m = StatefulPose(16, 20, cfg).eval()
+    with torch.no_grad():
+        for q in m.parameters():
+            q.add_(0.05 * torch.randn(q.shape))
+    assert m.net.stride == 80 and m.position_steps == 5
+    return m
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm"])
+def test_onnx_decoder_steps_folded_into_the_frame_step(kind, tmp_path):
+    """Where the TDS stride is a whole number of rollout steps (the full-size networks:
+    two), the decoder's steps are in the frame step's graph (one onnxruntime call a
+    frame, no second file): the torch decoder's outputs for every chunk size, the
+    initial pose and the position steps carried, and again after a reset."""
+    pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
+    pytest.importorskip("onnxruntime", reason="running the exported step needs onnxruntime (the stream extra)")
+    from e2t.stream.export import decoder_path, export_onnx, read_metadata
+
+    m, tn = (_stride80_pose_model(), "emg2tendon") if kind == "mlp" else (_stride80_lstm_model(), "emg2pose")
+    init = np.random.default_rng(3).standard_normal(20).astype(np.float32) if kind == "lstm" else None
+    p = export_onnx(m, tmp_path / "step.onnx")
+    meta = read_metadata(p)
+    assert meta["fold"] == 2 and "decoder" not in meta and not decoder_path(p).exists() and meta["batched"] is False
+    x = _input(m, 1200, 16)
+    a = Decoder(m, tn, initial_pose=init).run(x, 40)
+    assert len(a) > 250 and np.ptp(a.values, axis=0).max() > 1e-3
+    for chunk in (1, 7, 40, 1000):
+        d = Decoder(m, tn, initial_pose=init, backend="onnx", onnx_path=p)
+        b = d.run(x, chunk)
+        np.testing.assert_array_equal(b.index, a.index[: len(b)])
+        assert len(b) >= len(a) - 1
+        np.testing.assert_allclose(b.values, a.values[: len(b)], atol=1e-5, err_msg=f"chunk {chunk}")
+    d.reset()
+    np.testing.assert_allclose(d.run(x, 40).values, a.values, atol=1e-5)
+    if kind == "lstm":  # the initial pose reaches the graph's decoder: another one, torch's other outputs
+        c = Decoder(m, tn, initial_pose=init + 1, backend="onnx", onnx_path=p).run(x, 40)
+        ct = Decoder(m, tn, initial_pose=init + 1).run(x, 40)
+        assert np.abs(ct.values - a.values).max() > 1e-4
+        np.testing.assert_allclose(c.values, ct.values, atol=1e-5)
+    from e2t.models.tds import Regressor
+
+    other = Regressor(16, 39, m.net.config, bounded=True).eval()  # the same TDS (state shapes), another model
+    with pytest.raises(StreamError, match="exported from a StatefulPose, not a Regressor"):
+        Decoder(other, "emg2tendon", backend="onnx", onnx_path=p)
+
+
 # ---------------------------------------------------------------------------
 # LSL, replay, --simulate, the log
 

@@ -115,7 +115,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from e2t.train import load
 
     model, name = load(args.model)
-    path = export_onnx(model, args.onnx)
+    quantize = None if args.quantize == "none" else args.quantize
+    path = export_onnx(model, args.onnx, quantize=quantize)
     # the check: torch's step and onnxruntime's on the same random input, a few strides
     step = frame_step(model).eval()
     r = OnnxRunner(path)
@@ -128,15 +129,42 @@ def _cmd_export(args: argparse.Namespace) -> int:
             yo, st_o = r(x, st_o)
             worst = max(worst, float(np.abs(yt[0, :, -1].numpy() - yo).max()))
     d = Decoder(model, name)
-    print(f"wrote {path}: the {name} model's streaming step ({step.stride} samples in, one frame out, {len(step.state_shapes)} state tensors; left context {step.left_context} samples, look-ahead {d.lookahead} at 500 Hz); onnxruntime vs torch max |diff| {worst:.2e}")
-    if r.meta.get("decoder"):
+    what = f"{len(step.state_shapes)} state tensors" + (f", the decoder's {r.fold} steps a frame in the same graph" if r.fold else "")
+    q = f" (int8 weights: approximate, {path.stat().st_size / 1e6:.1f} MB)" if quantize else ""
+    print(f"wrote {path}{q}: the {name} model's streaming step ({step.stride} samples in, one frame out, {what}; left context {step.left_context} samples, look-ahead {d.lookahead} at 500 Hz); onnxruntime vs torch max |diff| {worst:.2e}")
+    if r.fold:
+        dworst, n = _check_decoder(model, name, path, rng)
+        print(f"its decoder's outputs (the frame step and the decoder steps folded into it): onnxruntime vs torch max |diff| {dworst:.2e} over {n} outputs")
+        worst = max(worst, dworst)
+    elif r.meta.get("decoder"):
         dworst = _check_decoder_step(model, r.rollout_runner(), rng)
         print(f"wrote {r.rollout_runner().path}: its decoder step (features and the previous output in, the next out, every {d.out.R} samples); onnxruntime vs torch max |diff| {dworst:.2e} over 30 chained steps")
         worst = max(worst, dworst)
+    if quantize:
+        # an approximate model: no 1e-4 check; its error on a real session is the bench's (docs/stream.md)
+        print("int8: the differences above are the quantization's on random input; docs/stream.md gives its error on a real session")
+        if not np.isfinite(worst):
+            print("e2t export: error: the int8 step gives non-finite outputs", file=sys.stderr)
+            return 1
+        return 0
     if worst > 1e-4:
         print("e2t export: error: onnxruntime's frames differ from torch's by more than 1e-4", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_decoder(model, name, path, rng, strides: int = 30) -> tuple[float, int]:
+    """The whole decoder in torch and with the exported file in onnxruntime on the same
+    random input (a random initial pose where the model takes one): the largest
+    difference of their outputs, and how many."""
+    from e2t.stream.decoder import Decoder
+
+    x = rng.standard_normal((model.left_context + strides * int(model.net.stride), int(model.in_channels))).astype(np.float32)
+    init = rng.standard_normal(int(model.out_channels)).astype(np.float32) if getattr(model, "needs_initial_pose", False) else None
+    a = Decoder(model, name, initial_pose=init).run(x, 40)
+    b = Decoder(model, name, initial_pose=init, backend="onnx", onnx_path=path).run(x, 40)
+    n = min(len(a), len(b))
+    return (float(np.abs(a.values[:n] - b.values[:n]).max()) if n else float("nan")), n
 
 
 def _check_decoder_step(model, runner, rng) -> float:
@@ -194,6 +222,11 @@ def add_commands(sub) -> None:
     ex = sub.add_parser("export", help="export a model's streaming step (state in, state out) to ONNX, checked against torch")
     ex.add_argument("model", help="checkpoint written by e2t train")
     ex.add_argument("--onnx", required=True, metavar="OUT", help="the ONNX file to write")
+    ex.add_argument(
+        "--quantize", choices=("none", "int8"), default="none",
+        help="none (default): the float32 model, checked against torch to 1e-4; int8: onnxruntime's dynamic int8 quantization of the matrix products "
+        "(~4x fewer weight bytes, faster per hop; approximate: its error against float32 is in docs/stream.md)",
+    )  # fmt: skip
     ex.set_defaults(func=_cmd_export)
 
 
