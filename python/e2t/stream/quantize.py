@@ -1,0 +1,89 @@
+"""`e2t export --quantize int8`: onnxruntime's dynamic int8 quantization of an exported
+streaming graph (an explicit option: not the float32 model, not the default).
+
+Every matrix product with constant weights (`MatMul`, and `Gemm` rewritten as `MatMul`
++ `Add` first) gets int8 weights, `WEIGHT_TYPE` per output column (`PER_CHANNEL`), and
+its input quantized to uint8 at run time from its own range per call
+(`onnxruntime.quantization.quantize_dynamic`). The TDS's strided convolutions are
+exported as such products (`e2t.stream.decoder._conv_block_matmul`), since
+onnxruntime's integer convolution runs slower than its float one; the small per-column
+convolutions of the TDS blocks, the layer norms and the LSTM stay float32. The full TDS
+reads ~3.3 MB of weights a frame instead of ~13 MB. The error this costs is measured
+against the float32 model (`bench/bench_stream.py`, docs/stream.md) and bounded in the
+tests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import tempfile
+from pathlib import Path
+
+from e2t.stream.onnx_step import need
+
+WEIGHT_TYPE = "QInt8"  # onnxruntime.quantization.QuantType's name
+PER_CHANNEL = True
+
+
+def gemm_to_matmul(model):
+    """Each `Gemm` (alpha = beta = 1, A not transposed, B a constant) rewritten as
+    `MatMul` (B transposed where `transB`) + `Add` of its bias: what the dynamic
+    quantizer quantizes. In place; returns the model."""
+    onnx = need("onnx", "quantizing an ONNX step")
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    inits = {i.name: i for i in g.initializer}
+    nodes = []
+    for n in g.node:
+        at = {a.name: helper.get_attribute_value(a) for a in n.attribute} if n.op_type == "Gemm" else {}
+        if n.op_type != "Gemm" or n.input[1] not in inits or at.get("alpha", 1.0) != 1.0 or at.get("beta", 1.0) != 1.0 or at.get("transA", 0):
+            nodes.append(n)
+            continue
+        b = inits[n.input[1]]
+        bname = b.name
+        if at.get("transB", 0):
+            bname = f"{b.name}_t"
+            if bname not in inits:  # once per weight (a folded graph's decoder steps share theirs)
+                inits[bname] = numpy_helper.from_array(numpy_helper.to_array(b).T.copy(), bname)
+                g.initializer.append(inits[bname])
+        bias = len(n.input) > 2 and n.input[2] != ""
+        mm = f"{n.output[0]}_matmul" if bias else n.output[0]
+        nodes.append(helper.make_node("MatMul", [n.input[0], bname], [mm], name=f"{n.name}_matmul"))
+        if bias:
+            nodes.append(helper.make_node("Add", [mm, n.input[2]], [n.output[0]], name=f"{n.name}_bias"))
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {i for n in g.node for i in n.input}
+    keep = [i for i in g.initializer if i.name in used]
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    onnx.checker.check_model(model)
+    return model
+
+
+@contextlib.contextmanager
+def _quiet():
+    """onnxruntime's quantizer logs a warning advising its pre-processing (shape
+    inference for graphs it cannot follow: ours are plain)."""
+    logging.disable(logging.WARNING)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def quantize_int8(model):
+    """An exported step (ModelProto) -> its dynamic int8 quantization (ModelProto)."""
+    onnx = need("onnx", "quantizing an ONNX step")
+    q = need("onnxruntime.quantization", "quantizing an ONNX step (e2t export --quantize int8)")
+    model = gemm_to_matmul(model)
+    with tempfile.TemporaryDirectory(prefix="e2t-quantize-") as d, _quiet():
+        src, dst = Path(d) / "f32.onnx", Path(d) / "int8.onnx"
+        onnx.save(model, str(src))
+        q.quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], weight_type=getattr(q.QuantType, WEIGHT_TYPE), per_channel=PER_CHANNEL)
+        return onnx.load(str(dst))
+
+
+__all__ = ["PER_CHANNEL", "WEIGHT_TYPE", "gemm_to_matmul", "quantize_int8"]
