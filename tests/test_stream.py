@@ -445,6 +445,51 @@ def test_onnx_decoder_steps_folded_into_the_frame_step(kind, tmp_path):
         Decoder(other, "emg2tendon", backend="onnx", onnx_path=p)
 
 
+# the int8 option's documented bound (docs/stream.md): the full-size TDS emg2tendon's
+# outputs on a stored session against float32's, in control units (0-1)
+INT8_MAX_ABS, INT8_RMS_OF_STD = 0.1, 0.1
+
+
+def test_int8_export_is_an_option_within_its_bound(synth_store, tmp_path, capsys):
+    """`e2t export --quantize int8` writes onnxruntime's int8 graph (a quarter of the
+    weight bytes, integer matrix products), marked as such; on a stored session's sEMG
+    its controls differ from float32's, within the documented bound. The default
+    export is unchanged: float32, no such mark, torch's outputs to 1e-5."""
+    pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
+    pytest.importorskip("onnxruntime", reason="running the exported step needs onnxruntime (the stream extra)")
+    import onnx
+
+    from e2t.cli import main
+    from e2t.store import open_store
+    from e2t.stream.export import read_metadata
+    from e2t.train import save
+
+    m = _model("tds", "emg2tendon")
+    ck = save(m, tmp_path / "tds.pt", task_name="emg2tendon", network="tds")
+    assert main(["export", str(ck), "--onnx", str(tmp_path / "f32.onnx")]) == 0
+    assert main(["export", str(ck), "--onnx", str(tmp_path / "int8.onnx"), "--quantize", "int8"]) == 0
+    out = capsys.readouterr().out
+    assert "int8 weights: approximate" in out
+    f32, q8 = tmp_path / "f32.onnx", tmp_path / "int8.onnx"
+    assert "quantize" not in read_metadata(f32) and read_metadata(q8)["quantize"] == "int8"
+    ops32 = {n.op_type for n in onnx.load(str(f32)).graph.node}
+    ops8 = {n.op_type for n in onnx.load(str(q8)).graph.node}
+    assert "MatMulInteger" in ops8 and not ops32 & {"MatMulInteger", "DynamicQuantizeLinear"}
+    assert q8.stat().st_size < 0.35 * f32.stat().st_size  # 8-bit weights (and their scales)
+    st = open_store(synth_store)
+    emg = np.asarray(st.session(st.sessions()[0]).emg[:], np.float32)
+    a = Decoder(m, "emg2tendon").run(emg, 40)
+    b = Decoder(m, "emg2tendon", backend="onnx", onnx_path=f32).run(emg, 40)
+    c = Decoder(m, "emg2tendon", backend="onnx", onnx_path=q8).run(emg, 40)
+    assert len(a) > 500 and len(b) == len(c) == len(a)
+    np.testing.assert_allclose(b.values, a.values, atol=1e-5)  # the default: the float32 model
+    e = c.values - a.values
+    rms, sd = float(np.sqrt((e**2).mean())), float(a.values.std())
+    print(f"int8 on {len(a)} outputs: max |diff| {np.abs(e).max():.4f}, RMS {rms:.5f} = {rms / sd:.3f} of the controls' std {sd:.4f}")
+    assert np.abs(e).max() > 1e-4  # a different model numerically
+    assert np.abs(e).max() <= INT8_MAX_ABS and rms <= INT8_RMS_OF_STD * sd
+
+
 # ---------------------------------------------------------------------------
 # LSL, replay, --simulate, the log
 

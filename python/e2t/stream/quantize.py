@@ -2,9 +2,14 @@
 streaming graph (an explicit option: not the float32 model, not the default).
 
 Every matrix product with constant weights (`MatMul`, and `Gemm` rewritten as `MatMul`
-+ `Add` first) gets int8 weights, `WEIGHT_TYPE` per output column (`PER_CHANNEL`), and
-its input quantized to uint8 at run time from its own range per call
-(`onnxruntime.quantization.quantize_dynamic`). The TDS's strided convolutions are
++ `Add` first) gets 8-bit weights, `WEIGHT_TYPE` with a scale and zero point per output
+column (`PER_CHANNEL`), and its input quantized to uint8 at run time from its own range
+per call (`onnxruntime.quantization.quantize_dynamic`). Unsigned weights: on a CPU
+without VNNI (AVX2, as the project's machine) onnxruntime multiplies uint8 inputs by
+signed int8 weights with VPMADDUBSW, whose 16-bit sums saturate; the full TDS's
+outputs on a real session differed from float32 by 3x more RMS with signed weights
+than with unsigned ones (0.018 against 0.0057, measured with `bench/bench_stream.py
+--int8-error`'s method), at the same speed. The TDS's strided convolutions are
 exported as such products (`e2t.stream.decoder._conv_block_matmul`), since
 onnxruntime's integer convolution runs slower than its float one; the small per-column
 convolutions of the TDS blocks, the layer norms and the LSTM stay float32. The full TDS
@@ -22,7 +27,7 @@ from pathlib import Path
 
 from e2t.stream.onnx_step import need
 
-WEIGHT_TYPE = "QInt8"  # onnxruntime.quantization.QuantType's name
+WEIGHT_TYPE = "QUInt8"  # onnxruntime.quantization.QuantType's name: uint8 weights (see above)
 PER_CHANNEL = True
 
 
