@@ -64,11 +64,7 @@ class TdsStep(nn.Module):
         p = next(self.parameters())
         return [torch.zeros(s, dtype=p.dtype, device=p.device) for s in self.state_shapes]
 
-    conv_matmul = False  # export: the strided convolutions as one matrix product over their windows (int8-quantizable)
-
     def forward(self, x: torch.Tensor, *state: torch.Tensor):
-        from e2t.models.tds import ConvBlock
-
         h, new, i = x, [], 0
         for layer, spec in zip(self.layers, self.specs):
             if spec is None:
@@ -76,29 +72,12 @@ class TdsStep(nn.Module):
                 continue
             k, s = spec
             buf = torch.cat([state[i], h], dim=-1)
-            h = _conv_block_matmul(layer, buf, k, s) if self.conv_matmul and isinstance(layer, ConvBlock) else layer(buf)
+            h = layer(buf)
             new.append(buf[..., buf.shape[-1] - (k - s) :])
             i += 1
         if self.head is not None:
             h = self.head(h)
         return (h, *new)
-
-
-def _conv_block_matmul(layer, buf: torch.Tensor, k: int, s: int) -> torch.Tensor:
-    """A `ConvBlock` (strided convolution, ReLU, layer norm over channels) on buf (1, C,
-    T) as one matrix product of its windows (q, k*C), gathered tap-major, with the
-    weights (k*C, out): the same numbers as the block to float rounding. For export
-    only (a fixed T: the windows' indices are constants), where onnxruntime quantizes a
-    MatMul's weights (`e2t export --quantize int8`) but runs its integer convolution
-    slower than float."""
-    c, t = int(buf.shape[1]), int(buf.shape[2])
-    q = (t - k) // s + 1
-    idx = (torch.arange(q)[:, None] * s + torch.arange(k)[None]).reshape(-1)
-    win = buf[0].t()[idx].reshape(1, q, k * c)
-    w = layer.conv.weight
-    y = torch.relu(torch.matmul(win, w.permute(2, 1, 0).reshape(k * c, w.shape[0])) + layer.conv.bias)
-    n = layer.norm
-    return torch.layer_norm(y, n.normalized_shape, n.weight, n.bias, n.eps).transpose(1, 2)
 
 
 class WindowStep(nn.Module):

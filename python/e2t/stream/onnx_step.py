@@ -77,13 +77,17 @@ class OnnxRunner:
             self.hidden_shape = tuple(self.meta["hidden_shape"]) if self.meta.get("hidden_shape") else None
             self.position_steps, self.kept_from = int(self.meta["position_steps"]), self.left_context // self.stride
             self.set_initial(None)
+        self.initial_state()
 
     @staticmethod
     def from_step(step, path) -> OnnxRunner:
         if path is None:
             raise StreamError("backend='onnx' needs onnx_path (a file written by e2t export)")
         r = OnnxRunner(path)
-        if (r.stride, r.left_context, r.in_channels, r.shapes) != (step.stride, step.left_context, step.in_channels, [tuple(s) for s in step.state_shapes]):
+        shapes = [tuple(s) for s in step.state_shapes]
+        if r.meta.get("state_layout") == "time-major":  # the exported TDS step's state: (frames, channels) per convolution
+            shapes = [(int(s[2]), int(s[1])) for s in shapes]
+        if (r.stride, r.left_context, r.in_channels, r.shapes) != (step.stride, step.left_context, step.in_channels, shapes):
             raise StreamError(f"{path}: exported from another network (stride {r.stride}, left context {r.left_context}, {r.in_channels} channels)")
         return r
 
@@ -91,15 +95,13 @@ class OnnxRunner:
         """A fold step's decoder state before its first step: the initial pose (tracking
         models) or zeros."""
         self.initial = np.zeros((1, self.out_channels), np.float32) if pose is None else np.asarray(pose, np.float32).reshape(1, -1)
-        self.initial_state()
 
     def initial_state(self):
         if self.fold:
             self.calls = 0
-            self.dstate, self.fprev = self.initial.copy(), np.zeros((1, self.features), np.float32)
-            self.hidden = [np.zeros(self.hidden_shape, np.float32)] * 2 if self.hidden_shape else []
             self.steps: collections.deque = collections.deque()  # (state (1, out), None) per step, for the rollout
-        return [np.zeros(s, np.float32) for s in self.shapes]
+        self.io = _Bindings(self)  # fresh buffers: nothing of an earlier stream is read again
+        return self.io.state_in()
 
     def rollout_runner(self):
         """The decoder step: a fold step's queued step outputs, or the decoder step
@@ -112,25 +114,94 @@ class OnnxRunner:
         return OnnxRolloutRunner(self.path.parent / name)
 
     def __call__(self, x: np.ndarray, state):
-        feed = {"x": np.ascontiguousarray(x.T)[None], **dict(zip(self.names, state))}
+        if self.batched:  # an older export's TDS step: any whole number of strides in one call
+            out = self.session.run(None, {"x": np.ascontiguousarray(x.T)[None], **dict(zip(self.names, state))})
+            return out[0][0].T, out[1:]
+        io = self.io
         if not self.fold:
-            out = self.session.run(None, feed)
-            return (out[0][0].T if self.batched else out[0][0, :, -1]), out[1:]
+            return io.run(x, state)[0, :, -1].copy(), io.state_out()
         m, k = self.fold, self.calls - self.kept_from  # k: the kept frame number (< 0: dropped)
-        first = np.full((1, 1), 1.0 if k == 0 else 0.0, np.float32)
-        pos = np.asarray([[1.0 if 0 <= (k - 1) * m + j < self.position_steps else 0.0 for j in range(1, m + 1)]], np.float32)
-        more = {"fprev": self.fprev, "dstate": self.dstate, "first": first, "position": pos, **dict(zip(("h", "c"), self.hidden))}
-        feed.update((n, v) for n, v in more.items() if n in self.inputs)
-        out = self.session.run(None, feed)
-        n = len(self.names)
-        frame, steps, new_state, hidden = out[0], out[1][0], out[2 : 2 + n], out[2 + n :]
+        if k <= 0:  # up to the first kept frame the decoder's state is the initial one
+            io.set_decoder(self.initial)
+        io.first[...] = 1.0 if k == 0 else 0.0
+        if io.position is not None:
+            io.position[0] = [1.0 if 0 <= (k - 1) * m + j < self.position_steps else 0.0 for j in range(1, m + 1)]
+        frame = io.run(x, state)
         self.calls += 1
-        self.fprev = frame
         if k >= 0:
+            steps = io.out["steps"][0]
             for j in range(0 if k else m - 1, m):
-                self.steps.append((steps[j : j + 1], None))
-            self.dstate, self.hidden = steps[-1:], hidden
-        return frame[0], new_state
+                self.steps.append((steps[j : j + 1].copy(), None))
+        return frame[0].copy(), io.state_out()
+
+
+class _Bindings:
+    """onnxruntime's I/O binding of a step, double-buffered: call n writes its outputs
+    into buffer set n % 2 and reads its recurrent inputs (the state, and a fold step's
+    previous frame, decoder output and LSTM state) from the other set, where call n - 1
+    wrote them, so nothing is allocated or rebound per call (the input samples and the
+    fold's flags are copied into bound buffers). `state_out()` are the arrays of the set
+    just written; given back as `state`, they are the next call's inputs as they lie
+    (other arrays are copied in)."""
+
+    def __init__(self, r: OnnxRunner):
+        sess = r.session
+        self.session, self.names, self.k = sess, r.names, 0
+        self.sets = [{o.name: np.zeros([int(d) for d in o.shape], np.float32) for o in sess.get_outputs()} for _ in range(2)]
+        shapes = {i.name: [int(d) for d in i.shape] for i in sess.get_inputs()}
+        self.x = np.zeros(shapes["x"], np.float32)
+        self.first = np.zeros((1, 1), np.float32)
+        self.position = np.zeros(shapes["position"], np.float32) if "position" in shapes else None
+        src = {n: n + "_out" for n in r.names} | {"fprev": "frame", "dstate": "steps", "h": "h_out", "c": "c_out"}
+        self.bindings = []
+        for a in range(2):
+            b, prev = sess.io_binding(), self.sets[1 - a]
+            for name in shapes:
+                if name in ("x", "first", "position"):
+                    arr = {"x": self.x, "first": self.first, "position": self.position}[name]
+                elif name == "dstate":
+                    arr = prev["steps"][0, -1:]  # the last step's output: the state before the next frame's steps
+                elif name == "fprev":
+                    arr = prev["frame"].reshape(shapes[name])
+                else:
+                    arr = prev[src[name]]
+                self._bind(b.bind_input, name, arr)
+            for name, arr in self.sets[a].items():
+                self._bind(b.bind_output, name, arr)
+            self.bindings.append(b)
+        self.out = self.sets[1]  # as if call -1 wrote zeros: the zero state
+
+    @staticmethod
+    def _bind(fn, name, arr):
+        if not arr.flags.c_contiguous:
+            raise StreamError(f"ONNX step input {name}: a bound buffer must be contiguous")
+        fn(name, "cpu", 0, np.float32, list(arr.shape), arr.ctypes.data)
+
+    def state_in(self) -> list[np.ndarray]:
+        return [self.out[n + "_out"] for n in self.names]
+
+    def state_out(self) -> list[np.ndarray]:
+        return [self.out[n + "_out"] for n in self.names]
+
+    def set_decoder(self, initial) -> None:
+        """The decoder's state before the next call: `initial` (1, out), the LSTM's zero."""
+        self.out["steps"][0, -1:] = initial
+        for n in ("h_out", "c_out"):
+            if n in self.out:
+                self.out[n][...] = 0.0
+
+    def run(self, x: np.ndarray, state) -> np.ndarray:
+        """One call on samples x (stride, channels) and the state; returns the frame
+        output (a view of this call's buffer: copy it before the next call)."""
+        for n, v in zip(self.names, state):
+            if v is not self.out[n + "_out"]:
+                np.copyto(self.out[n + "_out"], v)
+        self.x[0] = x.T
+        a = self.k % 2
+        self.session.run_with_iobinding(self.bindings[a])
+        self.k += 1
+        self.out = self.sets[a]
+        return self.out["frame"]
 
 
 class _FoldedSteps:
