@@ -100,6 +100,8 @@ class OnnxRunner:
         if self.fold:
             self.calls = 0
             self.steps: collections.deque = collections.deque()  # (state (1, out), None) per step, for the rollout
+        if self.batched:
+            return [np.zeros(s, np.float32) for s in self.shapes]
         self.io = _Bindings(self)  # fresh buffers: nothing of an earlier stream is read again
         return self.io.state_in()
 
