@@ -7,14 +7,19 @@ the median, mean and p99 of the CPU time per push (a frame comes every stride, s
 hops that complete one and those that do not make two groups: the p99 is the former),
 and the algorithmic latency: the hop plus the decoder's look-ahead (interpolate mode:
 the offline outputs; hold mode: none). Then the replay throughput: 30 s of sEMG through
-the full-size TDS emg2tendon decoder (hold mode, torch and ONNX) in 20 ms chunks out
+the full-size TDS emg2tendon decoder (hold mode, torch, ONNX and ONNX int8) in 20 ms chunks out
 through a real LSL outlet (`run_stream`), unpaced and paced at 20x and 40x real time
 (a decoder that falls behind is handed the chunks due at once, as an LSL inlet hands
 it every sample that has arrived: paced, it keeps up if the wall time is the
 session's over the speed), as a multiple of real time. Untrained weights (time
 does not depend on them). Prints a markdown table (docs/stream.md holds one).
 
-    python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--no-onnx] [--no-lsl] [--baseline OLD_DECODER_PY]
+Before the table: for `--variants` (default the full TDS), the decoder in torch float32,
+ONNX float32 and ONNX int8 (`e2t export --quantize int8`) timed in alternating blocks in
+one process, each as a ratio to torch float32; with `--int8-error CKPT STORE SESSION`, a
+trained model's int8 outputs against its float32 ones on a stored session.
+
+    python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--variants tds] [--int8-error CKPT STORE SESSION] [--no-onnx] [--no-lsl] [--baseline OLD_DECODER_PY]
 """
 
 from __future__ import annotations
@@ -104,12 +109,93 @@ def compare_baseline(path: str, hops: int, blocks: int = 6) -> None:
     print()
 
 
+def compare_variants(name: str, hops: int, tmp: str, blocks: int = 6) -> None:
+    """One network's decoder per hop, torch float32 (the default), ONNX float32 (`e2t
+    export`) and ONNX int8 (`e2t export --quantize int8`), in alternating blocks of
+    hops in one process (the same machine state for all); each against torch float32
+    in the same run. Split into the hops that complete a frame and those that do not."""
+    from e2t.stream.export import export_onnx
+
+    tn = NETWORKS[name]
+    m = build(name, task(tn)).eval()
+    init = np.zeros(m.out_channels, np.float32) if getattr(m, "needs_initial_pose", False) else None
+    decs = {"torch float32": Decoder(m, tn, initial_pose=init)}
+    for q in (None, "int8"):
+        p = export_onnx(m, os.path.join(tmp, f"{name}-{q or 'f32'}.onnx"), quantize=q)
+        decs[f"ONNX {q or 'float32'}"] = Decoder(m, tn, initial_pose=init, backend="onnx", onnx_path=p)
+    per = max(1, hops // blocks)
+    print(f"\n{name} {tn}: the variants in {blocks} alternating blocks of {per} hops each, CPU ms per hop; x: against torch float32 in this run\n")
+    print("| decoder | hop | median | mean | p99 | median x | p99 x | frame hops: median | frame hops: p99 | other hops: median |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    warm = m.left_context + 400
+    for hop in (20, 40):
+        x = np.random.default_rng(1).standard_normal((warm + blocks * per * hop + hop, 16)).astype(np.float32)
+        res: dict[str, tuple[list, list]] = {k: ([], []) for k in decs}
+        with torch.inference_mode():
+            for d in decs.values():
+                d.reset()
+                d.run(x[:warm], hop)
+            for blk in range(blocks):
+                for k, d in (list(decs.items()) if blk % 2 == 0 else list(decs.items())[::-1]):
+                    for j in range(per):
+                        i = warm + (blk * per + j) * hop
+                        n0 = d.frames.frames
+                        t0 = time.thread_time()
+                        d.push(x[i : i + hop])
+                        res[k][d.frames.frames > n0].append((time.thread_time() - t0) * 1e3)
+        base = np.asarray(sum(res["torch float32"], []))
+        for k, (other, frame) in res.items():
+            a = np.asarray(other + frame)
+            print(
+                f"| {k} | {hop / 2:g} ms | {np.median(a):.3f} | {a.mean():.3f} | {np.percentile(a, 99):.3f} | {np.median(a) / np.median(base):.2f} | {np.percentile(a, 99) / np.percentile(base, 99):.2f} | "
+                f"{np.median(frame):.3f} | {np.percentile(frame, 99):.3f} | {np.median(other) if other else float('nan'):.3f} |",
+                flush=True,
+            )
+    print()
+
+
+def int8_error(ckpt: str, store: str, session: str, tmp: str) -> None:
+    """`e2t export --quantize int8` against the float32 model on a stored session: the
+    whole session's sEMG through the torch float32 decoder and the ONNX int8 one (20 ms
+    hops, interpolate mode): the largest and RMS difference of the outputs (control
+    units 0-1, or radians), as a fraction of the float32 outputs' standard deviation,
+    and both models' RMSE against the recorded controls."""
+    from e2t.session_window import resolve_session
+    from e2t.store import open_store
+    from e2t.stream.export import export_onnx
+    from e2t.train import load
+
+    model, tn = load(ckpt)
+    st = open_store(store)
+    s = st.session(resolve_session(st, session))
+    emg = np.asarray(s.emg[:], np.float32)
+    ref = Decoder(model, tn).run(emg, 40)
+    print(f"\nint8 against float32: {ckpt} ({tn}) on session {s.name} ({len(emg) / 2000:.0f} s of sEMG, {len(ref)} outputs at 500 Hz)\n")
+    print("| decoder | max abs diff | RMS diff | RMS diff / std | p99 abs diff | RMSE against the recorded |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    truth = np.asarray(s.tendon.ctrl[:], np.float32)[ref.index // int(s.tendon.factor)] if model.out_channels == 39 else np.asarray(s.joint_angles[:], np.float32)[ref.index]
+    ok = np.isfinite(truth).all(axis=1)
+    rec = lambda v: float(np.sqrt(((v[ok] - truth[ok]) ** 2).mean()))  # noqa: E731
+    sd = float(ref.values.std())
+    print(f"| torch float32 | - | - | - | - | {rec(ref.values):.4f} |")
+    for q in (None, "int8"):
+        p = export_onnx(model, os.path.join(tmp, f"err-{q or 'f32'}.onnx"), quantize=q)
+        o = Decoder(model, tn, backend="onnx", onnx_path=p).run(emg, 40)
+        n = min(len(o), len(ref))
+        e = o.values[:n] - ref.values[:n]
+        rms = float(np.sqrt((e**2).mean()))
+        print(f"| ONNX {q or 'float32'} | {np.abs(e).max():.2e} | {rms:.2e} | {rms / sd:.3f} | {np.percentile(np.abs(e), 99):.2e} | {rec(o.values):.4f} |", flush=True)
+    print(f"\nthe float32 outputs' standard deviation (all channels): {sd:.4f}\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--hops", type=int, default=300, help="timed hops per network and hop size (default 300)")
     ap.add_argument("--networks", default=",".join(NETWORKS))
     ap.add_argument("--no-onnx", action="store_true")
     ap.add_argument("--no-lsl", action="store_true")
+    ap.add_argument("--variants", default="tds", help="networks whose torch float32, ONNX float32 and ONNX int8 decoders are timed against each other in one process ('' for none; default tds)")
+    ap.add_argument("--int8-error", nargs=3, default=None, metavar=("CKPT", "STORE", "SESSION"), help="int8 against float32 on a stored session, for a trained checkpoint")
     ap.add_argument("--baseline", default=None, metavar="DECODER_PY", help="an earlier revision's e2t/stream/decoder.py (git show REV:python/e2t/stream/decoder.py > FILE): its full TDS decoder timed against this one, interleaved in one process")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -124,14 +210,21 @@ def main() -> None:
     print(f"one thread; load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {args.hops} hops each")
     if args.baseline:
         compare_baseline(args.baseline, args.hops)
-    print()
-    print("CPU time of the decoding thread per hop (ms); wall: the same hops' wall-clock time")
-    print()
-    print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch mean | torch p99 | torch p99, a frame's work in one hop | ONNX median | ONNX mean | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
-    print("| --- | --- |" + " ---: |" * 14)
-    rng = np.random.default_rng(0)
     tmp = tempfile.mkdtemp(prefix="e2t-bench-stream-")
-    for name in args.networks.split(","):
+    if onnx_ok:
+        for name in filter(None, args.variants.split(",")):
+            compare_variants(name, args.hops, tmp)
+        if args.int8_error:
+            int8_error(*args.int8_error, tmp)
+    nets = list(filter(None, args.networks.split(",")))
+    if nets:
+        print()
+        print("CPU time of the decoding thread per hop (ms); wall: the same hops' wall-clock time")
+        print()
+        print("| network | task | parameters | frame every | MFLOP a frame | hop | torch median | torch mean | torch p99 | torch p99, a frame's work in one hop | ONNX median | ONNX mean | ONNX p99 | torch wall p99 | look-ahead (ms) | algorithmic latency (ms): interpolate / hold |")
+        print("| --- | --- |" + " ---: |" * 14)
+    rng = np.random.default_rng(0)
+    for name in nets:
         tn = NETWORKS[name]
         t = task(tn)
         m = build(name, t).eval()
@@ -173,6 +266,7 @@ def main() -> None:
             from e2t.stream.export import export_onnx
 
             backends.append(("ONNX", {"backend": "onnx", "onnx_path": export_onnx(m, os.path.join(tmp, "replay-tds.onnx"))}))
+            backends.append(("ONNX int8", {"backend": "onnx", "onnx_path": export_onnx(m, os.path.join(tmp, "replay-tds-int8.onnx"), quantize="int8")}))
         for label, kw in backends:
             for speed in (0.0, 20.0, 40.0):
                 # a paced replay hands a decoder that fell behind the chunks due at once (as LSL does): at 20x it keeps up if it can
