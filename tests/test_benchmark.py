@@ -201,3 +201,65 @@ def test_budget_is_split_over_regressors_and_cldm_stages(tmp_path):
     assert benchmark._stages_to_train(tmp_path, nets) == 2 + 3 + 2
     (tmp_path / "models" / "emg2pose" / "cldm-small.pt").write_bytes(b"")
     assert benchmark._stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles
+
+
+def test_memo_gives_a_repeated_call_its_first_output():
+    """The CLDM's outputs are memoised by the input's bytes: a repeated input is not
+    computed again and gets the same values (a copy); any other input, or inputs past
+    the byte limit, are computed."""
+    import torch
+
+    calls = []
+
+    def sample(x):  # stands for a sampler: a different draw at every call
+        calls.append(x.shape)
+        return x * 2 + torch.rand(x.shape, generator=torch.Generator().manual_seed(len(calls)))
+
+    memo = benchmark._Memo(sample)
+    x = torch.arange(12.0).reshape(1, 3, 4)
+    a = memo(x)
+    b = memo(x.clone())
+    assert len(calls) == 1 and memo.hits == 1 and torch.equal(a, b)
+    b += 1  # the caller's copy, not the kept one
+    assert torch.equal(memo(x), a) and len(calls) == 1
+    c = memo(x + 1)
+    assert len(calls) == 2 and not torch.equal(c, a)
+    tight = benchmark._Memo(sample, limit=0)
+    tight(x), tight(x)
+    assert len(calls) == 4 and tight.hits == 0
+
+
+def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatch):
+    """The preset's `cldm_lr` reaches the CLDM's stages (fit_stages' `lr`) and not the
+    regressors' `fit`; `cldm_samples` is what the loaded CLDM averages."""
+    from e2t.models import cldm_available
+
+    if not cldm_available():
+        pytest.skip("needs e2t.models.cldm (diffusers)")
+    from e2t.models import cldm
+
+    seen: dict = {}
+
+    def fake_stages(store, task_name, out, network, **kw):
+        seen["stages"] = kw
+        raise RuntimeError("stop here")
+
+    def fake_fit(store, task_name, **kw):
+        seen["fit"] = kw
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(cldm, "fit_stages", fake_stages)
+    monkeypatch.setattr(train, "fit", fake_fit)
+    for net in ("cldm-small", "tds-small"):
+        with pytest.raises(RuntimeError, match="stop here"):
+            train.train_network("STORE", "emg2tendon", net, tmp_path / net, lr=3e-3, cldm_lr=1e-3, progress=False)
+    assert seen["stages"]["lr"] == 1e-3
+    assert seen["fit"]["lr"] == 3e-3 and "cldm_lr" not in seen["fit"]
+    p = benchmark.PRESETS["cpu"]
+    plan = benchmark.Plan("STORE", tmp_path, ("cldm-small",), False, {}, 2000, 8, None, cldm_lr=p["cldm_lr"], cldm_samples=p["cldm_samples"])
+    m = cldm.build("cldm-small", __import__("e2t.tasks", fromlist=["task"]).task("emg2tendon"))
+    path = tmp_path / "models" / "emg2tendon" / "cldm-small.pt"
+    train.save(m, path, "emg2tendon", network="cldm-small")
+    got = benchmark.model(plan, "emg2tendon", "cldm-small")
+    assert got.samples == p["cldm_samples"] != m.cfg.samples
+    assert isinstance(got.forward, benchmark._Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got

@@ -63,7 +63,10 @@ NO_SIM = "n/a (needs e2t.simulate)"
 PRESETS = {
     # 2 CPU cores: the small networks, windows of 1,000 + context (validation and test 2,000), batches of 16, and
     # Adam at 3e-3 (emg2pose's 1e-3 needs thousands of steps to move a decoder scaled by 0.01), early stopping on val_loss
-    "cpu": {"window": 1000, "val_window": 2000, "batch_size": 16, "lr": 3e-3, "patience": 8, "epochs": 200, "max_steps": 1500, "eval_window": 2000},
+    "cpu": {"window": 1000, "val_window": 2000, "batch_size": 16, "lr": 3e-3, "patience": 8, "epochs": 200, "max_steps": 1500, "eval_window": 2000,
+            # the CLDM's stages: Adam at 1e-3, not the paper's 1e-4 (90 s of the controls' autoencoder reach reconstruction R^2 0.26
+            # at 1e-3, 0.11 at 1e-4; docs/benchmarks.md), and the mean of 2 samples scored, not 4 (sampling is most of the evaluation)
+            "cldm_lr": 1e-3, "cldm_samples": 2},
 }
 
 
@@ -84,6 +87,9 @@ class Plan:
     reset_s: float = 5.0  # the simulation's reset period for two_step_sim
     max_time_s: float | None = None  # training time per model (--budget)
     use_config: bool = True  # the experiment files' windows, clip and lr (full runs)
+    loaded: dict = dataclasses.field(default_factory=dict)  # (task, network) -> a model kept across cells (the CLDM's, memoised)
+    cldm_lr: float | None = None  # the CLDM stages' learning rate (None: the CLDM's own, the paper's 1e-4)
+    cldm_samples: int | None = None  # samples the CLDM averages per prediction (None: its own setting)
 
 
 def networks(quick: bool) -> tuple[str, ...]:
@@ -154,12 +160,53 @@ def _train_kw(network: str, task_name: str, plan: Plan) -> dict:
     return kw
 
 
+class _Memo:
+    """A model's outputs kept by its input's bytes, for a model whose calls are costly
+    and exactly repeated across cells: the CLDM's sampling (each call seeds its own
+    noise, so a call's output is a function of its input alone). The simulation
+    columns predict the same runs (periodic reset and one reset per run; a run of two
+    test groups), so the second asks for what the first computed. Outputs are kept up
+    to `limit` bytes; past that, computed afresh."""
+
+    def __init__(self, forward, limit: int = 2 << 30):
+        self.forward, self.limit, self.bytes, self.hits = forward, int(limit), 0, 0
+        self.kept: dict = {}
+
+    def __call__(self, x, *args, **kwargs):
+        if args or kwargs or not hasattr(x, "numpy"):
+            return self.forward(x, *args, **kwargs)
+        import hashlib
+
+        a = x.detach().cpu().contiguous().numpy()
+        key = (a.shape, a.dtype.str, hashlib.sha256(a.tobytes()).hexdigest())
+        got = self.kept.get(key)
+        if got is not None:
+            self.hits += 1
+            return got.clone()
+        y = self.forward(x)
+        n = y.numel() * y.element_size()
+        if self.bytes + n <= self.limit:
+            self.kept[key] = y.detach().clone()
+            self.bytes += n
+        return y
+
+
 def model(plan: Plan, task_name: str, network: str, bar=None):
     """The trained model for (task, network): loaded from DIR, or trained (resuming an
-    interrupted run) and saved."""
+    interrupted run) and saved. A CLDM is loaded once per run of the grid and its
+    outputs memoised (`_Memo`)."""
     from e2t import train
 
     path = plan.out / "models" / task_name / f"{network}.pt"
+    if network.startswith("cldm"):
+        kept = plan.loaded.get((task_name, network))
+        if kept is None and path.is_file():
+            kept = plan.loaded[(task_name, network)] = train.load(path)[0]
+            if plan.cldm_samples is not None and hasattr(kept, "set_sampler"):
+                kept.set_sampler(kept.sampler, kept.steps, kept.seed, plan.cldm_samples)
+            kept.forward = _Memo(kept.forward)
+        if kept is not None:
+            return kept
     if path.is_file():
         return train.load(path)[0]
     if bar is not None:
@@ -172,12 +219,16 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
         run_dir = plan.out / "runs" / "cldm" / network
         if plan.max_time_s:
             kw["stage_seconds"] = plan.max_time_s
+        if plan.cldm_lr is not None:
+            kw["cldm_lr"] = plan.cldm_lr
     elif plan.max_time_s:
         kw["callbacks"] = (_timer(plan.max_time_s),)
     res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
     if res.is_global_zero:
         train.save(res, path, task_name, network=network)
         _note_loss(plan, task_name, network, res)
+    if network.startswith("cldm") and path.is_file():
+        return model(plan, task_name, network, bar)  # as it will be read back: its sampler as the plan has it, memoised
     return res.model
 
 
@@ -576,6 +627,7 @@ def run(
     if emg2pose is not None:
         kw["emg2pose"] = emg2pose
     ew = eval_window
+    cldm_kw: dict = {}  # the preset's settings of the CLDM (Plan.cldm_lr, Plan.cldm_samples)
     if quick:
         kw.update(window=600, val_window=1000, batch_size=4, epochs=10**6, patience=10**6, max_steps=steps or 3)
         ew = ew or 1000
@@ -583,6 +635,7 @@ def run(
         p = dict(PRESETS[preset])
         ew = ew or p.pop("eval_window")
         p.pop("eval_window", None)
+        cldm_kw = {k: p.pop(k) for k in ("cldm_lr", "cldm_samples") if k in p}
         kw.update(p)
         if steps is not None:
             kw["max_steps"] = steps
@@ -604,11 +657,11 @@ def run(
         pass
     plan = Plan(
         str(store), out, nets, quick, {k: v for k, v in kw.items() if k != "max_time_s"}, ew or 10000, eval_batch, dev,
-        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"),
+        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"), **cldm_kw,
     )  # fmt: skip
     (out / "benchmark.json").write_text(json.dumps({
         "store": str(store), "networks": list(nets), "quick": quick, "preset": preset, "budget_minutes": budget_minutes,
-        "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window,
+        "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window, **cldm_kw,
         "simulation": {"two_step_sim": f"protocol run, reset every {plan.reset_s:g} s", "two_step_sim_run": "protocol run, reset once per run"},
         "std": "across users, population (ddof 0)",
     }, indent=1))  # fmt: skip

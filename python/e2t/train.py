@@ -825,7 +825,8 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
     """Train `network` for `task_name` with its run directory in `out_dir` (resuming from
     its last checkpoint there when `resume` and one exists). CLDM networks are trained
     by `e2t.models.cldm.fit_stages` when that exists; `stage_seconds` bounds each of
-    their stages' training time (Lightning's `max_time`)."""
+    their stages' training time (Lightning's `max_time`); `cldm_lr`, their learning rate
+    (default: the CLDM's own, the paper's 1e-4)."""
     out = Path(out_dir)
     if network.startswith("cldm"):
         from e2t.models import cldm_available
@@ -835,6 +836,8 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
 
             if hasattr(cldm, "fit_stages"):
                 ck = {k: kwargs[k] for k in ("split", "batch_size", "workers", "seed", "progress") if k in kwargs}
+                if kwargs.get("cldm_lr") is not None:  # the stages' own rate (the regressors' `lr` is not theirs)
+                    ck["lr"] = float(kwargs["cldm_lr"])
                 steps = kwargs.get("max_steps")
                 if steps:
                     ck["ae_steps"] = ck["diffusion_steps"] = int(steps)
@@ -851,6 +854,7 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
                 if isinstance(got, (str, Path)):
                     model, _ = load(got)
                 return FitResult(model=model, task=task(task_name), losses=list(getattr(got, "losses", [])), epochs=0, seconds=0.0, windows=0, network=network)
+    kwargs.pop("cldm_lr", None)
     last = out / "checkpoints" / "last.ckpt"
     return fit(store, task_name, network=network, run_dir=out, resume=last if (resume and last.is_file()) else None, **kwargs)
 
