@@ -28,7 +28,7 @@ demo: build  ## synthesise a small emg2pose-format dataset and convert it into a
 rust-check:
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets --locked -- -D warnings
-	cargo test --workspace --locked
+	cargo test -p e2t-core --locked  # e2t-py (the bindings) has no Rust tests; pytest tests it through Python
 
 stubs: build  ## the hand-kept e2t/_core.pyi agrees with the compiled module
 	$(PY) -m mypy.stubtest e2t._core
@@ -53,8 +53,10 @@ $(VENV)/.stream: $(VENV)/.deps pyproject.toml
 	  || (echo "the stream extra could not be installed: the LSL and ONNX tests will skip")
 	touch $@
 
+# pytest-xdist: one worker per core, at most 4; a test file's tests stay in one worker (its module fixtures built once)
+PYTEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
 py-test: build $(VENV)/.torch $(VENV)/.stream
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
 
 test: rust-check stubs py-test  ## everything CI runs
 
