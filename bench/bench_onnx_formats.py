@@ -19,7 +19,7 @@ A frame hop is what onnxruntime does for the hop that completes a frame: the fra
 All on one thread (intra- and inter-op 1, sequential). Prints the CPU time per frame
 hop (median, mean, p99) and, first, that every float32 format gives the same controls.
 
-    python bench/bench_onnx_formats.py [--blocks 16] [--per 40]
+    python bench/bench_onnx_formats.py [--blocks 16] [--per 40] [--lead 2]
 """
 
 from __future__ import annotations
@@ -124,7 +124,8 @@ class _Runner:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--blocks", type=int, default=16, help="alternating blocks (default 16)")
-    ap.add_argument("--per", type=int, default=40, help="frame hops per block (default 40)")
+    ap.add_argument("--per", type=int, default=40, help="timed frame hops per block (default 40)")
+    ap.add_argument("--lead", type=int, default=2, help="untimed frame hops at the start of each block, so that a block does not time the cache the previous one left (default 2)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -164,12 +165,13 @@ def main() -> None:
     with torch.inference_mode():
         for blk in range(args.blocks):
             for k, v in (list(variants.items()) if blk % 2 == 0 else list(variants.items())[::-1]):
-                for _ in range(args.per):
+                for j in range(args.lead + args.per):
                     t0 = time.thread_time()
                     v.hop(x[i % len(x)])
-                    res[k].append((time.thread_time() - t0) * 1e3)
+                    if j >= args.lead:
+                        res[k].append((time.thread_time() - t0) * 1e3)
                     i += 1
-    print(f"\nthe full TDS emg2tendon's ONNX frame hop (the frame step and its two decoder steps), CPU ms, one thread; {args.blocks} alternating blocks of {args.per}; load average {os.getloadavg()[0]:.1f}\n")
+    print(f"\nthe full TDS emg2tendon's ONNX frame hop (the frame step and its two decoder steps), CPU ms, one thread; {args.blocks} alternating blocks of {args.per} timed after {args.lead} untimed; load average {os.getloadavg()[0]:.1f}\n")
     print("| format | median | mean | p99 |")
     print("| --- | ---: | ---: | ---: |")
     for k, a in res.items():

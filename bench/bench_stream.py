@@ -123,13 +123,16 @@ def compare_variants(name: str, hops: int, tmp: str, blocks: int = 6) -> None:
     for q in (None, "int8"):
         p = export_onnx(m, os.path.join(tmp, f"{name}-{q or 'f32'}.onnx"), quantize=q)
         decs[f"ONNX {q or 'float32'}"] = Decoder(m, tn, initial_pose=init, backend="onnx", onnx_path=p)
-    per = max(1, hops // blocks)
-    print(f"\n{name} {tn}: the variants in {blocks} alternating blocks of {per} hops each, CPU ms per hop; x: against torch float32 in this run\n")
+    per, lead = max(1, hops // blocks), 4
+    print(
+        f"\n{name} {tn}: the variants in {blocks} alternating blocks of {per} timed hops each (after {lead} untimed ones: a block does not time the cache "
+        "the previous block's decoder left), CPU ms per hop; x: against torch float32 in this run\n"
+    )
     print("| decoder | hop | median | mean | p99 | median x | p99 x | frame hops: median | frame hops: p99 | other hops: median |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     warm = m.left_context + 400
     for hop in (20, 40):
-        x = np.random.default_rng(1).standard_normal((warm + blocks * per * hop + hop, 16)).astype(np.float32)
+        x = np.random.default_rng(1).standard_normal((warm + blocks * (lead + per) * hop + hop, 16)).astype(np.float32)
         res: dict[str, tuple[list, list]] = {k: ([], []) for k in decs}
         with torch.inference_mode():
             for d in decs.values():
@@ -137,12 +140,13 @@ def compare_variants(name: str, hops: int, tmp: str, blocks: int = 6) -> None:
                 d.run(x[:warm], hop)
             for blk in range(blocks):
                 for k, d in (list(decs.items()) if blk % 2 == 0 else list(decs.items())[::-1]):
-                    for j in range(per):
-                        i = warm + (blk * per + j) * hop
+                    for j in range(lead + per):
+                        i = warm + (blk * (lead + per) + j) * hop
                         n0 = d.frames.frames
                         t0 = time.thread_time()
                         d.push(x[i : i + hop])
-                        res[k][d.frames.frames > n0].append((time.thread_time() - t0) * 1e3)
+                        if j >= lead:
+                            res[k][d.frames.frames > n0].append((time.thread_time() - t0) * 1e3)
         base = np.asarray(sum(res["torch float32"], []))
         for k, (other, frame) in res.items():
             a = np.asarray(other + frame)
