@@ -1,11 +1,11 @@
 """The streaming step as ONNX, and onnxruntime running it.
 
 `export_onnx(model, path)` writes the frame step of a streaming model (`e2t.stream.
-decoder.frame_step`): inputs `x` (1, in_channels, stride) and `state0..` (the
-per-layer left context), outputs `frame` (1, features, 1) and `state0_out..` (the
-new state, the same shapes); a TDS read-out's step (metadata `batched`) takes any
-whole number n of strides at once, `x` (1, in_channels, n * stride) -> `frame` (1,
-features, n). The graph's metadata holds what a runtime needs to feed it
+decoder.frame_step`), one network stride a call: inputs `x` (1, in_channels, stride)
+and `state0..` (the per-layer left context), outputs `frame` and `state0_out..` (the
+new state, the same shapes). A TDS is exported time-major, every convolution one
+matrix product of its windows (`TimeMajorTdsStep`: each state (frames, channels),
+metadata `state_layout`). The graph's metadata holds what a runtime needs to feed it
 (`left_context`, `stride`, `in_channels`, the state shapes). For a TDS read-out or
 SensingDynamics the frame is the network's output before its interpolation (and the
 sigmoid of muscle controls). For the stateful decoders (`StatefulPose`) the frame is

@@ -52,9 +52,10 @@ def _session(path, threads: int):
 
 class OnnxRunner:
     """An exported step in onnxruntime (one thread): `(x (stride, channels), state) ->
-    (frame (features,), state)`, as `e2t.stream.decoder.TorchRunner`; a `batched` step
-    (a TDS read-out) takes n whole strides, `(x (n * stride, channels), state) ->
-    (frames (n, features), state)`. A `fold` step (a stateful decoder's frame step with
+    (frame (features,), state)`, as `e2t.stream.decoder.TorchRunner`, through
+    onnxruntime's I/O binding (`_Bindings`); a `batched` step (an earlier e2t's TDS
+    export, a dynamic time axis) takes n whole strides, `(x (n * stride, channels),
+    state) -> (frames (n, features), state)`. A `fold` step (a stateful decoder's frame step with
     its decoder steps in the graph, `e2t.stream.export.FoldedStep`) keeps the decoder's
     state itself (from `set_initial`'s pose, or zeros) and queues each kept frame's
     step outputs for the rollout (`rollout_runner`): the frames before the left context

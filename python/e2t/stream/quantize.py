@@ -9,11 +9,11 @@ without VNNI (AVX2, as the project's machine) onnxruntime multiplies uint8 input
 signed int8 weights with VPMADDUBSW, whose 16-bit sums saturate; the full TDS's
 outputs on a real session differed from float32 by 3x more RMS with signed weights
 than with unsigned ones (0.018 against 0.0057, measured with `bench/bench_stream.py
---int8-error`'s method), at the same speed. The TDS's strided convolutions are
-exported as such products (`e2t.stream.decoder._conv_block_matmul`), since
-onnxruntime's integer convolution runs slower than its float one; the small per-column
-convolutions of the TDS blocks, the layer norms and the LSTM stay float32. The full TDS
-reads ~3.3 MB of weights a frame instead of ~13 MB. The error this costs is measured
+--int8-error`'s method), at the same speed. A TDS's convolutions are exported
+as such products (`e2t.stream.export.TimeMajorTdsStep`; onnxruntime's integer
+convolution would run slower than its float one), so all of its weights are 8-bit;
+the layer norms and the LSTM stay float32. The full TDS emg2tendon's file is 3.1 MB
+instead of 11.9 MB. The error this costs is measured
 against the float32 model (`bench/bench_stream.py`, docs/stream.md) and bounded in the
 tests.
 """
