@@ -16,7 +16,8 @@ does not depend on them). Prints a markdown table (docs/stream.md holds one).
 
 Before the table: for `--variants` (default the full TDS), the decoder in torch float32,
 ONNX float32 and ONNX int8 (`e2t export --quantize int8`) timed in alternating blocks in
-one process, each as a ratio to torch float32; with `--int8-error CKPT STORE SESSION`, a
+one process, each as a ratio to torch float32, then each alone (one stretch of hops, as
+a live stream runs it); with `--int8-error CKPT STORE SESSION`, a
 trained model's int8 outputs against its float32 ones on a stored session.
 
     python bench/bench_stream.py [--hops 300] [--networks tds,tds-small,...] [--variants tds] [--int8-error CKPT STORE SESSION] [--no-onnx] [--no-lsl] [--baseline OLD_DECODER_PY]
@@ -155,6 +156,16 @@ def compare_variants(name: str, hops: int, tmp: str, blocks: int = 6) -> None:
                 f"{np.median(frame):.3f} | {np.percentile(frame, 99):.3f} | {np.median(other) if other else float('nan'):.3f} |",
                 flush=True,
             )
+    # each decoder alone, as a live stream runs it: one stretch of hops after its warm-up, nothing else in between
+    print(f"\n{name} {tn}: each decoder alone, {hops} hops in one stretch after its warm-up (as in a live stream), CPU ms per hop; x: against torch float32, alone, in this run\n")
+    print("| decoder | hop | median | mean | p99 | median x | p99 x |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for hop in (20, 40):
+        x = np.random.default_rng(2).standard_normal((warm + hops * hop + hop, 16)).astype(np.float32)
+        alone = {k: time_hops(d, x, hop, warm, hops) for k, d in decs.items()}
+        base = alone["torch float32"]
+        for k, a in alone.items():
+            print(f"| {k} | {hop / 2:g} ms | {np.median(a):.3f} | {a.mean():.3f} | {np.percentile(a, 99):.3f} | {np.median(a) / np.median(base):.2f} | {np.percentile(a, 99) / np.percentile(base, 99):.2f} |", flush=True)
     print()
 
 
