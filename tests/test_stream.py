@@ -488,6 +488,9 @@ def test_int8_export_is_an_option_within_its_bound(synth_store, tmp_path, capsys
     print(f"int8 on {len(a)} outputs: max |diff| {np.abs(e).max():.4f}, RMS {rms:.5f} = {rms / sd:.3f} of the controls' std {sd:.4f}")
     assert np.abs(e).max() > 1e-4  # a different model numerically
     assert np.abs(e).max() <= INT8_MAX_ABS and rms <= INT8_RMS_OF_STD * sd
+    # e2t stream runs it, and says it is approximate
+    assert main(["stream", str(ck), "--replay", str(synth_store), st.sessions()[0], "--speed", "0", "--onnx", str(q8), "--quiet"]) == 0
+    assert "int8 weights" in capsys.readouterr().out
 
 
 # ---------------------------------------------------------------------------

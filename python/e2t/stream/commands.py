@@ -57,6 +57,9 @@ def _cmd_stream(args: argparse.Namespace) -> int:
         raise StreamError("--simulate needs --replay STORE SESSION (the session's recorded start state and pose)")
     src = ReplaySource(args.replay[0], args.replay[1], speed=args.speed, chunk=args.chunk, start=args.start, seconds=args.seconds) if args.replay else None
     dec = _decoder(args, _initial_pose(args, src))
+    runner = getattr(getattr(dec, "frames", None), "runner", None)
+    if getattr(runner, "quantize", None):
+        print(f"e2t stream: {args.onnx} has {runner.quantize} weights (e2t export --quantize): approximate outputs, not the float32 model's (docs/stream.md)")
     source = src if src is not None else LslSource(args.lsl_in, dec.in_channels, timeout=args.timeout, idle=args.idle, seconds=args.seconds)
     sink = None
     if args.lsl_out:
