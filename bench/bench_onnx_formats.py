@@ -4,6 +4,8 @@ against each other in one process (alternating blocks: the same machine state).
 A frame hop is what onnxruntime does for the hop that completes a frame: the frame step
 (one stride, 80 samples) and the two MLP decoder steps the frame completes. Formats:
 
+- 0: the frame step with a static time axis, the decoder steps in torch (the revision
+  before the decoder step was exported to ONNX);
 - A: the frame step with a dynamic time axis, the decoder step a second session (two
   decoder calls a frame): what `e2t export` wrote at the start of this work;
 - B: A with a static time axis;
@@ -89,6 +91,36 @@ class _Separate:
         return self.d
 
 
+class _TorchDecoder(_Separate):
+    """0: the frame step (static time axis) in onnxruntime, the decoder steps in torch
+    (`e2t.stream.decoder._run_mlp`): the revision before the decoder step was exported."""
+
+    def __init__(self, frame_path, model, shapes, names):
+        from e2t.stream.decoder import _mlp_plan
+
+        self.fs, self.names, self.model = _session(frame_path), names, model
+        self.plan = _mlp_plan(model.head)
+        self.state = [np.zeros(s, np.float32) for s in shapes]
+        self.fprev = self.d = None
+
+    def _dec(self, fa, fb, w, d):
+        from e2t.stream.decoder import _run_mlp
+
+        feat = (1 - np.float32(w)) * fa + np.float32(w) * fb
+        o = _run_mlp(self.plan, torch.cat([torch.from_numpy(feat), torch.from_numpy(d)], -1))
+        return self.model.next_state(o, torch.from_numpy(d), 0).numpy()
+
+    def hop(self, x):
+        out = self.fs.run(None, {"x": np.ascontiguousarray(x.T)[None], **dict(zip(self.names, self.state))})
+        f, self.state = out[0][0, :, -1][None], out[1:]
+        d = np.zeros((1, 39), np.float32) if self.d is None else self.d
+        if self.fprev is not None:
+            d = self._dec(self.fprev, f, 0.5, d)
+        self.d = self._dec(f, f, 0.0, d)
+        self.fprev = f
+        return self.d
+
+
 class _Folded:
     """C, D, F: one graph a frame, numpy feeds."""
 
@@ -144,6 +176,7 @@ def main() -> None:
     cm = [tuple(s) for s in step.state_shapes]
     tm = [E.time_major(s) for s in step.state_shapes]
     variants = {
+        "0: static time axis, the decoder in torch (the revision before the decoder step was exported)": _TorchDecoder(d / "static.onnx", m, cm, names),
         "A: dynamic time axis, decoder a second session (at the start of this work)": _Separate(d / "dynamic.onnx", d / "decoder.onnx", cm, names),
         "B: A with a static time axis": _Separate(d / "static.onnx", d / "decoder.onnx", cm, names),
         "C: B, the decoder's steps folded into the frame step's graph": _Folded(d / "conv-fold.onnx", cm, names),
@@ -159,7 +192,7 @@ def main() -> None:
     x = np.random.default_rng(0).standard_normal((2000, 80, 16)).astype(np.float32)
     last = {k: [v.hop(x[i]) for i in range(30)][-1] for k, v in variants.items()}
     ref = last[next(iter(variants))]
-    print("the controls after 30 frames, max |diff| against A: " + "; ".join(f"{k.split(':')[0]} {float(np.abs(v - ref).max()):.1e}" for k, v in last.items()))
+    print("the controls after 30 frames, max |diff| against 0: " + "; ".join(f"{k.split(':')[0]} {float(np.abs(v - ref).max()):.1e}" for k, v in last.items()))
     res: dict[str, list[float]] = {k: [] for k in variants}
     i = 30
     with torch.inference_mode():
