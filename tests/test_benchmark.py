@@ -203,6 +203,51 @@ def test_budget_is_split_over_regressors_and_cldm_stages(tmp_path):
     assert benchmark._stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles
 
 
+def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
+    """--jobs J: the budget is wall time, so each stage gets J times the serial share,
+    but no more than lets a CLDM's stages (one process, in turn) finish within it; a
+    CLDM's tasks are one group (they share autoencoders), scheduled first."""
+    nets = ("tds-small", "cldm-small")  # 3 regressors + 6 CLDM stages
+    assert benchmark._share_seconds(tmp_path, nets, 9.0, 1) == pytest.approx(60.0)
+    assert benchmark._share_seconds(tmp_path, nets, 9.0, 2) == pytest.approx(9 * 60 / 6)  # capped by the CLDM's 6 stages
+    assert benchmark._share_seconds(tmp_path, ("tds-small", "sensingdynamics-small"), 9.0, 2) == pytest.approx(9 * 60 * 2 / 6)
+    assert benchmark._share_seconds(tmp_path, ("tds-small",), 9.0, 8) == pytest.approx(9 * 60)  # never more than the budget
+    groups = benchmark._groups(benchmark._models_to_train(tmp_path, nets))
+    assert groups[0] == [("emg2pose", "cldm-small"), ("emg2tendon", "cldm-small"), ("tendon2pose", "cldm-small")]
+    assert sorted(g[0] for g in groups[1:]) == [("emg2pose", "tds-small"), ("emg2tendon", "tds-small"), ("tendon2pose", "tds-small")]
+    with pytest.raises(benchmark.BenchmarkError, match="--jobs"):
+        benchmark.run("nowhere", tmp_path / "a", quick=True, jobs=0)
+
+
+def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
+    """Models trained by two processes at once (`--jobs 2`) are the ones a serial run
+    trains (the same steps from the same seed; torch's thread count moves only the last
+    bits), every one noted in losses.json, and the tables are the same."""
+    nets = ("sensingdynamics-small", "tds-small")
+    kw = dict(quick=True, nets=nets, steps=2, progress=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sys.modules, "e2t.sim_eval", None)
+        benchmark.run(store, tmp_path / "serial", **kw)
+        benchmark.run(store, tmp_path / "jobs", jobs=2, **kw)
+    import json
+
+    a, b = (json.loads((tmp_path / d / "losses.json").read_text()) for d in ("serial", "jobs"))
+    assert sorted(a) == sorted(b) and len(b) == 6 and all(b[k]["steps"] == a[k]["steps"] == 2 for k in b)
+    for p in sorted((tmp_path / "serial" / "models").rglob("*.pt")):
+        m1, _ = train.load(p)
+        m2, _ = train.load(tmp_path / "jobs" / p.relative_to(tmp_path / "serial"))
+        for (k, x), y in zip(m1.state_dict().items(), m2.state_dict().values()):
+            np.testing.assert_allclose(y.numpy(), x.numpy(), rtol=1e-5, atol=1e-7, err_msg=f"{p} {k}")
+    import os
+
+    def pids(d):  # TensorBoard names its event files events.out.tfevents.<time>.<host>.<pid>.<n>
+        return {int(f.name.split(".")[-2]) for f in (tmp_path / d / "runs").rglob("events.out.tfevents.*")}
+
+    assert pids("serial") == {os.getpid()} and len(pids("jobs")) >= 1 and os.getpid() not in pids("jobs")  # trained elsewhere
+    t1, t2 = (pl.read_csv(tmp_path / d / "results.csv") for d in ("serial", "jobs"))
+    np.testing.assert_allclose(t2["mean"].fill_null(np.nan).to_numpy(), t1["mean"].fill_null(np.nan).to_numpy(), rtol=1e-4)
+
+
 def test_memo_gives_a_repeated_call_its_first_output():
     """The CLDM's outputs are memoised by the input's bytes: a repeated input is not
     computed again and gets the same values (a copy); any other input, or inputs past

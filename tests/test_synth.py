@@ -110,6 +110,25 @@ def test_deterministic_for_a_seed(tmp_path):
     assert not np.array_equal(sa.emg, sc.emg)
 
 
+def test_workers_write_what_one_process_writes(tmp_path):
+    """`--workers 2`: the same files (data, ground truth, metadata.csv rows in order) as a
+    serial run of the same seed."""
+    a, b = tmp_path / "serial", tmp_path / "workers"
+    synthesize(a, sessions=3, seconds=0.3, seed=5, progress=False)
+    synthesize(b, sessions=3, seconds=0.3, seed=5, progress=False, workers=2)
+    assert (a / "metadata.csv").read_text() == (b / "metadata.csv").read_text()
+    fa = sorted(a.glob("*.hdf5"))
+    assert [f.name for f in fa] == [f.name for f in sorted(b.glob("*.hdf5"))] and len(fa) == 3
+    for f in fa:
+        sa, sb = e2t.read_session(f), e2t.read_session(b / f.name)
+        for k in ("emg", "joint_angles", "time"):
+            np.testing.assert_array_equal(getattr(sb, k), getattr(sa, k))
+        ta, tb = _truth(a, f.stem), _truth(b, f.stem)
+        assert sorted(ta.files) == sorted(tb.files)
+        for k in ta.files:
+            np.testing.assert_array_equal(tb[k], ta[k])
+
+
 def test_cli_prints_no_mujoco_spec_warning_and_has_a_version(tmp_path):
     """MuJoCo's C-level "Attaching a spec with an empty prefix" warning (printed on the
     process's stdout while myo-sim builds MyoHand) does not reach the user; the rest of

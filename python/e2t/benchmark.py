@@ -234,12 +234,76 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
 
 def _note_loss(plan: Plan, task_name: str, network: str, res) -> None:
     """What each model was trained on (the loss, and whether the fingertip term ran), in
-    DIR/losses.json."""
+    DIR/losses.json. Read, changed and written under a lock: `--jobs` trains models in
+    several processes at once."""
+    import fcntl
+
     path = plan.out / "losses.json"
-    got = json.loads(path.read_text()) if path.is_file() else {}
     rec = getattr(res, "recipe", {}) or {}
-    got[f"{task_name}/{network}"] = {"loss": rec.get("loss"), "steps": len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None)}
-    _write_atomic(path, lambda p: Path(p).write_text(json.dumps(got, indent=1)))
+    entry = {"loss": rec.get("loss"), "steps": len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None)}
+    with open(plan.out / "losses.json.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        got = json.loads(path.read_text()) if path.is_file() else {}
+        got[f"{task_name}/{network}"] = entry
+        _write_atomic(path, lambda p: Path(p).write_text(json.dumps(got, indent=1)))
+
+
+def _train_group(plan: Plan, pairs: list[tuple[str, str]], threads: int) -> list[tuple[str, str]]:
+    """One `--jobs` worker's share: train and save each (task, network) of `pairs` in
+    turn (a CLDM's tasks share autoencoders, so they are one group), on `threads`
+    torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    for task_name, network in pairs:
+        try:
+            model(plan, task_name, network)
+        except E2TError:
+            raise
+        except Exception as e:  # noqa: BLE001 - named and passed to the parent, which stops the run
+            raise BenchmarkError(f"training {task_name} {network} failed: {type(e).__name__}: {e}") from None
+    return pairs
+
+
+def _groups(todo: list[tuple[str, str]]) -> list[list[tuple[str, str]]]:
+    """The models still to train as `--jobs` groups, longest first: one per regressor,
+    one per CLDM (its tasks in one process: they share its autoencoders)."""
+    cldm: dict[str, list] = {}
+    groups = []
+    for t, n in todo:
+        if n.startswith("cldm"):
+            cldm.setdefault(n, []).append((t, n))
+        else:
+            groups.append([(t, n)])
+    return sorted(cldm.values(), key=len, reverse=True) + groups
+
+
+def _train_parallel(plan: Plan, jobs: int, progress: bool) -> None:
+    """Train every model the grid still needs, `jobs` processes at a time (each on
+    cpu_count / jobs torch threads), before the evaluation. A failed model stops the
+    run with its name; the models already saved are kept (a rerun resumes)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    todo = _models_to_train(plan.out, plan.networks)
+    if not todo:
+        return
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    bar = tqdm(total=len(todo), desc="training", unit="model", disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_group, plan, g, threads): g for g in _groups(todo)}
+        try:
+            for f in cf.as_completed(futures):
+                done = f.result()
+                bar.update(len(done))
+                bar.set_postfix_str(", ".join(f"{t} {n}" for t, n in done))
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        finally:
+            bar.close()
 
 
 def constant_predictor(values, in_channels: int):
@@ -597,12 +661,15 @@ def run(
     reset_s: float = 5.0,
     control_loss: str | None = None,
     emg2pose: str | None = None,
+    jobs: int = 1,
     progress: bool = True,
 ) -> dict[str, Path]:
     """Train what is missing, evaluate every cell, write the tables, the figure and the
     learning curves. `preset` ("cpu"): the small networks with `PRESETS`' settings;
-    `budget_minutes`: the training time split evenly over the models still to train
-    (Lightning's `max_time` per model). Returns the paths written."""
+    `budget_minutes`: the training's wall time, split evenly over the models still to
+    train (Lightning's `max_time` per model), `jobs` of them at a time (`jobs` > 1: in
+    that many processes, before the evaluation; `_train_parallel`). Returns the paths
+    written."""
     from e2t import train
 
     train._lightning()
@@ -621,6 +688,8 @@ def run(
         raise BenchmarkError(f"unknown network(s) {unknown}; networks: {', '.join(network_names())}")
     if not reset_s > 0:
         raise BenchmarkError(f"the simulation's reset period must be > 0 s, got {reset_s}")
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise BenchmarkError(f"--jobs must be a whole number >= 1, got {jobs!r}")
     kw: dict = {"accelerator": accelerator, "devices": devices, "precision": precision, "workers": workers}
     if control_loss is not None:
         kw["control_loss"] = control_loss
@@ -646,8 +715,7 @@ def run(
     if budget_minutes is not None:
         if not budget_minutes > 0:
             raise BenchmarkError(f"--budget must be > 0 minutes, got {budget_minutes}")
-        per = budget_minutes * 60.0 / max(1, _stages_to_train(out, nets))
-        kw["max_time_s"] = per
+        kw["max_time_s"] = _share_seconds(out, nets, budget_minutes, jobs)
     dev = None
     try:
         import torch
@@ -665,6 +733,8 @@ def run(
         "simulation": {"two_step_sim": f"protocol run, reset every {plan.reset_s:g} s", "two_step_sim_run": "protocol run, reset once per run"},
         "std": "across users, population (ddof 0)",
     }, indent=1))  # fmt: skip
+    if jobs > 1:
+        _train_parallel(plan, jobs, progress)
     cells = _evaluate_all(plan, progress)
     df, t1, t2 = tables(cells, nets)
     paths = {"csv": out / "results.csv", "table1_md": out / "table1.md", "table2_md": out / "table2.md", "table1_csv": out / "table1.csv", "table2_csv": out / "table2.csv"}
@@ -721,6 +791,18 @@ def _stages_to_train(out: Path, nets) -> int:
     return n
 
 
+def _share_seconds(out: Path, nets, budget_minutes: float, jobs: int = 1) -> float:
+    """Each stage's training time: `budget_minutes` of wall time, `jobs` stages at a
+    time, split evenly over the stages still to train; no longer than lets the largest
+    group (a CLDM's stages, run in one process) finish within the budget."""
+    stages = max(1, _stages_to_train(out, nets))
+    per = budget_minutes * 60.0 * min(jobs, stages) / stages
+    cldm_stages = stages - sum(1 for _, n in _models_to_train(out, nets) if not n.startswith("cldm"))
+    if jobs > 1 and cldm_stages > 0:
+        per = min(per, budget_minutes * 60.0 / cldm_stages)
+    return per
+
+
 def _timer(seconds: float):
     """Lightning's Timer: stop a model's training after `seconds`."""
     from lightning.pytorch.callbacks import Timer
@@ -733,7 +815,8 @@ def _cmd_benchmark(args) -> int:
     paths = run(
         args.store, args.out, quick=args.quick, preset=args.preset, budget_minutes=args.budget, nets=nets, steps=args.max_steps,
         accelerator=args.accelerator, devices=args.devices, precision=args.precision, workers=args.workers, eval_window=args.window,
-        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, progress=not args.quiet,
+        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, jobs=args.jobs,
+        progress=not args.quiet,
     )  # fmt: skip
     print(paths["table1_md"].read_text())
     print(paths["table2_md"].read_text())
@@ -749,10 +832,11 @@ def add_commands(sub) -> None:
     b.add_argument("--out", required=True, help="folder for models, runs, scores, tables and figures (reused: a stopped benchmark resumes)")
     b.add_argument("--quick", action="store_true", help="the small networks, tiny windows and a few steps each: a check of the pipeline (< 10 min), not of the networks")
     b.add_argument("--preset", choices=tuple(PRESETS), default=None, help="cpu: the small networks trained long enough to learn on 2 CPU cores (docs/benchmarks.md)")
-    b.add_argument("--budget", type=float, default=None, metavar="MINUTES", help="training time in all, split evenly over the models still to train")
+    b.add_argument("--budget", type=float, default=None, metavar="MINUTES", help="training (wall) time in all, split evenly over the models still to train, --jobs at a time")
+    b.add_argument("--jobs", type=int, default=1, help="models trained at once, each in its own process on cpu_count / jobs threads, before the evaluation (default 1: each when first needed)")
     b.add_argument("--networks", default=None, help="comma-separated networks (default: the paper's rows from emg2pose's regression experiments, SensingDynamics, and the CLDM when present; tracking variants such as vemg2pose only when named)")
     b.add_argument("--max-steps", type=int, default=None, help="training steps per model (default: the recipe's epochs and early stopping; --quick: 3)")
-    b.add_argument("--window", type=int, default=None, help="test window in samples, plus each network's context (default 10000; --quick: 1000; --preset cpu: 4000)")
+    b.add_argument("--window", type=int, default=None, help="test window in samples, plus each network's context (default 10000; --quick: 1000; --preset cpu: 2000)")
     b.add_argument("--batch-size", type=int, default=8, help="test windows per batch")
     b.add_argument("--sim-reset", dest="sim_reset", type=float, default=5.0, metavar="SECONDS", help="the simulation column's reset to the recorded state, every this many seconds (default 5; the other column resets once per run)")
     b.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's)")

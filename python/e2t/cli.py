@@ -21,7 +21,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"e2t synth: error: {e}", file=sys.stderr)
         return 2
-    plans = synthesize(args.out, sessions=args.sessions, seconds=args.seconds, seed=args.seed, progress=not args.quiet, measurement=m, moving_wrist=args.moving_wrist, test_users=args.test_users)
+    plans = synthesize(args.out, sessions=args.sessions, seconds=args.seconds, seed=args.seed, progress=not args.quiet, measurement=m, moving_wrist=args.moving_wrist, test_users=args.test_users, workers=args.workers)
     what = "clean" if m.clean else "measured (" + ", ".join(f"{k}={v}" for k, v in m.to_dict().items() if v != getattr(Measurement(), k)) + ")"
     print(f"wrote {len(plans)} sessions of {args.seconds:g} s to {args.out}, angles {what}{', moving wrist' if args.moving_wrist else ''} (clean ground truth in {Path(args.out) / 'ground_truth'})")
     return 0
@@ -48,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=10.0, help="length of each session in seconds (default 10)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--test-users", dest="test_users", type=int, default=1, help="users in each test group (held-out users, and other users in the held-out stage; default 1)")
+    s.add_argument("--workers", type=int, default=0, help="processes making sessions at once (default 0: this one; the files are the same either way)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     g = s.add_argument_group("measurement models (the written angles depart from the true motion; default clean)")
     g.add_argument("--noise-deg", type=float, default=0.0, help="iid Gaussian noise per 2 kHz sample (deg, std)")

@@ -541,39 +541,57 @@ METADATA_COLUMNS = (
 )  # fmt: skip
 
 
+def _make_and_write(out: Path, plan: SessionPlan, measurement: Measurement | None, moving_wrist: bool) -> dict:
+    """Simulate and write one session and its ground truth; its metadata.csv row."""
+    data = make_session(plan, measurement=measurement, moving_wrist=moving_wrist)
+    write_session(out / f"{plan.filename}.hdf5", plan, data)
+    write_truth(out / GROUND_TRUTH / f"{plan.filename}.npz", data)
+    return {
+        "session": plan.session,
+        "user": plan.user,
+        "stage": plan.stage,
+        "start": repr(float(data["time"][0])),
+        "end": repr(float(data["time"][-1])),
+        "side": plan.side,
+        "filename": plan.filename,
+        "moving_hand": plan.side,
+        "held_out_user": str(plan.held_out_user),
+        "held_out_stage": str(plan.held_out_stage),
+        "split": plan.split,
+        "generalization": plan.generalization or "",
+    }
+
+
 def synthesize(
     out: str | os.PathLike, sessions: int = 6, seconds: float = 10.0, seed: int = 0, progress: bool = True,
-    *, measurement: Measurement | None = None, moving_wrist: bool = False, test_users: int = 1,
+    *, measurement: Measurement | None = None, moving_wrist: bool = False, test_users: int = 1, workers: int = 0,
 ) -> list[SessionPlan]:
     """Write a synthetic emg2pose-format dataset (and its clean ground truth) to `out`;
     `measurement` and `moving_wrist` as in `make_session`, `test_users` as in
-    `plan_dataset`."""
+    `plan_dataset`. `workers` > 1: that many processes, each session made from its own
+    plan's seed, so the files are the same as a serial run's."""
     from tqdm import tqdm
 
     out = Path(out)
     (out / GROUND_TRUTH).mkdir(parents=True, exist_ok=True)
     plans = plan_dataset(sessions, seconds, seed, test_users)
-    rows = []
-    for plan in tqdm(plans, desc="synth", unit="session", disable=not progress):
-        data = make_session(plan, measurement=measurement, moving_wrist=moving_wrist)
-        write_session(out / f"{plan.filename}.hdf5", plan, data)
-        write_truth(out / GROUND_TRUTH / f"{plan.filename}.npz", data)
-        rows.append(
-            {
-                "session": plan.session,
-                "user": plan.user,
-                "stage": plan.stage,
-                "start": repr(float(data["time"][0])),
-                "end": repr(float(data["time"][-1])),
-                "side": plan.side,
-                "filename": plan.filename,
-                "moving_hand": plan.side,
-                "held_out_user": str(plan.held_out_user),
-                "held_out_stage": str(plan.held_out_stage),
-                "split": plan.split,
-                "generalization": plan.generalization or "",
-            }
-        )
+    bar = tqdm(total=len(plans), desc="synth", unit="session", disable=not progress)
+    if workers > 1:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_make_and_write, out, plan, measurement, moving_wrist) for plan in plans]
+            for f in cf.as_completed(futures):
+                f.result()
+                bar.update()
+            rows = [f.result() for f in futures]
+    else:
+        rows = []
+        for plan in plans:
+            rows.append(_make_and_write(out, plan, measurement, moving_wrist))
+            bar.update()
+    bar.close()
     with open(out / "metadata.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=METADATA_COLUMNS)
         w.writeheader()
