@@ -38,8 +38,8 @@ FIGURES = {
 """docs/img/<file>: the command that makes it (printed beside it in docs/pictures.md)."""
 
 MEASURED = {
-    "benchmark_cpu_curves.png": ("docs/benchmarks.md", "e2t benchmark STORE --out DIR --preset cpu --budget 45"),
-    "benchmark_cpu_table1.png": ("docs/benchmarks.md", "e2t benchmark STORE --out DIR --preset cpu --budget 45"),
+    "benchmark_cpu_curves.png": ("docs/benchmarks.md", "e2t benchmark STORE --out DIR --preset cpu --budget 50 --jobs 2"),
+    "benchmark_cpu_table1.png": ("docs/benchmarks.md", "e2t benchmark STORE --out DIR --preset cpu --budget 50 --jobs 2"),
 }
 """Pictures of long measured runs (not remade here): the page that prints the command
 beside them, and the command (its start: the page has it whole)."""
