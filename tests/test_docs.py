@@ -186,7 +186,7 @@ def _tiny_python(monkeypatch):
 
 def _needs(code: str) -> None:
     """Skip (saying why) a file whose blocks need the models extra when it is missing."""
-    if re.search(r"\bimport torch\b|\bfrom torch\b|e2t\.train|from e2t import train|\be2t (train|evaluate|benchmark)\b|\bcldm\b", code):
+    if re.search(r"\bimport torch\b|\bfrom torch\b|e2t\.train|e2t\.stream|from e2t import train|\be2t (train|evaluate|benchmark|stream|export)\b|\bcldm\b", code):
         for mod in ("torch", "lightning"):
             pytest.importorskip(mod, reason=f"these blocks need {mod} (the models extra)")
 
@@ -282,7 +282,12 @@ def test_doc_blocks_run(path, workdir, monkeypatch):
 
 def test_cli_reference_is_current():
     """docs/cli.md is what bench/tools/cli_doc.py makes of the parser (regenerate it
-    after adding a flag), and it names every flag of every command."""
+    after adding a flag), and it names every flag of every command. It is written with
+    the models extra installed: without it `--network` lists no CLDM, so the check skips."""
+    from e2t.models import cldm_available
+
+    if not cldm_available():
+        pytest.skip("docs/cli.md lists the CLDM networks, which need the models extra (torch, diffusers)")
     sys.path.insert(0, str(ROOT / "bench" / "tools"))
     try:
         import cli_doc
