@@ -293,7 +293,7 @@ def _train_parallel(plan: Plan, jobs: int, progress: bool) -> None:
     threads = max(1, (os.cpu_count() or 1) // jobs)
     bar = tqdm(total=len(todo), desc="training", unit="model", disable=not progress, file=sys.stderr, dynamic_ncols=True)
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_train_group, plan, g, threads): g for g in _groups(todo)}
+        futures = [pool.submit(_train_group, plan, g, threads) for g in _groups(todo)]
         try:
             for f in cf.as_completed(futures):
                 done = f.result()
@@ -793,11 +793,12 @@ def _stages_to_train(out: Path, nets) -> int:
 
 def _share_seconds(out: Path, nets, budget_minutes: float, jobs: int = 1) -> float:
     """Each stage's training time: `budget_minutes` of wall time, `jobs` stages at a
-    time, split evenly over the stages still to train; no longer than lets the largest
-    group (a CLDM's stages, run in one process) finish within the budget."""
+    time, split evenly over the stages still to train; no longer than lets the CLDM's
+    stages (run in turn in one process) finish within the budget."""
     stages = max(1, _stages_to_train(out, nets))
     per = budget_minutes * 60.0 * min(jobs, stages) / stages
-    cldm_stages = stages - sum(1 for _, n in _models_to_train(out, nets) if not n.startswith("cldm"))
+    regressors = sum(1 for _, n in _models_to_train(out, nets) if not n.startswith("cldm"))
+    cldm_stages = stages - regressors
     if jobs > 1 and cldm_stages > 0:
         per = min(per, budget_minutes * 60.0 / cldm_stages)
     return per
