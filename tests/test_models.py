@@ -324,6 +324,53 @@ def test_regression_emg2pose_decoder_is_fed_its_previous_output():
     assert tuple(y.shape) == (1, 39, 500) and float(y.min()) > 0 and float(y.max()) < 1
 
 
+@pytest.mark.parametrize("network", ["tds-small", "vemg2pose-regression-small"])
+def test_scaled_decoders_start_at_a_given_mean(network):
+    torch = pytest.importorskip("torch")
+    from e2t.models import build
+
+    torch.manual_seed(0)
+    mean = np.linspace(-0.6, 1.2, 20)
+    m = build(network, tasks.task("emg2pose")).eval()
+    x = torch.randn(2, 16, m.left_context + 1000)
+    with torch.no_grad():
+        before = m(x)[..., :200].numpy()  # the first 100 ms: positions in both decoders
+        m.init_output(mean)
+        after = m(x)[..., :200].numpy()
+    # PyTorch's initialisation starts near 0 (0.01 x the layer's O(1) outputs); now near the mean
+    assert np.abs(before).max() < 0.1 and np.abs(before - mean[:, None]).max() > 1.0
+    assert np.abs(after - mean[:, None]).max() < 0.1
+    with pytest.raises(ValueError, match="19 values"):
+        m.init_output(mean[:19])
+    for name, t in (("vemg2pose-small", "emg2pose"), ("tds-small", "emg2tendon")):  # velocities; bounded controls
+        other = build(name, tasks.task(t))
+        assert not other.starts_at_mean
+        with pytest.raises(ValueError, match="no positions"):
+            other.init_output(mean)
+
+
+def test_fit_starts_a_scaled_decoder_at_the_training_mean(model_store):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("lightning")
+    from e2t import train
+
+    st = open_store(model_store)
+    split = st.manifest["split"].mode()[0]
+    mean = train.training_mean(model_store, "joint_angles", split)
+    assert np.abs(mean).max() > 0.3  # a mean that 0 is far from
+    x = torch.randn(1, 16, 3000)
+    got = {}
+    for init in ("mean", "default"):  # lr 0: the model as initialised
+        res = train.fit(model_store, "emg2pose", network="tds-small", split=split, val_split=None, window=600, batch_size=2, lr=0.0, max_steps=1, output_init=init, progress=False)
+        assert res.recipe["output_init"] == init
+        with torch.no_grad():
+            got[init] = res.model(x[..., : res.model.left_context + 400]).numpy()[0]
+    assert np.abs(got["mean"] - mean[:, None]).max() < 0.1
+    assert np.abs(got["default"] - mean[:, None]).max() > 0.25
+    with pytest.raises(train.TrainError, match="output_init"):
+        train.fit(model_store, "emg2pose", network="tds-small", split=split, val_split=None, output_init="zeros", progress=False)
+
+
 def _fake_hand(tmp_path, seed=0):
     """A hand-model JSON in an emg2pose-checkout layout, with random geometry."""
     import json

@@ -45,6 +45,7 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import E2TError
+from e2t.train import training_mean  # re-exported: the reference row's mean
 
 GROUPS = {"user": "User", "stage": "Stage", "user_stage": "User, Stage"}
 SETTINGS = {
@@ -323,31 +324,6 @@ def constant_predictor(values, in_channels: int):
             return self.value[None, :, None].expand(x.shape[0], -1, x.shape[-1]).to(x.dtype)
 
     return Constant(values, in_channels).eval()
-
-
-def training_mean(store, field: str, split: str = "train") -> np.ndarray:
-    """The per-channel mean of `field` ("joint_angles": over the samples without IK
-    failure; "ctrl": over the valid tendon frames) over every session of `split`."""
-    from e2t.store import Store, open_store
-
-    st = store if isinstance(store, Store) else open_store(store)
-    names = st.sessions(split=split)
-    if not names:
-        raise BenchmarkError(f"{st.url}: no sessions in split {split!r} to take the mean of {field} from")
-    total, count = 0.0, 0
-    for name in names:
-        s = st.session(name)
-        if field == "joint_angles":
-            x, m = np.asarray(s.joint_angles[:], dtype=np.float64), np.asarray(s.ik_valid[:], dtype=bool)
-        elif field == "ctrl":
-            x, m = np.asarray(s.tendon.ctrl[:], dtype=np.float64), np.asarray(s.tendon.valid[:], dtype=bool)
-        else:
-            raise BenchmarkError(f"no training mean of {field!r}: joint_angles or ctrl")
-        total = total + np.where(m[:, None], x, 0.0).sum(axis=0)
-        count += int(m.sum())
-    if count == 0:
-        raise BenchmarkError(f"{st.url}: split {split!r} has no valid samples of {field}")
-    return np.asarray(total / count)
 
 
 def _reference_means(plan: Plan) -> dict:
@@ -661,6 +637,7 @@ def run(
     reset_s: float = 5.0,
     control_loss: str | None = None,
     emg2pose: str | None = None,
+    output_init: str | None = None,
     jobs: int = 1,
     progress: bool = True,
 ) -> dict[str, Path]:
@@ -695,6 +672,8 @@ def run(
         kw["control_loss"] = control_loss
     if emg2pose is not None:
         kw["emg2pose"] = emg2pose
+    if output_init is not None:
+        kw["output_init"] = output_init
     ew = eval_window
     cldm_kw: dict = {}  # the preset's settings of the CLDM (Plan.cldm_lr, Plan.cldm_samples)
     if quick:
@@ -816,7 +795,7 @@ def _cmd_benchmark(args) -> int:
     paths = run(
         args.store, args.out, quick=args.quick, preset=args.preset, budget_minutes=args.budget, nets=nets, steps=args.max_steps,
         accelerator=args.accelerator, devices=args.devices, precision=args.precision, workers=args.workers, eval_window=args.window,
-        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, jobs=args.jobs,
+        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, output_init=args.output_init, jobs=args.jobs,
         progress=not args.quiet,
     )  # fmt: skip
     print(paths["table1_md"].read_text())
@@ -841,6 +820,7 @@ def add_commands(sub) -> None:
     b.add_argument("--batch-size", type=int, default=8, help="test windows per batch")
     b.add_argument("--sim-reset", dest="sim_reset", type=float, default=5.0, metavar="SECONDS", help="the simulation column's reset to the recorded state, every this many seconds (default 5; the other column resets once per run)")
     b.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's)")
+    b.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="how the 0.01-scaled pose decoders (TDS, vemg2pose) start: at the training mean (default) or PyTorch's initialisation")
     b.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout for the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone, noted in losses.json)")
     b.add_argument("--accelerator", default="auto")
     b.add_argument("--devices", type=_devices, default="auto")

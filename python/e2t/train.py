@@ -81,6 +81,9 @@ class Recipe:
     control_loss: str = "l1"  # for muscle controls: "l1" (emg2pose's mae) or "mse"
     fingertip_weight: float = 0.01  # emg2pose's fingertip_distance weight (mm) for joint angles; 0: L1 alone
     emg2pose: str | None = None  # an emg2pose checkout for UmeTrack's hand (default: $E2T_EMG2POSE)
+    # "mean": a decoder whose output is scaled by 0.01 (emg2pose's stateful decoders) starts its positions at the training
+    # split's mean (its last bias = mean / 0.01; e2t's initialisation, not emg2pose's); "default": PyTorch's initialisation
+    output_init: str = "mean"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -101,6 +104,31 @@ class FitResult:
     last_path: str | None = None
     run_dir: str | None = None
     is_global_zero: bool = True
+
+
+def training_mean(store, field: str, split: str = "train") -> np.ndarray:
+    """The per-channel mean of `field` ("joint_angles": over the samples without IK
+    failure; "ctrl": over the valid tendon frames) over every session of `split`."""
+    from e2t.store import Store, open_store
+
+    st = store if isinstance(store, Store) else open_store(store)
+    names = st.sessions(split=split)
+    if not names:
+        raise TrainError(f"{st.url}: no sessions in split {split!r} to take the mean of {field} from")
+    total, count = 0.0, 0
+    for name in names:
+        s = st.session(name)
+        if field == "joint_angles":
+            x, m = np.asarray(s.joint_angles[:], dtype=np.float64), np.asarray(s.ik_valid[:], dtype=bool)
+        elif field == "ctrl":
+            x, m = np.asarray(s.tendon.ctrl[:], dtype=np.float64), np.asarray(s.tendon.valid[:], dtype=bool)
+        else:
+            raise TrainError(f"no training mean of {field!r}: joint_angles or ctrl")
+        total = total + np.where(m[:, None], x, 0.0).sum(axis=0)
+        count += int(m.sum())
+    if count == 0:
+        raise TrainError(f"{st.url}: split {split!r} has no valid samples of {field}")
+    return np.asarray(total / count)
 
 
 # ---------------------------------------------------------------------------
@@ -569,6 +597,7 @@ def fit(
     control_loss: str = Recipe.control_loss,
     fingertip_weight: float = Recipe.fingertip_weight,
     emg2pose: str | None = Recipe.emg2pose,
+    output_init: str = Recipe.output_init,
     max_steps: int | None = None,
     accelerator: str = "auto",
     devices="auto",
@@ -605,10 +634,15 @@ def fit(
         model = build(network, t)
     except ValueError as e:
         raise TrainError(str(e)) from None
+    if output_init not in ("mean", "default"):
+        raise TrainError(f"output_init must be 'mean' or 'default', got {output_init!r}")
     recipe = Recipe(
         window=window, val_window=val_window, batch_size=batch_size, lr=lr, grad_clip=grad_clip, rotation=rotation, epochs=epochs,
         patience=patience, workers=workers, seed=seed, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose,
+        output_init=output_init,
     )  # fmt: skip
+    if output_init == "mean" and resume is None and getattr(model, "starts_at_mean", False):
+        model.init_output(training_mean(store, t.target, split))
     loss = loss_for(t, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose)
     if progress:
         import sys
@@ -981,6 +1015,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's mae)")
     tr.add_argument("--fingertip-weight", dest="fingertip_weight", type=float, default=None, help="weight of the fingertip distance (mm) added to L1 on joint angles (default 0.01, emg2pose's; 0: L1 alone)")
     tr.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout, for UmeTrack's hand in the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone)")
+    tr.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="mean (default): a decoder scaled by 0.01 (tds, vemg2pose-regression on poses) starts its positions at the training split's mean pose; default: PyTorch's initialisation")
     tr.add_argument("--max-steps", type=int, default=None, help="stop after this many training steps")
     tr.add_argument("--accelerator", default="auto", help="Lightning's: auto, cpu, gpu, ... (default auto)")
     tr.add_argument("--devices", type=_devices, default="auto", help="Lightning's: a count, a list such as 0,1, or auto")
