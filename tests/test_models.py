@@ -358,6 +358,13 @@ def test_fit_starts_a_scaled_decoder_at_the_training_mean(model_store):
     split = st.manifest["split"].mode()[0]
     mean = train.training_mean(model_store, "joint_angles", split)
     assert np.abs(mean).max() > 0.3  # a mean that 0 is far from
+    # over some sessions: those spread evenly through the sorted names, pooled over their valid samples
+    names = sorted(st.sessions(split=split))
+    assert len(names) >= 3
+    some = [names[0], names[int(np.round((len(names) - 1) / 2))], names[-1]]
+    x = np.concatenate([np.asarray(st.session(n).joint_angles[:])[np.asarray(st.session(n).ik_valid[:], dtype=bool)] for n in some])
+    np.testing.assert_allclose(train.training_mean(model_store, "joint_angles", split, sessions=3), x.astype(np.float64).mean(axis=0), rtol=1e-10)
+    np.testing.assert_array_equal(train.training_mean(model_store, "joint_angles", split, sessions=len(names) + 5), mean)
     x = torch.randn(1, 16, 3000)
     got = {}
     for init in ("mean", "default"):  # lr 0: the model as initialised

@@ -64,6 +64,11 @@ def _lightning():
     return lightning
 
 
+MEAN_START_SESSIONS = 64
+"""Training sessions the mean start (`Recipe.output_init`) averages: an initialisation
+needs no more, and a full dataset's joint angles are hundreds of GB."""
+
+
 @dataclasses.dataclass
 class Recipe:
     """emg2pose's training settings (`config/base.yaml` and its experiments)."""
@@ -106,15 +111,19 @@ class FitResult:
     is_global_zero: bool = True
 
 
-def training_mean(store, field: str, split: str = "train") -> np.ndarray:
+def training_mean(store, field: str, split: str = "train", sessions: int | None = None) -> np.ndarray:
     """The per-channel mean of `field` ("joint_angles": over the samples without IK
-    failure; "ctrl": over the valid tendon frames) over every session of `split`."""
+    failure; "ctrl": over the valid tendon frames) over every session of `split`, or
+    over `sessions` of them spread evenly through the sorted names (a fixed choice: the
+    same store gives the same mean)."""
     from e2t.store import Store, open_store
 
     st = store if isinstance(store, Store) else open_store(store)
-    names = st.sessions(split=split)
+    names = sorted(st.sessions(split=split))
     if not names:
         raise TrainError(f"{st.url}: no sessions in split {split!r} to take the mean of {field} from")
+    if sessions is not None and 0 < sessions < len(names):
+        names = [names[i] for i in np.linspace(0, len(names) - 1, int(sessions)).round().astype(int)]
     total, count = 0.0, 0
     for name in names:
         s = st.session(name)
@@ -642,7 +651,7 @@ def fit(
         output_init=output_init,
     )  # fmt: skip
     if output_init == "mean" and resume is None and getattr(model, "starts_at_mean", False):
-        model.init_output(training_mean(store, t.target, split))
+        model.init_output(training_mean(store, t.target, split, sessions=MEAN_START_SESSIONS))
     loss = loss_for(t, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose)
     if progress:
         import sys
