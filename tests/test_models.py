@@ -342,11 +342,27 @@ def test_scaled_decoders_start_at_a_given_mean(network):
     assert np.abs(after - mean[:, None]).max() < 0.1
     with pytest.raises(ValueError, match="19 values"):
         m.init_output(mean[:19])
-    for name, t in (("vemg2pose-small", "emg2pose"), ("tds-small", "emg2tendon")):  # velocities; bounded controls
-        other = build(name, tasks.task(t))
+    for name in ("vemg2pose-small", "neuropose-small", "sensingdynamics-small", "tds-linear-small"):  # velocities; unscaled poses
+        other = build(name, tasks.task("emg2pose"))
         assert not other.starts_at_mean
         with pytest.raises(ValueError, match="no positions"):
             other.init_output(mean)
+
+
+@pytest.mark.parametrize("network", ["tds-small", "neuropose-small", "sensingdynamics-small", "tds-linear-small"])
+def test_bounded_networks_start_at_the_mean_controls(network):
+    torch = pytest.importorskip("torch")
+    from e2t.models import MEAN_CLIP, build
+
+    torch.manual_seed(0)
+    m = build(network, tasks.task("emg2tendon")).eval()
+    assert m.starts_at_mean
+    mean = np.linspace(0.0, 0.3, 39)  # a control that is always 0 starts at MEAN_CLIP
+    m.init_output(mean)
+    with torch.no_grad():
+        m._output_layer().weight.zero_()  # the outputs are then the bias's alone: sigmoid(logit(mean))
+        y = m(torch.randn(2, 16, m.left_context + 700)).numpy()
+    np.testing.assert_allclose(y, np.broadcast_to(np.clip(mean, MEAN_CLIP, 1 - MEAN_CLIP)[None, :, None], y.shape), rtol=1e-5, atol=1e-7)
 
 
 def test_fit_starts_a_scaled_decoder_at_the_training_mean(model_store):

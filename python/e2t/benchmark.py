@@ -820,7 +820,7 @@ def add_commands(sub) -> None:
     b.add_argument("--batch-size", type=int, default=8, help="test windows per batch")
     b.add_argument("--sim-reset", dest="sim_reset", type=float, default=5.0, metavar="SECONDS", help="the simulation column's reset to the recorded state, every this many seconds (default 5; the other column resets once per run)")
     b.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's)")
-    b.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="how the 0.01-scaled pose decoders (TDS, vemg2pose) start: at the training mean (default) or PyTorch's initialisation")
+    b.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="how the networks' outputs start: at the training split's mean (default: the controls, and the 0.01-scaled pose decoders of TDS and vemg2pose) or PyTorch's initialisation")
     b.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout for the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone, noted in losses.json)")
     b.add_argument("--accelerator", default="auto")
     b.add_argument("--devices", type=_devices, default="auto")

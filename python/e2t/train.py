@@ -86,8 +86,9 @@ class Recipe:
     control_loss: str = "l1"  # for muscle controls: "l1" (emg2pose's mae) or "mse"
     fingertip_weight: float = 0.01  # emg2pose's fingertip_distance weight (mm) for joint angles; 0: L1 alone
     emg2pose: str | None = None  # an emg2pose checkout for UmeTrack's hand (default: $E2T_EMG2POSE)
-    # "mean": a decoder whose output is scaled by 0.01 (emg2pose's stateful decoders) starts its positions at the training
-    # split's mean (its last bias = mean / 0.01; e2t's initialisation, not emg2pose's); "default": PyTorch's initialisation
+    # "mean": the outputs start at the training split's mean (e2t's initialisation, not emg2pose's; e2t.models.MeanStart):
+    # bounded controls through the logit of the mean controls, a decoder scaled by 0.01 (emg2pose's stateful decoders, on
+    # poses) at mean pose / 0.01; unscaled pose outputs and velocities as PyTorch makes them. "default": PyTorch's throughout
     output_init: str = "mean"
 
     def to_dict(self) -> dict:
@@ -1024,7 +1025,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's mae)")
     tr.add_argument("--fingertip-weight", dest="fingertip_weight", type=float, default=None, help="weight of the fingertip distance (mm) added to L1 on joint angles (default 0.01, emg2pose's; 0: L1 alone)")
     tr.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout, for UmeTrack's hand in the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone)")
-    tr.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="mean (default): a decoder scaled by 0.01 (tds, vemg2pose-regression on poses) starts its positions at the training split's mean pose; default: PyTorch's initialisation")
+    tr.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="mean (default): the outputs start at the training split's mean (controls: the bias is the mean's logit; the 0.01-scaled pose decoders of tds and vemg2pose-regression: mean / 0.01); default: PyTorch's initialisation")
     tr.add_argument("--max-steps", type=int, default=None, help="stop after this many training steps")
     tr.add_argument("--accelerator", default="auto", help="Lightning's: auto, cpu, gpu, ... (default auto)")
     tr.add_argument("--devices", type=_devices, default="auto", help="Lightning's: a count, a list such as 0,1, or auto")

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import importlib.util
 
+import numpy as np
+
 NETWORKS = {
     "tds": "emg2pose's regression_emg2pose: TDS features (1,790 samples of left context), an MLP decoder fed its previous output, no initial pose (3.0 M parameters)",
     "tds-small": "the regression_emg2pose design with the small TDS and a 64-unit MLP decoder, for CPU trials and tests",
@@ -97,6 +99,49 @@ def suits(name: str, task) -> bool:
 
 def count_parameters(model) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+MEAN_CLIP = 1e-3
+"""A bounded output starts at its mean clipped to [MEAN_CLIP, 1 - MEAN_CLIP] (a control
+that is always 0 would need an infinite logit)."""
+
+
+class MeanStart:
+    """A network whose outputs can start at a given per-channel mean (`e2t.train`'s
+    `output_init="mean"`): the bias of the layer that gives the outputs is set so that,
+    with that layer's weights at zero, the network would output the mean. Bounded
+    networks (controls, through a sigmoid): the bias is the logit of the mean (clipped by
+    MEAN_CLIP); a decoder that scales its positions (`position_scale`): mean / scale.
+    Subclasses name the layer (`_output_layer`)."""
+
+    position_scale: float | None = None  # the factor on an unbounded network's positions; None: they do not start at a mean
+
+    def _output_layer(self):
+        raise NotImplementedError
+
+    @property
+    def starts_at_mean(self) -> bool:
+        """Whether `init_output` applies to this network."""
+        return bool(getattr(self, "bounded", False)) or self.position_scale is not None
+
+    def init_output(self, mean) -> None:
+        """Start the outputs at `mean` (one value per output channel)."""
+        import torch
+
+        if not self.starts_at_mean:
+            raise ValueError(f"{type(self).__name__} here has unbounded, unscaled outputs (or velocities only): it has no positions to start at a mean")
+        m = np.asarray(mean, dtype=np.float64).reshape(-1)
+        n = int(self.out_channels)
+        if m.size != n:
+            raise ValueError(f"a mean of {m.size} values for a network of {n} outputs")
+        if getattr(self, "bounded", False):
+            p = np.clip(m, MEAN_CLIP, 1.0 - MEAN_CLIP)
+            bias = np.log(p / (1.0 - p))
+        else:
+            bias = m / float(self.position_scale)
+        layer = self._output_layer()
+        with torch.no_grad():
+            layer.bias[:n] = torch.as_tensor(bias, dtype=layer.bias.dtype)
 
 
 def build(name: str, task):

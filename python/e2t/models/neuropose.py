@@ -23,6 +23,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from e2t.models import MeanStart
+
 
 @dataclasses.dataclass(frozen=True)
 class NeuroPoseConfig:
@@ -96,7 +98,7 @@ class _Residual(nn.Module):
         return x + self.body(x)
 
 
-class NeuroPose(nn.Module):
+class NeuroPose(MeanStart, nn.Module):
     """(N, in_channels, T) -> (N, out_channels, T); `bounded` squashes into [0, 1]."""
 
     left_context = 0
@@ -121,6 +123,9 @@ class NeuroPose(nn.Module):
         self.linear = nn.Linear(c * width, out_channels)
         if math.prod(u[0] for _, u in cfg.decoder) != cfg.time_pool:
             raise ValueError("the decoder's time upsampling must undo the encoder's pooling")
+
+    def _output_layer(self):
+        return self.linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, c, t = x.shape

@@ -37,6 +37,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from e2t.models import MeanStart
+
 
 @dataclasses.dataclass(frozen=True)
 class SensingDynamicsConfig:
@@ -85,7 +87,7 @@ def _ring_pad(x: torch.Tensor, span: int) -> torch.Tensor:
     return F.pad(x, (0, 0, a, span - 1 - a, 0, 0), mode="circular")
 
 
-class SensingDynamics(nn.Module):
+class SensingDynamics(MeanStart, nn.Module):
     """(N, in_channels, L) -> (N, out_channels, L - left_context); `bounded` squashes
     the outputs into [0, 1] (muscle controls)."""
 
@@ -116,6 +118,9 @@ class SensingDynamics(nn.Module):
         g = self.norm1(F.gelu(self.spatiotemporal(g), approximate="tanh"))
         g = self.norm2(F.gelu(self.spatial(_ring_pad(g, cfg.final_spatial_kernel)), approximate="tanh"))
         return g[:, :, 0]
+
+    def _output_layer(self):
+        return self.mlp[-1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, c, length = x.shape

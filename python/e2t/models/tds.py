@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from e2t.models import count_parameters  # re-exported
+from e2t.models import MeanStart, count_parameters  # count_parameters: re-exported
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,7 +202,7 @@ class _Pointwise(nn.Module):
         return self.linear(x.transpose(1, 2)).transpose(1, 2)
 
 
-class Regressor(nn.Module):
+class Regressor(MeanStart, nn.Module):
     """TDS features, a linear read-out to `out_channels`, interpolated onto every input
     sample after the left context: (N, in_channels, L) -> (N, out_channels,
     L - left_context). `bounded=True` squashes the outputs into [0, 1] (muscle controls)."""
@@ -213,6 +213,9 @@ class Regressor(nn.Module):
         self.head = nn.Conv1d(self.net.out_features, out_channels, 1)
         self.in_channels, self.out_channels, self.bounded = in_channels, out_channels, bounded
         self.left_context = self.net.left_context
+
+    def _output_layer(self):
+        return self.head
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n_out = x.shape[-1] - self.left_context

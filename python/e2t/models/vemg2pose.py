@@ -33,6 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from e2t.models import MeanStart
 from e2t.models.tds import TdsConfig, TdsNetwork
 
 
@@ -103,7 +104,7 @@ class StatefulConfig:
         return StatefulConfig(**d)
 
 
-class StatefulPose(nn.Module):
+class StatefulPose(MeanStart, nn.Module):
     """(N, in_channels, L) [+ the initial pose (N, out_channels)] -> (N, out_channels,
     L - left_context)."""
 
@@ -131,26 +132,17 @@ class StatefulPose(nn.Module):
         self.needs_initial_pose = cfg.provide_initial_pose
 
     @property
-    def starts_at_mean(self) -> bool:
-        """Whether `init_output` applies: the decoder predicts positions scaled by
-        `scale` (not bounded controls, not velocities alone)."""
-        cfg = self.config
-        return not self.bounded and (not cfg.predict_vel or cfg.num_position_steps > 0)
-
-    @torch.no_grad()
-    def init_output(self, mean) -> None:
-        """Start the decoder's positions at `mean` (one value per output channel, e.g.
-        the training split's mean pose): the last layer's position biases become
-        mean / scale. With the 0.01 scale, Adam moves an output by about lr x 0.01 a
+    def position_scale(self) -> float | None:
+        """The 0.01 on the decoder's positions (None: it predicts bounded controls, or
+        velocities only). With that scale Adam moves an output by about lr x 0.01 a
         step, so from PyTorch's initialisation the decoder spends thousands of steps
-        walking to the mean pose before its features matter; this starts it there."""
-        if not self.starts_at_mean:
-            raise ValueError("this decoder predicts bounded controls or velocities only: it has no positions to start at a mean")
-        m = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
-        if m.numel() != self.out_channels:
-            raise ValueError(f"a mean of {m.numel()} values for a decoder of {self.out_channels} outputs")
-        last = self.head[-1]
-        last.bias[: self.out_channels] = (m / self.config.scale).to(last.bias.dtype)
+        walking to the mean pose before its features matter; `init_output` starts it
+        there (the last layer's position biases become mean / scale)."""
+        cfg = self.config
+        return None if self.bounded or (cfg.predict_vel and not cfg.num_position_steps) else cfg.scale
+
+    def _output_layer(self):
+        return self.head[-1]
 
     def _decode(self, inputs: torch.Tensor, hidden):
         if self.config.decoder == "lstm":
