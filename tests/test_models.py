@@ -149,7 +149,9 @@ def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path)
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
-    res = train.fit(model_store, "emg2tendon", network=network, split=split, window=1000, val_split=None, epochs=40, batch_size=4, lr=3e-3, progress=False)
+    # from PyTorch's initialisation (a sigmoid at 0.5, far from the controls' 0.04), so that the loss has far to fall and
+    # the untrained model below is where training started (the mean start is tested on its own below)
+    res = train.fit(model_store, "emg2tendon", network=network, split=split, window=1000, val_split=None, epochs=40, batch_size=4, lr=3e-3, output_init="default", progress=False)
     assert len(res.losses) >= 40 and np.isfinite(res.losses).all()
     assert np.mean(res.losses[-5:]) < 0.5 * np.mean(res.losses[:3])
     per_user, summary = train.evaluate(res.model, model_store, "emg2tendon", split=split, window=1000)
