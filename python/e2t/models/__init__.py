@@ -114,6 +114,7 @@ class MeanStart:
     MEAN_CLIP); a decoder that scales its positions (`position_scale`): mean / scale.
     Subclasses name the layer (`_output_layer`)."""
 
+    bounded: bool = False  # set by every subclass: outputs through a sigmoid (controls)
     position_scale: float | None = None  # the factor on an unbounded network's positions; None: they do not start at a mean
 
     def _output_layer(self):
@@ -122,7 +123,7 @@ class MeanStart:
     @property
     def starts_at_mean(self) -> bool:
         """Whether `init_output` applies to this network."""
-        return bool(getattr(self, "bounded", False)) or self.position_scale is not None
+        return bool(self.bounded) or self.position_scale is not None
 
     def init_output(self, mean) -> None:
         """Start the outputs at `mean` (one value per output channel)."""
@@ -134,7 +135,7 @@ class MeanStart:
         n = int(self.out_channels)
         if m.size != n:
             raise ValueError(f"a mean of {m.size} values for a network of {n} outputs")
-        if getattr(self, "bounded", False):
+        if self.bounded:
             p = np.clip(m, MEAN_CLIP, 1.0 - MEAN_CLIP)
             bias = np.log(p / (1.0 - p))
         else:
