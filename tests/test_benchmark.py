@@ -174,6 +174,13 @@ def test_presets_budget_and_curves_checked(tmp_path):
     with pytest.raises(benchmark.BenchmarkError, match="budget"):
         benchmark.run("nowhere", tmp_path / "a", preset="cpu", budget_minutes=0)
     assert benchmark.networks(True)[:4] == NETS  # the preset's networks are the small ones
+    # a fixed number of steps with early stopping; under a time budget, neither: the best checkpoint picks the model
+    steps, cldm = benchmark.preset_settings("cpu")
+    assert (steps["max_steps"], steps["patience"], cldm) == (1500, 8, {"cldm_lr": 1e-3, "cldm_samples": 2})
+    timed, _ = benchmark.preset_settings("cpu", budget=True)
+    assert "max_steps" not in timed and timed["patience"] > timed["epochs"]  # never reached
+    assert {k: v for k, v in timed.items() if k != "patience"} == {k: v for k, v in steps.items() if k not in ("patience", "max_steps")}
+    assert benchmark.preset_settings("cpu", budget=True, steps=7)[0]["max_steps"] == 7
     # learning curves from the runs' CSV logs, one panel per task
     log = tmp_path / "out" / "runs" / "emg2pose" / "tds-small" / "csv" / "version_0"
     log.mkdir(parents=True)

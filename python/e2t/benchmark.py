@@ -61,9 +61,11 @@ REFERENCES = (MEAN, FLOOR)
 LABELS = {"sensingdynamics": "SensingDynamics", "neuropose": "NeuroPose", "tds": "TDS", "vemg2pose": "vemg2pose", "cldm": "CLDM"}
 REF_LABELS = {MEAN: "Mean of the training split (reference)", FLOOR: "Recorded controls, simulated (floor)"}
 NO_SIM = "n/a (needs e2t.simulate)"
+NO_EARLY_STOP = 10**6  # a patience (epochs) no run reaches
 PRESETS = {
     # 2 CPU cores: the small networks, windows of 1,000 + context (validation and test 2,000), batches of 16, and
     # Adam at 3e-3 (emg2pose's 1e-3 needs thousands of steps to move a decoder scaled by 0.01), early stopping on val_loss
+    # (none under --budget: preset_settings)
     "cpu": {"window": 1000, "val_window": 2000, "batch_size": 16, "lr": 3e-3, "patience": 8, "epochs": 200, "max_steps": 1500, "eval_window": 2000,
             # the CLDM's stages: Adam at 1e-3, not the paper's 1e-4 (90 s of the controls' autoencoder reach reconstruction R^2 0.26
             # at 1e-3, 0.11 at 1e-4; docs/benchmarks.md), and the mean of 2 samples scored, not 4 (sampling is most of the evaluation)
@@ -677,18 +679,13 @@ def run(
     ew = eval_window
     cldm_kw: dict = {}  # the preset's settings of the CLDM (Plan.cldm_lr, Plan.cldm_samples)
     if quick:
-        kw.update(window=600, val_window=1000, batch_size=4, epochs=10**6, patience=10**6, max_steps=steps or 3)
+        kw.update(window=600, val_window=1000, batch_size=4, epochs=10**6, patience=NO_EARLY_STOP, max_steps=steps or 3)
         ew = ew or 1000
     elif preset is not None:
-        p = dict(PRESETS[preset])
+        p, cldm_kw = preset_settings(preset, budget=budget_minutes is not None, steps=steps)
         ew = ew or p.pop("eval_window")
         p.pop("eval_window", None)
-        cldm_kw = {k: p.pop(k) for k in ("cldm_lr", "cldm_samples") if k in p}
         kw.update(p)
-        if steps is not None:
-            kw["max_steps"] = steps
-        elif budget_minutes is not None:
-            kw.pop("max_steps")  # the budget bounds the training, with early stopping
     elif steps is not None:
         kw["max_steps"] = steps
     if budget_minutes is not None:
@@ -738,6 +735,26 @@ def run(
     if curves is not None:
         paths["curves"] = curves
     return paths
+
+
+def preset_settings(preset: str, *, budget: bool = False, steps: int | None = None) -> tuple[dict, dict]:
+    """A preset's training settings (for `e2t.train.fit`, with its `eval_window`) and its
+    CLDM settings (`Plan.cldm_lr`, `Plan.cldm_samples`). `steps` replaces its
+    `max_steps`; under a time budget (`budget`) it has none, and no early stopping: the
+    budget bounds the training, and the best checkpoint on `val_loss` picks the model.
+    Time a model hands back goes to no other model, and a noisy validation loss stopped
+    vemg2pose's decoder before it learnt (tendon -> pose: best val 0.326 at step 128,
+    stopped at step 1,160; trained its whole 353 s, 0.287; docs/benchmarks.md)."""
+    if preset not in PRESETS:
+        raise BenchmarkError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+    p = dict(PRESETS[preset])
+    cldm_kw = {k: p.pop(k) for k in ("cldm_lr", "cldm_samples") if k in p}
+    if steps is not None:
+        p["max_steps"] = steps
+    elif budget:
+        p.pop("max_steps")
+        p["patience"] = NO_EARLY_STOP
+    return p, cldm_kw
 
 
 def _models_to_train(out: Path, nets) -> list[tuple[str, str]]:
