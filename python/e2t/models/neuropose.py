@@ -44,7 +44,11 @@ class NeuroPoseConfig:
 
     @staticmethod
     def small() -> NeuroPoseConfig:
-        return NeuroPoseConfig(encoder=((8, (10, 2)), (16, (8, 2)), (16, (4, 4))), residual=(2,), decoder=((16, (10, 4)), (8, (8, 4)), (1, (4, 2))))
+        """emg2pose's pooling and upsampling with a quarter of its widths (8-32-64, 32-8-1)
+        and one residual block of 2 convolutions. Narrower at the bottleneck (16 features
+        every 160 ms, 9,354 parameters) it plateaued on the controls at val L1 0.0209 on
+        the CPU recipe; this one reaches 0.0201 at the same step rate (docs/benchmarks.md)."""
+        return NeuroPoseConfig(encoder=((8, (10, 2)), (32, (8, 2)), (64, (4, 4))), residual=(2,), decoder=((32, (10, 4)), (8, (8, 4)), (1, (4, 2))))
 
     @property
     def time_pool(self) -> int:
