@@ -32,7 +32,7 @@ NETWORKS = {
     "tds-linear": "the TDS network with a stateless linear read-out (not one of emg2pose's experiments)",
     "tds-linear-small": "the stateless TDS read-out at 25 k parameters",
     "neuropose": "NeuroPose as emg2pose's regression_neuropose configures it (6.4 M parameters, no context lost)",
-    "neuropose-small": "the NeuroPose design at ~10 k parameters, for CPU trials and tests",
+    "neuropose-small": "the NeuroPose design with a quarter of emg2pose's widths (~80 k parameters), for CPU trials and tests",
     "sensingdynamics": "SensingDynamics' 3-D convolutions on the 16-electrode ring (left context 1,790 samples, as TDS)",
     "sensingdynamics-small": "the SensingDynamics design at a few thousand parameters (left context 622 samples), for CPU trials and tests",
     "vemg2pose": "emg2pose's tracking_vemg2pose: TDS features, a 2x512 LSTM fed its previous pose, velocity from the true initial pose (pose tasks; given the initial pose)",
