@@ -227,25 +227,36 @@ def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
 
 
 def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
-    """Models trained by two processes at once (`--jobs 2`) are the ones a serial run
-    trains (the same steps from the same seed; torch's thread count moves only the last
-    bits), every one noted in losses.json, and the tables are the same."""
+    """Models trained by two processes at once (`--jobs 2`) are the ones a serial run on
+    the workers' thread count trains, bit for bit (the same steps from the same seed;
+    torch's thread count changes the order of float32 sums, so the serial run is given
+    the workers'), every one noted in losses.json with that count, and the tables are
+    the same."""
+    import os
+
+    import torch
+
     nets = ("sensingdynamics-small", "tds-small")
     kw = dict(quick=True, nets=nets, steps=2, progress=False)
+    threads, mine = max(1, (os.cpu_count() or 1) // 2), torch.get_num_threads()
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(sys.modules, "e2t.sim_eval", None)
-        benchmark.run(store, tmp_path / "serial", **kw)
+        torch.set_num_threads(threads)
+        try:
+            benchmark.run(store, tmp_path / "serial", **kw)
+        finally:
+            torch.set_num_threads(mine)
         benchmark.run(store, tmp_path / "jobs", jobs=2, **kw)
     import json
 
     a, b = (json.loads((tmp_path / d / "losses.json").read_text()) for d in ("serial", "jobs"))
     assert sorted(a) == sorted(b) and len(b) == 6 and all(b[k]["steps"] == a[k]["steps"] == 2 for k in b)
+    assert {v["threads"] for v in a.values()} == {v["threads"] for v in b.values()} == {threads}  # to the end of each training
     for p in sorted((tmp_path / "serial" / "models").rglob("*.pt")):
         m1, _ = train.load(p)
         m2, _ = train.load(tmp_path / "jobs" / p.relative_to(tmp_path / "serial"))
         for (k, x), y in zip(m1.state_dict().items(), m2.state_dict().values()):
-            np.testing.assert_allclose(y.numpy(), x.numpy(), rtol=1e-5, atol=1e-7, err_msg=f"{p} {k}")
-    import os
+            np.testing.assert_array_equal(y.numpy(), x.numpy(), err_msg=f"{p} {k}")
 
     def pids(d):  # TensorBoard names its event files events.out.tfevents.<time>.<host>.<pid>.<n>
         return {int(f.name.split(".")[-2]) for f in (tmp_path / d / "runs").rglob("events.out.tfevents.*")}

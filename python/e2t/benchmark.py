@@ -243,7 +243,10 @@ def _note_loss(plan: Plan, task_name: str, network: str, res) -> None:
 
     path = plan.out / "losses.json"
     rec = getattr(res, "recipe", {}) or {}
-    entry = {"loss": rec.get("loss"), "steps": len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None)}
+    import torch
+
+    entry = {"loss": rec.get("loss"), "steps": len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None),
+             "threads": torch.get_num_threads()}  # fmt: skip  # torch's intra-op threads when the training ended: float32 sums depend on them
     with open(plan.out / "losses.json.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         got = json.loads(path.read_text()) if path.is_file() else {}
