@@ -686,8 +686,8 @@ def run(
         ew = ew or 1000
     elif preset is not None:
         p, cldm_kw = preset_settings(preset, budget=budget_minutes is not None, steps=steps)
-        ew = ew or p.pop("eval_window")
-        p.pop("eval_window", None)
+        preset_ew = p.pop("eval_window")
+        ew = ew or preset_ew
         kw.update(p)
     elif steps is not None:
         kw["max_steps"] = steps
