@@ -10,7 +10,16 @@ from 800 ms into each session on. A network that does not beat this row has not 
 what a linear read-out of the EMG's amplitude gives; a row at or above the mean row says
 the amplitude carries little of that target.
 
-    python bench/bench_decodable.py STORE [--lam 10]
+The last columns fit the same ridge from the store's muscle controls (the tendon -> pose
+task's input) to the pose: the log of each control's mean over the same trailing
+windows (39 x 7 features). In `e2t synth` data the EMG's amplitude is a noisy mixture
+of the muscle activations, so this row says how much of the pose the controls
+themselves carry to a linear read-out, the level the sEMG row sits under.
+
+    python bench/bench_decodable.py STORE [--lam 10] [--max-ms 800]
+
+`--max-ms` keeps only the windows up to that length: what a decoder that reads that
+much EMG (its left context) could get from the amplitude.
 
 Prints a markdown table (docs/benchmarks.md holds one per store).
 """
@@ -41,9 +50,29 @@ def features(emg: np.ndarray) -> np.ndarray:
     return np.hstack(out)
 
 
+def control_features(ctrl: np.ndarray) -> np.ndarray:
+    """(F, 39) controls at 500 Hz -> (F, 39 x len(WINDOWS_MS)) logs of their means over
+    the trailing windows ending at each frame (the frame itself included), over the
+    window's frames that have controls (NaN where none has)."""
+    x = np.asarray(ctrl, dtype=np.float64)
+    ok = np.isfinite(x).all(axis=1)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(np.where(ok[:, None], x, 0.0), axis=0)])
+    n = np.concatenate([[0], np.cumsum(ok)])
+    idx = np.arange(len(x))
+    out = []
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for ms in WINDOWS_MS:
+            w = max(1, 2 * ms // FACTOR)
+            lo = np.maximum(idx + 1 - w, 0)
+            cnt = (n[idx + 1] - n[lo]).astype(np.float64)
+            out.append(np.log((c[idx + 1] - c[lo]) / np.where(cnt > 0, cnt, np.nan)[:, None] + 1e-3))
+    return np.hstack(out)
+
+
 def frames(store, split: str, generalization: str | None = None):
-    """Features, controls and joint angles of the usable frames of a split / group."""
-    X, C, P = [], [], []
+    """Features, controls and joint angles of the usable frames of a split / group, and
+    the controls' own features (`control_features`)."""
+    X, C, P, XC = [], [], [], []
     skip = 2 * WINDOWS_MS[-1] // FACTOR
     for name in store.sessions(split, generalization):
         d = store.session(name).read()
@@ -56,7 +85,8 @@ def frames(store, split: str, generalization: str | None = None):
         X.append(f[:k][m])
         C.append(ctrl[:k][m].astype(np.float64))
         P.append(pose[:k][m].astype(np.float64))
-    return np.vstack(X), np.vstack(C), np.vstack(P)
+        XC.append(control_features(ctrl[:k])[m])
+    return np.vstack(X), np.vstack(C), np.vstack(P), np.vstack(XC)
 
 
 class Ridge:
@@ -76,23 +106,36 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("store")
     ap.add_argument("--lam", type=float, default=10.0, help="ridge penalty on the standardised features (default 10)")
+    ap.add_argument("--max-ms", type=int, default=WINDOWS_MS[-1], help=f"use only the trailing windows up to this length (ms; of {', '.join(map(str, WINDOWS_MS))})")
     args = ap.parse_args()
+    keep = np.array([ms <= args.max_ms for ms in WINDOWS_MS])
+    if not keep.any():
+        ap.error(f"--max-ms {args.max_ms}: no window is that short (the shortest is {WINDOWS_MS[0]} ms)")
     st = open_store(args.store)
-    X, C, P = frames(st, "train")
-    rc, rp = Ridge(X, C, args.lam), Ridge(X, P, args.lam)
+
+    def cols(A):  # the kept windows' blocks of columns
+        return A[:, np.repeat(keep, A.shape[1] // len(WINDOWS_MS))]
+
+    def frames_kept(split, g=None):
+        X, C, P, XC = frames(st, split, g)
+        return cols(X), C, P, cols(XC)
+
+    X, C, P, XC = frames_kept("train")
+    rc, rp, rcp = Ridge(X, C, args.lam), Ridge(X, P, args.lam), Ridge(XC, P, args.lam)
     cm, pm = C.mean(0), P.mean(0)
-    print(f"{args.store}: {len(X):,} training frames, {X.shape[1]} features\n")
-    print("| test group | controls RMSE: mean row | ridge | ratio | pose error (deg): mean row | ridge | ratio |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print(f"{args.store}: {len(X):,} training frames, {X.shape[1]} sEMG features, {XC.shape[1]} control features (windows up to {args.max_ms} ms)\n")
+    print("| test group | controls RMSE: mean row | ridge | ratio | pose error (deg): mean row | ridge | ratio | pose from the controls: ridge | ratio |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for g in ("user", "stage", "user_stage"):
         if not st.sessions("test", g):
             continue
-        Xg, Cg, Pg = frames(st, "test", g)
+        Xg, Cg, Pg, XCg = frames_kept("test", g)
         c0 = np.sqrt(((Cg - cm) ** 2).mean())
         c1 = np.sqrt(((Cg - np.clip(rc(Xg), 0.0, 1.0)) ** 2).mean())
         p0 = np.degrees(np.abs(Pg - pm).mean())
         p1 = np.degrees(np.abs(Pg - rp(Xg)).mean())
-        print(f"| {g} | {c0:.4f} | {c1:.4f} | {c1 / c0:.2f} | {p0:.2f} | {p1:.2f} | {p1 / p0:.2f} |")
+        p2 = np.degrees(np.abs(Pg - rcp(XCg)).mean())
+        print(f"| {g} | {c0:.4f} | {c1:.4f} | {c1 / c0:.2f} | {p0:.2f} | {p1:.2f} | {p1 / p0:.2f} | {p2:.2f} | {p2 / p0:.2f} |")
 
 
 if __name__ == "__main__":
