@@ -66,7 +66,7 @@ def test_left_context_is_the_receptive_field(which):
 
     cfg = getattr(TdsConfig, which)()
     torch.manual_seed(0)
-    net = TdsNetwork(16, cfg).double()
+    net = TdsNetwork(16, cfg).double().eval()  # eval: batch norm (the small network's) is then per channel, as in use
     length = cfg.left_context + 5 * cfg.stride + 7
     x = torch.randn(1, 16, length, dtype=torch.float64, requires_grad=True)
     y = net(x)
@@ -78,6 +78,25 @@ def test_left_context_is_the_receptive_field(which):
         assert used[0] == j * cfg.stride and used[-1] == j * cfg.stride + cfg.left_context, (j, used[0], used[-1])
     if which == "emg2pose":
         assert cfg.left_context == 1790 and cfg.stride == 80 and net.out_features == 64  # emg2pose's figures
+        assert cfg.norm == "layer" and not any(isinstance(m, torch.nn.BatchNorm1d) for m in net.modules())
+    else:
+        assert (cfg.left_context, cfg.stride, cfg.norm) == (750, 40, "batch")
+        assert sum(isinstance(m, torch.nn.BatchNorm1d) for m in net.modules()) == 3  # the three strided convolutions
+
+
+def test_tds_norm_is_checked_and_round_trips():
+    pytest.importorskip("torch")
+    import dataclasses
+
+    from e2t.models.tds import TdsConfig, TdsNetwork
+
+    cfg = TdsConfig.small()
+    assert TdsConfig.from_dict(cfg.to_dict()) == cfg
+    old = cfg.to_dict()
+    del old["norm"]  # a checkpoint written before the field: emg2pose's layer norm
+    assert TdsConfig.from_dict(old).norm == "layer"
+    with pytest.raises(ValueError, match="norm must be one of 'layer', 'batch', got 'group'"):
+        TdsNetwork(16, dataclasses.replace(cfg, norm="group"))
 
 
 def test_regressor_shapes_bounds_and_errors():

@@ -15,7 +15,7 @@ from e2t import train  # noqa: E402
 
 # a tiny network, tiny windows: 4 training windows of the synthetic store's train split,
 # 2 batches an epoch; TDS-small on emg2pose: jitter, shuffling and the electrode rotation
-KW = dict(network="tds-small", seed=3, window=600, val_window=1000, batch_size=2, progress=False)
+KW = dict(network="tds-small", seed=3, window=300, val_window=600, batch_size=2, progress=False)
 EPOCHS = 3
 
 
@@ -86,7 +86,7 @@ def test_cli_train_resume_continues_from_the_stop(synth_store, whole, tmp_path, 
 
     ref, ref_last = whole
     n = len(ref.losses)
-    args = ["train", str(synth_store), "--task", "emg2pose", "--network", "tds-small", "--seed", "3", "--window", "600", "--val-window", "1000",
+    args = ["train", str(synth_store), "--task", "emg2pose", "--network", "tds-small", "--seed", "3", "--window", "300", "--val-window", "600",
             "--batch-size", "2", "--epochs", str(EPOCHS), "-o", str(tmp_path / "m.pt"), "--quiet"]  # fmt: skip
     assert main([*args, "--max-steps", "3"]) == 0
     assert _last(tmp_path / "m.run")["global_step"] == 3

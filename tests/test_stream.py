@@ -3,6 +3,7 @@ its latency, ONNX export, LSL end to end, replay with --simulate, the stream log
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -41,6 +42,25 @@ def _model(name, task_name, seed=0):
 def _fwd(model, x, *more):
     with torch.inference_mode():
         return model(torch.from_numpy(np.ascontiguousarray(x.T))[None], *more)
+
+
+def _stride20_model(name, task_name, seed=0):
+    """A stateful decoder on the earlier small TDS (layer norm, stride 20: half a rollout
+    step), perturbed as `_model`'s."""
+    from e2t.models.tds import ConvSpec, StageSpec, TdsConfig
+    from e2t.models.vemg2pose import StatefulConfig, StatefulPose
+
+    tds = TdsConfig(convs=(ConvSpec(32, 11, 5), ConvSpec(32, 5, 2)), stages=(StageSpec(9, 2, 1, 4, 8, 5, out_channels=32),))
+    base = StatefulConfig.emg2pose_regression_small() if name.startswith("tds") else StatefulConfig.regression_small()
+    t = task(task_name)
+    torch.manual_seed(seed)
+    m = StatefulPose(t.in_channels, t.out_channels, dataclasses.replace(base, tds=tds), bounded=t.bounded).eval()
+    assert m.net.stride == 20
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(seed + 1)
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    return m
 
 
 def _input(model, n_extra, channels, seed=0):
@@ -258,7 +278,7 @@ def test_streaming_runner_with_partial_sums_equals_the_step():
 
     m = _model("tds-small", "emg2tendon")
     step = frame_step(m)
-    x = _input(m, 600, 16)
+    x = _input(m, 1200, 16)
     ref, _ = FrameStream(step, TorchRunner(step)).push(x)
     assert len(ref) > 20
     for chunk in (1, 7, 40):
@@ -339,28 +359,34 @@ def test_from_checkpoint_weights_only(tmp_path):
 
 @pytest.mark.parametrize(
     "name,task_name",
-    [("tds-linear-small", "emg2tendon"), ("tds-small", "emg2tendon"), ("sensingdynamics-small", "emg2tendon"), ("vemg2pose-small", "emg2pose"), ("vemg2pose-regression-small", "emg2pose")],
+    [("tds-linear-small", "emg2tendon"), ("tds-small", "emg2tendon"), ("sensingdynamics-small", "emg2tendon"), ("vemg2pose-small", "emg2pose"),
+     ("vemg2pose-regression-small", "emg2pose"), ("tds-stride20", "emg2tendon"), ("vemg2pose-regression-stride20", "emg2pose")],
 )  # fmt: skip
 def test_onnx_step_equals_torch(name, task_name, tmp_path):
     """The exported frame step, and for the stateful decoders (the MLP of tds, the LSTM
-    of vemg2pose, positions then velocities) the decoder step beside it, run by
-    onnxruntime: the torch decoder's outputs to 1e-4."""
+    of vemg2pose, positions then velocities) the decoder step, run by onnxruntime: the
+    torch decoder's outputs to 1e-4. The small TDS's stride (40 samples) is one rollout
+    step, so its decoder step is folded into the frame step's graph; a TDS of stride 20
+    (half a rollout step) has it in a second file beside it."""
     pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
     pytest.importorskip("onnxruntime", reason="running the exported step needs onnxruntime (the stream extra)")
     from e2t.stream.export import decoder_path, export_onnx, read_metadata
 
     t = task(task_name)
-    m = _model(name, task_name)
+    m = _stride20_model(name, task_name) if name.endswith("-stride20") else _model(name, task_name)
     p = export_onnx(m, tmp_path / "step.onnx")
     meta = read_metadata(p)
     assert meta["left_context"] == m.left_context
-    stateful = name.startswith(("tds-small", "vemg2pose"))
-    assert decoder_path(p).is_file() == stateful and (meta.get("decoder") == "step.decoder.onnx") == stateful
+    stateful = name.startswith(("tds-small", "tds-stride20", "vemg2pose"))
+    folded = bool(meta.get("fold"))
+    assert folded == (stateful and not name.endswith("-stride20"))
+    apart = stateful and not folded
+    assert decoder_path(p).is_file() == apart and (meta.get("decoder") == "step.decoder.onnx") == apart
     init = np.random.default_rng(3).standard_normal(t.out_channels).astype(np.float32) if getattr(m, "needs_initial_pose", False) else None
     x = _input(m, 700, 16)
     a = Decoder(m, task_name, initial_pose=init).run(x, 40)
     d = Decoder(m, task_name, initial_pose=init, backend="onnx", onnx_path=p)
-    assert (getattr(d.out, "onnx", None) is not None) == stateful  # the decoder step runs in onnxruntime too
+    assert (getattr(d.out, "onnx", None) is not None) == stateful  # the decoder step runs in onnxruntime too (folded: in the frame step)
     b = d.run(x, 40)
     c = Decoder(m, task_name, initial_pose=init, backend="torch-modules").run(x, 40)
     np.testing.assert_array_equal(a.index, b.index)
@@ -370,24 +396,32 @@ def test_onnx_step_equals_torch(name, task_name, tmp_path):
     other = _model("tds-linear-small", "tendon2pose")
     with pytest.raises(StreamError, match="another network"):
         Decoder(other, "tendon2pose", backend="onnx", onnx_path=p)
-    if stateful:
+    if apart:
         decoder_path(p).unlink()
         with pytest.raises(StreamError, match="decoder step file is missing"):
             Decoder(m, task_name, initial_pose=init, backend="onnx", onnx_path=p)
 
 
-def test_export_command(tmp_path, capsys):
+@pytest.mark.parametrize("stride", [40, 20])
+def test_export_command(stride, tmp_path, capsys):
+    """`e2t export` of tds-small (stride 40, one rollout step: the decoder folded into
+    the frame step, one file) and of a stride-20 TDS (the decoder step in a second
+    file), each checked against torch."""
     pytest.importorskip("onnxruntime", reason="e2t export checks with onnxruntime (the stream extra)")
     pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
     from e2t.cli import main
     from e2t.train import save
 
-    p = save(_model("tds-small", "emg2tendon"), tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
+    m = _model("tds-small", "emg2tendon") if stride == 40 else _stride20_model("tds-stride20", "emg2tendon")
+    assert m.net.stride == stride
+    p = save(m, tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
     assert main(["export", str(p), "--onnx", str(tmp_path / "m.onnx")]) == 0
     out = capsys.readouterr().out
-    assert "onnxruntime vs torch max |diff|" in out and (tmp_path / "m.onnx").is_file() and (tmp_path / "m.decoder.onnx").is_file()
+    assert "onnxruntime vs torch max |diff|" in out and (tmp_path / "m.onnx").is_file()
+    assert (tmp_path / "m.decoder.onnx").is_file() == (stride == 20)
+    assert ("the decoder steps folded into it" in out) == (stride == 40)
     diffs = [float(s.split()[0]) for s in out.split("max |diff| ")[1:]]
-    assert len(diffs) == 2 and max(diffs) <= 1e-4  # the frame step and the decoder step
+    assert len(diffs) == 2 and max(diffs) <= 1e-4  # the frame step and the decoder's
 
 
 def _stride80_lstm_model(seed=0):

@@ -49,6 +49,7 @@ class TdsConfig:
     convs: tuple[ConvSpec, ...]
     stages: tuple[StageSpec, ...]
     dropout: float = 0.0
+    norm: str = "layer"  # of the strided convolutions (ConvBlock): "layer" (emg2pose's, per frame over channels) or "batch"
 
     @staticmethod
     def emg2pose() -> TdsConfig:
@@ -64,10 +65,16 @@ class TdsConfig:
 
     @staticmethod
     def small() -> TdsConfig:
-        """A few-thousand-parameter network of the same shape, for tests and CPU trials."""
+        """A small network for CPU runs and tests: emg2pose's two strided convolutions
+        at 32 channels, then one stage of two TDS blocks (kernel 9, 32 features) behind
+        a stride-4 input convolution: 750 samples (375 ms) of left context at a stride
+        of 40, and batch norm in the strided convolutions. With emg2pose's per-frame
+        layer norm there, the pose models sat at the mean pose's loss for thousands of
+        steps (docs/benchmarks.md, "What ends TDS's plateau")."""
         return TdsConfig(
             convs=(ConvSpec(32, 11, 5), ConvSpec(32, 5, 2)),
-            stages=(StageSpec(in_kernel=9, in_stride=2, blocks=1, channels=4, feature_width=8, kernel=5, out_channels=32),),
+            stages=(StageSpec(in_kernel=9, in_stride=4, blocks=2, channels=4, feature_width=8, kernel=9, out_channels=32),),
+            norm="batch",
         )
 
     @property
@@ -108,6 +115,7 @@ class TdsConfig:
             convs=tuple(ConvSpec(**c) for c in d["convs"]),
             stages=tuple(StageSpec(**s) for s in d["stages"]),
             dropout=float(d.get("dropout", 0.0)),
+            norm=str(d.get("norm", "layer")),  # checkpoints from before the field: emg2pose's layer norm
         )
 
 
@@ -118,14 +126,22 @@ class _ChannelNorm(nn.LayerNorm):
         return super().forward(x.transpose(1, 2)).transpose(1, 2)
 
 
-class ConvBlock(nn.Module):
-    """Strided 1-D convolution (no padding), ReLU, dropout, layer norm over channels."""
+NORMS = ("layer", "batch")
 
-    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int, dropout: float = 0.0):
+
+class ConvBlock(nn.Module):
+    """Strided 1-D convolution (no padding), ReLU, dropout, then a norm: "layer" (over
+    the channels of each frame, emg2pose's) or "batch" (each channel over the batch and
+    time in training, its running statistics in eval mode: a per-channel affine map, so
+    a frame still depends only on its own samples)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int, dropout: float = 0.0, norm: str = "layer"):
         super().__init__()
+        if norm not in NORMS:
+            raise ValueError(f"norm must be one of {', '.join(map(repr, NORMS))}, got {norm!r}")
         self.conv = nn.Conv1d(in_channels, out_channels, kernel, stride=stride)
         self.dropout = nn.Dropout(dropout)
-        self.norm = _ChannelNorm(out_channels)
+        self.norm = _ChannelNorm(out_channels) if norm == "layer" else nn.BatchNorm1d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.norm(self.dropout(F.relu(self.conv(x))))
@@ -173,11 +189,11 @@ class TdsNetwork(nn.Module):
         layers: list[nn.Module] = []
         c = in_channels
         for spec in cfg.convs:
-            layers.append(ConvBlock(c, spec.out_channels, spec.kernel, spec.stride, cfg.dropout))
+            layers.append(ConvBlock(c, spec.out_channels, spec.kernel, spec.stride, cfg.dropout, cfg.norm))
             c = spec.out_channels
         for s in cfg.stages:
             f = s.channels * s.feature_width
-            layers.append(ConvBlock(c, f, s.in_kernel, s.in_stride, cfg.dropout))
+            layers.append(ConvBlock(c, f, s.in_kernel, s.in_stride, cfg.dropout, cfg.norm))
             for _ in range(s.blocks):
                 layers += [TdsConvBlock(s.channels, s.feature_width, s.kernel), TdsFcBlock(f)]
             c = f

@@ -252,7 +252,7 @@ class StreamingTdsRunner:
                 k, s = spec
                 w = layer.conv.weight.detach()  # (out, in, k)
                 wt = w.permute(0, 2, 1).reshape(w.shape[0], -1).contiguous().t()  # (k*in, out), tap-major rows
-                self.plan.append(("conv", (k, s, int(w.shape[1]), wt, layer.conv.bias.detach()[None], _ln(layer.norm))))
+                self.plan.append(("conv", (k, s, int(w.shape[1]), wt, layer.conv.bias.detach()[None], _conv_norm(layer.norm))))
             elif isinstance(layer, TdsConvBlock):
                 k = spec[0]
                 ch, width = int(layer.channels), int(layer.width)
@@ -315,7 +315,7 @@ class StreamingTdsRunner:
                     part[0], part[1] = None, 0
                 else:
                     y = torch.addmm(b, u, wt)
-                h = torch.layer_norm(y.relu_(), *ln)
+                h = torch.layer_norm(y.relu_(), *ln[1]) if ln[0] == "ln" else torch.batch_norm(y.relu_(), *ln[1])
             elif kind == "tds":
                 k, ch, width, wk, b, ln = p
                 rows.append(h)
@@ -340,6 +340,15 @@ class StreamingTdsRunner:
 def _ln(norm: nn.LayerNorm) -> tuple:
     """torch.layer_norm's arguments after the input (the op itself: no Python wrapper per call)."""
     return (tuple(norm.normalized_shape), norm.weight.detach(), norm.bias.detach(), float(norm.eps), False)
+
+
+def _conv_norm(norm: nn.Module) -> tuple:
+    """A strided convolution's norm as ("ln", torch.layer_norm's arguments) or ("bn",
+    torch.batch_norm's, with the running statistics: the model in eval mode) for
+    time-major frames (q, channels)."""
+    if isinstance(norm, nn.BatchNorm1d):
+        return ("bn", (norm.weight.detach(), norm.bias.detach(), norm.running_mean, norm.running_var, False, 0.0, float(norm.eps), False))
+    return ("ln", _ln(norm))
 
 
 _NO_FRAMES = np.zeros((0, 0), np.float32)

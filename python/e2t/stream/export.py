@@ -106,7 +106,7 @@ class TimeMajorTdsStep(nn.Module):
             idx = (torch.arange(q)[:, None] * s + torch.arange(k)[None]).reshape(-1)
             if isinstance(layer, ConvBlock):
                 w = layer.conv.weight  # (out, c, k): rows tap-major as the windows
-                h = _ln(layer.norm, torch.relu(torch.matmul(buf[idx].reshape(q, k * c), w.permute(2, 1, 0).reshape(k * c, w.shape[0])) + layer.conv.bias))
+                h = _norm(layer.norm, torch.relu(torch.matmul(buf[idx].reshape(q, k * c), w.permute(2, 1, 0).reshape(k * c, w.shape[0])) + layer.conv.bias))
             elif isinstance(layer, TdsConvBlock):  # stride 1, per feature column (features = channels * width, channels outer)
                 ch, wd = int(layer.channels), int(layer.width)
                 win = buf[idx].reshape(q, k, ch, wd).permute(0, 3, 1, 2).reshape(q, wd, k * ch)
@@ -124,6 +124,16 @@ def _ln(norm, h):
     import torch
 
     return torch.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+def _norm(norm, h):
+    """A strided convolution's norm on time-major frames (q, channels): layer norm, or
+    batch norm with its running statistics (the model in eval mode)."""
+    import torch
+
+    if isinstance(norm, torch.nn.BatchNorm1d):
+        return torch.nn.functional.batch_norm(h, norm.running_mean, norm.running_var, norm.weight, norm.bias, False, 0.0, norm.eps)
+    return _ln(norm, h)
 
 
 def time_major(shape) -> tuple[int, int]:
