@@ -26,11 +26,11 @@ import numpy as np
 
 NETWORKS = {
     "tds": "emg2pose's regression_emg2pose: TDS features (1,790 samples of left context), an MLP decoder fed its previous output, no initial pose (3.0 M parameters)",
-    "tds-small": "the regression_emg2pose design with the small TDS and a 64-unit MLP decoder, for CPU trials and tests",
+    "tds-small": "the regression_emg2pose design with the small TDS (750 samples of left context, batch norm in its strided convolutions) and a 64-unit MLP decoder, for CPU trials and tests",
     "tds-tracking": "emg2pose's tracking_emg2pose: regression_emg2pose started from the true pose (pose tasks; given the initial pose)",
     "tds-tracking-small": "tracking_emg2pose with the small TDS (pose tasks; given the initial pose)",
     "tds-linear": "the TDS network with a stateless linear read-out (not one of emg2pose's experiments)",
-    "tds-linear-small": "the stateless TDS read-out at 25 k parameters",
+    "tds-linear-small": "the stateless read-out of the small TDS (27 k parameters on emg2tendon)",
     "neuropose": "NeuroPose as emg2pose's regression_neuropose configures it (6.4 M parameters, no context lost)",
     "neuropose-small": "the NeuroPose design with a quarter of emg2pose's widths (~80 k parameters), for CPU trials and tests",
     "sensingdynamics": "SensingDynamics' 3-D convolutions on the 16-electrode ring (left context 1,790 samples, as TDS)",
