@@ -26,9 +26,13 @@ CHUNKS = (1, 7, 20, 40, 1000)
 
 def _model(name, task_name, seed=0):
     torch.manual_seed(seed)
-    m = build(name, task(task_name)).eval()
-    # untrained LayerNorm/BatchNorm parameters are 1 and 0: perturb every parameter so
-    # that no layer is an identity the test could not see through
+    return _perturbed(build(name, task(task_name)).eval(), seed)
+
+
+def _perturbed(m, seed):
+    """Untrained LayerNorm/BatchNorm parameters are 1 and 0: perturb every parameter
+    (and floating buffer: batch norm's statistics) so that no layer is an identity the
+    test could not see through."""
     with torch.no_grad():
         g = torch.Generator().manual_seed(seed + 1)
         for p in m.parameters():
@@ -56,11 +60,7 @@ def _stride20_model(name, task_name, seed=0):
     torch.manual_seed(seed)
     m = StatefulPose(t.in_channels, t.out_channels, dataclasses.replace(base, tds=tds), bounded=t.bounded).eval()
     assert m.net.stride == 20
-    with torch.no_grad():
-        g = torch.Generator().manual_seed(seed + 1)
-        for p in m.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=g))
-    return m
+    return _perturbed(m, seed)
 
 
 def _input(model, n_extra, channels, seed=0):

@@ -302,7 +302,7 @@ class StreamingTdsRunner:
         h = torch.from_numpy(x)
         for j, ((kind, p), rows) in enumerate(zip(self.plan, self.rows)):
             if kind == "conv":
-                k, s, c, wt, b, ln = p
+                k, s, c, wt, b, (norm, norm_args) = p
                 rows.append(h)
                 u, q = rows.windows(k, s)
                 part = self.partial.get(j)
@@ -315,7 +315,7 @@ class StreamingTdsRunner:
                     part[0], part[1] = None, 0
                 else:
                     y = torch.addmm(b, u, wt)
-                h = torch.layer_norm(y.relu_(), *ln[1]) if ln[0] == "ln" else torch.batch_norm(y.relu_(), *ln[1])
+                h = norm(y.relu_(), *norm_args)
             elif kind == "tds":
                 k, ch, width, wk, b, ln = p
                 rows.append(h)
@@ -343,12 +343,12 @@ def _ln(norm: nn.LayerNorm) -> tuple:
 
 
 def _conv_norm(norm: nn.Module) -> tuple:
-    """A strided convolution's norm as ("ln", torch.layer_norm's arguments) or ("bn",
-    torch.batch_norm's, with the running statistics: the model in eval mode) for
-    time-major frames (q, channels)."""
+    """A strided convolution's norm as (op, its arguments after the input) for
+    time-major frames (q, channels): torch.layer_norm, or torch.batch_norm with the
+    running statistics (the model in eval mode)."""
     if isinstance(norm, nn.BatchNorm1d):
-        return ("bn", (norm.weight.detach(), norm.bias.detach(), norm.running_mean, norm.running_var, False, 0.0, float(norm.eps), False))
-    return ("ln", _ln(norm))
+        return (torch.batch_norm, (norm.weight.detach(), norm.bias.detach(), norm.running_mean, norm.running_var, False, 0.0, float(norm.eps), False))
+    return (torch.layer_norm, _ln(norm))
 
 
 _NO_FRAMES = np.zeros((0, 0), np.float32)
