@@ -175,8 +175,13 @@ def test_presets_budget_and_curves_checked(tmp_path):
         benchmark.run("nowhere", tmp_path / "a", preset="cpu", budget_minutes=0)
     assert benchmark.networks(True)[:4] == NETS  # the preset's networks are the small ones
     # a fixed number of steps with early stopping; under a time budget, neither: the best checkpoint picks the model
-    steps, cldm = benchmark.preset_settings("cpu")
-    assert (steps["max_steps"], steps["patience"], cldm) == (1500, 8, {"cldm_lr": 1e-3, "cldm_samples": 2})
+    steps, plan_kw = benchmark.preset_settings("cpu")
+    assert (steps["max_steps"], steps["patience"], plan_kw["cldm_lr"], plan_kw["cldm_samples"]) == (1500, 8, 1e-3, 2)
+    # the stateful decoders (TDS's MLP, vemg2pose's LSTM) train on windows as long as the validation windows; the others on the preset's
+    stateful = ("tds-small", "vemg2pose-regression-small")
+    assert plan_kw["per_network"] == {n: {"window": steps["val_window"]} for n in stateful} and steps["window"] == 1000
+    plan = benchmark.Plan("s", tmp_path, NETS, False, steps, 2000, 8, None, use_config=False, **plan_kw)
+    assert {n: benchmark._train_kw(n, "emg2pose", plan)["window"] for n in NETS} == {n: 2000 if n in stateful else 1000 for n in NETS}
     timed, _ = benchmark.preset_settings("cpu", budget=True)
     assert "max_steps" not in timed and timed["patience"] > timed["epochs"]  # never reached
     assert {k: v for k, v in timed.items() if k != "patience"} == {k: v for k, v in steps.items() if k not in ("patience", "max_steps")}

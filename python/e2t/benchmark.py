@@ -69,7 +69,11 @@ PRESETS = {
     "cpu": {"window": 1000, "val_window": 2000, "batch_size": 16, "lr": 3e-3, "patience": 8, "epochs": 200, "max_steps": 1500, "eval_window": 2000,
             # the CLDM's stages: Adam at 1e-3, not the paper's 1e-4 (90 s of the controls' autoencoder reach reconstruction R^2 0.26
             # at 1e-3, 0.11 at 1e-4; docs/benchmarks.md), and the mean of 2 samples scored, not 4 (sampling is most of the evaluation)
-            "cldm_lr": 1e-3, "cldm_samples": 2},
+            "cldm_lr": 1e-3, "cldm_samples": 2,
+            # a network's own settings over the preset's: the stateful decoders (fed their previous output) train on windows as
+            # long as they are validated and tested on; in one-core trials of 353 s, best val_loss on 2,000-sample windows against
+            # 1,000: TDS sEMG -> pose 0.2840 / 0.2888, controls 0.01877 / 0.01901; vemg2pose 0.2989 / 0.3111 (docs/benchmarks.md)
+            "per_network": {"tds-small": {"window": 2000}, "vemg2pose-regression-small": {"window": 2000}}},
 }
 
 
@@ -92,6 +96,7 @@ class Plan:
     use_config: bool = True  # the experiment files' windows, clip and lr (full runs)
     loaded: dict = dataclasses.field(default_factory=dict)  # (task, network) -> a model kept across cells (the CLDM's, memoised)
     cldm_lr: float | None = None  # the CLDM stages' learning rate (None: the CLDM's own, the paper's 1e-4)
+    per_network: dict = dataclasses.field(default_factory=dict)  # network -> the preset's settings for it alone (over train_kw)
     cldm_samples: int | None = None  # samples the CLDM averages per prediction (None: its own setting)
 
 
@@ -160,6 +165,7 @@ def _train_kw(network: str, task_name: str, plan: Plan) -> dict:
         exp = experiments().get(f"{task_name}-{network}") or experiments().get(f"{task_name}-{family(network)}", {})
         kw.update({k: v for k, v in exp.items() if k in RECIPE_KEYS})
     kw.update(plan.train_kw)
+    kw.update(plan.per_network.get(network, {}))
     return kw
 
 
@@ -680,12 +686,12 @@ def run(
     if output_init is not None:
         kw["output_init"] = output_init
     ew = eval_window
-    cldm_kw: dict = {}  # the preset's settings of the CLDM (Plan.cldm_lr, Plan.cldm_samples)
+    plan_kw: dict = {}  # the preset's settings of the plan (Plan.cldm_lr, Plan.cldm_samples, Plan.per_network)
     if quick:
         kw.update(window=600, val_window=1000, batch_size=4, epochs=10**6, patience=NO_EARLY_STOP, max_steps=steps or 3)
         ew = ew or 1000
     elif preset is not None:
-        p, cldm_kw = preset_settings(preset, budget=budget_minutes is not None, steps=steps)
+        p, plan_kw = preset_settings(preset, budget=budget_minutes is not None, steps=steps)
         preset_ew = p.pop("eval_window")
         ew = ew or preset_ew
         kw.update(p)
@@ -704,11 +710,11 @@ def run(
         pass
     plan = Plan(
         str(store), out, nets, quick, {k: v for k, v in kw.items() if k != "max_time_s"}, ew or 10000, eval_batch, dev,
-        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"), **cldm_kw,
+        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"), **plan_kw,
     )  # fmt: skip
     (out / "benchmark.json").write_text(json.dumps({
         "store": str(store), "networks": list(nets), "quick": quick, "preset": preset, "budget_minutes": budget_minutes,
-        "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window, **cldm_kw,
+        "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window, **plan_kw,
         "simulation": {"two_step_sim": f"protocol run, reset every {plan.reset_s:g} s", "two_step_sim_run": "protocol run, reset once per run"},
         "std": "across users, population (ddof 0)",
     }, indent=1))  # fmt: skip
@@ -742,7 +748,8 @@ def run(
 
 def preset_settings(preset: str, *, budget: bool = False, steps: int | None = None) -> tuple[dict, dict]:
     """A preset's training settings (for `e2t.train.fit`, with its `eval_window`) and its
-    CLDM settings (`Plan.cldm_lr`, `Plan.cldm_samples`). `steps` replaces its
+    settings of the plan: the CLDM's (`Plan.cldm_lr`, `Plan.cldm_samples`) and single
+    networks' own (`Plan.per_network`). `steps` replaces its
     `max_steps`; under a time budget (`budget`) it has none, and no early stopping: the
     budget bounds the training, and the best checkpoint on `val_loss` picks the model.
     Time a model hands back goes to no other model, and a noisy validation loss stopped
@@ -751,13 +758,13 @@ def preset_settings(preset: str, *, budget: bool = False, steps: int | None = No
     if preset not in PRESETS:
         raise BenchmarkError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
     p = dict(PRESETS[preset])
-    cldm_kw = {k: p.pop(k) for k in ("cldm_lr", "cldm_samples") if k in p}
+    plan_kw = {k: p.pop(k) for k in ("cldm_lr", "cldm_samples", "per_network") if k in p}
     if steps is not None:
         p["max_steps"] = steps
     elif budget:
         p.pop("max_steps")
         p["patience"] = NO_EARLY_STOP
-    return p, cldm_kw
+    return p, plan_kw
 
 
 def _models_to_train(out: Path, nets) -> list[tuple[str, str]]:

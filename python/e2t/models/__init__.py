@@ -38,7 +38,7 @@ NETWORKS = {
     "vemg2pose": "emg2pose's tracking_vemg2pose: TDS features, a 2x512 LSTM fed its previous pose, velocity from the true initial pose (pose tasks; given the initial pose)",
     "vemg2pose-small": "tracking_vemg2pose with the small TDS and a 32-unit LSTM (pose tasks; given the initial pose)",
     "vemg2pose-regression": "emg2pose's regression_vemg2pose (its best regression model): no initial pose, positions for 250 ms then velocities (pose tasks)",
-    "vemg2pose-regression-small": "regression_vemg2pose with the small TDS and a 32-unit LSTM (pose tasks)",
+    "vemg2pose-regression-small": "regression_vemg2pose with the small TDS and a 64-unit LSTM (pose tasks)",
 }
 
 EMG2POSE_CONFIG = {
