@@ -40,7 +40,7 @@ from e2t.tasks import task
 NETWORKS = {
     "tds": "emg2tendon", "tds-small": "emg2tendon", "tds-linear": "emg2tendon", "tds-linear-small": "emg2tendon",
     "sensingdynamics": "emg2tendon", "sensingdynamics-small": "emg2tendon",
-    "vemg2pose": "emg2pose", "vemg2pose-small": "emg2pose", "vemg2pose-regression": "emg2pose",
+    "vemg2pose": "emg2pose", "vemg2pose-small": "emg2pose", "vemg2pose-regression": "emg2pose", "vemg2pose-regression-small": "emg2pose",
 }  # fmt: skip
 
 
@@ -213,6 +213,9 @@ def main() -> None:
     ap.add_argument("--int8-error", nargs=3, default=None, metavar=("CKPT", "STORE", "SESSION"), help="int8 against float32 on a stored session, for a trained checkpoint")
     ap.add_argument("--baseline", default=None, metavar="DECODER_PY", help="an earlier revision's e2t/stream/decoder.py (git show REV:python/e2t/stream/decoder.py > FILE): its full TDS decoder timed against this one, interleaved in one process")
     args = ap.parse_args()
+    unknown = [n for n in filter(None, args.networks.split(",")) if n not in NETWORKS]
+    if unknown:
+        ap.error(f"--networks: unknown {', '.join(unknown)}; known: {', '.join(NETWORKS)}")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     onnx_ok = not args.no_onnx
