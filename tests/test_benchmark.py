@@ -109,9 +109,17 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
     assert t1 in printed and t2 in printed
     labels = [benchmark.label(n) for n in NETS]
     assert labels == ["SensingDynamics (small)", "NeuroPose (small; regression_neuropose)", "TDS (small; regression_emg2pose)", "vemg2pose (small; regression_vemg2pose)"]
+    (t1_rows, legend1), (t2_rows, legend2) = (t.split("\nHow each row's models were trained") for t in (t1, t2))
     for lab in (*labels, *benchmark.REF_LABELS.values()):
-        assert t1.count(f"| {lab} |") == 3  # one row per test group
-    assert t2.count(f"| {labels[3]} |") == 0 and t2.count(f"| {labels[2]} |") == 3 and t2.count(benchmark.REF_LABELS[benchmark.FLOOR]) == 0
+        assert t1_rows.count(f"| {lab} |") == 3  # one row per test group
+    assert t2_rows.count(f"| {labels[3]} |") == 0 and t2_rows.count(f"| {labels[2]} |") == 3 and t2.count(benchmark.REF_LABELS[benchmark.FLOOR]) == 0
+    # under each table, how each row's models were trained, read from their checkpoints
+    tds = train.load(out / "models" / "emg2pose" / "tds-small.pt")[0]
+    row = next(line for line in legend1.splitlines() if line.startswith(f"| {labels[2]} | sEMG -> pose |"))
+    assert f"| {sum(p.numel() for p in tds.parameters()):,} | {tds.left_context:,} | 600 / 1,000 | 4 | 0.001 |" in row and "| 1 steps |" in row
+    assert legend2.count(f"| {labels[2]} | sEMG -> controls |") == 1 and "controls -> pose" not in legend2 and "| controls: L1 |" in legend2
+    assert legend1.count(f"| {labels[3]} | ") == 2  # vemg2pose's two models (sEMG -> pose, controls -> pose)
+    assert len(legend1.splitlines()) == 4 + 3 * 3 + 2 and len(legend2.splitlines()) == 4 + 3  # a heading and a blank, the header, a line per model
     assert t1.count(benchmark.NO_SIM) == 2 * 3 * 5 and (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     df = pl.read_csv(out / "results.csv")

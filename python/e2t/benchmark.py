@@ -251,7 +251,8 @@ def _note_loss(plan: Plan, task_name: str, network: str, res) -> None:
     rec = getattr(res, "recipe", {}) or {}
     import torch
 
-    entry = {"loss": rec.get("loss"), "steps": len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None),
+    steps = getattr(res, "steps", None)  # in all, a resumed run's included; else this process's
+    entry = {"loss": rec.get("loss"), "steps": steps if steps is not None else len(getattr(res, "losses", []) or []), "epochs": getattr(res, "epochs", None), "best_val_loss": getattr(res, "best_val_loss", None), "seconds": getattr(res, "seconds", None),
              "threads": torch.get_num_threads()}  # fmt: skip  # torch's intra-op threads when the training ended: float32 sums depend on them
     with open(plan.out / "losses.json.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -551,6 +552,53 @@ def tables(cells: dict, nets) -> tuple[pl.DataFrame, str, str]:
     return df, "\n".join(t1) + "\n", "\n".join(t2) + "\n"
 
 
+TASK_LABELS = {"emg2pose": "sEMG -> pose", "emg2tendon": "sEMG -> controls", "tendon2pose": "controls -> pose"}
+
+
+def rows_legend(plan: Plan, tasks) -> str:
+    """How each row's models of `tasks` were trained, as a Markdown table read from DIR's
+    checkpoints (parameters, windows, batch, learning rate, loss) and DIR/losses.json
+    (steps, best validation loss): what a cell of the tables is the work of. No times:
+    they are not a function of the inputs (DIR/losses.json has them).
+    Models DIR lacks are left out; the reference rows are not trained."""
+    from e2t import train
+
+    got = json.loads((plan.out / "losses.json").read_text()) if (plan.out / "losses.json").is_file() else {}
+    lines = ["| Row | task | parameters | left context (samples) | windows: train / validation | batch | Adam lr | loss | trained | best val_loss |",
+             "| --- | --- | ---: | ---: | --- | ---: | ---: | --- | --- | ---: |"]  # fmt: skip
+    for n in plan.networks:
+        for t in tasks:
+            path = plan.out / "models" / t / f"{n}.pt"
+            if not path.is_file():
+                continue
+            m, meta = train.load_checkpoint(path)
+            params = sum(x.numel() for x in m.parameters())
+            rec, note = meta.get("recipe") or {}, got.get(f"{t}/{n}", {})
+            steps = note.get("steps")
+            if n.startswith("cldm"):
+                c = m.cfg
+                ae = c.output_ae
+                win = f"pieces of {c.sample_size} (latent {ae.latent} channels at 1/{ae.factor} the rate)"
+                batch, lr = plan.train_kw.get("batch_size", ""), plan.cldm_lr if plan.cldm_lr is not None else "the paper's 1e-4"
+                loss = f"autoencoders: squared error + KL; UNet: {c.prediction}; scored: {m.sampler.upper()} {m.steps} steps, mean of {plan.cldm_samples or m.samples} samples"
+                trained = f"{steps:,} steps, all stages" if steps else ""
+                best = ""
+            else:
+                win = " / ".join(f"{rec[k]:,}" if isinstance(rec.get(k), int) else "?" for k in ("window", "val_window"))
+                batch, lr = rec.get("batch_size", ""), rec.get("lr", "")
+                lo = rec.get("loss") or {}
+                if t == "emg2tendon":
+                    loss = f"controls: {str(lo.get('control', rec.get('control_loss', '?'))).upper()}"
+                else:
+                    fw = lo.get("fingertip_weight") or 0
+                    loss = f"L1 + {fw:g} x fingertip distance" if fw else "L1 (no fingertip term: no emg2pose checkout)"
+                trained = f"{steps:,} steps" if steps else ""
+                best = f"{note['best_val_loss']:.4g}" if note.get("best_val_loss") is not None else ""
+            ctx = getattr(m, "left_context", 0)
+            lines.append(f"| {label(n)} | {TASK_LABELS.get(t, t)} | {params:,} | {ctx:,} | {win} | {batch} | {lr} | {loss} | {trained} | {best} |")
+    return "\n".join(lines) + "\n"
+
+
 def figure(df: pl.DataFrame, path: Path, nets) -> Path | None:
     """Table 1 as grouped bars (mean ± std across users), one panel per test group."""
     try:
@@ -735,8 +783,10 @@ def run(
     sim_note = f"Simulation: the model predicts each valid run whole; MyoHand starts from the recorded state at its first frame and is reset to the recorded state every {plan.reset_s:g} s, or once per run.\n\n"
     head1 = "Table 1: angular error (degrees, lower is better), " + head + sim_note
     head2 = "Table 2: sEMG -> tendon controls, RMSE and MAE, " + head
-    _write_atomic(paths["table1_md"], lambda p: Path(p).write_text(head1 + t1))
-    _write_atomic(paths["table2_md"], lambda p: Path(p).write_text(head2 + t2))
+    how = "\nHow each row's models were trained (DIR/models, DIR/losses.json):\n\n"
+    legend1, legend2 = rows_legend(plan, ("emg2pose", "tendon2pose", "emg2tendon")), rows_legend(plan, ("emg2tendon",))
+    _write_atomic(paths["table1_md"], lambda p: Path(p).write_text(head1 + t1 + how + legend1))
+    _write_atomic(paths["table2_md"], lambda p: Path(p).write_text(head2 + t2 + how + legend2))
     fig = figure(df, out / "table1.png", nets)
     if fig is not None:
         paths["figure"] = fig

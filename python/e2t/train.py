@@ -110,6 +110,7 @@ class FitResult:
     last_path: str | None = None
     run_dir: str | None = None
     is_global_zero: bool = True
+    steps: int | None = None  # optimizer steps in all, a resumed run's before it included (None: not known)
 
 
 def training_mean(store, field: str, split: str = "train", sessions: int | None = None) -> np.ndarray:
@@ -699,7 +700,7 @@ def fit(
         model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
         seconds=seconds, windows=len(dm.train_ds), network=network, recipe={**recipe.to_dict(), "loss": loss.to_dict()}, best_val_loss=best_score,
         best_path=best if run is not None else None, last_path=str(last) if last is not None and last.exists() else None,
-        run_dir=str(run) if run is not None else None, is_global_zero=trainer.is_global_zero,
+        run_dir=str(run) if run is not None else None, is_global_zero=trainer.is_global_zero, steps=int(trainer.global_step),
     )  # fmt: skip
 
 
