@@ -783,7 +783,8 @@ def run(
     sim_note = f"Simulation: the model predicts each valid run whole; MyoHand starts from the recorded state at its first frame and is reset to the recorded state every {plan.reset_s:g} s, or once per run.\n\n"
     head1 = "Table 1: angular error (degrees, lower is better), " + head + sim_note
     head2 = "Table 2: sEMG -> tendon controls, RMSE and MAE, " + head
-    how = "\nHow each row's models were trained (DIR/models, DIR/losses.json):\n\n"
+    how = ("\nHow each row's models were trained (DIR/models, DIR/losses.json; left context: the samples before a window's first output "
+           "that the network reads, 0 for one that sees its window whole, NeuroPose and the CLDM's pieces):\n\n")
     legend1, legend2 = rows_legend(plan, ("emg2pose", "tendon2pose", "emg2tendon")), rows_legend(plan, ("emg2tendon",))
     _write_atomic(paths["table1_md"], lambda p: Path(p).write_text(head1 + t1 + how + legend1))
     _write_atomic(paths["table2_md"], lambda p: Path(p).write_text(head2 + t2 + how + legend2))
