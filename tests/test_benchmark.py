@@ -240,26 +240,26 @@ def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
 
 
 def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
-    """Models trained by two processes at once (`--jobs 2`) are the ones a serial run on
-    the workers' thread count trains, bit for bit (the same steps from the same seed;
-    torch's thread count changes the order of float32 sums, so the serial run is given
-    the workers'), every one noted in losses.json with that count, and the tables are
-    the same."""
+    """Models trained by two processes at once (`--jobs 2`) are the ones a serial run
+    trains, bit for bit (the same steps from the same seed, on the same `--threads`,
+    1 by default, whatever the machine's cores: torch's thread count changes the order
+    of float32 sums), every one noted in losses.json with that count, and the tables
+    are the same. The serial run gives the process its own thread count back."""
     import os
 
     import torch
 
     nets = ("sensingdynamics-small", "tds-small")
     kw = dict(quick=True, nets=nets, steps=2, progress=False)
-    threads, mine = max(1, (os.cpu_count() or 1) // 2), torch.get_num_threads()
+    threads, mine = 1, torch.get_num_threads()
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(sys.modules, "e2t.sim_eval", None)
-        torch.set_num_threads(threads)
-        try:
-            benchmark.run(store, tmp_path / "serial", **kw)
-        finally:
-            torch.set_num_threads(mine)
+        benchmark.run(store, tmp_path / "serial", **kw)
+        assert torch.get_num_threads() == mine
+        mp.setattr(os, "cpu_count", lambda: 64)  # a bigger machine: the workers' threads are still --threads'
         benchmark.run(store, tmp_path / "jobs", jobs=2, **kw)
+    with pytest.raises(benchmark.BenchmarkError, match="--threads"):
+        benchmark.run(store, tmp_path / "x", threads=0, **kw)
     import json
 
     a, b = (json.loads((tmp_path / d / "losses.json").read_text()) for d in ("serial", "jobs"))

@@ -33,6 +33,7 @@ MINUTES`) trains the small networks long enough to learn on 2 CPU cores
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import json
@@ -98,6 +99,7 @@ class Plan:
     cldm_lr: float | None = None  # the CLDM stages' learning rate (None: the CLDM's own, the paper's 1e-4)
     per_network: dict = dataclasses.field(default_factory=dict)  # network -> the preset's settings for it alone (over train_kw)
     cldm_samples: int | None = None  # samples the CLDM averages per prediction (None: its own setting)
+    threads: int = 1  # torch's intra-op threads while a model trains (the order of its float32 sums: its bits)
 
 
 def networks(quick: bool) -> tuple[str, ...]:
@@ -200,6 +202,19 @@ class _Memo:
         return y
 
 
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """torch on `n` intra-op threads inside the block, its own count restored after."""
+    import torch
+
+    was = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(was)
+
+
 def model(plan: Plan, task_name: str, network: str, bar=None):
     """The trained model for (task, network): loaded from DIR, or trained (resuming an
     interrupted run) and saved. A CLDM is loaded once per run of the grid and its
@@ -232,10 +247,11 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
             kw["cldm_lr"] = plan.cldm_lr
     elif plan.max_time_s:
         kw["callbacks"] = (_timer(plan.max_time_s),)
-    res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
-    if res.is_global_zero:
-        train.save(res, path, task_name, network=network)
-        _note_loss(plan, task_name, network, res)
+    with _torch_threads(plan.threads):
+        res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
+        if res.is_global_zero:
+            train.save(res, path, task_name, network=network)
+            _note_loss(plan, task_name, network, res)  # torch's thread count as the training ended
     if network.startswith("cldm") and path.is_file():
         return model(plan, task_name, network, bar)  # as it will be read back: its sampler as the plan has it, memoised
     return res.model
@@ -293,7 +309,7 @@ def _groups(todo: list[tuple[str, str]]) -> list[list[tuple[str, str]]]:
 
 def _train_parallel(plan: Plan, jobs: int, progress: bool) -> None:
     """Train every model the grid still needs, `jobs` processes at a time (each on
-    cpu_count / jobs torch threads), before the evaluation. A failed model stops the
+    `plan.threads` torch threads), before the evaluation. A failed model stops the
     run with its name; the models already saved are kept (a rerun resumes)."""
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -303,10 +319,9 @@ def _train_parallel(plan: Plan, jobs: int, progress: bool) -> None:
     todo = _models_to_train(plan.out, plan.networks)
     if not todo:
         return
-    threads = max(1, (os.cpu_count() or 1) // jobs)
     bar = tqdm(total=len(todo), desc="training", unit="model", disable=not progress, file=sys.stderr, dynamic_ncols=True)
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_train_group, plan, g, threads) for g in _groups(todo)]
+        futures = [pool.submit(_train_group, plan, g, plan.threads) for g in _groups(todo)]
         try:
             for f in cf.as_completed(futures):
                 done = f.result()
@@ -698,14 +713,17 @@ def run(
     emg2pose: str | None = None,
     output_init: str | None = None,
     jobs: int = 1,
+    threads: int = 1,
     progress: bool = True,
 ) -> dict[str, Path]:
     """Train what is missing, evaluate every cell, write the tables, the figure and the
     learning curves. `preset` ("cpu"): the small networks with `PRESETS`' settings;
     `budget_minutes`: the training's wall time, split evenly over the models still to
     train (Lightning's `max_time` per model), `jobs` of them at a time (`jobs` > 1: in
-    that many processes, before the evaluation; `_train_parallel`). Returns the paths
-    written."""
+    that many processes, before the evaluation; `_train_parallel`), each on `threads`
+    torch threads (the default 1: a model's bits are then the same on any machine and
+    under any `jobs`; torch's own default, the machine's cores, would make them
+    depend on the machine). Returns the paths written."""
     from e2t import train
 
     train._lightning()
@@ -726,6 +744,8 @@ def run(
         raise BenchmarkError(f"the simulation's reset period must be > 0 s, got {reset_s}")
     if not (isinstance(jobs, int) and jobs >= 1):
         raise BenchmarkError(f"--jobs must be a whole number >= 1, got {jobs!r}")
+    if not (isinstance(threads, int) and threads >= 1):
+        raise BenchmarkError(f"--threads must be a whole number >= 1, got {threads!r}")
     kw: dict = {"accelerator": accelerator, "devices": devices, "precision": precision, "workers": workers}
     if control_loss is not None:
         kw["control_loss"] = control_loss
@@ -758,11 +778,11 @@ def run(
         pass
     plan = Plan(
         str(store), out, nets, quick, {k: v for k, v in kw.items() if k != "max_time_s"}, ew or 10000, eval_batch, dev,
-        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"), **plan_kw,
+        reset_s=float(reset_s), use_config=not small, max_time_s=kw.get("max_time_s"), threads=threads, **plan_kw,
     )  # fmt: skip
     (out / "benchmark.json").write_text(json.dumps({
         "store": str(store), "networks": list(nets), "quick": quick, "preset": preset, "budget_minutes": budget_minutes,
-        "train": {k: v for k, v in kw.items() if k != "devices"}, "eval_window": plan.eval_window, **plan_kw,
+        "train": {k: v for k, v in kw.items() if k != "devices"}, "train_threads": threads, "eval_window": plan.eval_window, **plan_kw,
         "simulation": {"two_step_sim": f"protocol run, reset every {plan.reset_s:g} s", "two_step_sim_run": "protocol run, reset once per run"},
         "std": "across users, population (ddof 0)",
     }, indent=1))  # fmt: skip
@@ -873,7 +893,7 @@ def _cmd_benchmark(args) -> int:
     paths = run(
         args.store, args.out, quick=args.quick, preset=args.preset, budget_minutes=args.budget, nets=nets, steps=args.max_steps,
         accelerator=args.accelerator, devices=args.devices, precision=args.precision, workers=args.workers, eval_window=args.window,
-        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, output_init=args.output_init, jobs=args.jobs,
+        eval_batch=args.batch_size, reset_s=args.sim_reset, control_loss=args.control_loss, emg2pose=args.emg2pose, output_init=args.output_init, jobs=args.jobs, threads=args.threads,
         progress=not args.quiet,
     )  # fmt: skip
     print(paths["table1_md"].read_text())
@@ -891,7 +911,8 @@ def add_commands(sub) -> None:
     b.add_argument("--quick", action="store_true", help="the small networks, tiny windows and a few steps each: a check of the pipeline (< 10 min), not of the networks")
     b.add_argument("--preset", choices=tuple(PRESETS), default=None, help="cpu: the small networks trained long enough to learn on 2 CPU cores (docs/benchmarks.md)")
     b.add_argument("--budget", type=float, default=None, metavar="MINUTES", help="training (wall) time in all, split evenly over the models still to train, --jobs at a time")
-    b.add_argument("--jobs", type=int, default=1, help="models trained at once, each in its own process on cpu_count / jobs threads, before the evaluation (default 1: each when first needed)")
+    b.add_argument("--jobs", type=int, default=1, help="models trained at once, each in its own process, before the evaluation (default 1: each when first needed)")
+    b.add_argument("--threads", type=int, default=1, help="torch threads per model while it trains (default 1: the models' bits are the same on any machine and under any --jobs; more changes their last bits)")
     b.add_argument("--networks", default=None, help="comma-separated networks (default: the paper's rows from emg2pose's regression experiments, SensingDynamics, and the CLDM when present; tracking variants such as vemg2pose only when named)")
     b.add_argument("--max-steps", type=int, default=None, help="training steps per model (default: the recipe's epochs and early stopping; --quick: 3)")
     b.add_argument("--window", type=int, default=None, help="test window in samples, plus each network's context (default 10000; --quick: 1000; --preset cpu: 2000)")
