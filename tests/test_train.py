@@ -232,11 +232,16 @@ def test_cli_list_config_and_resume(store, tmp_path, capsys):
     assert train.experiment("emg2pose-vemg2pose-regression")["grad_clip"] == 0.0  # regression_vemg2pose: no clipping
     assert train.experiment("emg2pose-vemg2pose")["window"] == 10000  # emg2pose's 11,790 less the context
     ck = tmp_path / "pose.pt"
-    args = ["train", str(store), "--config", "emg2pose-neuropose", "--network", "neuropose-small", "--window", "640", "--val-window", "1000", "--batch-size", "2", "--epochs", "1", "-o", str(ck), "--quiet"]
+    import torch
+
+    mine = torch.get_num_threads()
+    args = ["train", str(store), "--config", "emg2pose-neuropose", "--network", "neuropose-small", "--window", "640", "--val-window", "1000", "--batch-size", "2", "--epochs", "1",
+            "--threads", "1", "-o", str(ck), "--quiet"]  # fmt: skip
     assert main(args) == 0
     assert "emg2pose: neuropose-small" in capsys.readouterr().out
     _, meta = train.load_checkpoint(ck)
     assert meta["recipe"]["grad_clip"] == 0.0 and meta["recipe"]["window"] == 640  # the config's, then the flags
+    assert meta["recipe"]["threads"] == 1 and torch.get_num_threads() == mine  # the count trained on, recorded; the caller's given back
     assert (tmp_path / "pose.run" / "checkpoints" / "last.ckpt").is_file()
     assert main(args[:-3] + ["--epochs", "2", "--resume", "-o", str(ck), "--quiet"]) == 0
     assert "2 epoch(s)" in capsys.readouterr().out

@@ -660,9 +660,10 @@ def fit(
 
         print(f"{t.name} {network}: loss {loss.note}", file=sys.stderr)
     LitRegressor, WindowDataModule = _lit_classes()
+    threads = torch.get_num_threads()  # torch's intra-op threads: the order of float32 sums, so a model's last bits
     dm = WindowDataModule(store, t.name, model.left_context, split=split, val_split=val_split, window=window, val_window=val_window, batch_size=batch_size, workers=workers, seed=seed)
     dm.setup()
-    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe={**recipe.to_dict(), "loss": loss.to_dict()}, loss=loss)
+    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe={**recipe.to_dict(), "loss": loss.to_dict(), "threads": threads}, loss=loss)
     run = Path(run_dir) if run_dir is not None else None
     if run is not None:
         run.mkdir(parents=True, exist_ok=True)
@@ -698,7 +699,7 @@ def fit(
     last = run / "checkpoints" / "last.ckpt" if run is not None else None
     return FitResult(
         model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
-        seconds=seconds, windows=len(dm.train_ds), network=network, recipe={**recipe.to_dict(), "loss": loss.to_dict()}, best_val_loss=best_score,
+        seconds=seconds, windows=len(dm.train_ds), network=network, recipe={**recipe.to_dict(), "loss": loss.to_dict(), "threads": threads}, best_val_loss=best_score,
         best_path=best if run is not None else None, last_path=str(last) if last is not None and last.exists() else None,
         run_dir=str(run) if run is not None else None, is_global_zero=trainer.is_global_zero, steps=int(trainer.global_step),
     )  # fmt: skip
@@ -914,6 +915,21 @@ __all__ = [
 # the command line
 
 
+def _train_for_cli(args, taskname: str, network: str, run_dir: Path, resume, kw: dict):
+    """`e2t train`'s training: a CLDM's stages, or `fit`."""
+    if network.startswith("cldm"):  # the stages in order (autoencoders, then diffusion), each resumed from run_dir
+        return train_network(
+            args.store, taskname, network, run_dir, split=args.split, max_steps=args.max_steps, accelerator=args.accelerator,
+            devices=args.devices, precision=args.precision, progress=not args.quiet,
+            **{k: kw[k] for k in ("batch_size", "workers", "seed", "epochs") if k in kw},
+        )  # fmt: skip
+    return fit(
+        args.store, taskname, network=network, split=args.split, val_split=None if args.no_val else args.val_split,
+        max_steps=args.max_steps, accelerator=args.accelerator, devices=args.devices, precision=args.precision,
+        strategy=args.strategy, num_nodes=args.num_nodes, run_dir=run_dir, resume=resume, progress=not args.quiet, **kw,
+    )  # fmt: skip
+
+
 def _cmd_train(args) -> int:
     from e2t.models import count_parameters, network_names
 
@@ -941,18 +957,16 @@ def _cmd_train(args) -> int:
     resume = None
     if args.resume is not None:
         resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
-    if network.startswith("cldm"):  # the stages in order (autoencoders, then diffusion), each resumed from run_dir
-        res = train_network(
-            args.store, taskname, network, run_dir, split=args.split, max_steps=args.max_steps, accelerator=args.accelerator,
-            devices=args.devices, precision=args.precision, progress=not args.quiet,
-            **{k: kw[k] for k in ("batch_size", "workers", "seed", "epochs") if k in kw},
-        )  # fmt: skip
-    else:
-        res = fit(
-            args.store, taskname, network=network, split=args.split, val_split=None if args.no_val else args.val_split,
-            max_steps=args.max_steps, accelerator=args.accelerator, devices=args.devices, precision=args.precision,
-            strategy=args.strategy, num_nodes=args.num_nodes, run_dir=run_dir, resume=resume, progress=not args.quiet, **kw,
-        )  # fmt: skip
+    if args.threads is not None and args.threads < 1:
+        raise TrainError(f"--threads must be >= 1, got {args.threads}")
+    torch = _torch()
+    was = torch.get_num_threads()
+    try:
+        if args.threads is not None:
+            torch.set_num_threads(args.threads)
+        res = _train_for_cli(args, taskname, network, run_dir, resume, kw)
+    finally:
+        torch.set_num_threads(was)
     if not res.is_global_zero:
         return 0
     path = save(res, out)
@@ -1023,6 +1037,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--no-rotation", dest="rotation", action="store_const", const=False, default=None, help="no electrode rotation augmentation")
     tr.add_argument("--workers", type=int, default=None, help="DataLoader worker processes per device (default 0)")
     tr.add_argument("--seed", type=int, default=None)
+    tr.add_argument("--threads", type=int, default=None, help="torch threads while training (default torch's: the machine's cores); the checkpoint's recipe records the count, which sets a model's last bits")
     tr.add_argument("--control-loss", dest="control_loss", choices=("l1", "mse"), default=None, help="loss on muscle controls (default l1, emg2pose's mae)")
     tr.add_argument("--fingertip-weight", dest="fingertip_weight", type=float, default=None, help="weight of the fingertip distance (mm) added to L1 on joint angles (default 0.01, emg2pose's; 0: L1 alone)")
     tr.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout, for UmeTrack's hand in the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone)")
