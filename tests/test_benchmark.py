@@ -244,7 +244,8 @@ def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
     trains, bit for bit (the same steps from the same seed, on the same `--threads`,
     1 by default, whatever the machine's cores: torch's thread count changes the order
     of float32 sums), every one noted in losses.json with that count, and the tables
-    are the same. The serial run gives the process its own thread count back."""
+    are the same bytes (scored by two processes too). The serial run gives the process
+    its own thread count back."""
     import os
 
     import torch
@@ -275,8 +276,10 @@ def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
         return {int(f.name.split(".")[-2]) for f in (tmp_path / d / "runs").rglob("events.out.tfevents.*")}
 
     assert pids("serial") == {os.getpid()} and len(pids("jobs")) >= 1 and os.getpid() not in pids("jobs")  # trained elsewhere
-    t1, t2 = (pl.read_csv(tmp_path / d / "results.csv") for d in ("serial", "jobs"))
-    np.testing.assert_allclose(t2["mean"].fill_null(np.nan).to_numpy(), t1["mean"].fill_null(np.nan).to_numpy(), rtol=1e-4)
+    # scored in two processes too, by row and test group, on the same one thread: the same bytes
+    for f in ("results.csv", "table1.md", "table2.md"):
+        assert (tmp_path / "jobs" / f).read_bytes() == (tmp_path / "serial" / f).read_bytes(), f
+    assert "n/a" in (tmp_path / "jobs" / "table1.md").read_text()  # the workers too left the simulation out, as this process has none
 
 
 def test_memo_gives_a_repeated_call_its_first_output():

@@ -390,42 +390,36 @@ def _sim_kw(plan: Plan, setting: str) -> dict:
     return {"protocol": "run", "reset_s": plan.reset_s if setting == "two_step_sim" else None}
 
 
-def _evaluate_all(plan: Plan, progress: bool) -> dict:
-    """{(setting, row, group): per-user frame or None or a note}; rows are the networks
-    and the reference rows (`REFERENCES`)."""
-    from tqdm import tqdm
+def _unit_cells(plan: Plan, network: str, group: str) -> list[str]:
+    """The settings (columns) of row `network` in test group `group` that the tables have."""
+    from e2t.models import POSE_ONLY, family
 
+    return [s for s in (*SETTINGS, "emg2tendon") if not (s == "emg2tendon" and (family(network) in POSE_ONLY or network == FLOOR))]
+
+
+def _evaluate_unit(plan: Plan, network: str, group: str, bar=None, simulate: bool = True) -> dict:
+    """{(setting, network, group): per-user frame or None or a note} for one row in one
+    test group (the CLDM's outputs memoised across its cells). `simulate` False: the
+    simulation columns say they need e2t.simulate (the parent had none)."""
     from e2t import train
     from e2t.models import POSE_ONLY, family
 
-    sim = _simulator()
+    sim = _simulator() if simulate else None
+    n, g = network, group
     cells: dict = {}
-    jobs = []
-    for n in (*REFERENCES, *plan.networks):
-        for g in GROUPS:
-            for s in (*SETTINGS, "emg2tendon"):
-                if s == "emg2tendon" and (family(n) in POSE_ONLY or n == FLOOR):
-                    continue
-                jobs.append((s, n, g))
-    bar = tqdm(jobs, desc="benchmark", unit="cell", disable=not progress, file=sys.stderr, dynamic_ncols=True)
     ev = dict(window=plan.eval_window, batch_size=plan.eval_batch)
-    refs = None
-    for s, n, g in bar:
-        bar.set_postfix_str(f"{s} {n} {g}")
-        if n in REFERENCES and refs is None:
-            refs = _reference_means(plan)
+    refs = _reference_means(plan) if n in REFERENCES else None
+
+    def value(s: str):
         if n == FLOOR and s not in SIM_SETTINGS:
-            cells[(s, n, g)] = "—"
-            continue
+            return "—"
         if s in SIM_SETTINGS:
             if family(n) in POSE_ONLY or n.removesuffix("-small") == "tds-tracking":
-                cells[(s, n, g)] = "—"
-                continue
+                return "—"
             if sim is None:
-                cells[(s, n, g)] = NO_SIM
-                continue
+                return NO_SIM
 
-            def compute(s=s, n=n, g=g):
+            def compute():
                 if n == FLOOR:
                     m = None
                 elif n == MEAN:
@@ -434,30 +428,90 @@ def _evaluate_all(plan: Plan, progress: bool) -> dict:
                     m = model(plan, "emg2tendon", n, bar)
                 kw = {"progress": False} if "progress" in inspect.signature(sim).parameters else {}
                 return sim(m, plan.store, split="test", generalization=g, **ev, **kw, **_sim_kw(plan, s))
-        elif n == MEAN:
 
-            def compute(s=s, g=g):
+            try:
+                return _scores(plan, s, n, g, compute)
+            except E2TError as e:  # e.g. a store without the simulation's start states: say so, retry next time
+                return f"n/a (simulation: {e})"
+        if n == MEAN:
+
+            def compute():
                 t = "emg2pose" if s == "two_step" else s
                 const = constant_predictor(refs["ctrl"] if s == "emg2tendon" else refs["joint_angles"], 39 if s == "tendon2pose" else 16)
                 return train.evaluate(const, plan.store, t, split="test", generalization=g, device=plan.device, **ev)
         elif s == "two_step":
 
-            def compute(n=n, g=g):
+            def compute():
                 chain = train.two_step(model(plan, "emg2tendon", _first_step(n), bar), model(plan, "tendon2pose", n, bar))
                 return train.evaluate(chain, plan.store, "emg2pose", split="test", generalization=g, device=plan.device, **ev)
         else:
 
-            def compute(s=s, n=n, g=g):
+            def compute():
                 return train.evaluate(model(plan, s, n, bar), plan.store, s, split="test", generalization=g, device=plan.device, **ev)
 
-        if s in SIM_SETTINGS:
-            try:
-                cells[(s, n, g)] = _scores(plan, s, n, g, compute)
-            except E2TError as e:  # e.g. a store without the simulation's start states: say so, retry next time
-                cells[(s, n, g)] = f"n/a (simulation: {e})"
+        return _scores(plan, s, n, g, compute)
+
+    for s in _unit_cells(plan, n, g):
+        if bar is not None:
+            bar.set_postfix_str(f"{s} {n} {g}")
+        cells[(s, n, g)] = value(s)
+        if bar is not None:
+            bar.update(1)
+    return cells
+
+
+def _evaluate_worker(plan: Plan, network: str, group: str, threads: int, simulate: bool) -> dict:
+    """One `--jobs` worker's unit of the evaluation, on `threads` torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        return _evaluate_unit(plan, network, group, simulate=simulate)
+    except E2TError:
+        raise
+    except Exception as e:  # noqa: BLE001 - named and passed to the parent, which stops the run
+        raise BenchmarkError(f"scoring {network} ({group}): {type(e).__name__}: {e}") from None
+
+
+def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
+    """{(setting, row, group): per-user frame or None or a note}; rows are the networks
+    and the reference rows (`REFERENCES`). Every cell is scored on `plan.threads` torch
+    threads (so its bits do not depend on the machine or on `jobs`), by row and test
+    group: in this process, or with `jobs` > 1 in that many processes, the CLDM's rows
+    (the slowest: sampling) first."""
+    from tqdm import tqdm
+
+    units = [(n, g) for n in (*REFERENCES, *plan.networks) for g in GROUPS]
+    total = sum(len(_unit_cells(plan, n, g)) for n, g in units)
+    bar = tqdm(total=total, desc="benchmark", unit="cell", disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    cells: dict = {}
+    if any(n in REFERENCES for n, _ in units):
+        _reference_means(plan)  # DIR/reference.json, written once before any worker reads it
+    try:
+        if jobs <= 1:
+            with _torch_threads(plan.threads):
+                for n, g in units:
+                    cells.update(_evaluate_unit(plan, n, g, bar))
         else:
-            cells[(s, n, g)] = _scores(plan, s, n, g, compute)
-    bar.close()
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            order = sorted(units, key=lambda u: not u[0].startswith("cldm"))  # stable: the CLDM's first, the rest as the tables have them
+            bare = dataclasses.replace(plan, loaded={})  # the models this process holds stay here
+            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+                simulate = _simulator() is not None  # as this process has it (a worker imports its own)
+                futures = {pool.submit(_evaluate_worker, bare, n, g, plan.threads, simulate): (n, g) for n, g in order}
+                try:
+                    for f in cf.as_completed(futures):
+                        got = f.result()
+                        cells.update(got)
+                        bar.update(len(got))
+                        bar.set_postfix_str(" ".join(futures[f]))
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
+    finally:
+        bar.close()
     return cells
 
 
@@ -788,7 +842,7 @@ def run(
     }, indent=1))  # fmt: skip
     if jobs > 1:
         _train_parallel(plan, jobs, progress)
-    cells = _evaluate_all(plan, progress)
+    cells = _evaluate_all(plan, progress, jobs)
     df, t1, t2 = tables(cells, nets)
     paths = {"csv": out / "results.csv", "table1_md": out / "table1.md", "table2_md": out / "table2.md", "table1_csv": out / "table1.csv", "table2_csv": out / "table2.csv"}
     _write_atomic(paths["csv"], lambda p: df.write_csv(p))
