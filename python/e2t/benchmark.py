@@ -460,13 +460,27 @@ def _evaluate_unit(plan: Plan, network: str, group: str, bar=None, simulate: boo
     return cells
 
 
-def _evaluate_worker(plan: Plan, network: str, group: str, threads: int, simulate: bool) -> dict:
-    """One `--jobs` worker's unit of the evaluation, on `threads` torch threads."""
+class _QueueBar:
+    """A worker's stand-in for the parent's progress bar: what it would show, sent on a queue."""
+
+    def __init__(self, queue):
+        self.queue = queue
+
+    def update(self, n: int = 1) -> None:
+        self.queue.put(("n", n))
+
+    def set_postfix_str(self, text: str) -> None:
+        self.queue.put(("s", text))
+
+
+def _evaluate_worker(plan: Plan, network: str, group: str, threads: int, simulate: bool, queue) -> dict:
+    """One `--jobs` worker's unit of the evaluation, on `threads` torch threads, its
+    progress cell by cell on `queue`."""
     import torch
 
     torch.set_num_threads(threads)
     try:
-        return _evaluate_unit(plan, network, group, simulate=simulate)
+        return _evaluate_unit(plan, network, group, _QueueBar(queue), simulate=simulate)
     except E2TError:
         raise
     except Exception as e:  # noqa: BLE001 - named and passed to the parent, which stops the run
@@ -498,15 +512,27 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
 
             order = sorted(units, key=lambda u: not u[0].startswith("cldm"))  # stable: the CLDM's first, the rest as the tables have them
             bare = dataclasses.replace(plan, loaded={})  # the models this process holds stay here
-            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            ctx = mp.get_context("spawn")
+            with ctx.Manager() as manager, cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                queue = manager.Queue()
                 simulate = _simulator() is not None  # as this process has it (a worker imports its own)
-                futures = {pool.submit(_evaluate_worker, bare, n, g, plan.threads, simulate): (n, g) for n, g in order}
+                pending = {pool.submit(_evaluate_worker, bare, n, g, plan.threads, simulate, queue) for n, g in order}
+
+                def drain():
+                    while not queue.empty():
+                        kind, v = queue.get()
+                        if kind == "n":
+                            bar.update(v)
+                        else:
+                            bar.set_postfix_str(v)
+
                 try:
-                    for f in cf.as_completed(futures):
-                        got = f.result()
-                        cells.update(got)
-                        bar.update(len(got))
-                        bar.set_postfix_str(" ".join(futures[f]))
+                    while pending:
+                        done, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+                        drain()
+                        for f in done:
+                            cells.update(f.result())
+                    drain()
                 except BaseException:
                     pool.shutdown(wait=True, cancel_futures=True)
                     raise
@@ -965,8 +991,8 @@ def add_commands(sub) -> None:
     b.add_argument("--quick", action="store_true", help="the small networks, tiny windows and a few steps each: a check of the pipeline (< 10 min), not of the networks")
     b.add_argument("--preset", choices=tuple(PRESETS), default=None, help="cpu: the small networks trained long enough to learn on 2 CPU cores (docs/benchmarks.md)")
     b.add_argument("--budget", type=float, default=None, metavar="MINUTES", help="training (wall) time in all, split evenly over the models still to train, --jobs at a time")
-    b.add_argument("--jobs", type=int, default=1, help="models trained at once, each in its own process, before the evaluation (default 1: each when first needed)")
-    b.add_argument("--threads", type=int, default=1, help="torch threads per model while it trains (default 1: the models' bits are the same on any machine and under any --jobs; more changes their last bits)")
+    b.add_argument("--jobs", type=int, default=1, help="models trained at once, each in its own process, before the evaluation, which then runs in as many processes (default 1: each model when first needed, one process)")
+    b.add_argument("--threads", type=int, default=1, help="torch threads per model while it trains, and per process while the cells are scored (default 1: the models' and the scores' bits are the same on any machine and under any --jobs; more changes their last bits)")
     b.add_argument("--networks", default=None, help="comma-separated networks (default: the paper's rows from emg2pose's regression experiments, SensingDynamics, and the CLDM when present; tracking variants such as vemg2pose only when named)")
     b.add_argument("--max-steps", type=int, default=None, help="training steps per model (default: the recipe's epochs and early stopping; --quick: 3)")
     b.add_argument("--window", type=int, default=None, help="test window in samples, plus each network's context (default 10000; --quick: 1000; --preset cpu: 2000)")
