@@ -342,3 +342,28 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
     got = benchmark.model(plan, "emg2tendon", "cldm-small")
     assert got.samples == p["cldm_samples"] != m.cfg.samples
     assert isinstance(got.forward, benchmark._Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got
+
+
+def test_rows_legend_reads_the_cldm_stages(tmp_path):
+    """The rows' legend gives a CLDM's pieces, latent and sampler from its checkpoint,
+    and each stage's steps, the autoencoders' reconstruction R^2 and the diffusion
+    model's validation loss from its stage files in DIR/runs/cldm/."""
+    pytest.importorskip("diffusers")
+    from e2t.models import cldm
+    from e2t.tasks import task
+
+    m = cldm.build("cldm-small", task("emg2tendon"))
+    train.save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")
+    folder = tmp_path / "runs" / "cldm" / "cldm-small"
+    folder.mkdir(parents=True)
+    cldm._save_stage(folder / "cldm-small-emg2tendon.pt", {"stage": "diffusion"}, m, {"step": 7365, "val_loss": 0.21889})
+    cldm._save_stage(folder / "ae-emg-cldm-small.pt", {"stage": "autoencoder"}, m.input_ae, {"step": 5522, "r2": 0.326})
+    cldm._save_stage(folder / "ae-ctrl-cldm-small.pt", {"stage": "autoencoder"}, m.output_ae, {"step": 6770, "r2": 0.624})
+    plan = benchmark.Plan("s", tmp_path, ("cldm-small",), False, {"batch_size": 16}, 2000, 8, None, cldm_lr=1e-3, cldm_samples=2)
+    lines = benchmark.rows_legend(plan, ("emg2pose", "emg2tendon")).splitlines()
+    assert len(lines) == 3  # the header, and the one model DIR has
+    line = lines[-1]
+    assert line.startswith("| CLDM (small) | sEMG -> controls |") and f"| {sum(p.numel() for p in m.parameters()):,} | 0 |" in line
+    assert "| pieces of 64 (latent 4 channels at 1/2 the rate) | 16 | 0.001 |" in line and "mean of 2 samples" in line
+    assert "| diffusion 7,365 steps; sEMG autoencoder 5,522 steps, R^2 0.33; controls autoencoder 6,770 steps, R^2 0.62 | 0.2189 (diffusion) |" in line
+    assert cldm.stage_report(folder / "missing.pt") is None

@@ -648,6 +648,27 @@ def tables(cells: dict, nets) -> tuple[pl.DataFrame, str, str]:
 
 
 TASK_LABELS = {"emg2pose": "sEMG -> pose", "emg2tendon": "sEMG -> controls", "tendon2pose": "controls -> pose"}
+FIELD_LABELS = {"emg": "sEMG", "ctrl": "controls", "joint_angles": "joint angles"}
+
+
+def _cldm_stages(plan: Plan, task_name: str, network: str, steps: int | None) -> tuple[str, str]:
+    """A CLDM's training in the rows' legend, from its stage files in DIR/runs/cldm/:
+    the diffusion model's steps and each autoencoder's steps and reconstruction R^2;
+    and the diffusion model's best validation loss."""
+    from e2t.models import cldm
+    from e2t.tasks import task
+
+    folder = plan.out / "runs" / "cldm" / network
+    diff = cldm.stage_report(folder / f"{network}-{task_name}.pt") or {}
+    steps = diff.get("step", steps)
+    parts = [f"diffusion {steps:,} steps" if steps else "diffusion"]
+    t = task(task_name)
+    for field in (t.input, t.target):
+        r = cldm.stage_report(folder / f"ae-{field}-{network}.pt") or {}
+        if "r2" in r:
+            parts.append(f"{FIELD_LABELS.get(field, field)} autoencoder {r.get('step', 0):,} steps, R^2 {r['r2']:.2f}")
+    best = f"{diff['val_loss']:.4g} (diffusion)" if diff.get("val_loss") is not None else ""
+    return "; ".join(parts), best
 
 
 def rows_legend(plan: Plan, tasks) -> str:
@@ -676,8 +697,7 @@ def rows_legend(plan: Plan, tasks) -> str:
                 win = f"pieces of {c.sample_size} (latent {ae.latent} channels at 1/{ae.factor} the rate)"
                 batch, lr = plan.train_kw.get("batch_size", ""), plan.cldm_lr if plan.cldm_lr is not None else "the paper's 1e-4"
                 loss = f"autoencoders: squared error + KL; UNet: {c.prediction}; scored: {m.sampler.upper()} {m.steps} steps, mean of {plan.cldm_samples or m.samples} samples"
-                trained = f"{steps:,} steps, all stages" if steps else ""
-                best = ""
+                trained, best = _cldm_stages(plan, t, n, steps)
             else:
                 win = " / ".join(f"{rec[k]:,}" if isinstance(rec.get(k), int) else "?" for k in ("window", "val_window"))
                 batch, lr = rec.get("batch_size", ""), rec.get("lr", "")

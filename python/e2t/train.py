@@ -893,13 +893,18 @@ def train_network(store, task_name: str, network: str, out_dir, *, resume: bool 
                     trainer_kwargs["max_epochs"] = int(kwargs["epochs"])
                 if stage_seconds:
                     trainer_kwargs["max_time"] = {"seconds": float(stage_seconds)}
+                t0 = time.perf_counter()
                 got = cldm.fit_stages(store, task_name, out, network, **ck, **trainer_kwargs)
+                seconds = time.perf_counter() - t0
                 if isinstance(got, FitResult):
                     return got
                 model = getattr(got, "model", got)
                 if isinstance(got, (str, Path)):
                     model, _ = load(got)
-                return FitResult(model=model, task=task(task_name), losses=list(getattr(got, "losses", [])), epochs=0, seconds=0.0, windows=0, network=network)
+                diffusion = (getattr(model, "stage_report", None) or {}).get("diffusion") or {}
+                # the diffusion stage's losses and epochs (one validation each); the seconds of every stage this call trained
+                return FitResult(model=model, task=task(task_name), losses=list(getattr(got, "losses", [])), epochs=int(diffusion.get("validations", 0)),
+                                 seconds=seconds, windows=0, network=network, steps=diffusion.get("step"))  # fmt: skip
     kwargs.pop("cldm_lr", None)
     last = out / "checkpoints" / "last.ckpt"
     return fit(store, task_name, network=network, run_dir=out, resume=last if (resume and last.is_file()) else None, **kwargs)

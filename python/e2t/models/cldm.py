@@ -642,6 +642,16 @@ def _load_stage(path: Path, what: dict, module: nn.Module) -> dict | None:
     return ck.get("report") or {}
 
 
+def stage_report(path) -> dict | None:
+    """The report a finished stage's file holds (its validation figures: `step`,
+    `val_loss`, an autoencoder's `r2`), or None when there is no such file."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    return dict(ck.get("report") or {}) if isinstance(ck, dict) and ck.get("format") == STAGE_FORMAT else None
+
+
 def _describe_report(r: dict) -> str:
     if not r.get("validated"):
         return "no validation"
@@ -804,5 +814,5 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
 
 
 __all__ = ["CONFIGS", "NETWORKS", "Cldm", "CldmConfig", "EpochOrder", "build", "describe", "fit_loaders", "fit_stages", "from_description",
-           "piece_starts", "piece_weights", "reconstruction_r2", "reconstruction_sums", "train_autoencoder",
+           "piece_starts", "piece_weights", "reconstruction_r2", "reconstruction_sums", "stage_report", "train_autoencoder",
            "train_diffusion", "window_loader"]  # fmt: skip
