@@ -99,7 +99,7 @@ class Plan:
     cldm_lr: float | None = None  # the CLDM stages' learning rate (None: the CLDM's own, the paper's 1e-4)
     per_network: dict = dataclasses.field(default_factory=dict)  # network -> the preset's settings for it alone (over train_kw)
     cldm_samples: int | None = None  # samples the CLDM averages per prediction (None: its own setting)
-    threads: int = 1  # torch's intra-op threads while a model trains (the order of its float32 sums: its bits)
+    threads: int = 1  # torch's intra-op threads while a model trains and while the cells are scored (the order of float32 sums: their bits)
 
 
 def networks(quick: bool) -> tuple[str, ...]:
