@@ -33,7 +33,6 @@ MINUTES`) trains the small networks long enough to learn on 2 CPU cores
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import inspect
 import json
@@ -202,19 +201,6 @@ class _Memo:
         return y
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int):
-    """torch on `n` intra-op threads inside the block, its own count restored after."""
-    import torch
-
-    was = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(was)
-
-
 def model(plan: Plan, task_name: str, network: str, bar=None):
     """The trained model for (task, network): loaded from DIR, or trained (resuming an
     interrupted run) and saved. A CLDM is loaded once per run of the grid and its
@@ -247,7 +233,7 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
             kw["cldm_lr"] = plan.cldm_lr
     elif plan.max_time_s:
         kw["callbacks"] = (_timer(plan.max_time_s),)
-    with _torch_threads(plan.threads):
+    with train._torch_threads(plan.threads):
         res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
         if res.is_global_zero:
             train.save(res, path, task_name, network=network)
@@ -277,13 +263,10 @@ def _note_loss(plan: Plan, task_name: str, network: str, res) -> None:
         _write_atomic(path, lambda p: Path(p).write_text(json.dumps(got, indent=1)))
 
 
-def _train_group(plan: Plan, pairs: list[tuple[str, str]], threads: int) -> list[tuple[str, str]]:
+def _train_group(plan: Plan, pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
     """One `--jobs` worker's share: train and save each (task, network) of `pairs` in
-    turn (a CLDM's tasks share autoencoders, so they are one group), on `threads`
-    torch threads."""
-    import torch
-
-    torch.set_num_threads(threads)
+    turn (a CLDM's tasks share autoencoders, so they are one group), each on
+    `plan.threads` torch threads (`model`)."""
     for task_name, network in pairs:
         try:
             model(plan, task_name, network)
@@ -321,7 +304,7 @@ def _train_parallel(plan: Plan, jobs: int, progress: bool) -> None:
         return
     bar = tqdm(total=len(todo), desc="training", unit="model", disable=not progress, file=sys.stderr, dynamic_ncols=True)
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_train_group, plan, g, plan.threads) for g in _groups(todo)]
+        futures = [pool.submit(_train_group, plan, g) for g in _groups(todo)]
         try:
             for f in cf.as_completed(futures):
                 done = f.result()
@@ -390,8 +373,8 @@ def _sim_kw(plan: Plan, setting: str) -> dict:
     return {"protocol": "run", "reset_s": plan.reset_s if setting == "two_step_sim" else None}
 
 
-def _unit_cells(plan: Plan, network: str, group: str) -> list[str]:
-    """The settings (columns) of row `network` in test group `group` that the tables have."""
+def _unit_cells(network: str) -> list[str]:
+    """The settings (columns) the tables have for row `network` (in each test group)."""
     from e2t.models import POSE_ONLY, family
 
     return [s for s in (*SETTINGS, "emg2tendon") if not (s == "emg2tendon" and (family(network) in POSE_ONLY or network == FLOOR))]
@@ -451,7 +434,7 @@ def _evaluate_unit(plan: Plan, network: str, group: str, bar=None, simulate: boo
 
         return _scores(plan, s, n, g, compute)
 
-    for s in _unit_cells(plan, n, g):
+    for s in _unit_cells(n):
         if bar is not None:
             bar.set_postfix_str(f"{s} {n} {g}")
         cells[(s, n, g)] = value(s)
@@ -473,14 +456,14 @@ class _QueueBar:
         self.queue.put(("s", text))
 
 
-def _evaluate_worker(plan: Plan, network: str, group: str, threads: int, simulate: bool, queue) -> dict:
-    """One `--jobs` worker's unit of the evaluation, on `threads` torch threads, its
+def _evaluate_worker(plan: Plan, network: str, group: str, simulate: bool, queue) -> dict:
+    """One `--jobs` worker's unit of the evaluation, on `plan.threads` torch threads, its
     progress cell by cell on `queue`."""
-    import torch
+    from e2t import train
 
-    torch.set_num_threads(threads)
     try:
-        return _evaluate_unit(plan, network, group, _QueueBar(queue), simulate=simulate)
+        with train._torch_threads(plan.threads):
+            return _evaluate_unit(plan, network, group, _QueueBar(queue), simulate=simulate)
     except E2TError:
         raise
     except Exception as e:  # noqa: BLE001 - named and passed to the parent, which stops the run
@@ -495,15 +478,16 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
     (the slowest: sampling) first."""
     from tqdm import tqdm
 
+    from e2t import train
+
     units = [(n, g) for n in (*REFERENCES, *plan.networks) for g in GROUPS]
-    total = sum(len(_unit_cells(plan, n, g)) for n, g in units)
+    total = sum(len(_unit_cells(n)) for n, _ in units)
     bar = tqdm(total=total, desc="benchmark", unit="cell", disable=not progress, file=sys.stderr, dynamic_ncols=True)
     cells: dict = {}
-    if any(n in REFERENCES for n, _ in units):
-        _reference_means(plan)  # DIR/reference.json, written once before any worker reads it
+    _reference_means(plan)  # DIR/reference.json, written once before any worker reads it
     try:
         if jobs <= 1:
-            with _torch_threads(plan.threads):
+            with train._torch_threads(plan.threads):
                 for n, g in units:
                     cells.update(_evaluate_unit(plan, n, g, bar))
         else:
@@ -516,7 +500,7 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
             with ctx.Manager() as manager, cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
                 queue = manager.Queue()
                 simulate = _simulator() is not None  # as this process has it (a worker imports its own)
-                pending = {pool.submit(_evaluate_worker, bare, n, g, plan.threads, simulate, queue) for n, g in order}
+                pending = {pool.submit(_evaluate_worker, bare, n, g, simulate, queue) for n, g in order}
 
                 def drain():
                     while not queue.empty():

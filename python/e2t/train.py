@@ -33,6 +33,7 @@ reaches max_steps, with the loader's position in the epoch (`_loader`'s
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import time
@@ -53,6 +54,20 @@ def _torch():
     except ImportError:
         raise TrainError("training needs PyTorch, which is not installed: pip install torch (or e2t[models])") from None
     return torch
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """torch on `n` intra-op threads inside the block (None: as it is), its own count
+    restored after: the order of float32 sums, so a model's last bits, follow it."""
+    torch = _torch()
+    was = torch.get_num_threads()
+    try:
+        if n is not None:
+            torch.set_num_threads(n)
+        yield
+    finally:
+        torch.set_num_threads(was)
 
 
 def _lightning():
@@ -663,7 +678,8 @@ def fit(
     threads = torch.get_num_threads()  # torch's intra-op threads: the order of float32 sums, so a model's last bits
     dm = WindowDataModule(store, t.name, model.left_context, split=split, val_split=val_split, window=window, val_window=val_window, batch_size=batch_size, workers=workers, seed=seed)
     dm.setup()
-    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe={**recipe.to_dict(), "loss": loss.to_dict(), "threads": threads}, loss=loss)
+    recorded = {**recipe.to_dict(), "loss": loss.to_dict(), "threads": threads}
+    module = LitRegressor(model, t.name, network=network, lr=lr, rotation=rotation, seed=seed, recipe=recorded, loss=loss)
     run = Path(run_dir) if run_dir is not None else None
     if run is not None:
         run.mkdir(parents=True, exist_ok=True)
@@ -699,7 +715,7 @@ def fit(
     last = run / "checkpoints" / "last.ckpt" if run is not None else None
     return FitResult(
         model=model, task=t, losses=[float(v) for v in module.step_losses], epochs=int(trainer.current_epoch),
-        seconds=seconds, windows=len(dm.train_ds), network=network, recipe={**recipe.to_dict(), "loss": loss.to_dict(), "threads": threads}, best_val_loss=best_score,
+        seconds=seconds, windows=len(dm.train_ds), network=network, recipe=recorded, best_val_loss=best_score,
         best_path=best if run is not None else None, last_path=str(last) if last is not None and last.exists() else None,
         run_dir=str(run) if run is not None else None, is_global_zero=trainer.is_global_zero, steps=int(trainer.global_step),
     )  # fmt: skip
@@ -964,14 +980,8 @@ def _cmd_train(args) -> int:
         resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
     if args.threads is not None and args.threads < 1:
         raise TrainError(f"--threads must be >= 1, got {args.threads}")
-    torch = _torch()
-    was = torch.get_num_threads()
-    try:
-        if args.threads is not None:
-            torch.set_num_threads(args.threads)
+    with _torch_threads(args.threads):
         res = _train_for_cli(args, taskname, network, run_dir, resume, kw)
-    finally:
-        torch.set_num_threads(was)
     if not res.is_global_zero:
         return 0
     path = save(res, out)
