@@ -25,3 +25,9 @@ class TrainError(E2TError):
 class StreamError(E2TError):
     """The streaming decoder cannot run as asked (a model that does not stream, a bad
     chunk, an LSL stream of the wrong shape): names which and why."""
+
+
+class ModelError(E2TError):
+    """The MyoHand model e2t builds from myo-sim is not the one it was checked against
+    (other bits on this machine, or a myo-sim it cannot build the same everywhere):
+    names the library versions and both digests."""

@@ -98,10 +98,9 @@ def _spec(hand: str):
     """The uncompiled MjSpec of the MyoHand `e2t.myohand.load_model` compiles."""
     import myo_sim
 
-    from e2t.myohand import _SPEC_WARNING, _without_c_warning
+    from e2t.myohand import myo_sim_build
 
-    with warnings.catch_warnings(), _without_c_warning(_SPEC_WARNING):
-        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+    with myo_sim_build():  # myo-sim's build without BLAS, as load_model's
         if hand == "right":
             name = "myohand"
             return myo_sim.load_spec(name, build_kwargs={"postures": True} if myo_sim.list_postures(name) else None)
