@@ -1,7 +1,9 @@
 """A conversion is a function of its inputs and parameters: the same source gives the same
 store, bitwise (every array's bytes, every numeric manifest column but the times), run
 in-process or by the local pool with 1 or 2 workers, at 1 or 2 BLAS/OpenMP threads, and
-with the BLAS kernels and numpy SIMD paths of other CPU kinds. Each setting is its own
+with the BLAS kernels and numpy SIMD paths of other CPU kinds (AVX-512, AVX2, AVX
+without FMA). tests/test_golden.py checks the same promise against bits made on
+another machine. Each setting is its own
 subprocess, as thread counts and kernel choice are fixed when the libraries load.
 
 What is *not* the same on every CPU kind (glibc's libm picks FMA code on CPUs that have
@@ -43,13 +45,28 @@ def _threads(n: int) -> dict[str, str]:
     return {k: str(n) for k in _THREADS}
 
 
-def _other_cpu() -> dict[str, str]:
-    """OpenBLAS's Sandy Bridge kernels (AVX, no FMA) and numpy with none of its
-    dispatched SIMD paths (X86_V3: AVX2/FMA, X86_V4: AVX-512, ...): the kernels an older
-    or another CPU would run, emulated on this one."""
+def _cpu_flags() -> set[str]:
+    try:
+        return set(Path("/proc/cpuinfo").read_text().split("flags", 2)[1].split("\n", 1)[0].split(":", 1)[-1].split())
+    except (OSError, IndexError):
+        return set()
+
+
+def _other_cpus() -> dict[str, dict[str, str]]:
+    """The kernels other CPUs would run, emulated on this one: OpenBLAS's Sandy Bridge
+    kernels (AVX, no FMA) with numpy's dispatched SIMD paths all off (X86_V3: AVX2/FMA,
+    X86_V4: AVX-512, ...); and OpenBLAS's AVX-512 kernels (SkylakeX) where this CPU has
+    AVX-512, its AVX2 ones (Haswell) otherwise: whichever OpenBLAS would not pick here
+    itself on a machine of the other kind."""
     from numpy._core import _multiarray_umath as mu
 
-    return {"OPENBLAS_CORETYPE": "Sandybridge", "NPY_DISABLE_CPU_FEATURES": " ".join(getattr(mu, "__cpu_dispatch__", []))}
+    flags = _cpu_flags()
+    out = {"sandybridge": {"OPENBLAS_CORETYPE": "Sandybridge", "NPY_DISABLE_CPU_FEATURES": " ".join(getattr(mu, "__cpu_dispatch__", []))}}
+    if "avx512f" in flags:
+        out["skylakex"] = {"OPENBLAS_CORETYPE": "SkylakeX"}
+    if "avx2" in flags and "fma" in flags:
+        out["haswell"] = {"OPENBLAS_CORETYPE": "Haswell"}
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -80,13 +97,15 @@ def native(src, tmp_path_factory) -> Path:
     return _convert(src, tmp_path_factory.mktemp("det") / "native", {**_threads(2), **gl}, 0, 2)
 
 
-def test_in_process_and_pool_at_1_and_2_threads_and_other_cpu_kernels_are_bitwise_equal(src, native, tmp_path):
-    other = _convert(src, tmp_path / "other", {**_threads(1), **_other_cpu()}, 0, 1)
+@pytest.mark.parametrize("kind", sorted(_other_cpus()))
+def test_in_process_and_pool_at_1_and_2_threads_and_other_cpu_kernels_are_bitwise_equal(src, native, tmp_path, kind):
+    workers = (0, 1) if kind == "sandybridge" else (0,)
+    other = _convert(src, tmp_path / "other", {**_threads(1), **_other_cpus()[kind]}, *workers)
     ref = store_digest(native / "w0.zarr")
     assert sum(k.endswith("tendon/ctrl") for k in ref) == 2 and "manifest:rms_deg_median" in ref
-    for run in (native / "w2.zarr", other / "w0.zarr", other / "w1.zarr"):
+    for run in (native / "w2.zarr", *(other / f"w{w}.zarr" for w in workers)):
         got = store_digest(run)
-        assert not differences(ref, got), f"{run} differs from in-process at 2 threads in {differences(ref, got)[:8]}"
+        assert not differences(ref, got), f"{run} ({kind}) differs from in-process at 2 threads in {differences(ref, got)[:8]}"
 
 
 def _glibc_without_fma() -> str | None:
