@@ -96,14 +96,32 @@ def myo_sim_build():
 
 
 def model_digest(model) -> str:
-    """SHA-256 of the compiled model as MuJoCo serialises it (``mj_saveModel``: every
-    size, number and name of the MjModel): two models with the same digest simulate the
-    same, bit for bit, on the same CPU kind."""
-    import mujoco
+    """SHA-256 of the compiled model: every numeric array of the MjModel (by name, with
+    its dtype and shape), its names, and its options and statistics. Two models with the
+    same digest simulate the same, bit for bit, on the same CPU kind. Where the mesh and
+    texture files were read from (``paths``, ``*_pathadr``: the install's folder) is
+    left out."""
+    h = hashlib.sha256()
 
-    buf = np.zeros(mujoco.mj_sizeModel(model), dtype=np.uint8)
-    mujoco.mj_saveModel(model, None, buf)
-    return hashlib.sha256(buf.tobytes()).hexdigest()
+    def add(name: str, v) -> None:
+        v = np.ascontiguousarray(v)
+        h.update(f"{name}:{v.dtype.str}:{v.shape};".encode())
+        h.update(v.tobytes())
+
+    for k in sorted(dir(model)):
+        if k.startswith("_") or k.endswith("_pathadr"):
+            continue
+        v = getattr(model, k, None)
+        if isinstance(v, np.ndarray):
+            add(k, v)
+    add("names", np.frombuffer(bytes(model.names), dtype=np.uint8))
+    for part in ("opt", "stat"):
+        struct = getattr(model, part)
+        for k in sorted(dir(struct)):
+            v = getattr(struct, k, None)
+            if not k.startswith("_") and isinstance(v, (int, float, np.ndarray)):
+                add(f"{part}.{k}", np.asarray(v))
+    return h.hexdigest()
 
 
 def _model_digest_key(hand: str) -> str:

@@ -27,6 +27,9 @@ from store_digest import store_digest  # noqa: E402
 
 def main() -> None:
     import e2t
+    import os
+
+    os.environ["E2T_ALLOW_OTHER_MODEL"] = "1"  # the old digests are being replaced
     from e2t.myohand import _model_digest_key, load_model, model_digest
 
     table = Path(e2t.__file__).parent / "data" / "model_digests.json"
