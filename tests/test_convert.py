@@ -7,7 +7,9 @@ import errno
 import json
 import os
 import shutil
+import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -222,19 +224,27 @@ def test_overwrite_and_foreign_destinations(dataset, tmp_path):
 
 
 def test_lock(dataset, tmp_path):
+    """The lock is the OS's: held while a convert runs, refused to a second with the
+    holder's name, released by the kernel when the holder dies (SIGKILL: no stale lock
+    to clear), and never taken over by deleting or rewriting the file."""
     dst = tmp_path / "l.zarr"
     convert(dataset, dst, workers=0, progress=False, limit=1)
     lock = dst / st.LOCK
-    from e2t.convert import _proc_start
-
-    lock.write_text(json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "start": _proc_start(os.getpid())}))
-    with pytest.raises(ConvertError, match="another e2t convert"):
-        convert(dataset, dst, workers=0, progress=False, limit=1)
-    p = subprocess.Popen([sys.executable, "-c", "pass"])
-    p.wait()
-    lock.write_text(json.dumps({"pid": p.pid, "host": os.uname().nodename, "start": "1"}))  # a dead process
-    assert convert(dataset, dst, workers=0, progress=False, limit=2).converted == 1
-    assert not lock.exists()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; import e2t.store as st; cm = st.store_lock(st.Location(sys.argv[1])); cm.__enter__(); print('held', flush=True); time.sleep(60)", str(dst)],
+        stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(ConvertError, match=rf"another e2t convert \(pid {holder.pid} on {re.escape(socket.gethostname())}, started \d+, holding it since"):
+            convert(dataset, dst, workers=0, progress=False, limit=1)
+        lock.write_text("{}")  # what a careless hand does to a lock file: changes nothing
+        with pytest.raises(ConvertError, match="another e2t convert"):
+            convert(dataset, dst, workers=0, progress=False, limit=1)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert convert(dataset, dst, workers=0, progress=False, limit=2).converted == 1  # the dead holder's lock went with it
+    assert lock.read_text() == ""  # no holder now
 
 
 def test_zarr_temp_files_of_a_killed_run(dataset, tmp_path):

@@ -21,7 +21,7 @@ import zarr
 
 from conftest import write_h5
 from e2t import store as st
-from e2t.convert import ConvertError, convert, info, store_lock, validate
+from e2t.convert import ConvertError, convert, info, validate
 from e2t.errors import SourceError
 
 BASE = "2023-02-01-1675209600-fault-cv-emg-pose-train@2"
@@ -108,8 +108,8 @@ def test_a_rerun_that_fails_keeps_the_converted_version(one, monkeypatch, how):
 
 def test_overwrite_while_another_convert_holds_the_lock_deletes_nothing(one):
     src, dst, name = one
-    before = sorted(p.relative_to(dst) for p in dst.rglob("*"))
-    with store_lock(st.Location(str(dst))):  # another run holds the store
+    before = sorted(p.relative_to(dst) for p in dst.rglob("*") if p.name != st.LOCK)
+    with st.store_lock(st.Location(str(dst))):  # another run holds the store
         with pytest.raises(ConvertError, match="another e2t convert"):
             convert(src, dst, workers=0, progress=False, overwrite=True)
         assert sorted(p.relative_to(dst) for p in dst.rglob("*") if p.name != st.LOCK) == before

@@ -64,6 +64,7 @@ from e2t.store.location import (
     Location,
     location,
 )
+from e2t.store.lock import StoreLocked, store_lock
 from e2t.store.layout import (
     CHUNK_SAMPLES,
     CHUNK_CRC32C,
@@ -97,6 +98,7 @@ from e2t.store.markers import (
     parse_marker,
     read_markers,
     is_temp_name,
+    foreign_entries,
     list_session_groups,
     remove_temp_files,
 )
@@ -146,6 +148,7 @@ __all__ = [
     "FRAME_ARRAYS",
     "SAMPLE_ARRAYS",
     "check_marker",
+    "foreign_entries",
     "check_session_arrays",
     "expected_arrays",
     "FORMAT",
@@ -153,6 +156,8 @@ __all__ = [
     "SESSIONS",
     "MANIFEST",
     "LOCK",
+    "StoreLocked",
+    "store_lock",
     "EMG_NAMES",
     "SOURCE_ARRAYS",
     "TENDON_ARRAYS",
