@@ -27,7 +27,6 @@ import dataclasses
 import json
 import math
 import os
-import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -51,7 +50,7 @@ from e2t.session_task import (
 )
 from e2t.validate import ValidationReport, validate
 
-__all__ = ["ConvertError", "ConvertReport", "DEFAULT_COMPUTE", "ValidationReport", "add_commands", "conversion_params", "convert", "info", "store_lock", "validate"]
+__all__ = ["ConvertError", "ConvertReport", "DEFAULT_COMPUTE", "ValidationReport", "add_commands", "conversion_params", "convert", "info", "validate"]
 """`validate`, `info` and `DEFAULT_COMPUTE` live in e2t.validate, e2t.info and
 e2t.session_task; they are named here too, where the command line's users look."""
 
@@ -96,65 +95,6 @@ def conversion_params(preset: str = "track", overrides: dict | None = None, keep
 
 # ---------------------------------------------------------------------------
 # the lock: one conversion per store at a time (local stores)
-
-
-def _proc_start(pid: int) -> str | None:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[19]
-    except OSError:
-        return None
-
-
-def _pid_alive(pid: int, start: str | None) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    if start is not None and sys.platform.startswith("linux"):
-        return _proc_start(pid) == start
-    return True
-
-
-@contextlib.contextmanager
-def store_lock(loc: st.Location):
-    """An exclusive lock file for local stores; a stale one (its process gone) is taken over."""
-    if not loc.local and loc.protocol not in ("file", "local"):
-        yield
-        return
-    path = Path(loc.root) / st.LOCK
-    path.parent.mkdir(parents=True, exist_ok=True)
-    me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()), "since": st.utcnow()}
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                other = json.loads(path.read_text() or "{}")
-            except (OSError, ValueError):
-                other = {}
-            if other.get("host") == me["host"] and other.get("pid") and not _pid_alive(int(other["pid"]), other.get("start")):
-                with contextlib.suppress(FileNotFoundError):
-                    path.unlink()
-                continue
-            if not other:  # written half by a process killed at that moment
-                with contextlib.suppress(FileNotFoundError):
-                    path.unlink()
-                continue
-            raise ConvertError(
-                f"{loc.url}: another e2t convert (pid {other.get('pid')} on {other.get('host')}, since {other.get('since')}) "
-                f"is writing this store; if it is not running, remove {path}"
-            ) from None
-        with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(me))
-        break
-    try:
-        yield
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
 
 
 # ---------------------------------------------------------------------------
@@ -285,16 +225,42 @@ def _locate_target(dst: str, storage_options: dict | None) -> st.Location:
     return loc
 
 
-def _prepare_target(loc: st.Location, overwrite: bool) -> None:
+def _overlap(src: str, loc: st.Location) -> str | None:
+    """How the source and a local destination overlap (one inside the other, or the
+    same folder), or None."""
+    if not (loc.local or loc.protocol in ("file", "local")) or st.is_url(src):
+        return None
+    a, b = os.path.realpath(src), os.path.realpath(loc.root)
+    if a == b:
+        return "the destination is the source folder"
+    if a.startswith(b.rstrip(os.sep) + os.sep):
+        return f"the source {src} is inside the destination"
+    if b.startswith(a.rstrip(os.sep) + os.sep):
+        return f"the destination is inside the source {src}"
+    return None
+
+
+def _prepare_target(loc: st.Location, overwrite: bool, src: str) -> None:
     """Check the destination and create its root if needed; with `overwrite`, delete an
-    existing e2t store's contents first. Called only while holding the store's lock
-    (`store_lock`): a concurrent run is refused before anything is deleted."""
+    existing e2t store's contents first, and only if everything in it is e2t's (it is
+    refused, naming what is not, and where the source and the destination overlap).
+    Called only while holding the store's lock (`store_lock`): a concurrent run is
+    refused before anything is deleted."""
     dst = loc.url
     attrs = st.read_root_attrs(loc)
     if attrs is None:
         if not loc.is_empty():
             raise ConvertError(f"{dst}: exists and is not an e2t store (no zarr.json with e2t attributes); choose another destination or empty it")
     elif overwrite:
+        why = _overlap(src, loc)
+        if why is not None:
+            raise ConvertError(f"{dst}: --overwrite refused: {why}, and e2t deletes nothing it did not make; choose another destination")
+        foreign = st.foreign_entries(loc)
+        if foreign:
+            raise ConvertError(
+                f"{dst}: --overwrite refused: the store holds what e2t did not make ({', '.join(foreign)}), "
+                "and e2t deletes nothing it did not make; move those away or choose another destination"
+            )
         for name in loc.list_dir(""):
             if name != st.LOCK:
                 loc.delete(name)
@@ -382,8 +348,14 @@ def convert(
         pool = Pool(n_workers, {"parent_pid": os.getpid(), "compute": compute, "warm": None if compute else cparams}) if n_workers else None
     try:
         loc = _locate_target(dst, storage_options)
-        with store_lock(loc):  # first: nothing is deleted or written before the lock is held
-            _prepare_target(loc, overwrite)
+        try:
+            lock = st.store_lock(loc)
+            lock.__enter__()
+        except st.StoreError as e:
+            raise ConvertError(str(e)) from None
+        with contextlib.ExitStack() as held:  # first: nothing is deleted or written before the lock is held
+            held.push(lock)
+            _prepare_target(loc, overwrite, src)
             return _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start, allow_external)
     finally:
         if pool is not None:
@@ -392,12 +364,12 @@ def convert(
 
 def _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start, allow_external=False) -> ConvertReport:
     st.remove_temp_files(loc)
-    old = st.read_manifest(loc) if loc.exists(st.MANIFEST) else st.empty_manifest()
+    old, all_markers = _index_from_markers(loc)
     old_rows = {r["filename"]: r for r in old.iter_rows(named=True)}
     names = present["filename"].to_list() + missing["filename"].to_list()
     report.names = names
     report.selected = len(names)
-    markers = st.read_markers(loc, names)
+    markers = {n: all_markers.get(n) for n in names}
 
     rows: dict[str, dict] = {}
     tasks: list[dict] = []
@@ -418,9 +390,8 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
             "estimate": _estimate_frames(meta),
             "allow_external": bool(allow_external),
         }
-        orow0 = old_rows.get(name)
-        if marker is not None and orow0 and orow0.get("status") in ("ok", "pending") and orow0.get("params_hash") == marker.get("params_hash") and orow0.get("source_sha256") == (marker.get("source") or {}).get("sha256"):
-            keep[name] = orow0
+        if marker is not None:  # a complete version: it stays unless a complete newer one replaces it
+            keep[name] = old_rows[name]
         if marker is not None and marker.get("params_hash") == phash:
             msrc = marker.get("source") or {}
             known = dict(msrc)
@@ -475,6 +446,37 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
     report.pending = sum(1 for n in names if rows.get(n, {}).get("status") == "pending")
     report.seconds = time.perf_counter() - t_start
     return report
+
+
+def _index_from_markers(loc: st.Location) -> tuple[pl.DataFrame, dict[str, dict | None]]:
+    """The manifest as the markers say it must be, and every session group's marker
+    (None: incomplete). The markers are the authority, the manifest an index: a group
+    with a complete marker has an ``ok`` row describing that version (the manifest's
+    own row where it agrees with the marker, source checksum and parameters, else the
+    row the marker carries), whatever the manifest said or if it is lost; a row that
+    says ``ok`` without a complete group becomes ``pending`` (it is converted again)."""
+    try:
+        old = st.read_manifest(loc) if loc.exists(st.MANIFEST) else st.empty_manifest()
+    except st.StoreError as e:
+        print(f"e2t convert: {e}; rebuilding it from the sessions' markers", file=sys.stderr)
+        old = st.empty_manifest()
+    rows = {r["filename"]: r for r in old.iter_rows(named=True)}
+    markers = st.read_markers(loc, st.list_session_groups(loc))
+    fixed = []
+    for name, m in markers.items():
+        r = rows.get(name)
+        if m is None:
+            continue
+        agrees = r is not None and r.get("status") in ("ok", "pending") and r.get("params_hash") == m.get("params_hash") and r.get("source_sha256") == (m.get("source") or {}).get("sha256")
+        if agrees and r.get("status") == "ok":
+            continue
+        base = dict(r) if agrees else dict(m.get("row") or {})
+        base.update(filename=name, status="ok", error=None)
+        fixed.append(base)
+    for name, r in rows.items():
+        if r.get("status") == "ok" and markers.get(name) is None:
+            fixed.append({**r, "status": "pending", "error": None})
+    return (st.merge_manifest(old, fixed) if fixed else old), markers
 
 
 def _write_manifest(loc: st.Location, manifest: pl.DataFrame) -> None:
@@ -571,9 +573,6 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress, keep=None) -> in
         if kept_failed:  # the new version never replaced the old one: the old version and its row stay
             rows[name] = {**keep[name], "status": "ok", "error": None, "rerun_error": res["error"]}
             report.kept_failed.append((name, res["error"]))
-        elif status == "failed" and res.get("invalidate"):
-            with contextlib.suppress(Exception):
-                st.invalidate_session(loc, name)
         if status == "unreadable":
             pass
         elif status == "unchanged":

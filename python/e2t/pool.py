@@ -161,7 +161,6 @@ class Pool:
                             "row": st.manifest_row(t["row"], status="failed", error=msg, source={"path": t["path"]}, params=t["params"], phash=t["params_hash"]),
                             "frames": 0,
                             "seconds": 0.0,
-                            "invalidate": True,
                         }
                         w.task = None
                         self.workers[i] = self._new() if (queue and not stop()) else w

@@ -154,4 +154,4 @@ def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> 
         # nothing is removed here: a new version is swapped in only when complete, so the
         # old one is intact, and the driver decides (it keeps a converted version)
         row = st.manifest_row(meta_row, status="failed", error=msg, source=source, params=params, phash=phash)
-        return {"filename": name, "status": "failed", "row": row, "error": msg, "frames": 0, "seconds": time.perf_counter() - t0, "invalidate": True}
+        return {"filename": name, "status": "failed", "row": row, "error": msg, "frames": 0, "seconds": time.perf_counter() - t0}

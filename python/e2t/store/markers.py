@@ -10,7 +10,7 @@ import re
 
 import orjson
 
-from e2t.store.common import MANIFEST, SESSION_FORMAT, SESSIONS, StoreError
+from e2t.store.common import LOCK, MANIFEST, SESSION_FORMAT, SESSIONS, StoreError
 from e2t.store.location import Location
 
 
@@ -146,3 +146,44 @@ def _usable(name: str) -> bool:
     except StoreError:
         return False
     return True
+
+
+_ROOT_ENTRIES = ("zarr.json", SESSIONS, MANIFEST, LOCK)
+
+
+def foreign_entries(loc: Location, limit: int = 20) -> list[str]:
+    """What in the store is not e2t's (at most `limit` keys): at the root, anything but
+    ``zarr.json``, ``sessions``, the manifest, the lock file and e2t's temporary names;
+    in ``sessions/``, anything but its ``zarr.json``, temporary names and session
+    groups. A session group is e2t's if its ``zarr.json`` has e2t's session attributes
+    (complete or not), or, having none (what a removal stopped half way leaves), holds
+    only Zarr's own names (``zarr.json`` files and ``c/`` chunk folders). e2t deletes
+    nothing in a store that holds anything else (`e2t convert --overwrite`)."""
+    out: list[str] = []
+    for n in loc.list_dir(""):
+        if n not in _ROOT_ENTRIES and not is_temp_name(n, ""):
+            out.append(n)
+    for n in loc.list_dir(SESSIONS) if SESSIONS not in out else []:
+        if n == "zarr.json" or is_temp_name(n):
+            continue
+        key = f"{SESSIONS}/{n}"
+        e = _e2t_attrs(loc.read_bytes(f"{key}/zarr.json"))
+        if e is not None and e.get("format") == SESSION_FORMAT:
+            continue
+        if not loc.exists(f"{key}/zarr.json") and _only_zarr_names(loc, key):
+            continue
+        out.append(key)
+        if len(out) >= limit:
+            break
+    return out[:limit]
+
+
+def _only_zarr_names(loc: Location, key: str) -> bool:
+    """Whether every file under `key` is a Zarr node's ``zarr.json`` or a chunk (under a
+    ``c/`` folder), and there is at least one."""
+    root = loc._path(key)
+    if loc.fs is None:
+        files = [os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs]
+    else:
+        files = [f.rstrip("/")[len(root.rstrip("/")) + 1 :] if f.startswith(root.rstrip("/")) else f for f in loc.fs.find(root)]
+    return bool(files) and all(f.split("/")[-1] == "zarr.json" or "c" in f.split("/")[:-1] for f in files)

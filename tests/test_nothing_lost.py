@@ -1,0 +1,115 @@
+"""Nothing lost, by construction (docs/store.md, "What is guaranteed"): e2t deletes only
+what it made, and only a complete newer version replaces a converted session, whatever
+the manifest says. The probes that lost data before, each as a user meets it."""
+
+from __future__ import annotations
+
+import shutil
+
+import polars as pl
+import pytest
+from test_store_faults import _group_bytes, make_dataset, marker, row, stem
+
+from e2t import store as st
+from e2t.convert import ConvertError, convert, validate
+
+
+@pytest.fixture
+def two(tmp_path):
+    src = make_dataset(tmp_path / "src", [stem(0), stem(1)])
+    dst = tmp_path / "s.zarr"
+    rep = convert(src, dst, workers=0, progress=False)
+    assert rep.converted == 2 and rep.exit_code == 0, rep.table()
+    return src, dst
+
+
+def _tree(p):
+    return sorted((str(f.relative_to(p)), f.read_bytes()) for f in p.rglob("*") if f.is_file())
+
+
+def test_overwrite_refuses_a_destination_holding_the_source(two):
+    src, dst = two
+    raw = dst / "raw"
+    shutil.copytree(src, raw)  # the raw data beside its conversion: a natural layout
+    before = _tree(raw)
+    with pytest.raises(ConvertError, match=r"--overwrite refused: the source .*raw is inside the destination"):
+        convert(raw, dst, workers=0, progress=False, overwrite=True)
+    assert _tree(raw) == before
+    assert validate(dst).ok
+
+
+def test_overwrite_refuses_a_destination_inside_the_source_or_equal_to_it(two, tmp_path):
+    src, dst = two
+    inner = src / "out.zarr"
+    assert convert(src, inner, workers=0, progress=False, limit=1).converted == 1
+    with pytest.raises(ConvertError, match="the destination is inside the source"):
+        convert(src, inner, workers=0, progress=False, overwrite=True, limit=1)
+    assert (inner / "manifest.parquet").exists() and all((src / f"{stem(k)}.hdf5").exists() for k in (0, 1))
+
+
+@pytest.mark.parametrize("where", ["notes.txt", "sessions/my-analysis/result.csv", "sessions/plots.png"])
+def test_overwrite_refuses_a_store_holding_what_e2t_did_not_make_naming_it(two, where):
+    src, dst = two
+    f = dst / where
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text("keep me")
+    before = _tree(dst)
+    with pytest.raises(ConvertError, match=r"--overwrite refused: the store holds what e2t did not make \(.*" + where.split("/")[-1 if where.count("/") < 2 else 1]):
+        convert(src, dst, workers=0, progress=False, overwrite=True)
+    assert _tree(dst) == before
+
+
+def test_overwrite_of_e2ts_own_store_with_leftovers_of_a_killed_run_goes_ahead(two):
+    """A removal stopped half way (a group without its zarr.json) and temporary names are
+    e2t's: they do not block --overwrite."""
+    src, dst = two
+    (dst / "sessions" / stem(1) / "zarr.json").unlink()
+    (dst / "sessions" / ".e2t-new-0123abcd").mkdir()
+    (dst / "manifest.parquet.tmp-0123456789ab").write_bytes(b"half")
+    rep = convert(src, dst, workers=0, progress=False, overwrite=True)
+    assert rep.converted == 2 and validate(dst).ok
+
+
+@pytest.mark.parametrize("manifest", ["stale", "lost", "garbage"])
+def test_a_failed_rerun_never_removes_a_complete_version_whatever_the_manifest_says(two, manifest):
+    """A run killed just after it swapped a session's new version in (its manifest not yet
+    written), or a lost or damaged manifest, then a rerun that fails: the session's
+    complete version stays, byte for byte, and the manifest describes it again."""
+    src, dst = two
+    old_manifest = (dst / st.MANIFEST).read_bytes()
+    assert convert(src, dst, workers=0, progress=False, keep_bits=12).converted == 2
+    name = stem(0)
+    before, m12 = _group_bytes(dst, name), marker(dst, name)
+    if manifest == "stale":
+        (dst / st.MANIFEST).write_bytes(old_manifest)  # as if killed before the manifest was written
+    elif manifest == "lost":
+        (dst / st.MANIFEST).unlink()
+    else:
+        (dst / st.MANIFEST).write_bytes(b"PAR1 not parquet")
+    rep = convert(src, dst, workers=0, progress=False, sessions=[name], compute="test_store_faults:failing_compute")
+    assert rep.exit_code == 1 and [n for n, _ in rep.kept_failed] == [name], rep.table()
+    assert _group_bytes(dst, name) == before
+    r = row(dst, name)
+    assert r["status"] == "ok" and r["params_hash"] == m12["params_hash"] and r["write_id"] == m12["write_id"]
+    other = row(dst, stem(1))  # outside the selection: its row rebuilt from its marker too
+    assert other["status"] == "ok" and other["params_hash"] == marker(dst, stem(1))["params_hash"]
+    assert sorted(st.open_store(dst).sessions()) == [stem(0), stem(1)]
+    assert validate(dst).ok
+
+
+def test_a_manifest_row_saying_ok_without_a_complete_group_is_converted_again(two):
+    src, dst = two
+    shutil.rmtree(dst / "sessions" / stem(1))
+    rep = convert(src, dst, workers=0, progress=False)
+    assert rep.converted == 1 and rep.up_to_date == 1, rep.table()
+    assert validate(dst).ok
+
+
+def test_the_lock_file_and_an_empty_store_are_not_foreign(tmp_path):
+    loc = st.Location(str(tmp_path / "e.zarr"))
+    with st.store_lock(loc):
+        st.create_root(loc)
+    assert st.foreign_entries(loc) == []
+    (tmp_path / "e.zarr" / "x").write_text("")
+    assert st.foreign_entries(loc) == ["x"]
+    assert pl.read_parquet(tmp_path / "e.zarr" / st.MANIFEST).height == 0
