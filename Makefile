@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO   ?= demo
 
-.PHONY: setup build demo test rust-check py-test stubs bench clean
+.PHONY: setup build demo test rust-check py-test py313-test stubs bench clean
 
 $(VENV)/.deps: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -58,10 +58,26 @@ PYTEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=
 py-test: build $(VENV)/.torch $(VENV)/.stream
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
 
-test: rust-check stubs py-test  ## everything CI runs
+# Python 3.13 with today's releases (pip picks numpy 2.5, zarr 3.4, numcodecs 0.17,
+# scipy 1.18 there, which Python 3.11 can never install): the data side's tests in a venv
+# of their own, the golden conversion among them (the same bits as on 3.11). Skipped,
+# saying so, where no Python 3.13 is found (pyenv's or on PATH).
+PYTHON313 ?= $(shell for p in $$HOME/.pyenv/versions/3.13*/bin/python3.13 $$(command -v python3.13 2>/dev/null); do [ -x "$$p" ] && "$$p" -c "" 2>/dev/null && { echo "$$p"; break; }; done)
+VENV313   ?= .venv313
+DATA_TESTS = tests/test_source.py tests/test_store.py tests/test_store_faults.py tests/test_loader.py \
+             tests/test_loader_faults.py tests/test_convert.py tests/test_resume.py tests/test_determinism.py \
+             tests/test_golden.py tests/test_window.py tests/test_resample.py tests/test_docs.py
+py313-test:
+	@if [ -z "$(PYTHON313)" ]; then echo "no Python 3.13 found: the data side's tests on 3.13 are skipped"; else \
+	  ( [ -x $(VENV313)/bin/maturin ] || ($(PYTHON313) -m venv $(VENV313) && $(VENV313)/bin/python -m pip install -q --upgrade pip "maturin>=1.8,<2") ) && \
+	  VIRTUAL_ENV=$(abspath $(VENV313)) $(VENV313)/bin/maturin develop --release -q --extras test && \
+	  $(VENV313)/bin/python -c "import numpy, zarr, numcodecs, scipy, mujoco; print('Python 3.13:', ', '.join(f'{m.__name__} {m.__version__}' for m in (numpy, zarr, numcodecs, scipy, mujoco)))" && \
+	  $(VENV313)/bin/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile -p no:cacheprovider $(DATA_TESTS); fi
+
+test: rust-check stubs py-test py313-test  ## everything CI runs
 
 bench: build
 	$(PY) bench/run_all.py
 
 clean:
-	rm -rf $(VENV) target $(DEMO)
+	rm -rf $(VENV) $(VENV313) target $(DEMO)
