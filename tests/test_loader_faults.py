@@ -229,9 +229,9 @@ def test_manifest_lengths_are_checked_against_the_arrays(store, samples):
         with pytest.raises(LoaderError, match=rf"{name}.*{n} samples"):
             WindowDataset(store, window=500, skip_invalid=False)
         return
-    ds = WindowDataset(store, window=500, skip_invalid=False, fields=("emg",))
-    with pytest.raises(LoaderError, match=rf"'{name}', array 'emg': shape .* manifest says {n} samples"):
-        ds[len(ds) - 1 if ds.sessions[-1] == name else _first(ds, name)]
+    with pytest.warns(UserWarning, match=rf"left out: {name} \(the manifest says {n} samples and \d+ frames, its marker {n - 5000} and"):
+        ds = WindowDataset(store, window=500, skip_invalid=False, fields=("emg",))
+    assert name not in ds.sessions  # the marker is the authority: never 5,000 samples that are not there
 
 
 def test_an_incomplete_session_is_left_out_with_a_warning(store):
@@ -246,6 +246,17 @@ def test_an_incomplete_session_is_left_out_with_a_warning(store):
     assert name not in ds.sessions and len(ds.sessions) == df.height - 1 and len(ds) > 0
 
 
+def _restamp(store, name: str, array: str) -> None:
+    """Record an edited array document's SHA-256 in its session's marker, as a hostile
+    store that is consistent with itself would."""
+    import hashlib
+
+    mp = store / "sessions" / name / "zarr.json"
+    doc = json.loads(mp.read_text())
+    doc["attributes"]["e2t"]["array_meta_sha256"][array] = hashlib.sha256((store / "sessions" / name / array / "zarr.json").read_bytes()).hexdigest()
+    mp.write_text(json.dumps(doc))
+
+
 def test_a_huge_declared_chunk_is_refused_before_allocation(store):
     name = pl.read_parquet(store / "manifest.parquet")["filename"][0]
     p = store / "sessions" / name / "emg" / "zarr.json"
@@ -254,10 +265,15 @@ def test_a_huge_declared_chunk_is_refused_before_allocation(store):
     meta["codecs"][0]["configuration"]["chunk_shape"][0] = 2**30
     p.write_text(json.dumps(meta))
     ds = WindowDataset(store, window=500, fields=("emg",))
+    with pytest.raises(LoaderError, match=rf"'{name}', array 'emg': zarr.json is not the document written with this session"):
+        ds[_first(ds, name)]
+    _restamp(store, name, "emg")  # a store whose marker agrees with the hostile document: the loader's own bounds
+    ds = WindowDataset(store, window=500, fields=("emg",))
     with pytest.raises(LoaderError, match=rf"'{name}', array 'emg': declared chunks .* larger than the loader's bound"):
         ds[_first(ds, name)]
     meta["data_type"] = "complex64"
     p.write_text(json.dumps(meta))
+    _restamp(store, name, "emg")
     with pytest.raises(LoaderError, match=r"unknown data type 'complex64'"):
         WindowDataset(store, window=500, fields=("emg",))[_first(ds, name)]
 

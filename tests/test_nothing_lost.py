@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import shutil
 
+import numpy as np
+
 import polars as pl
 import pytest
 from test_store_faults import _group_bytes, make_dataset, marker, row, stem
@@ -113,3 +115,72 @@ def test_the_lock_file_and_an_empty_store_are_not_foreign(tmp_path):
     (tmp_path / "e.zarr" / "x").write_text("")
     assert st.foreign_entries(loc) == ["x"]
     assert pl.read_parquet(tmp_path / "e.zarr" / st.MANIFEST).height == 0
+
+
+# ---------------------------------------------------------------------------
+# the marker is the readers' authority
+
+
+def _edit_array_meta(dst, name, array, change):
+    import json
+
+    p = dst / "sessions" / name / array / "zarr.json"
+    doc = json.loads(p.read_text())
+    change(doc)
+    p.write_text(json.dumps(doc))
+
+
+def _readers_refuse(dst, name, match):
+    import warnings
+
+    from e2t.loader import LoaderError, WindowDataset
+
+    with pytest.raises(st.StoreError, match=match):
+        s = st.open_store(dst).session(name)
+        s.emg[...]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = WindowDataset(dst, window=200, skip_invalid=False, fields=("emg", "ctrl"))
+    if name in ds.sessions:
+        k = ds.sessions.index(name)
+        i = int(np.flatnonzero(ds.index_session == k)[0])
+        with pytest.raises(LoaderError, match=match):
+            ds[i]
+
+
+def test_an_arrays_data_type_edited_is_refused_by_every_reader(two):
+    _, dst = two
+    _edit_array_meta(dst, stem(0), "emg", lambda d: d.update(data_type="int32"))
+    _readers_refuse(dst, stem(0), "data type int32 in zarr.json|not the document written")
+
+
+def test_samples_grown_in_the_manifest_and_the_arrays_are_refused(two):
+    """The manifest's samples and the arrays' shape grown by 8,000 rows, the marker
+    untouched: no reader returns the 8,000 rows (they are not there)."""
+    _, dst = two
+    df = pl.read_parquet(dst / st.MANIFEST)
+    n = int(df.filter(pl.col("filename") == stem(0))["samples"][0])
+    df = df.with_columns(pl.when(pl.col("filename") == stem(0)).then(pl.lit(n + 8000)).otherwise(pl.col("samples")).cast(df["samples"].dtype).alias("samples"))
+    df.write_parquet(dst / st.MANIFEST)
+    for a in ("emg", "joint_angles", "ik_valid", "time"):
+        if (dst / "sessions" / stem(0) / a).exists():
+            _edit_array_meta(dst, stem(0), a, lambda d: d.update(shape=[d["shape"][0] + 8000, *d["shape"][1:]]))
+    with pytest.raises(st.StoreError, match=rf"the manifest says {n + 8000} samples, the session's marker {n}"):
+        st.open_store(dst).session(stem(0))
+    from e2t.loader import WindowDataset
+
+    with pytest.warns(UserWarning, match=rf"left out: {stem(0)} \(the manifest says {n + 8000} samples"):
+        ds = WindowDataset(dst, window=200, skip_invalid=False, fields=("emg",))
+    assert stem(0) not in ds.sessions
+
+
+def test_an_array_swapped_between_sessions_is_refused_by_every_reader(two):
+    _, dst = two
+    a, b = dst / "sessions" / stem(0) / "emg", dst / "sessions" / stem(1) / "emg"
+    tmp = a.with_name("emg-swap")
+    a.rename(tmp)
+    b.rename(a)
+    tmp.rename(b)
+    for name in (stem(0), stem(1)):
+        _readers_refuse(dst, name, "not the document written|another session or version")
+    assert not validate(dst).ok

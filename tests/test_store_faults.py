@@ -354,7 +354,7 @@ def _rewrite_manifest(dst: Path, **cols) -> None:
 def test_manifest_samples_longer_than_the_arrays_is_refused(one):
     src, dst, name = one
     _rewrite_manifest(dst, samples=2**40)
-    with pytest.raises(st.StoreError, match=r"emg: shape \[800, 16\] in zarr.json, but the manifest"):
+    with pytest.raises(st.StoreError, match=r"the manifest says 1099511627776 samples, the session.s marker 800: the manifest does not describe this group"):
         st.open_store(dst).session(name)
 
 

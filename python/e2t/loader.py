@@ -269,6 +269,8 @@ class _Array:
         if meta["data_type"] not in _DTYPES:
             raise LoaderError(f"{where}: unknown data type {meta['data_type']!r}")
         self.dtype = np.dtype(_DTYPES[meta["data_type"]])
+        attrs = meta.get("attributes")
+        self.write_id = attrs.get("write_id") if isinstance(attrs, dict) else None
         shape = tuple(meta["shape"])
         if not 1 <= len(shape) <= 2 or any(not isinstance(s, int) or s < 0 for s in shape) or shape[0] > MAX_ROWS or (len(shape) == 2 and shape[1] > MAX_COLUMNS):
             raise LoaderError(f"{where}: declared shape {list(shape)} is not (rows <= 2**40, columns <= {MAX_COLUMNS})")
@@ -740,13 +742,16 @@ class WindowDataset:
         if not rows.height:
             return rows
         names = rows["filename"].to_list()
-        markers = read_markers(st.loc, names, keep=("write_id", "params_hash", "source"))
+        markers = read_markers(st.loc, names, keep=("write_id", "params_hash", "source", "samples", "frames"))
         wid = rows["write_id"].to_list() if "write_id" in rows.columns else [None] * len(names)
+        lengths = rows.select("samples", "frames").iter_rows()
         keep, left = [], []
-        for name, w, row in zip(names, wid, rows.select("params_hash", "source_sha256").iter_rows() if {"params_hash", "source_sha256"} <= set(rows.columns) else [(None, None)] * len(names)):
+        for name, w, row, (n, nf) in zip(names, wid, rows.select("params_hash", "source_sha256").iter_rows() if {"params_hash", "source_sha256"} <= set(rows.columns) else [(None, None)] * len(names), lengths):
             m = markers.get(name)
             if m is None:
                 left.append(f"{name} (its group is missing or incomplete)")
+            elif (m.get("samples") is not None and m["samples"] != n) or (m.get("frames") is not None and m["frames"] != nf):
+                left.append(f"{name} (the manifest says {n} samples and {nf} frames, its marker {m.get('samples')} and {m.get('frames')})")
             elif w is not None and m.get("write_id") != w:
                 left.append(f"{name} (its group was written by another convert than the manifest's: a convert running?)")
             elif row[0] is not None and (m.get("params_hash") != row[0] or (m.get("source") or {}).get("sha256") != row[1]):
@@ -856,12 +861,33 @@ class WindowDataset:
         want = self.write_ids[s["row"][session]]
         if want is not None and m.get("write_id") != want:
             raise LoaderError(f"{self.url}: session {session!r}: the store changed: the session was converted again (write id {m.get('write_id')!r}, the manifest this dataset read says {want!r}); open the dataset again")
+        return m
+
+    def _check_against_marker(self, session: str, name: str, a: _Array, marker: dict, where: str) -> None:
+        """An array as its session's marker records it: data type, shape (rows: the
+        marker's samples or frames, whatever the manifest says) and, where the marker
+        says arrays carry it, the session version's write id."""
+        spec = (marker.get("arrays") or {}).get(name)
+        if not isinstance(spec, dict):
+            raise LoaderError(f"{where}: the session's marker records no such array")
+        try:
+            shape, dtype = tuple(int(x) for x in spec["shape"]), np.dtype(str(spec["dtype"]))
+        except (KeyError, TypeError, ValueError):
+            raise LoaderError(f"{where}: the session's marker has no usable shape and data type for it") from None
+        if a.dtype != dtype:
+            raise LoaderError(f"{where}: data type {a.dtype} in zarr.json, but the session's marker says {dtype}: the array is not the one converted")
+        if tuple(a.shape) != shape:
+            raise LoaderError(f"{where}: shape {list(a.shape)} in zarr.json, but the session's marker says {list(shape)}: the array is not the one converted")
+        if marker.get("array_identity") == "write_id" and a.write_id != marker.get("write_id"):
+            raise LoaderError(f"{where}: the array belongs to another session or version (write id {a.write_id!r}, the session's marker says {marker.get('write_id')!r})")
 
     def _session(self, session: str) -> dict:
         """The arrays of a session, opened and checked: its marker complete and of the
         manifest's write id, every array's zarr.json against the manifest's lengths and
         the loader's bounds, the shard files (local) mapped, then the marker checked
         again, so that what was opened is the version the manifest describes."""
+        from e2t.store import StoreError, check_array_meta_digests
+
         s = self._open()
         got = s["sessions"].get(session)
         if got is not None:
@@ -869,13 +895,20 @@ class WindowDataset:
         if session not in s["row"]:
             raise LoaderError(f"{self.url}: session {session!r} is not in this dataset's selection")
         k = s["row"][session]
-        self._marker_check(session)
+        marker = self._marker_check(session)
+        for what, have in (("samples", self.lengths[k]), ("frames", self.frames[k])):
+            if marker.get(what) is not None and int(marker[what]) != int(have):
+                raise LoaderError(f"{self.url}: session {session!r}: the manifest says {int(have)} {what}, its marker {marker[what]}: the manifest does not describe this group")
         arrays = {}
         for name in self._arrays_of():
             path = f"{s['root']}/sessions/{session}/{name}"
             where = f"{self.url}: session {session!r}, array {name!r}"
             try:
-                meta = json.loads(s["fs"].cat_file(f"{path}/zarr.json"))
+                raw = s["fs"].cat_file(f"{path}/zarr.json")
+                check_array_meta_digests(where, marker, {name: raw})
+                meta = json.loads(raw)
+            except StoreError as e:
+                raise LoaderError(f"{self.url}: session {session!r}, array {name!r}: {e.problem}") from None
             except FileNotFoundError:
                 raise LoaderError(f"{self.url}: session {session!r} has no array {name!r}") from None
             except (ValueError, UnicodeDecodeError) as e:
@@ -888,6 +921,7 @@ class WindowDataset:
                 raise LoaderError(f"{where}: zarr.json is not a JSON object")
             a = _Array(self, s["fs"], path, meta, s["cache"], s["files"], where)
             a.session = session
+            self._check_against_marker(session, name, a, marker, where)
             rows = int(self.frames[k]) if name.startswith("tendon/") else int(self.lengths[k])
             ndim = 2 if name in ("emg", "joint_angles", "tendon/ctrl", "tendon/act") else 1
             if len(a.shape) != ndim or a.shape[0] != rows:

@@ -71,7 +71,8 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
             P(f"{where}/{path}: array missing")
             continue
         try:  # the document first, bounded: a bad one is named, never a KeyError or an allocation
-            st.check_array_meta(raw, f"{where}/{path}")
+            st.check_array_meta(raw, f"{where}/{path}", write_id=marker.get("write_id") if marker.get("array_identity") == "write_id" else None)
+            st.check_array_meta_digests(where, marker, {path: raw})
         except st.StoreError as e:
             P(f"{where}/{path}: {e.problem}")
             continue

@@ -56,14 +56,16 @@ def _codec_names(codecs: Any, where: str, what: str) -> list[tuple[str, dict]]:
     return out
 
 
-def check_array_meta(raw: bytes | str | dict | None, where: str, *, shape: tuple[int, ...] | None = None, dtype: str | None = None) -> dict:
+def check_array_meta(raw: bytes | str | dict | None, where: str, *, shape: tuple[int, ...] | None = None, dtype: str | None = None, write_id: str | None = None) -> dict:
     """Check one array's ``zarr.json`` (its bytes, text or parsed document) and return
     what a reader needs: ``shape``, ``dtype``, ``itemsize``, ``shard`` (the chunk-grid
     shape), ``chunk`` (the inner chunk shape: the shard itself when unsharded),
     ``codecs`` (the inner chain, names in order), ``index_codecs`` (names, sharded
     only), ``fill_value`` and ``doc`` (the parsed document). `where` names the array
     (``STORE/sessions/NAME/emg``) in every error. With `shape` / `dtype`, the array must
-    have them (e.g. the manifest's ``samples``). Raises `StoreError` for a missing,
+    have them (the marker's record); with `write_id`, its attributes must carry that
+    ``write_id`` (the session version it belongs to: an array moved from another session
+    or version is refused). Raises `StoreError` for a missing,
     oversized or invalid document, an unknown data type or codec, a non-regular grid,
     or a shape or chunk beyond the bounds (`MAX_ROWS`, `MAX_CHUNK_BYTES`,
     `MAX_CHUNKS_PER_SHARD`) -- before anything is allocated from it."""
@@ -122,6 +124,11 @@ def check_array_meta(raw: bytes | str | dict | None, where: str, *, shape: tuple
         raise StoreError(where, f"shape {list(shp)} in zarr.json, but the manifest and marker say {list(shape)}")
     if dtype is not None and str(dtype) != dt:
         raise StoreError(where, f"data type {dt} in zarr.json, but the manifest and marker say {dtype}")
+    if write_id is not None:
+        attrs = doc.get("attributes")
+        got = attrs.get("write_id") if isinstance(attrs, dict) else None
+        if got != write_id:
+            raise StoreError(where, f"the array belongs to another session or version (write id {got!r} in its zarr.json, the session's marker says {write_id!r})")
     return {
         "shape": shp,
         "dtype": dt,

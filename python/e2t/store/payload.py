@@ -118,6 +118,7 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         "e2t_version": e2t_version(),
         "converted_at": utcnow(),
         "write_id": uuid.uuid4().hex,  # this version's identity: the manifest row carries the same (Store.session checks)
+        "array_identity": "write_id",  # every array's attributes carry this write_id: readers refuse an array of another version or session
         "row": jsonable(row),
     }
     tendon_attrs = {

@@ -66,7 +66,12 @@ class CheckedArray:
             size = loc.stored_size(key)
             if not size:
                 raise StoreError(f"{loc.url}/{key}", f"session {s.name!r}, array {self._path!r}, shard {k}: {'missing' if size is None else 'empty'} (the store's data is incomplete; e2t never leaves a chunk unwritten)")
-        out = self._a[sel]
+        try:
+            out = self._a[sel]
+        except StoreError:
+            raise
+        except Exception as e:  # zarr's codecs: a checksum that fails, bytes that do not decode, a shard cut short
+            raise StoreError(f"{loc.url}/{base}", f"session {s.name!r}, array {self._path!r}: the stored bytes cannot be read back ({type(e).__name__}: {e})"[:600]) from None
         s.check_version()
         return out
 
@@ -370,23 +375,27 @@ FRAME_ARRAYS = ("tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/stat
 
 
 def expected_arrays(row: dict, marker: dict) -> dict[str, tuple[tuple[int, ...], str]]:
-    """The shape and data type each array of a session must have: the marker's record,
-    with the manifest's ``samples`` (2 kHz arrays) or ``frames`` (500 Hz tendon arrays)
-    as first dimension where the manifest gives them."""
+    """The shape and data type each array of a session must have: the marker's record.
+    The manifest is an index: its ``samples`` (2 kHz arrays) and ``frames`` (500 Hz
+    tendon arrays) must agree with the marker's, or the session is refused (StoreError)."""
     arrays = marker.get("arrays")
+    where = f"sessions/{row.get('filename')}"
     if not isinstance(arrays, dict):
-        raise StoreError(f"sessions/{row.get('filename')}", "the marker has no array list")
-    samples, frames = row.get("samples"), row.get("frames")
+        raise StoreError(where, "the marker has no array list")
+    for what in ("samples", "frames"):
+        if row.get(what) is not None and marker.get(what) is not None and int(row[what]) != int(marker[what]):
+            raise StoreError(where, f"the manifest says {row[what]} {what}, the session's marker {marker[what]}: the manifest does not describe this group")
+    samples, frames = marker.get("samples", row.get("samples")), marker.get("frames", row.get("frames"))
     out = {}
     for path, spec in arrays.items():
         try:
             shape = tuple(int(x) for x in spec["shape"])
             dt = str(spec["dtype"])
         except (KeyError, TypeError, ValueError):
-            raise StoreError(f"sessions/{row.get('filename')}/{path}", "the marker's record of this array has no usable shape and dtype") from None
+            raise StoreError(f"{where}/{path}", "the marker's record of this array has no usable shape and dtype") from None
         n = samples if path in SAMPLE_ARRAYS else frames if path in FRAME_ARRAYS else None
-        if n is not None and shape:
-            shape = (int(n), *shape[1:])
+        if n is not None and shape and int(n) != shape[0]:
+            raise StoreError(f"{where}/{path}", f"the marker records {shape[0]} rows, but {n} {'samples' if path in SAMPLE_ARRAYS else 'frames'}: a damaged marker")
         out[path] = (shape, dt)
     return out
 
@@ -402,7 +411,27 @@ def check_session_arrays(loc: Location, name: str, row: dict, marker: dict) -> d
             raise StoreError(f"{loc.url}/{session_key(name)}", f"the marker lists no {k!r} array")
     keys = {p: f"{session_key(name)}/{p}/zarr.json" for p in want}
     raw = loc.read_many(list(keys.values()))
-    return {p: check_array_meta(raw.get(k), f"{loc.url}/{session_key(name)}/{p}", shape=want[p][0], dtype=want[p][1]) for p, k in keys.items()}
+    wid = marker.get("write_id") if marker.get("array_identity") == "write_id" else None
+    out = {p: check_array_meta(raw.get(k), f"{loc.url}/{session_key(name)}/{p}", shape=want[p][0], dtype=want[p][1], write_id=wid) for p, k in keys.items()}
+    check_array_meta_digests(f"{loc.url}/{session_key(name)}", marker, {p: raw.get(k) for p, k in keys.items()})
+    return out
+
+
+def check_array_meta_digests(where: str, marker: dict, docs: dict[str, bytes | None]) -> None:
+    """Each array's ``zarr.json`` bytes against the SHA-256 the marker recorded when it
+    was written (`array_meta_sha256`; stores written before it have none): any change
+    to an array's document (data type, shape, codecs, order, attributes) or an array
+    moved in from another session is refused. Raises StoreError naming the array."""
+    import hashlib
+
+    want = marker.get("array_meta_sha256")
+    if want is None:
+        return
+    if not isinstance(want, dict):
+        raise StoreError(where, "the marker's array_meta_sha256 is not a table")
+    for p, raw in docs.items():
+        if raw is None or want.get(p) != hashlib.sha256(raw).hexdigest():
+            raise StoreError(f"{where}/{p}", "zarr.json is not the document written with this session (the marker records another SHA-256): the array was changed or replaced since it was converted")
 
 
 def open_store(url: str | os.PathLike, *, storage_options: dict | None = None) -> Store:

@@ -22,6 +22,7 @@ was and only the temporary group, which is removed (or, after a kill, by the nex
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import ctypes
 import os
 import shutil
@@ -29,7 +30,7 @@ import uuid
 
 import numpy as np
 
-from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, _warnings_off, e2t_version, utcnow
+from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, StoreError, _warnings_off, e2t_version, utcnow
 from e2t.store.layout import _ARRAY_ATTRS, _array_spec
 from e2t.store.location import Location
 from e2t.store.manifest import empty_manifest, write_manifest
@@ -76,6 +77,7 @@ def write_session(loc: Location, payload: SessionPayload) -> dict:
             g = sessions.create_group(tmp, attributes={"e2t": {"format": SESSION_FORMAT, "complete": False, "filename": name, "started_at": utcnow()}})
             g.create_group("tendon", attributes={"e2t": payload.tendon_attrs})
             _write_arrays(loc, session_key(tmp), payload)
+            payload.attrs["array_meta_sha256"] = _array_meta_digests(loc, session_key(tmp), payload)
             stored = loc.size_bytes(session_key(tmp))
             payload.attrs["stored_bytes"] = stored
             if isinstance(payload.attrs.get("row"), dict):
@@ -88,6 +90,20 @@ def write_session(loc: Location, payload: SessionPayload) -> dict:
             loc.delete(session_key(tmp))
         raise
     return payload.attrs
+
+
+def _array_meta_digests(loc: Location, base: str, payload: SessionPayload) -> dict[str, str]:
+    """SHA-256 of each array's ``zarr.json`` as written: the marker records them, and
+    readers refuse an array whose document is not the one written (another data type,
+    shape, codec chain or order, or an array moved in from another session)."""
+    raw = loc.read_many([f"{base}/{p}/zarr.json" for p in payload.arrays])
+    out = {}
+    for p in payload.arrays:
+        b = raw.get(f"{base}/{p}/zarr.json")
+        if b is None:
+            raise StoreError(loc.url, f"{base}/{p}: zarr.json was not written")
+        out[p] = hashlib.sha256(b).hexdigest()
+    return out
 
 
 def _local_root(loc: Location) -> bool:
@@ -159,7 +175,7 @@ def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
             name=f"{base}/{path}",
             shape=x.shape,
             dtype=x.dtype,
-            attributes=_ARRAY_ATTRS[path](payload),
+            attributes={**_ARRAY_ATTRS[path](payload), "write_id": payload.attrs["write_id"]},  # the version it belongs to (readers check it against the marker)
             config={"write_empty_chunks": True},
             overwrite=False,
             **_array_spec(path, x, payload.layout),
