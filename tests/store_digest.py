@@ -15,7 +15,8 @@ import polars as pl
 import zarr
 
 BY_DESIGN = re.compile(r"convert_seconds|write|written|_at$|wall|elapsed")
-"""Manifest columns that differ between two runs by design: times and write ids."""
+"""Manifest columns that differ between two runs by design: times, write ids and the
+source files' modification times (a checkout sets them)."""
 
 
 def store_digest(dst: Path) -> dict[str, object]:
