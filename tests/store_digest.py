@@ -14,7 +14,7 @@ import numpy as np
 import polars as pl
 import zarr
 
-BY_DESIGN = re.compile(r"convert_seconds|write|written|_at$|wall|elapsed")
+BY_DESIGN = re.compile(r"convert_seconds|write|written|_at$|wall|elapsed|mtime")
 """Manifest columns that differ between two runs by design: times, write ids and the
 source files' modification times (a checkout sets them)."""
 
