@@ -328,6 +328,8 @@ def convert(
         source = open_source(src)
     except SourceError as e:
         raise ConvertError(str(e)) from None
+    if workers is not None and int(workers) < 0:
+        raise ConvertError(f"--workers must be >= 0 (0: in this process), got {workers}")
     present, missing = _select(source, sessions=sessions, users=users, split=split, generalization=generalization)
     if limit is not None:
         if limit < 0:

@@ -166,7 +166,6 @@ class UnreadableSource(SourceError):
     earlier converted version of such a session as it was."""
 
 
-_KINDS = ((_stat.S_ISFIFO, "a FIFO (named pipe)"), (_stat.S_ISCHR, "a character device"), (_stat.S_ISBLK, "a block device"), (_stat.S_ISSOCK, "a socket"), (_stat.S_ISDIR, "a directory"))
 
 
 def source_stat(path: str | os.PathLike) -> os.stat_result:
@@ -183,21 +182,22 @@ def source_stat(path: str | os.PathLike) -> os.stat_result:
             raise UnreadableSource(path, "no such file") from None
         raise UnreadableSource(path, f"cannot stat the file: {e.strerror or e}") from None
     if not _stat.S_ISREG(st.st_mode):
-        kind = next((k for f, k in _KINDS if f(st.st_mode)), "not a regular file")
-        raise UnreadableSource(path, f"{kind}, not a regular file: only regular files are read")
+        from e2t.regular import kind
+
+        raise UnreadableSource(path, f"{kind(st.st_mode)}, not a regular file: only regular files are read")
     return st
 
 
 def _sha256_regular(path: str, h, bufsize: int = 1 << 22) -> None:
     """Feed a regular file's bytes to `h`: opened non-blocking (a FIFO put in its place
     since the stat cannot block) and checked again on the open descriptor."""
+    from e2t.regular import NotRegular, open_regular
+
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except OSError as e:
-        raise UnreadableSource(path, f"cannot open the file: {e.strerror or e}") from None
-    with os.fdopen(fd, "rb", buffering=0) as f:
-        if not _stat.S_ISREG(os.fstat(fd).st_mode):
-            raise UnreadableSource(path, "not a regular file: only regular files are read")
+        f = open_regular(path)
+    except NotRegular as e:
+        raise UnreadableSource(path, f"cannot open the file: {e.strerror}" if e.errno else f"{e.strerror}: only regular files are read") from None
+    with f:
         try:
             while True:
                 b = f.read(bufsize)

@@ -807,8 +807,13 @@ def _read(path) -> dict:
     torch = _torch()
     import pickle
 
+    from e2t.regular import NotRegular, open_regular
+
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with open_regular(path) as f:
+            ck = torch.load(f, map_location="cpu", weights_only=True)
+    except NotRegular as e:
+        raise TrainError(f"{path}: cannot read the checkpoint: {e.strerror}") from None
     except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as e:
         raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
     if not isinstance(ck, dict):

@@ -632,8 +632,11 @@ def _load_stage(path: Path, what: dict, module: nn.Module) -> dict | None:
         return None
     from e2t.errors import TrainError
 
+    from e2t.regular import open_regular
+
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with open_regular(path) as f:
+            ck = torch.load(f, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same error
         raise TrainError(f"{path}: not a readable CLDM stage checkpoint ({e}); delete it to train the stage again") from None
     if not isinstance(ck, dict) or ck.get("format") != STAGE_FORMAT or {k: ck.get(k) for k in what} != what:
@@ -648,7 +651,10 @@ def stage_report(path) -> dict | None:
     path = Path(path)
     if not path.is_file():
         return None
-    ck = torch.load(path, map_location="cpu", weights_only=True)
+    from e2t.regular import open_regular
+
+    with open_regular(path) as f:
+        ck = torch.load(f, map_location="cpu", weights_only=True)
     return dict(ck.get("report") or {}) if isinstance(ck, dict) and ck.get("format") == STAGE_FORMAT else None
 
 
