@@ -74,3 +74,30 @@ def test_score_and_load_refuse_a_code_running_checkpoint(store, evil):
     with pytest.raises(TrainError):
         train.load(path)
     assert not marker.exists()
+
+
+@pytest.fixture
+def mislabelled(tmp_path) -> Path:
+    """An emg2tendon network (16 -> 39 channels) saved as an emg2pose checkpoint."""
+    from e2t.models import build, describe
+    from e2t.tasks import task
+
+    model = build("tds-small", task("emg2tendon"))
+    path = tmp_path / "mislabelled.pt"
+    torch.save({"format": train.FORMAT, "task": "emg2pose", "network": describe(model), "state": model.state_dict(), "name": "tds-small", "recipe": {}, "val_loss": None}, path)
+    with pytest.raises(TrainError, match="cannot be saved as task 'emg2pose'"):
+        train.save(model, tmp_path / "refused.pt", "emg2pose")
+    return path
+
+
+def test_a_checkpoint_whose_network_does_not_match_its_task_is_refused_by_every_consumer(store, mislabelled, tmp_path, capsys):
+    from e2t.cli import main
+    from e2t.store import open_store
+
+    SESSION = open_store(store).sessions()[0]
+    with pytest.raises(TrainError, match=r"labelled task 'emg2pose' \(emg -> joint_angles: 16 -> 20 channels\), but its network maps 16 -> 39"):
+        train.load_checkpoint(mislabelled)
+    for argv in (["evaluate", str(store), str(mislabelled)], ["export", str(mislabelled), "--onnx", str(tmp_path / "x.onnx")],
+                 ["stream", "--replay", str(store), SESSION, str(mislabelled)]):  # fmt: skip
+        assert main(argv) == 2, argv
+        assert "labelled task 'emg2pose'" in capsys.readouterr().err, argv

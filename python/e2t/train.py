@@ -791,6 +791,9 @@ def save(result_or_model, path, task_name: str | None = None, *, network: str | 
     path = Path(path)
     from e2t.models import describe
 
+    t = task(name)
+    if (getattr(model, "in_channels", None), getattr(model, "out_channels", None)) != (t.in_channels, t.out_channels):
+        raise TrainError(f"{path}: a network of {getattr(model, 'in_channels', '?')} -> {getattr(model, 'out_channels', '?')} channels cannot be saved as task {t.name!r} ({t.in_channels} -> {t.out_channels})")
     ck = {
         "format": FORMAT, "task": name, "network": describe(model), "state": model.state_dict(),
         "name": network or getattr(result_or_model, "network", ""), "recipe": recipe or getattr(result_or_model, "recipe", {}),
@@ -837,11 +840,17 @@ def load_checkpoint(path) -> tuple[object, dict]:
     else:
         raise TrainError(f"{path}: not an e2t model checkpoint")
     try:
-        task(meta["task"])
+        t = task(meta["task"])
         model = from_description(meta["network"])
         model.load_state_dict(state)
     except (KeyError, ValueError, RuntimeError) as e:
         raise TrainError(f"{path}: the checkpoint does not describe a network e2t builds ({e})") from None
+    got = (getattr(model, "in_channels", None), getattr(model, "out_channels", None))
+    if got != (t.in_channels, t.out_channels):
+        raise TrainError(
+            f"{path}: labelled task {t.name!r} ({t.input} -> {t.target}: {t.in_channels} -> {t.out_channels} channels), "
+            f"but its network maps {got[0]} -> {got[1]} channels: a mislabelled checkpoint, refused"
+        )
     model.eval()
     return model, meta
 
