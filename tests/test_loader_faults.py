@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import http.server
 import json
+import os
 import shutil
 import threading
 import time
@@ -422,3 +423,81 @@ def test_remote_defaults_are_bounded_and_picklable():
     assert http_options("/local/store.zarr", None) is None  # not HTTP: untouched
     with pytest.raises(ValueError, match="redirects"):
         http_options("http://h/s", None, redirects="sometimes")
+
+
+# -- one remote client: open_store, info and validate have the loader's bounds -------
+
+
+def _misbehaving(root: Path, mode: str, life: float = 30):
+    """A server on `root` whose every answer misbehaves as `mode` says: ``hang`` (never
+    answers), ``gzip`` (compresses whatever it was asked), ``length`` (a Content-Length
+    longer than the body)."""
+    import gzip
+
+    stop = threading.Event()
+
+    class Handler(RangeHandler):
+        def send_head(self):
+            if mode == "hang":
+                stop.wait(life)
+                return None
+            path = self.translate_path(self.path)
+            if not os.path.isfile(path):
+                return super().send_head()
+            body = open(path, "rb").read()  # noqa: SIM115
+            out = gzip.compress(body) if mode == "gzip" else body
+            self.send_response(200)
+            self.send_header("Content-Type", "application/octet-stream")
+            if mode == "gzip":
+                self.send_header("Content-Encoding", "gzip")
+            self.send_header("Content-Length", str(len(out) + (100 if mode == "length" else 0)))
+            self.end_headers()
+            self.wfile.write(out)
+            self.close_connection = True
+            return None
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
+    srv.daemon_threads = True
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+
+    def close():
+        stop.set()
+        srv.shutdown()
+        srv.server_close()
+
+    return f"http://127.0.0.1:{srv.server_address[1]}", close
+
+
+@pytest.mark.parametrize("mode, match", [("hang", "failed 1 times .*Timeout"), ("gzip", r"Content-Encoding: gzip"), ("length", "failed 1 times .*reading the body")])
+def test_open_store_info_and_validate_over_http_use_the_loaders_bounds(store, mode, match, capsys):
+    """A hung server, one that compresses its answers, one whose Content-Length lies:
+    `open_store`, `e2t info` and `e2t validate` end with RemoteError / one line, in
+    bounded time (here 1 s timeouts, no retries, through the caller's client_kwargs)."""
+    pytest.importorskip("aiohttp")
+    import aiohttp
+
+    from e2t.cli import main
+    from e2t.remote import RemoteError
+    from e2t.store import open_store
+
+    url, close = _misbehaving(store, mode)
+    try:
+        opts = {"client_kwargs": {"timeout": aiohttp.ClientTimeout(total=None, sock_connect=1, sock_read=1)}}
+        import e2t.remote as remote
+
+        t0 = time.monotonic()
+        with pytest.raises((RemoteError, E2TError), match=match):
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(remote, "DEFAULT_RETRIES", 0)
+                open_store(url, storage_options=opts)
+        assert time.monotonic() - t0 < 10
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(remote, "DEFAULT_RETRIES", 0)
+            mp.setattr(remote, "DEFAULT_TIMEOUT", (1.0, 1.0))
+            for argv in (["info", url], ["validate", url]):
+                t0 = time.monotonic()
+                rc = main(argv)
+                out = capsys.readouterr()
+                assert rc in (1, 2) and "Traceback" not in out.err and time.monotonic() - t0 < 10, (argv, out)
+    finally:
+        close()

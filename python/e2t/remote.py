@@ -14,7 +14,13 @@ client
 - refuses any request (a redirect included) to another origin (scheme, host, port)
   than the store's, unless ``redirects="any"``;
 - refuses an answer to a byte-range request that is not that range (a server that
-  ignores ``Range``, as ``python -m http.server`` does, sends the whole file).
+  ignores ``Range``, as ``python -m http.server`` does, sends the whole file);
+- asks for the bytes as they are (``Accept-Encoding: identity``) and refuses an answer
+  sent compressed anyway (``Content-Encoding: gzip``): its length and ranges are not
+  the file's.
+
+`e2t.store.Location` uses these options for every HTTP(S) store, so `open_store`,
+`e2t info` and `e2t validate` have the same bounds as the training loader.
 
 A ``timeout`` in the caller's ``client_kwargs`` (an ``aiohttp.ClientTimeout``) takes the
 place of the default one; a caller's own ``get_client`` is left alone (and none of this
@@ -101,7 +107,8 @@ async def _client(policy: HttpPolicy, **kwargs):
 
     timeout = kwargs.pop("timeout", None) or aiohttp.ClientTimeout(total=None, connect=policy.connect, sock_connect=policy.connect, sock_read=policy.read)
     mw = tuple(kwargs.pop("middlewares", ())) + (functools.partial(_middleware, policy),)
-    return aiohttp.ClientSession(timeout=timeout, middlewares=mw, **kwargs)
+    headers = {"Accept-Encoding": "identity", **dict(kwargs.pop("headers", None) or {})}  # a file's bytes, not a compressed answer's
+    return aiohttp.ClientSession(timeout=timeout, middlewares=mw, headers=headers, auto_decompress=False, **kwargs)
 
 
 _RANGE = re.compile(r"bytes=(\d*)-(\d*)$")
@@ -140,6 +147,13 @@ async def _middleware(policy: HttpPolicy, req, handler):
             resp.release()
             continue
         if 200 <= resp.status < 300:
+            enc = resp.headers.get("Content-Encoding", "identity").strip().lower()
+            if enc not in ("", "identity"):
+                resp.release()
+                raise RemoteError(
+                    f"{req.url}: the server sent the answer encoded (Content-Encoding: {enc}) though asked for the bytes as they are "
+                    "(Accept-Encoding: identity); its sizes and byte ranges are not the file's: serve the store without compression"
+                )
             try:
                 body = await resp.read()  # kept by the response: fsspec's read() returns it
             except (aiohttp.ClientPayloadError, aiohttp.ClientConnectionError, asyncio.TimeoutError) as e:

@@ -40,10 +40,13 @@ class Location:
         if is_url(url):
             import fsspec
 
+            from e2t.remote import http_options
+
             opts = dict(self.storage_options or {})
             protocol = url.split("://", 1)[0]
             if protocol == "file":
                 opts.setdefault("auto_mkdir", True)
+            opts = http_options(url, opts) or {}  # HTTP(S): the loader's client (timeouts, retries, Range and encoding checks, same origin)
             try:
                 self.fs, self.root = fsspec.url_to_fs(url, **opts)
             except (ImportError, ValueError) as e:
@@ -154,8 +157,9 @@ class Location:
         try:
             if self.fs is None:
                 return os.path.getsize(p) if os.path.isfile(p) else None
-            return int(self.fs.size(p))
-        except (OSError, ValueError):
+            size = self.fs.size(p)
+            return None if size is None else int(size)
+        except (OSError, ValueError, TypeError):
             return None
 
     def size_bytes(self, key: str = "") -> int | None:
