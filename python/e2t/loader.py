@@ -886,12 +886,12 @@ class WindowDataset:
         manifest's write id, every array's zarr.json against the manifest's lengths and
         the loader's bounds, the shard files (local) mapped, then the marker checked
         again, so that what was opened is the version the manifest describes."""
-        from e2t.store import StoreError, check_array_meta_digests
-
         s = self._open()
         got = s["sessions"].get(session)
         if got is not None:
             return got
+        from e2t.store import StoreError, check_array_meta_digests
+
         if session not in s["row"]:
             raise LoaderError(f"{self.url}: session {session!r} is not in this dataset's selection")
         k = s["row"][session]
