@@ -55,8 +55,12 @@ $(VENV)/.stream: $(VENV)/.deps pyproject.toml
 
 # pytest-xdist: one worker per core, at most 4; a test file's tests stay in one worker (its module fixtures built once)
 PYTEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
+# emg2pose's own code as a test oracle (CC BY-NC-SA, never copied into e2t): its UmeTrack
+# hand model for the calibration and fingertip-loss tests, where ../shared has it.
+E2T_EMG2POSE ?= $(if $(wildcard ../shared/emg2pose/emg2pose/UmeTrack),$(abspath ../shared/emg2pose),)
 py-test: build $(VENV)/.torch $(VENV)/.stream
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
+	$(if $(E2T_EMG2POSE),,@echo "no ../shared/emg2pose: the tests against emg2pose's code skip")
+	E2T_EMG2POSE=$(E2T_EMG2POSE) $(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
 
 # Python 3.13 with today's releases (pip picks numpy 2.5, zarr 3.4, numcodecs 0.17,
 # scipy 1.18 there, which Python 3.11 can never install): the data side's tests in a venv
