@@ -184,3 +184,41 @@ def test_an_array_swapped_between_sessions_is_refused_by_every_reader(two):
     for name in (stem(0), stem(1)):
         _readers_refuse(dst, name, "not the document written|another session or version")
     assert not validate(dst).ok
+
+
+def test_a_moved_split_row_is_refused_by_the_readers_and_corrected_by_the_next_run(two):
+    """The split comes from the marker: a manifest row moved to another split is not
+    served there, and the next convert puts it back."""
+    src, dst = two
+    df = pl.read_parquet(dst / st.MANIFEST)
+    was = df.filter(pl.col("filename") == stem(0))["split"][0]
+    other = "test" if was != "test" else "train"
+    df.with_columns(pl.when(pl.col("filename") == stem(0)).then(pl.lit(other)).otherwise(pl.col("split")).alias("split")).write_parquet(dst / st.MANIFEST)
+    with pytest.raises(st.StoreError, match=rf"the manifest puts it in split '{other}', its marker in '{was}'"):
+        st.open_store(dst).session(stem(0))
+    from e2t.loader import WindowDataset
+
+    with pytest.warns(UserWarning, match=rf"left out: {stem(0)} \(the manifest puts it in split '{other}'"):
+        ds = WindowDataset(dst, other, window=200, skip_invalid=False, fields=("emg",))
+    assert stem(0) not in ds.sessions
+    rep = convert(src, dst, workers=0, progress=False, sessions=[stem(1)])  # a run of another session
+    assert rep.exit_code == 0
+    assert row(dst, stem(0))["split"] == was and st.open_store(dst).session(stem(0)).row["split"] == was
+
+
+def test_metadata_moving_a_session_moves_its_marker_and_its_row(two):
+    import csv
+
+    src, dst = two
+    rows = list(csv.DictReader((src / "metadata.csv").open()))
+    for r in rows:
+        if r["filename"] == stem(0):
+            r["split"] = "val"
+    with (src / "metadata.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    rep = convert(src, dst, workers=0, progress=False)
+    assert rep.up_to_date == 2 and rep.converted == 0, rep.table()
+    assert marker(dst, stem(0))["row"]["split"] == "val" and row(dst, stem(0))["split"] == "val"
+    assert st.open_store(dst).sessions("val") == [stem(0)] and validate(dst).ok

@@ -150,7 +150,7 @@ def edits(draw, dst: Path):
         return f"{p.relative_to(dst)}: {how} at {start}"
     if kind == "manifest":
         df = pl.read_parquet(dst / st.MANIFEST)
-        col = draw(hs.sampled_from(["samples", "frames", "write_id", "status", "params_hash", "source_sha256", "stored_bytes", "arrays", "filename"]))
+        col = draw(hs.sampled_from(["samples", "frames", "write_id", "status", "params_hash", "source_sha256", "stored_bytes", "arrays", "filename", "split", "generalization"]))
         i = draw(hs.integers(0, df.height - 1))
         vals = df[col].to_list()
         if draw(hs.booleans()):

@@ -434,6 +434,9 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
         prow = dict(orow) if orow else dict(t["row"])
         prow.update(status="pending", error=None)
         rows[t["filename"]] = _refresh_meta(prow, t["row"]) if orow else st.manifest_row(t["row"], status="pending")
+    for name, r in rows.items():  # metadata.csv moved a converted session: its marker says so first, then the manifest
+        if r.get("status") == "ok" and markers.get(name) is not None and st.split_disagreement(markers[name], r):
+            st.set_marker_split(loc, name, r)
     manifest = st.merge_manifest(old, list(rows.values()))
     _write_manifest(loc, manifest)
     _check_free_space(loc, tasks, old)
@@ -470,10 +473,10 @@ def _index_from_markers(loc: st.Location) -> tuple[pl.DataFrame, dict[str, dict 
         if m is None:
             continue
         agrees = r is not None and r.get("status") in ("ok", "pending") and r.get("params_hash") == m.get("params_hash") and r.get("source_sha256") == (m.get("source") or {}).get("sha256")
-        if agrees and r.get("status") == "ok":
+        if agrees and r.get("status") == "ok" and not st.split_disagreement(m, r):
             continue
         base = dict(r) if agrees else dict(m.get("row") or {})
-        base.update(filename=name, status="ok", error=None)
+        base.update(filename=name, status="ok", error=None, **(st.split_of(m) or {}))
         fixed.append(base)
     for name, r in rows.items():
         if r.get("status") == "ok" and markers.get(name) is None:

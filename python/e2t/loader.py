@@ -726,7 +726,7 @@ class WindowDataset:
         """The manifest rows to read: names usable as in `Store.session`, lengths
         bounded, and only sessions whose group is complete and is the one the manifest
         describes (others left out with a warning)."""
-        from e2t.store import StoreError, check_name, read_markers
+        from e2t.store import SPLIT_FIELDS, StoreError, check_name, read_markers, split_disagreement
 
         for col in ("filename", "samples", "frames"):
             if col not in rows.columns:
@@ -742,7 +742,8 @@ class WindowDataset:
         if not rows.height:
             return rows
         names = rows["filename"].to_list()
-        markers = read_markers(st.loc, names, keep=("write_id", "params_hash", "source", "samples", "frames"))
+        markers = read_markers(st.loc, names, keep=("write_id", "params_hash", "source", "samples", "frames", "row"))
+        splits = dict(zip(names, rows.select(*[c for c in SPLIT_FIELDS if c in rows.columns]).to_dicts()))
         wid = rows["write_id"].to_list() if "write_id" in rows.columns else [None] * len(names)
         lengths = rows.select("samples", "frames").iter_rows()
         keep, left = [], []
@@ -752,6 +753,8 @@ class WindowDataset:
                 left.append(f"{name} (its group is missing or incomplete)")
             elif (m.get("samples") is not None and m["samples"] != n) or (m.get("frames") is not None and m["frames"] != nf):
                 left.append(f"{name} (the manifest says {n} samples and {nf} frames, its marker {m.get('samples')} and {m.get('frames')})")
+            elif split_disagreement(m, splits[name]) is not None:
+                left.append(f"{name} ({split_disagreement(m, splits[name])})")
             elif w is not None and m.get("write_id") != w:
                 left.append(f"{name} (its group was written by another convert than the manifest's: a convert running?)")
             elif row[0] is not None and (m.get("params_hash") != row[0] or (m.get("source") or {}).get("sha256") != row[1]):

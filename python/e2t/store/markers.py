@@ -187,3 +187,46 @@ def _only_zarr_names(loc: Location, key: str) -> bool:
     else:
         files = [f.rstrip("/")[len(root.rstrip("/")) + 1 :] if f.startswith(root.rstrip("/")) else f for f in loc.fs.find(root)]
     return bool(files) and all(f.split("/")[-1] == "zarr.json" or "c" in f.split("/")[:-1] for f in files)
+
+
+SPLIT_FIELDS = ("split", "generalization")
+"""The marker's record of where a session belongs: readers take a session's split from
+its marker (`split_of`), never from the manifest alone."""
+
+
+def split_of(marker: dict) -> dict | None:
+    """The marker's split fields ({"split": ..., "generalization": ...}), or None for a
+    marker written before it recorded them."""
+    row = marker.get("row")
+    if not isinstance(row, dict) or "split" not in row:
+        return None
+    return {k: row.get(k) for k in SPLIT_FIELDS}
+
+
+def split_disagreement(marker: dict, row: dict) -> str | None:
+    """How a manifest row's split differs from its marker's, or None."""
+    want = split_of(marker)
+    if want is None:
+        return None
+    for k in SPLIT_FIELDS:
+        a, b = row.get(k) or None, want.get(k) or None
+        if a != b:
+            return f"the manifest puts it in {k} {a!r}, its marker in {b!r}"
+    return None
+
+
+def set_marker_split(loc: Location, name: str, values: dict) -> bool:
+    """Rewrite a complete marker's split fields (metadata.csv moved the session: the same
+    converted version, another split), atomically. Returns whether it changed."""
+    key = f"{session_key(name)}/zarr.json"
+    raw = loc.read_bytes(key)
+    doc = json.loads(raw) if raw is not None else None
+    e = (doc or {}).get("attributes", {}).get("e2t") if isinstance(doc, dict) else None
+    if not isinstance(e, dict) or not isinstance(e.get("row"), dict) or e.get("complete") is not True:
+        return False
+    new = {k: values.get(k) for k in SPLIT_FIELDS}
+    if {k: e["row"].get(k) for k in SPLIT_FIELDS} == new:
+        return False
+    e["row"].update(new)
+    loc.write_bytes(key, json.dumps(doc).encode())
+    return True

@@ -15,7 +15,7 @@ from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
 from e2t.store.layout import regular_time
 from e2t.store.location import Location
 from e2t.store.manifest import read_manifest
-from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key
+from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key, split_disagreement
 
 
 class CheckedArray:
@@ -368,6 +368,9 @@ def check_marker(url: str, name: str, row: dict, marker: dict) -> None:
         raise StoreError(url, f"session {name!r}: the store changed since it was opened (its group is version {marker.get('write_id')}, the manifest read describes {row.get('write_id')}); open the store again")
     if marker.get("params_hash") != row.get("params_hash") or (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
         raise StoreError(url, f"session {name!r}: its group does not match the manifest (source checksum or parameters differ)")
+    why = split_disagreement(marker, row)
+    if why is not None:
+        raise StoreError(url, f"session {name!r}: {why}: the manifest does not describe this group")
 
 
 SAMPLE_ARRAYS = ("emg", "joint_angles", "ik_valid", "time")
