@@ -70,7 +70,8 @@ PYTHON313 ?= $(shell for p in $$HOME/.pyenv/versions/3.13*/bin/python3.13 $$(com
 VENV313   ?= .venv313
 DATA_TESTS = tests/test_source.py tests/test_store.py tests/test_store_faults.py tests/test_loader.py \
              tests/test_loader_faults.py tests/test_convert.py tests/test_resume.py tests/test_determinism.py \
-             tests/test_golden.py tests/test_window.py tests/test_resample.py tests/test_docs.py
+             tests/test_golden.py tests/test_window.py tests/test_resample.py tests/test_docs.py \
+             tests/test_nothing_lost.py tests/test_store_lock.py tests/test_store_properties.py
 py313-test:
 	@if [ -z "$(PYTHON313)" ]; then echo "no Python 3.13 found: the data side's tests on 3.13 are skipped"; else \
 	  ( [ -x $(VENV313)/bin/maturin ] || ($(PYTHON313) -m venv $(VENV313) && $(VENV313)/bin/python -m pip install -q --upgrade pip "maturin>=1.8,<2") ) && \

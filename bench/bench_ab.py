@@ -30,7 +30,7 @@ _RUN = r"""
 import json, sys, time, warnings, tempfile, os
 import numpy as np
 warnings.simplefilter("ignore")
-from e2t.convert import convert
+from e2t.convert.driver import convert
 from e2t.loader import WindowDataset
 store, window, reads, src = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 with tempfile.TemporaryDirectory() as tmp:
@@ -80,15 +80,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         store = a.store
         if store is None:
-            from e2t.convert import convert
-            from e2t.synth import synthesize
+            from e2t.convert.driver import convert
+            from e2t.source.synth import synthesize
 
             synthesize(Path(tmp) / "src", sessions=6, seconds=30.0, seed=0, progress=False)
             store = Path(tmp) / "store.zarr"
             convert(Path(tmp) / "src", store, workers=0, progress=False)
         src = a.convert
         if src is None:
-            from e2t.synth import synthesize
+            from e2t.source.synth import synthesize
 
             src = Path(tmp) / "convert-src"
             synthesize(src, sessions=2, seconds=10.0, seed=1, progress=False)

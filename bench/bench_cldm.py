@@ -26,7 +26,7 @@
 
 4. On a store: `cldm-small` for `emg2tendon` trained by `fit_stages` (each stage
    capped at `--minutes` of wall time, validated, early-stopped, EMA), a small
-   regressor (`--regressor`, `e2t.train.fit`, `--regressor-steps` steps) and the
+   regressor (`--regressor`, `e2t.learn.train.fit`, `--regressor-steps` steps) and the
    training split's per-channel mean, scored (RMSE, MAE over valid samples) on the same
    `--windows` evenly spaced windows of `--window` samples of `--split`, the CLDM
    with the mean of K samples for each K of `--samples` (1 2 4 8). Stages already in DIR are reused.
@@ -40,7 +40,7 @@ import time
 import torch
 
 from e2t.models import cldm
-from e2t.tasks import TASKS
+from e2t.learn.tasks import TASKS
 
 
 def count(m) -> int:
@@ -143,9 +143,9 @@ def store_run(args) -> None:
 
     import numpy as np
 
-    from e2t import train
+    from e2t.learn import train
     from e2t.loader import WindowDataset
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     t = task("emg2tendon")
     out = Path(args.out)

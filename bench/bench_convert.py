@@ -26,7 +26,7 @@ def _kernel(args) -> float:
 
     warnings.filterwarnings("ignore")
     import e2t
-    from e2t.tendon import compute_tendons
+    from e2t.tendon.loop import compute_tendons
 
     s = e2t.read_session(path)
     compute_tendons(s)
@@ -59,8 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default=None, help="folder for the dataset and stores (default: a temporary one)")
     args = ap.parse_args(argv)
 
-    from e2t.convert import convert
-    from e2t.synth import synthesize
+    from e2t.convert.driver import convert
+    from e2t.source.synth import synthesize
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="e2t-bench-convert-"))
     src = work / f"src-{args.sessions}x{args.seconds:g}s"

@@ -20,9 +20,9 @@ import argparse
 import numpy as np
 import torch
 
-from e2t import train
+from e2t.learn import train
 from e2t.loader import WindowDataset
-from e2t.tasks import task
+from e2t.learn.tasks import task
 
 
 def layer_table(path: str, store: str, windows: int) -> list[str]:

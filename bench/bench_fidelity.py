@@ -19,9 +19,9 @@ from tempfile import TemporaryDirectory
 import numpy as np
 
 import e2t
-from e2t.myohand import JOINT_NAMES, THUMB_JOINTS
-from e2t.synth import synthesize
-from e2t.tendon import compute_tendons
+from e2t.hand.myohand import JOINT_NAMES, THUMB_JOINTS
+from e2t.source.synth import synthesize
+from e2t.tendon.loop import compute_tendons
 
 VARIANTS = {
     "paper": ("paper", {}),

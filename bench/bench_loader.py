@@ -36,8 +36,8 @@ import h5py
 import numpy as np
 
 import e2t
-import e2t.synth
-from e2t.convert import convert
+import e2t.source.synth
+from e2t.convert.driver import convert
 from e2t.loader import WindowDataset
 
 
@@ -202,7 +202,7 @@ def main() -> None:
         root = args.data or Path(tmp)
         src = root / "src"
         if not (src / "metadata.csv").exists():
-            e2t.synth.synthesize(src, sessions=args.sessions, seconds=args.seconds, seed=2, progress=False)
+            e2t.source.synth.synthesize(src, sessions=args.sessions, seconds=args.seconds, seed=2, progress=False)
         stores = {"compact": root / "store.zarr", "fast": root / "store-fast.zarr"}
         for layout, store in stores.items():
             if not (store / "manifest.parquet").exists():

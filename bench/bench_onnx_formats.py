@@ -41,7 +41,7 @@ import e2t.stream.export as E
 from e2t.models import build
 from e2t.stream.decoder import RolloutStep, TdsStep, frame_step
 from e2t.stream.onnx_step import OnnxRunner
-from e2t.tasks import task
+from e2t.learn.tasks import task
 
 
 class _ConvFold(nn.Module):

@@ -3,8 +3,8 @@
     .venv/bin/python bench/bench_pinning.py [--sessions 2] [--seconds 10] [--repeat 3]
 
 "after" is e2t as it is: each session converted under `threadpool_limits(1)`
-(`e2t.session_task.one_thread`) and the joint map applied and inverted in a fixed order
-without BLAS (`e2t.myohand._apply`, `_inverse`). "before" puts back what was there: no
+(`e2t.convert.task.one_thread`) and the joint map applied and inverted in a fixed order
+without BLAS (`e2t.hand.myohand._apply`, `_inverse`). "before" puts back what was there: no
 thread limit and the joint map by numpy's BLAS (``x @ A.T``, ``np.linalg.inv``).
 Converts the same synthetic source in-process (workers=0), alternating, `--repeat`
 times each, and prints the best wall times and their ratio; then the joint map alone on
@@ -27,7 +27,8 @@ import numpy as np
 @contextlib.contextmanager
 def before():
     """The code of before the pinning, patched in."""
-    from e2t import myohand, session_task
+    from e2t.hand import myohand
+    from e2t.convert import task as session_task
 
     saved = (myohand.JointMap.to_myohand, myohand.JointMap.to_emg2pose, session_task.one_thread)
     myohand.JointMap.to_myohand = lambda self, a: np.asarray(a, dtype=np.float64) @ self.A.T + self.b
@@ -49,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     import warnings
 
     warnings.filterwarnings("ignore")
-    from e2t.convert import convert
-    from e2t.myohand import JointMap
-    from e2t.synth import synthesize
+    from e2t.convert.driver import convert
+    from e2t.hand.myohand import JointMap
+    from e2t.source.synth import synthesize
 
     work = Path(tempfile.mkdtemp(prefix="e2t-bench-pinning-"))
     try:

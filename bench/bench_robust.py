@@ -22,8 +22,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 import e2t
-from e2t.myohand import JOINT_NAMES
-from e2t.synth import Measurement, make_session, plan_dataset
+from e2t.hand.myohand import JOINT_NAMES
+from e2t.source.synth import Measurement, make_session, plan_dataset
 
 CASES: list[tuple[str, Measurement]] = [
     ("clean", Measurement()),

@@ -1,4 +1,4 @@
-"""The two-step simulation (e2t.simulate): speed, store bytes of the start states, and
+"""The two-step simulation (e2t.tendon.simulate): speed, store bytes of the start states, and
 why the states and controls must be exact.
 
     .venv/bin/python bench/bench_simulate.py speed [--sessions 2 --seconds 20 --windows 16]
@@ -26,12 +26,12 @@ from tempfile import TemporaryDirectory
 import numpy as np
 
 import e2t
-from e2t import simulate as sim
-from e2t.synth import synthesize
+from e2t.tendon import simulate as sim
+from e2t.source.synth import synthesize
 
 
 def _store(tmp: Path, sessions: int, seconds: float, seed: int = 3) -> e2t.Store:
-    from e2t.convert import convert
+    from e2t.convert.driver import convert
 
     synthesize(tmp / "src", sessions=sessions, seconds=seconds, seed=seed, progress=False)
     convert(tmp / "src", tmp / "st.zarr", workers=2, progress=False)
@@ -55,7 +55,7 @@ def speed(args) -> None:
     import mujoco
     from mujoco import rollout
 
-    from e2t import tendon
+    from e2t.tendon import loop as tendon
 
     with TemporaryDirectory() as tmp:
         st = _store(Path(tmp), args.sessions, args.seconds)
@@ -70,7 +70,7 @@ def speed(args) -> None:
         b = len(wins)
         print(f"{b} windows of {n} frames (5 s) from stored states; simulation model: {sm.changed}")
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
-        for label, m in (("e2t.simulate model", sm.model), ("stock model (tracking loop's)", tendon.engine(tendon.Params()).model)):
+        for label, m in (("e2t.tendon.simulate model", sm.model), ("stock model (tracking loop's)", tendon.engine(tendon.Params()).model)):
             d = mujoco.MjData(m)
             s_init = np.empty((b, mujoco.mj_stateSize(m, spec)))
             for i, x in enumerate(states):
@@ -93,7 +93,7 @@ def speed(args) -> None:
                 t = time.perf_counter()
                 sim.simulate(dict(zip(("qpos", "qvel", "act"), (np.stack([x[k] for x in states]) for k in ("qpos", "qvel", "act")))), ctrl, params=s0.params, threads=threads)
                 best = min(best, time.perf_counter() - t)
-            print(f"  e2t.simulate.simulate, {threads} thread(s): {b * (n - 1) / best:,.0f} model steps/s")
+            print(f"  e2t.tendon.simulate.simulate, {threads} thread(s): {b * (n - 1) / best:,.0f} model steps/s")
         times, cpus = [], []
         for s, k in wins[:7]:
             c = np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64)
@@ -156,7 +156,7 @@ def size(args) -> None:
 
 
 def sensitivity(args) -> None:
-    from e2t.myohand import JointMap
+    from e2t.hand.myohand import JointMap
     from e2t.store import round_mantissa
 
     with TemporaryDirectory() as tmp:

@@ -7,7 +7,7 @@
     .venv/bin/python bench/bench_store.py all
 
 codecs: compression ratio and encode/decode speed of candidate codec chains per array,
-        on synthetic sessions and their real tendon outputs (e2t.tendon.compute_tendons).
+        on synthetic sessions and their real tendon outputs (e2t.tendon.loop.compute_tendons).
 layout: one shard per array per session vs plain chunks, and chunk sizes: objects per
         session, bytes, write time, time to read random training windows.
 size:   a real `e2t convert` of the dataset; store bytes / source HDF5 bytes, per array,
@@ -39,7 +39,7 @@ warnings.filterwarnings("ignore")
 
 
 def dataset(work: Path, sessions: int, seconds: float, moving_wrist: bool = False) -> Path:
-    from e2t.synth import synthesize
+    from e2t.source.synth import synthesize
 
     src = work / f"src-{sessions}x{seconds:g}s{'-moving-wrist' if moving_wrist else ''}"
     if not (src / "metadata.csv").exists():
@@ -52,7 +52,7 @@ def dataset(work: Path, sessions: int, seconds: float, moving_wrist: bool = Fals
 def tendon_arrays(src: Path) -> list[dict[str, np.ndarray]]:
     """Per session: the arrays the store holds (tendon outputs as float32, NaN outside valid)."""
     import e2t
-    from e2t.tendon import compute_tendons
+    from e2t.tendon.loop import compute_tendons
 
     cache = src / "tendon-cache.npz"
     if cache.exists():
@@ -215,7 +215,7 @@ def bench_layout(args) -> None:
 
 
 def bench_size(args) -> None:
-    from e2t.convert import convert
+    from e2t.convert.driver import convert
 
     src = dataset(Path(args.work), args.sessions, args.seconds, args.moving_wrist)
     src_bytes = sum(p.stat().st_size for p in src.glob("*.hdf5"))
@@ -297,7 +297,7 @@ def _tiny_writer(args) -> int:
     root, lo, hi = args
     warnings.filterwarnings("ignore")
     from e2t import store as st
-    from e2t.tendon import Params, TendonResult
+    from e2t.tendon.loop import Params, TendonResult
 
     loc = st.location(root)
     rng = np.random.default_rng(lo)

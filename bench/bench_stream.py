@@ -35,7 +35,7 @@ import torch
 
 from e2t.models import build, count_parameters
 from e2t.stream.decoder import Decoder
-from e2t.tasks import task
+from e2t.learn.tasks import task
 
 NETWORKS = {
     "tds": "emg2tendon", "tds-small": "emg2tendon", "tds-linear": "emg2tendon", "tds-linear-small": "emg2tendon",
@@ -175,10 +175,10 @@ def int8_error(ckpt: str, store: str, session: str, tmp: str) -> None:
     hops, interpolate mode): the largest and RMS difference of the outputs (control
     units 0-1, or radians), as a fraction of the float32 outputs' standard deviation,
     and both models' RMSE against the recorded controls."""
-    from e2t.session_window import resolve_session
+    from e2t.store.session_window import resolve_session
     from e2t.store import open_store
     from e2t.stream.export import export_onnx
-    from e2t.train import load
+    from e2t.learn.train import load
 
     model, tn = load(ckpt)
     st = open_store(store)

@@ -25,8 +25,8 @@ import mujoco
 import numpy as np
 
 import e2t
-from e2t.synth import synthesize
-from e2t.tendon import Params, compute_tendons, engine
+from e2t.source.synth import synthesize
+from e2t.tendon.loop import Params, compute_tendons, engine
 
 
 def _best(f, repeat=3):

@@ -6,7 +6,7 @@
 
 1. Throughput: training steps/s and windows/s of each network (batches of 16 windows of
    4,000 target samples plus the network's left context), after two warm-up steps.
-   `--lightning`: the same networks trained by `e2t.train.fit` (Lightning, the store's
+   `--lightning`: the same networks trained by `e2t.learn.train.fit` (Lightning, the store's
    windows through `WindowDataset` and `--workers` DataLoader processes) for
    `--lightning-steps` steps: steps/s, windows/s and the share of each step spent
    waiting for the loader (`StepTimer`). `--check` runs only that, for every network on
@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import e2t.synth
-from e2t import tasks, train
-from e2t.convert import convert
+import e2t.source.synth
+from e2t.learn import tasks
+from e2t.learn import train
+from e2t.convert.driver import convert
 from e2t.loader import WindowDataset
 from e2t.models import build, count_parameters
 
@@ -123,7 +124,7 @@ class StepTimer:
 
 
 def lightning_throughput(store, networks, task_names, steps, *, batch=16, window=4000, workers=2, accelerator="cpu", precision="32-true", fail_fast=False) -> int:
-    """Train each network on each task it suits for `steps` steps through e2t.train.fit;
+    """Train each network on each task it suits for `steps` steps through e2t.learn.train.fit;
     print steps/s, windows/s and the loader's share. Returns the number of failures."""
     import traceback
 
@@ -201,7 +202,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-learning", action="store_true")
-    ap.add_argument("--lightning", action="store_true", help="also time training through e2t.train.fit with the store's windows")
+    ap.add_argument("--lightning", action="store_true", help="also time training through e2t.learn.train.fit with the store's windows")
     ap.add_argument("--check", action="store_true", help="only the Lightning timing, every network on every task; exit 1 on any failure")
     ap.add_argument("--lightning-steps", type=int, default=30)
     ap.add_argument("--batch-size", type=int, default=16)
@@ -214,7 +215,7 @@ def main() -> None:
     args = ap.parse_args()
     src, store = args.data / "src", args.data / "store.zarr"
     if not (src / "metadata.csv").exists():
-        e2t.synth.synthesize(src, sessions=args.sessions, seconds=args.seconds, seed=3, progress=False)
+        e2t.source.synth.synthesize(src, sessions=args.sessions, seconds=args.seconds, seed=3, progress=False)
     if not (store / "manifest.parquet").exists():
         res = convert(src, store, progress=False, **({} if args.convert_workers is None else {"workers": args.convert_workers}))
         if res.failed:

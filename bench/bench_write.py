@@ -57,8 +57,8 @@ def main() -> None:
     a = ap.parse_args()
     work = Path(a.work or tempfile.mkdtemp(prefix="e2t-bench-write-"))
     src, dst = work / f"src-{a.sessions}x{a.seconds:g}", work / f"store-{a.sessions}x{a.seconds:g}-{a.layout}.zarr"
-    from e2t.convert import convert
-    from e2t.synth import synthesize
+    from e2t.convert.driver import convert
+    from e2t.source.synth import synthesize
 
     if not src.exists():
         synthesize(src, sessions=a.sessions, seconds=a.seconds, seed=0, progress=True)

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from e2t.synth import synthesize
+from e2t.source.synth import synthesize
 
 STEM = "2022-12-06-1670313600-e3096-cv-emg-pose-train@2-recording-9_left"
 
@@ -26,7 +26,7 @@ def synth_dir(tmp_path_factory) -> Path:
 def synth_store(synth_dir, tmp_path_factory) -> Path:
     """`synth_dir` converted into an e2t store (splits train, val, test), once per test
     run. Do not modify it: copy it."""
-    from e2t.convert import convert
+    from e2t.convert.driver import convert
 
     dst = tmp_path_factory.mktemp("synth_store") / "store.zarr"
     assert convert(synth_dir, dst, workers=0, progress=False).failed == 0

@@ -11,7 +11,7 @@ DIGEST = Path(__file__).resolve().parent / "golden" / "digest.json"
 
 
 def convert_golden(tmp: Path) -> Path:
-    from e2t.convert import convert
+    from e2t.convert.driver import convert
 
     dst = tmp / "golden.zarr"
     rep = convert(SOURCE, dst, workers=0, progress=False)

@@ -13,8 +13,9 @@ pytest.importorskip("torch")
 pytest.importorskip("lightning")
 pytest.importorskip("scipy")
 
-from e2t import benchmark, train  # noqa: E402
-from e2t.convert import convert  # noqa: E402
+from e2t.learn import benchmark
+from e2t.learn import train  # noqa: E402
+from e2t.convert.driver import convert  # noqa: E402
 from e2t.store import open_store  # noqa: E402
 
 NETS = ("sensingdynamics-small", "neuropose-small", "tds-small", "vemg2pose-regression-small")
@@ -82,7 +83,7 @@ def test_grid_includes_the_cldm_when_present(monkeypatch):
 
 
 def test_simulation_protocols_and_the_floor(store):
-    from e2t.sim_eval import evaluate_simulated
+    from e2t.learn.sim_eval import evaluate_simulated
 
     kw = dict(split="test", window=1000, batch_size=8, progress=False)
     floors = [evaluate_simulated(None, store, protocol="run", reset_s=r, **kw)[1]["pooled_angle_mae_deg"] for r in (None, 0.5)]
@@ -100,7 +101,7 @@ def test_simulation_protocols_and_the_floor(store):
 def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, capsys):
     from e2t.cli import main
 
-    monkeypatch.setitem(sys.modules, "e2t.sim_eval", None)  # the simulation column says what it needs
+    monkeypatch.setitem(sys.modules, "e2t.learn.sim_eval", None)  # the simulation column says what it needs
     out = tmp_path / "bench"
     args = ["benchmark", str(store), "--out", str(out), "--quick", "--networks", ",".join(NETS), "--max-steps", "1", "--quiet"]
     assert main(args) == 0
@@ -161,7 +162,7 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
 
 
 def test_synth_test_groups_with_several_users():
-    from e2t.synth import plan_dataset
+    from e2t.source.synth import plan_dataset
 
     plans = plan_dataset(48, 60.0, 0, test_users=6)  # the CPU recipe's store
     assert len({p.user for p in plans}) == 16
@@ -254,7 +255,7 @@ def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
     kw = dict(quick=True, nets=nets, steps=2, progress=False)
     threads, mine = 1, torch.get_num_threads()
     with pytest.MonkeyPatch.context() as mp:
-        mp.setitem(sys.modules, "e2t.sim_eval", None)
+        mp.setitem(sys.modules, "e2t.learn.sim_eval", None)
         benchmark.run(store, tmp_path / "serial", **kw)
         assert torch.get_num_threads() == mine
         mp.setattr(os, "cpu_count", lambda: 64)  # a bigger machine: the workers' threads are still --threads'
@@ -336,7 +337,7 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
     assert seen["fit"]["lr"] == 3e-3 and "cldm_lr" not in seen["fit"]
     p = benchmark.PRESETS["cpu"]
     plan = benchmark.Plan("STORE", tmp_path, ("cldm-small",), False, {}, 2000, 8, None, cldm_lr=p["cldm_lr"], cldm_samples=p["cldm_samples"])
-    m = cldm.build("cldm-small", __import__("e2t.tasks", fromlist=["task"]).task("emg2tendon"))
+    m = cldm.build("cldm-small", __import__("e2t.learn.tasks", fromlist=["task"]).task("emg2tendon"))
     path = tmp_path / "models" / "emg2tendon" / "cldm-small.pt"
     train.save(m, path, "emg2tendon", network="cldm-small")
     got = benchmark.model(plan, "emg2tendon", "cldm-small")
@@ -350,7 +351,7 @@ def test_rows_legend_reads_the_cldm_stages(tmp_path):
     model's validation loss from its stage files in DIR/runs/cldm/."""
     pytest.importorskip("diffusers")
     from e2t.models import cldm
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     m = cldm.build("cldm-small", task("emg2tendon"))
     train.save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from e2t.calibrate import fit, structure_mask
+from e2t.hand.calibrate import fit, structure_mask
 from e2t.errors import E2TError
-from e2t.myohand import JOINT_NAMES, JointMap
-from e2t.umetrack import HAND_MODEL_RELPATH, HandModelError, load_hand_model
+from e2t.hand.myohand import JOINT_NAMES, JointMap
+from e2t.hand.umetrack import HAND_MODEL_RELPATH, HandModelError, load_hand_model
 
 EMG2POSE = os.environ.get("E2T_EMG2POSE")
 needs_emg2pose = pytest.mark.skipif(not EMG2POSE, reason="E2T_EMG2POSE is not set: needs an emg2pose checkout (github.com/facebookresearch/emg2pose), whose hand model e2t does not ship (CC BY-NC)")
@@ -133,7 +133,7 @@ def test_old_sign_offset_maps_load(tmp_path):
 
 
 def test_conversion_records_the_joint_map(tmp_path):
-    from e2t.convert import ConvertError, conversion_params
+    from e2t.convert.driver import ConvertError, conversion_params
     from e2t.store import params_hash
 
     cal, ident = conversion_params(), conversion_params(joint_map="identity")
@@ -192,7 +192,7 @@ def test_kinematics_equal_emg2pose_own():
 
 @needs_emg2pose
 def test_calibration_reproduces_the_shipped_map():
-    from e2t.calibrate import calibrate_joint_map
+    from e2t.hand.calibrate import calibrate_joint_map
 
     shipped = JointMap.default()
     s = shipped.calibration["sampling"]
@@ -209,8 +209,8 @@ def test_synth_writes_emg2pose_convention(synth_dir):
     """e2t synth writes MyoHand's motion through the inverse of the default map: mapped
     back, the written angles are the ground-truth MyoHand pose (the thumb reversed)."""
     import e2t
-    from e2t.myohand import load_model
-    from e2t.synth import GROUND_TRUTH
+    from e2t.hand.myohand import load_model
+    from e2t.source.synth import GROUND_TRUTH
 
     jm = JointMap.default()
     name = e2t.open_source(synth_dir).metadata["filename"][0]

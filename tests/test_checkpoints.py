@@ -14,8 +14,8 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("lightning")
 
 from conftest import write_h5  # noqa: E402
-from e2t import train  # noqa: E402
-from e2t.convert import convert  # noqa: E402
+from e2t.learn import train  # noqa: E402
+from e2t.convert.driver import convert  # noqa: E402
 from e2t.errors import TrainError  # noqa: E402
 
 BASE = "2023-03-01-1677628800-ckpts-cv-emg-pose-train@2"
@@ -80,7 +80,7 @@ def test_score_and_load_refuse_a_code_running_checkpoint(store, evil):
 def mislabelled(tmp_path) -> Path:
     """An emg2tendon network (16 -> 39 channels) saved as an emg2pose checkpoint."""
     from e2t.models import build, describe
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     model = build("tds-small", task("emg2tendon"))
     path = tmp_path / "mislabelled.pt"

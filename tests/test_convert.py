@@ -23,7 +23,7 @@ import pytest
 from conftest import write_h5
 from e2t import store as st
 from e2t.cli import main as main_for_tests
-from e2t.convert import ConvertError, convert, info, validate
+from e2t.convert.driver import ConvertError, convert, info, validate
 
 BAD_TRUNC = "2023-01-01-1672531200-aaaaa-cv-emg-pose-train@2-recording-0_left"
 BAD_GARBAGE = "2023-01-01-1672531200-aaaaa-cv-emg-pose-train@2-recording-1_right"
@@ -397,7 +397,7 @@ def crash_compute(session, preset="track", **params):
     """compute_tendons, except that the worker dies on one session."""
     if session.meta.filename.endswith("recording-0_right") and session.meta.user == os.environ.get("E2T_TEST_CRASH_USER"):
         os.kill(os.getpid(), signal.SIGKILL)
-    from e2t.tendon import compute_tendons
+    from e2t.tendon.loop import compute_tendons
 
     return compute_tendons(session, preset, **params)
 

@@ -25,11 +25,11 @@ import pytest
 import zarr
 from store_digest import differences, store_digest
 
-from e2t.synth import synthesize
+from e2t.source.synth import synthesize
 
 _SCRIPT = """
 import sys
-from e2t.convert import convert
+from e2t.convert.driver import convert
 
 if __name__ == "__main__":  # spawned pool workers import this file again
     src, out = sys.argv[1], sys.argv[2]
@@ -89,7 +89,7 @@ def _convert(src: Path, out: Path, env: dict[str, str], *workers: int) -> Path:
 @pytest.fixture(scope="module")
 def native(src, tmp_path_factory) -> Path:
     """In-process and by a pool of 2 workers, at 2 threads, this CPU's own kernels; with
-    MUJOCO_GL=osmesa where OSMesa is there (what e2t.render sets: GL loaded beside the
+    MUJOCO_GL=osmesa where OSMesa is there (what e2t.pictures.render sets: GL loaded beside the
     store's compressors must not change the stored bytes)."""
     import ctypes.util
 

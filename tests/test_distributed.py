@@ -19,8 +19,8 @@ distributed = pytest.importorskip("distributed")
 
 from store_digest import differences, store_digest  # noqa: E402
 
-from e2t.convert import convert, validate  # noqa: E402
-from e2t.synth import synthesize  # noqa: E402
+from e2t.convert.driver import convert, validate  # noqa: E402
+from e2t.source.synth import synthesize  # noqa: E402
 
 
 def _free_port() -> int:
@@ -134,11 +134,11 @@ def test_local_scheduler_matches_the_in_process_run_bitwise(src, tmp_path):
 def test_unreachable_scheduler_is_a_clear_error(src, tmp_path, monkeypatch):
     import functools
 
-    import e2t.distributed
+    import e2t.convert.dask
     from e2t.errors import E2TError
 
     # the client's connect timeout (30 s by default) cut to 2 s: the error is the same, the wait shorter
-    init = e2t.distributed.DaskPool.__init__
-    monkeypatch.setattr(e2t.distributed.DaskPool, "__init__", functools.partialmethod(init, timeout=2.0))
+    init = e2t.convert.dask.DaskPool.__init__
+    monkeypatch.setattr(e2t.convert.dask.DaskPool, "__init__", functools.partialmethod(init, timeout=2.0))
     with pytest.raises(E2TError, match="Dask scheduler"):
         convert(src, tmp_path / "x.zarr", scheduler=f"tcp://127.0.0.1:{_free_port()}", progress=False)

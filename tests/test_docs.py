@@ -67,8 +67,8 @@ def _doc_id(path: Path) -> str:
 @pytest.fixture(scope="session")
 def doc_data(tmp_path_factory):
     """The synthetic dataset and its store, as the docs' own commands make them."""
-    from e2t.convert import convert
-    from e2t.synth import synthesize
+    from e2t.convert.driver import convert
+    from e2t.source.synth import synthesize
 
     base = tmp_path_factory.mktemp("docs")
     synthesize(base / "src", sessions=6, seconds=SECONDS, seed=0, progress=False)
@@ -76,7 +76,8 @@ def doc_data(tmp_path_factory):
     models = base / "models"
     models.mkdir()
     try:
-        from e2t import tasks, train
+        from e2t.learn import tasks
+        from e2t.learn import train
         from e2t.models import build
 
         for name, t in (("emg2tendon", "emg2tendon"), ("tendon", "emg2tendon"), ("tendon2pose", "tendon2pose")):
@@ -129,7 +130,7 @@ def _bind(text: str, w: Path, url: str) -> str:
 def _tiny_python(monkeypatch):
     """The tiny settings for python blocks: the library's slow entry points wrapped."""
     try:
-        from e2t import train
+        from e2t.learn import train
     except ImportError:
         return
     fit = train.fit
@@ -149,7 +150,7 @@ def _tiny_python(monkeypatch):
 
         monkeypatch.setattr(mod, fn, small_window)
     try:
-        from e2t import sim_eval
+        from e2t.learn import sim_eval
 
         orig_sim = sim_eval.evaluate_simulated
 
@@ -173,7 +174,7 @@ def _tiny_python(monkeypatch):
             monkeypatch.setattr(cldm, "fit_stages", tiny_stages)
     except ImportError:
         pass
-    from e2t import render
+    from e2t.pictures import render
 
     traj = render.render_trajectory
 
@@ -186,7 +187,7 @@ def _tiny_python(monkeypatch):
 
 def _needs(code: str) -> None:
     """Skip (saying why) a file whose blocks need the models extra when it is missing."""
-    if re.search(r"\bimport torch\b|\bfrom torch\b|e2t\.train|e2t\.stream|from e2t import train|\be2t (train|evaluate|benchmark|stream|export)\b|\bcldm\b", code):
+    if re.search(r"\bimport torch\b|\bfrom torch\b|e2t\.learn|e2t\.stream|from e2t\.learn import|\be2t (train|evaluate|benchmark|stream|export)\b|\bcldm\b", code):
         for mod in ("torch", "lightning"):
             pytest.importorskip(mod, reason=f"these blocks need {mod} (the models extra)")
 

@@ -27,7 +27,7 @@ def test_the_golden_source_converts_to_the_committed_bits(tmp_path):
 
 
 def test_myohand_is_the_committed_model():
-    from e2t.myohand import _model_digest_key, known_model_digests, load_model, model_digest
+    from e2t.hand.myohand import _model_digest_key, known_model_digests, load_model, model_digest
 
     known = known_model_digests()
     for hand in ("right", "left"):
@@ -38,7 +38,7 @@ def test_myohand_is_the_committed_model():
 
 
 def test_a_model_other_than_the_committed_one_is_refused_naming_the_versions(monkeypatch):
-    import e2t.myohand as mh
+    import e2t.hand.myohand as mh
     from e2t.errors import ModelError
 
     model = mh.load_model("right")
@@ -57,7 +57,7 @@ def test_myo_sims_product_is_computed_in_fixed_order_and_only_while_e2t_builds()
     quaternion's own formula, to rounding) and is bound only inside `myo_sim_build`."""
     from myo_sim.build import hand
 
-    from e2t.myohand import _rotate_by_inverse_quaternion, myo_sim_build
+    from e2t.hand.myohand import _rotate_by_inverse_quaternion, myo_sim_build
 
     theirs = hand.rotate_by_inverse_quaternion
     rng = np.random.default_rng(0)

@@ -33,7 +33,7 @@ from hypothesis import strategies as hs  # noqa: E402
 from test_store_faults import make_dataset, stem  # noqa: E402
 
 from e2t import store as st  # noqa: E402
-from e2t.convert import convert, validate  # noqa: E402
+from e2t.convert.driver import convert, validate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 EXAMPLES = int(os.environ.get("E2T_PROPERTY_EXAMPLES", "12"))
@@ -74,7 +74,7 @@ wrap(os, "open", _flags_write)
 import e2t.store.write as w
 wrap(w, "_rename_exchange")
 
-from e2t.convert import convert
+from e2t.convert.driver import convert
 if __name__ == "__main__":
     convert(sys.argv[1], sys.argv[2], workers=0, keep_bits=12, progress=False)
     print("steps", count[0])

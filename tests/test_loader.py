@@ -13,7 +13,7 @@ import pytest
 
 from conftest import RangeHandler
 import e2t
-from e2t.convert import convert
+from e2t.convert.driver import convert
 from e2t.loader import WindowDataset, collate
 from e2t.store import open_store
 

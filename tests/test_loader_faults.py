@@ -20,7 +20,7 @@ import pytest
 
 from conftest import RangeHandler
 import e2t.store.layout
-from e2t.convert import convert
+from e2t.convert.driver import convert
 from e2t.errors import E2TError
 from e2t.loader import LoaderError, WindowDataset
 
@@ -414,7 +414,7 @@ def test_remote_defaults_are_bounded_and_picklable():
     and the options travel to DataLoader workers."""
     import pickle
 
-    from e2t.remote import DEFAULT_RETRIES, DEFAULT_TIMEOUT, http_options
+    from e2t.store.remote import DEFAULT_RETRIES, DEFAULT_TIMEOUT, http_options
 
     so = http_options("https://host:8443/store.zarr", {"block_size": 0})
     policy = pickle.loads(pickle.dumps(so))["get_client"].args[0]
@@ -477,13 +477,13 @@ def test_open_store_info_and_validate_over_http_use_the_loaders_bounds(store, mo
     import aiohttp
 
     from e2t.cli import main
-    from e2t.remote import RemoteError
+    from e2t.store.remote import RemoteError
     from e2t.store import open_store
 
     url, close = _misbehaving(store, mode)
     try:
         opts = {"client_kwargs": {"timeout": aiohttp.ClientTimeout(total=None, sock_connect=1, sock_read=1)}}
-        import e2t.remote as remote
+        import e2t.store.remote as remote
 
         t0 = time.monotonic()
         with pytest.raises((RemoteError, E2TError), match=match):

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from e2t import tasks
-from e2t.convert import convert
+from e2t.learn import tasks
+from e2t.convert.driver import convert
 from e2t.store import open_store
 
 
@@ -163,7 +163,7 @@ def test_neuropose_keeps_the_window_and_pads_channels():
 def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("lightning")
-    from e2t import train
+    from e2t.learn import train
     from e2t.models import build
 
     st = open_store(model_store)
@@ -211,7 +211,7 @@ def test_cli_train_and_evaluate(model_store, tmp_path, capsys):
 def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
     import sys
 
-    from e2t import train
+    from e2t.learn import train
     from e2t.cli import main
 
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch now fails, as without it
@@ -224,7 +224,7 @@ def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
 def test_two_step_regression(model_store, tmp_path, capsys):
     torch = pytest.importorskip("torch")
     pytest.importorskip("lightning")
-    from e2t import train
+    from e2t.learn import train
     from e2t.cli import main
     from e2t.loader import WindowDataset
 
@@ -389,7 +389,7 @@ def test_bounded_networks_start_at_the_mean_controls(network):
 def test_fit_starts_a_scaled_decoder_at_the_training_mean(model_store):
     torch = pytest.importorskip("torch")
     pytest.importorskip("lightning")
-    from e2t import train
+    from e2t.learn import train
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
@@ -419,7 +419,7 @@ def _fake_hand(tmp_path, seed=0):
     """A hand-model JSON in an emg2pose-checkout layout, with random geometry."""
     import json
 
-    from e2t.umetrack import HAND_MODEL_RELPATH
+    from e2t.hand.umetrack import HAND_MODEL_RELPATH
 
     rng = np.random.default_rng(seed)
     axes = rng.normal(size=(20, 3))
@@ -433,7 +433,7 @@ def _fake_hand(tmp_path, seed=0):
 
 def test_torch_fingertips_are_umetracks_forward_kinematics(tmp_path):
     torch = pytest.importorskip("torch")
-    from e2t.umetrack import fingertips_torch, load_hand_model
+    from e2t.hand.umetrack import fingertips_torch, load_hand_model
 
     hand = load_hand_model(_fake_hand(tmp_path))
     q = np.random.default_rng(1).uniform(-1.5, 1.5, (7, 20))
@@ -452,7 +452,7 @@ def test_torch_fingertips_on_umetracks_own_hand():
     import os
 
     torch = pytest.importorskip("torch")
-    from e2t.umetrack import fingertips_torch, load_hand_model
+    from e2t.hand.umetrack import fingertips_torch, load_hand_model
 
     hand = load_hand_model(os.environ["E2T_EMG2POSE"])
     q = np.random.default_rng(2).uniform(-0.5, 1.2, (11, 20))
@@ -463,8 +463,8 @@ def test_torch_fingertips_on_umetracks_own_hand():
 
 def test_losses_as_emg2pose(tmp_path, monkeypatch):
     torch = pytest.importorskip("torch")
-    from e2t import train
-    from e2t.umetrack import load_hand_model
+    from e2t.learn import train
+    from e2t.hand.umetrack import load_hand_model
 
     monkeypatch.delenv("E2T_EMG2POSE", raising=False)
     pose, ctrl = tasks.task("emg2pose"), tasks.task("emg2tendon")
@@ -502,7 +502,7 @@ def test_losses_as_emg2pose(tmp_path, monkeypatch):
 
 def test_windows_span_only_valid_samples_context_included(model_store):
     pytest.importorskip("torch")
-    from e2t import train
+    from e2t.learn import train
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]

@@ -13,7 +13,7 @@ import pytest
 from test_store_faults import _group_bytes, make_dataset, marker, row, stem
 
 from e2t import store as st
-from e2t.convert import ConvertError, convert, validate
+from e2t.convert.driver import ConvertError, convert, validate
 
 
 @pytest.fixture

@@ -11,9 +11,9 @@ pytest.importorskip("matplotlib")
 from PIL import Image  # noqa: E402
 
 import e2t  # noqa: E402
-from e2t import plot  # noqa: E402
-from e2t.convert import convert  # noqa: E402
-from e2t.myohand import JOINT_NAMES  # noqa: E402
+from e2t.pictures import plot  # noqa: E402
+from e2t.convert.driver import convert  # noqa: E402
+from e2t.hand.myohand import JOINT_NAMES  # noqa: E402
 from e2t.store import open_store  # noqa: E402
 
 

@@ -13,9 +13,9 @@ import pytest
 from PIL import Image
 
 import e2t
-from e2t import render
-from e2t.convert import convert
-from e2t.myohand import JOINT_NAMES
+from e2t.pictures import render
+from e2t.convert.driver import convert
+from e2t.hand.myohand import JOINT_NAMES
 from e2t.store import open_store
 
 W, H = 160, 120
@@ -182,7 +182,7 @@ def test_still_frame_and_a_pose_that_does_not_move(gl, tmp_path):
 
 def test_mp4_from_a_session_and_its_result(gl, synth_dir, tmp_path):
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
-    from e2t.plot import session_data
+    from e2t.pictures.plot import session_data
 
     path = sorted(synth_dir.glob("*.hdf5"))[1]
     s = e2t.read_session(path, start=0.0, end=1.0)
@@ -240,7 +240,7 @@ def test_cli_render_errors(store_path, stored, tmp_path, capsys, extra, words):
 
 _EXIT_SCRIPT = """
 import sys
-from e2t import render
+from e2t.pictures import render
 ok, why = render.gl_available()
 if not ok:
     print("NO-GL", why)

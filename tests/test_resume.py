@@ -1,6 +1,6 @@
 """Resuming training: `last.ckpt` is the last step's state (model, optimizer, loop and
 loader position), and a run stopped at any step (mid-epoch or at an epoch's end) and
-resumed from it gives the uninterrupted run's losses and weights, through `e2t.train.fit`,
+resumed from it gives the uninterrupted run's losses and weights, through `e2t.learn.train.fit`,
 `e2t train --resume` and `e2t benchmark` (which resumes an interrupted model's run)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("lightning")
 
-from e2t import train  # noqa: E402
+from e2t.learn import train  # noqa: E402
 
 # a tiny network, tiny windows: 4 training windows of the synthetic store's train split,
 # 2 batches an epoch; TDS-small on emg2pose: jitter, shuffling and the electrode rotation
@@ -96,7 +96,7 @@ def test_cli_train_resume_continues_from_the_stop(synth_store, whole, tmp_path, 
 
 
 def test_benchmark_resumes_an_interrupted_model(synth_store, whole, tmp_path):
-    from e2t import benchmark
+    from e2t.learn import benchmark
 
     ref, ref_last = whole
     n = len(ref.losses)

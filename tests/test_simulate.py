@@ -1,4 +1,4 @@
-"""The two-step simulation (e2t.simulate): stored start states, batched MyoHand
+"""The two-step simulation (e2t.tendon.simulate): stored start states, batched MyoHand
 rollouts, and the simulated-pose evaluation. One tiny synthetic store (2 sessions of
 14 s) for the module."""
 
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import e2t
-from e2t import simulate as sim
-from e2t.sim_eval import evaluate_simulated
-from e2t import tendon
-from e2t.convert import convert, validate
-from e2t.myohand import JointMap
-from e2t.synth import synthesize
+from e2t.tendon import simulate as sim
+from e2t.learn.sim_eval import evaluate_simulated
+from e2t.tendon import loop as tendon
+from e2t.convert.driver import convert, validate
+from e2t.hand.myohand import JointMap
+from e2t.source.synth import synthesize
 
 WINDOW = 2500  # model frames: 5 s
 
@@ -55,7 +55,7 @@ def test_stored_controls_from_a_stored_state_give_back_the_stored_pose(long_run)
     rms = np.degrees(np.sqrt(np.mean((got - stored) ** 2)))
     assert rms < 0.05, rms
     # the oracle: the loop's own (stock) model stepped by plain mj_step from the run's
-    # first state (e2t.tendon.replay), the same stored controls
+    # first state (e2t.tendon.loop.replay), the same stored controls
     eng = tendon.engine(tendon.Params(**{k_: v for k_, v in s.params.items() if k_ in tendon.Params.__dataclass_fields__}))
     run = s.runs[[r["first_frame"] for r in s.runs].index(f0)]
     q = tendon.replay(eng, run, _ctrl(s, f0, k - f0 + WINDOW))[k - f0 :]

@@ -133,7 +133,7 @@ def test_time_problems(tmp_path):
     rep = s.time_report
     assert rep["holes"] == 1 and rep["missing_samples"] == 40 and abs(rep["longest_hole_s"] - 0.020) < 1e-6
     assert any("1 hole(s) in time (40 samples missing, the longest 20.0 ms" in w for w in s.meta.warnings)
-    np.testing.assert_array_equal(e2t.source.time_breaks(s.time), [99])
+    np.testing.assert_array_equal(e2t.source.emg2pose.time_breaks(s.time), [99])
     # clock jitter well inside a sample period is not a break
     rng = np.random.default_rng(0)
     s = e2t.read_session(write_h5(tmp_path / f"{STEM}.hdf5", time=t + 5e-5 * rng.standard_normal(len(t))))

@@ -18,9 +18,9 @@ import zarr
 
 import e2t
 from e2t import store as st
-from e2t.convert import convert, validate
-from e2t.myohand import JOINT_NAMES
-from e2t.tendon import QP_STATUS, compute_tendons
+from e2t.convert.driver import convert, validate
+from e2t.hand.myohand import JOINT_NAMES
+from e2t.tendon.loop import QP_STATUS, compute_tendons
 
 
 @pytest.fixture(scope="module")
@@ -269,7 +269,7 @@ assert "e2t" not in sys.modules
 print(n)
 """
     out = subprocess.run([sys.executable, "-c", code, str(converted)], capture_output=True, text=True, check=True)
-    assert int(out.stdout.strip()) == 5 * 13  # 9 arrays (tracking_error among them) and 4 of start states (e2t.simulate) per session
+    assert int(out.stdout.strip()) == 5 * 13  # 9 arrays (tracking_error among them) and 4 of start states (e2t.tendon.simulate) per session
 
 
 def test_store_is_smaller_than_the_sources(converted, synth_dir):
@@ -398,7 +398,7 @@ def test_no_stray_env(converted):
 def test_tracking_error_is_stored_and_masks_training_frames(converted):
     """The per-frame worst-joint departure is in the store, the manifest summarises the
     measured input, and WindowDataset can drop frames whose controls miss the pose."""
-    from e2t.convert import info
+    from e2t.convert.driver import info
     from e2t.loader import WindowDataset
 
     store = e2t.open_store(converted)

@@ -21,7 +21,7 @@ import zarr
 
 from conftest import write_h5
 from e2t import store as st
-from e2t.convert import ConvertError, convert, info, validate
+from e2t.convert.driver import ConvertError, convert, info, validate
 from e2t.errors import SourceError
 
 BASE = "2023-02-01-1675209600-fault-cv-emg-pose-train@2"
@@ -145,7 +145,7 @@ def test_fifo_is_refused_by_its_type_without_blocking(tmp_path):
     try:
         rep = convert(src, tmp_path / "s.zarr", workers=0, progress=False)
         with pytest.raises(SourceError, match="FIFO"):
-            from e2t.source import read_session
+            from e2t.source.emg2pose import read_session
 
             read_session(fifo)
     finally:
@@ -244,7 +244,7 @@ def test_external_raw_storage_is_refused(tmp_path):
         g = h.create_group("emg2pose")
         g.create_dataset("timeseries", shape=rec.shape, dtype=rec.dtype, external=[(str(raw), 0, raw.stat().st_size)])
         g.attrs.update(attrs)
-    from e2t.source import read_session
+    from e2t.source.emg2pose import read_session
 
     with pytest.raises(SourceError, match="keeps its bytes in the external file .*raw.bin"):
         read_session(f)
@@ -431,7 +431,7 @@ def test_inspect_a_file_declaring_1e10_rows_is_a_clear_error(tmp_path, capsys):
     assert main(["inspect", str(p)]) == 2  # the command line's exit status for an e2t error
     err = capsys.readouterr().err
     assert "declares 10,000,000,000 samples" in err and "Traceback" not in err and "MemoryError" not in err
-    from e2t.source import read_session
+    from e2t.source.emg2pose import read_session
 
     with pytest.raises(SourceError, match="declares 10,000,000,000 samples"):
         read_session(p)
@@ -440,7 +440,7 @@ def test_inspect_a_file_declaring_1e10_rows_is_a_clear_error(tmp_path, capsys):
 
 
 def test_virtual_dataset_is_refused_unless_allowed(tmp_path):
-    from e2t.source import read_session, source_checksum
+    from e2t.source.emg2pose import read_session, source_checksum
 
     name = stem(0)
     src = make_dataset(tmp_path / "src", [name])

@@ -27,7 +27,7 @@ from hypothesis import strategies as hs  # noqa: E402
 from test_store_faults import make_dataset, stem  # noqa: E402
 
 from e2t import store as st  # noqa: E402
-from e2t.convert import convert  # noqa: E402
+from e2t.convert.driver import convert  # noqa: E402
 from e2t.errors import E2TError  # noqa: E402
 from e2t.loader import WindowDataset  # noqa: E402
 

@@ -19,7 +19,7 @@ _LSL_CFG = Path(__import__("tempfile").gettempdir()) / f"e2t-lsl-test-{os.getpid
 
 from e2t.models import build  # noqa: E402
 from e2t.stream.decoder import Decoder, StreamError, offline_outputs  # noqa: E402
-from e2t.tasks import task  # noqa: E402
+from e2t.learn.tasks import task  # noqa: E402
 
 CHUNKS = (1, 7, 20, 40, 1000)
 
@@ -335,7 +335,7 @@ def test_what_does_not_stream_says_so():
 
 
 def test_from_checkpoint_weights_only(tmp_path):
-    from e2t.train import save
+    from e2t.learn.train import save
 
     m = _model("tds-small", "emg2tendon")
     p = save(m, tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
@@ -410,7 +410,7 @@ def test_export_command(stride, tmp_path, capsys):
     pytest.importorskip("onnxruntime", reason="e2t export checks with onnxruntime (the stream extra)")
     pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
     from e2t.cli import main
-    from e2t.train import save
+    from e2t.learn.train import save
 
     m = _model("tds-small", "emg2tendon") if stride == 40 else _stride20_model("tds-stride20", "emg2tendon")
     assert m.net.stride == stride
@@ -496,7 +496,7 @@ def test_int8_export_is_an_option_within_its_bound(synth_store, tmp_path, capsys
     from e2t.cli import main
     from e2t.store import open_store
     from e2t.stream.export import read_metadata
-    from e2t.train import save
+    from e2t.learn.train import save
 
     m = _model("tds", "emg2tendon")
     ck = save(m, tmp_path / "tds.pt", task_name="emg2tendon", network="tds")
@@ -544,7 +544,7 @@ def _lsl():
 
 @pytest.fixture
 def tendon_ckpt(tmp_path):
-    from e2t.train import save
+    from e2t.learn.train import save
 
     return save(_model("tds-small", "emg2tendon"), tmp_path / "tendon.pt", task_name="emg2tendon", network="tds-small")
 
@@ -617,7 +617,7 @@ def test_paced_replay_gives_a_late_consumer_the_chunks_due():
 def test_replay_simulate_and_the_log_plot(synth_store, tendon_ckpt, tmp_path, capsys):
     pytest.importorskip("matplotlib", reason="the log's plot needs matplotlib (the plot extra)")
     from e2t.cli import main
-    from e2t.render import gl_available
+    from e2t.pictures.render import gl_available
 
     ok, why = gl_available()
     if not ok:

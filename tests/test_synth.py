@@ -10,8 +10,8 @@ import polars as pl
 import pytest
 
 import e2t
-from e2t.myohand import JointMap, load_model
-from e2t.synth import GROUND_TRUTH, synthesize, user_mixing
+from e2t.hand.myohand import JointMap, load_model
+from e2t.source.synth import GROUND_TRUTH, synthesize, user_mixing
 
 
 def _truth(root, name):
@@ -141,7 +141,7 @@ def test_cli_prints_no_mujoco_spec_warning_and_has_a_version(tmp_path):
     out = subprocess.run([str(exe), "synth", str(tmp_path / "d"), "--sessions", "1", "--seconds", "1", "--quiet"], capture_output=True, text=True, check=True)
     assert "Attaching a spec" not in out.stdout + out.stderr
     assert "wrote 1 sessions of 1 s" in out.stdout
-    code = "from e2t.myohand import load_model; load_model('left'); load_model('right'); print('loaded')"
+    code = "from e2t.hand.myohand import load_model; load_model('left'); load_model('right'); print('loaded')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert out.stdout == "loaded\n" and "Attaching" not in out.stderr
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's log file is not written into the working directory
@@ -153,7 +153,7 @@ def test_cli_prints_no_mujoco_spec_warning_and_has_a_version(tmp_path):
 def test_measurement_models_perturb_only_the_written_angles():
     """Each measurement model does what it says to the written angles or time, and the
     ground truth (the motion) stays the clean one."""
-    from e2t.synth import Measurement, make_session, plan_dataset
+    from e2t.source.synth import Measurement, make_session, plan_dataset
 
     plan = plan_dataset(1, 3.0, seed=5)[0]
     clean = make_session(plan)
@@ -193,7 +193,7 @@ def test_measurement_models_perturb_only_the_written_angles():
 
 
 def test_moving_wrist_moves_the_wrist_and_writes_only_the_20_angles():
-    from e2t.synth import make_session, plan_dataset
+    from e2t.source.synth import make_session, plan_dataset
 
     plan = plan_dataset(1, 3.0, seed=5)[0]
     model = load_model()

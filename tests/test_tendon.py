@@ -11,10 +11,10 @@ import pytest
 from tendon_reference import tutorial_loop
 
 import e2t
-from e2t.myohand import JointMap
-from e2t.source import Session
-from e2t.synth import GROUND_TRUTH
-from e2t.tendon import PRESETS, QP_STATUS, Params, compute_tendons, engine, replay, simulate_run
+from e2t.hand.myohand import JointMap
+from e2t.source.emg2pose import Session
+from e2t.source.synth import GROUND_TRUTH
+from e2t.tendon.loop import PRESETS, QP_STATUS, Params, compute_tendons, engine, replay, simulate_run
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def test_left_hand_model_is_the_mirror_of_the_right():
     (the joint conventions are mirrored), so the same angles take the same muscle
     forces. What differs is the hand's placement under gravity, which emg2pose does not
     record for either hand."""
-    from e2t.myohand import load_model
+    from e2t.hand.myohand import load_model
 
     right, left = load_model("right"), load_model("left")
     dr, dl = mujoco.MjData(right), mujoco.MjData(left)

@@ -12,8 +12,9 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("lightning")
 
-from e2t import tasks, train  # noqa: E402
-from e2t.convert import convert  # noqa: E402
+from e2t.learn import tasks
+from e2t.learn import train  # noqa: E402
+from e2t.convert.driver import convert  # noqa: E402
 from e2t.models import build, describe, from_description  # noqa: E402
 
 
@@ -256,9 +257,9 @@ def test_evaluate_simulate_needs_the_simulation(store, tmp_path, monkeypatch, ca
 
     m = build("tds-small", tasks.task("emg2tendon"))
     pt = train.save(m, tmp_path / "e2t.pt", "emg2tendon")
-    monkeypatch.setitem(sys.modules, "e2t.sim_eval", None)  # as without it
+    monkeypatch.setitem(sys.modules, "e2t.learn.sim_eval", None)  # as without it
     assert main(["evaluate", str(store), str(pt), "--simulate", "--window", "1000"]) == 2
-    assert "needs e2t.simulate" in capsys.readouterr().err
+    assert "needs e2t.tendon.simulate" in capsys.readouterr().err
     pose = train.save(build("tds-small", tasks.task("emg2pose")), tmp_path / "pose.pt", "emg2pose")
     assert main(["evaluate", str(store), str(pose), "--simulate"]) == 2
     assert "emg2tendon model" in capsys.readouterr().err

@@ -10,7 +10,7 @@ from e2t.errors import E2TError
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from e2t.synth import Measurement, synthesize
+    from e2t.source.synth import Measurement, synthesize
 
     try:
         m = Measurement(
@@ -28,7 +28,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from e2t.summary import inspect_path
+    from e2t.source.summary import inspect_path
 
     report, ok = inspect_path(args.src)
     print(report)
@@ -68,23 +68,23 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("src", help="dataset folder or .hdf5 file")
     i.set_defaults(func=_cmd_inspect)
 
-    from e2t.convert import add_commands
+    from e2t.convert.driver import add_commands
 
     add_commands(sub)
 
-    from e2t.plot import add_commands as add_picture_commands
+    from e2t.pictures.plot import add_commands as add_picture_commands
 
     add_picture_commands(sub)
 
-    from e2t.train import add_commands as add_training_commands
+    from e2t.learn.train import add_commands as add_training_commands
 
     add_training_commands(sub)
 
-    from e2t.benchmark import add_commands as add_benchmark_commands
+    from e2t.learn.benchmark import add_commands as add_benchmark_commands
 
     add_benchmark_commands(sub)
 
-    from e2t.calibrate import add_commands as add_calibration_commands
+    from e2t.hand.calibrate import add_commands as add_calibration_commands
 
     add_calibration_commands(sub)
 

@@ -13,7 +13,7 @@ zarr-python is the fallback for layouts this reader does not know). Uncompressed
 in Rust, whole into a bounded per-process LRU cache or only the blocks a window needs.
 Output buffers are reused once nothing refers to them.
 Any fsspec URL works: a local path, ``file://``, ``http(s)://`` (a static server that
-honours byte ranges; timeouts, retries and same-origin redirects from `e2t.remote`),
+honours byte ranges; timeouts, retries and same-origin redirects from `e2t.store.remote`),
 object storage.
 
 Nothing is made up: every chunk read must be in the store (no fill values), the shard
@@ -336,7 +336,7 @@ class _Array:
     def _fetch(self, f: str, start: int, end: int | None, c: int | None, what: str) -> bytes:
         """Bytes `start..end` of remote file `f` (a negative start without end: the last
         bytes); any failure (status other than success, timeout, missing file) raises."""
-        from e2t.remote import RemoteError
+        from e2t.store.remote import RemoteError
 
         try:
             return self.fs.cat_file(f, start=start, end=end)
@@ -624,7 +624,7 @@ class WindowDataset:
     `verify_checksums`: verify the shard indexes' and chunks' CRC32C (default; False
     only to measure what it costs). `timeout` ((connect, read) seconds, default (10,
     15)), `retries` (default 2) and `redirects` (``"same-origin"`` or ``"any"``): bounds
-    of HTTP(S) reads (`e2t.remote`).
+    of HTTP(S) reads (`e2t.store.remote`).
 
     Nothing is made up: a chunk that is missing, short, corrupt or unreadable, an
     array that disagrees with the manifest, or a session converted again since the
@@ -659,7 +659,7 @@ class WindowDataset:
         retries: int | None = None,
         redirects: str = "same-origin",
     ):
-        from e2t.remote import http_options
+        from e2t.store.remote import http_options
         from e2t.store import Store, open_store
 
         unknown = [f for f in fields if f not in FIELDS]

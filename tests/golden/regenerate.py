@@ -1,6 +1,6 @@
 """Regenerate the golden digests: the store `tests/golden/source` converts into
 (`tests/golden/digest.json`) and MyoHand's model digest
-(`python/e2t/data/model_digests.json`, this machine kind and these library versions).
+(`python/e2t/hand/data/model_digests.json`, this machine kind and these library versions).
 
 Run it only when the conversion's algorithm or the MyoHand model changes on purpose, or
 to add the digest of a new MuJoCo / myo-sim release, and say why in the commit:
@@ -30,7 +30,7 @@ def main() -> None:
     import os
 
     os.environ["E2T_ALLOW_OTHER_MODEL"] = "1"  # the old digests are being replaced
-    from e2t.myohand import _model_digest_key, load_model, model_digest
+    from e2t.hand.myohand import _model_digest_key, load_model, model_digest
 
     table = Path(e2t.__file__).parent / "data" / "model_digests.json"
     known = json.loads(table.read_text())

@@ -107,7 +107,7 @@ that is always 0 would need an infinite logit)."""
 
 
 class MeanStart:
-    """A network whose outputs can start at a given per-channel mean (`e2t.train`'s
+    """A network whose outputs can start at a given per-channel mean (`e2t.learn.train`'s
     `output_init="mean"`): the bias of the layer that gives the outputs is set so that,
     with that layer's weights at zero, the network would output the mean. Bounded
     networks (controls, through a sigmoid): the bias is the logit of the mean (clipped by
@@ -146,7 +146,7 @@ class MeanStart:
 
 
 def build(name: str, task):
-    """A network for `task` (an `e2t.tasks.Task`) by name (see `network_names()`)."""
+    """A network for `task` (an `e2t.learn.tasks.Task`) by name (see `network_names()`)."""
     if name.startswith("cldm"):
         if not cldm_available():
             raise ValueError(f"network {name!r} needs e2t.models.cldm, which is not installed")

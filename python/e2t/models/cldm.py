@@ -323,7 +323,7 @@ class Cldm(nn.Module):
 
 
 def build(name: str, task) -> Cldm:
-    """A CLDM for `task` (an `e2t.tasks.Task`): "cldm" (the paper's) or "cldm-small"."""
+    """A CLDM for `task` (an `e2t.learn.tasks.Task`): "cldm" (the paper's) or "cldm-small"."""
     if name not in CONFIGS:
         raise ValueError(f"unknown CLDM {name!r}; CLDMs: {', '.join(CONFIGS)}")
     return Cldm(task.in_channels, task.out_channels, CONFIGS[name](), bounded=task.bounded)
@@ -776,7 +776,7 @@ def fit_stages(store, task_name: str, out_dir, network: str = "cldm", *, split: 
     file then names them). Returns the trained model."""
     from e2t.errors import TrainError
     from e2t.loader import WindowDataset
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     say = log or (lambda m: print(m, file=sys.stderr))
     t = task(task_name)

@@ -40,7 +40,7 @@ class Location:
         if is_url(url):
             import fsspec
 
-            from e2t.remote import http_options
+            from e2t.store.remote import http_options
 
             opts = dict(self.storage_options or {})
             protocol = url.split("://", 1)[0]

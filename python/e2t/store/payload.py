@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
 from e2t.store.common import EMG_NAMES, SESSION_FORMAT, array_sha256, e2t_version, jsonable, utcnow
 from e2t.store.layout import DEFAULT_LAYOUT, regular_time, time_layout
 
@@ -52,8 +52,8 @@ class SessionPayload:
 
 def session_payload(session, result, *, row: dict, source: dict, params: dict, phash: str, keep_bits: int = DEFAULT_KEEP_BITS, layout: str = DEFAULT_LAYOUT) -> SessionPayload:
     """Arrays and attributes of one converted session (`session`: an e2t.Session;
-    `result`: its e2t.tendon.TendonResult)."""
-    from e2t.tendon import QP_STATUS
+    `result`: its e2t.tendon.loop.TendonResult)."""
+    from e2t.tendon.loop import QP_STATUS
 
     name = session.meta.filename
     time = np.asarray(session.time, dtype=np.float64)
@@ -84,9 +84,9 @@ def session_payload(session, result, *, row: dict, source: dict, params: dict, p
         te = np.asarray(result.tracking_error, dtype=np.float32).copy()
         te[~valid] = np.nan
         arrays["tendon/tracking_error"] = te
-    from e2t.simulate import keyframe_arrays, keyframe_attrs
+    from e2t.tendon.simulate import keyframe_arrays, keyframe_attrs
 
-    keyframes = keyframe_arrays(result)  # exact start states for simulations (e2t.simulate)
+    keyframes = keyframe_arrays(result)  # exact start states for simulations (e2t.tendon.simulate)
     arrays.update(keyframes)
     tendon_rate = SAMPLE_RATE / factor
     if t_layout["storage"] == "regular" and np.array_equal(np.asarray(result.time, dtype=np.float64), regular_time({"start": t_layout["start"], "rate_hz": tendon_rate}, 0, n)):

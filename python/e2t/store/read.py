@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import polars as pl
 
-from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
 from e2t.store.arraymeta import check_array_meta
 from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
 from e2t.store.layout import regular_time
@@ -157,7 +157,7 @@ class StoredSession:
 
     @property
     def report(self) -> dict:
-        """The fidelity report of the tendon computation (e2t.tendon's, as JSON)."""
+        """The fidelity report of the tendon computation (e2t.tendon.loop's, as JSON)."""
         return self.tendon.attrs.get("report") or {}
 
     @property
@@ -173,14 +173,14 @@ class StoredSession:
     def simulate(self, ctrl, start_frame: int = 0, *, threads: int | None = None) -> np.ndarray:
         """MyoHand driven by `ctrl` ((n, 39) in [0, 1], 500 Hz) from the recorded state at
         model frame `start_frame`: the (n, 20) emg2pose angles (radians) of frames
-        start_frame.. (NaN past the end of its valid run). See `e2t.simulate`."""
-        from e2t.simulate import simulate_session
+        start_frame.. (NaN past the end of its valid run). See `e2t.tendon.simulate`."""
+        from e2t.tendon.simulate import simulate_session
 
         return simulate_session(self, ctrl, int(start_frame), threads=threads)
 
     def start_state(self, frame: int) -> dict[str, np.ndarray]:
         """The recorded MyoHand state (qpos, qvel, act) at model frame `frame`."""
-        from e2t.simulate import start_state
+        from e2t.tendon.simulate import start_state
 
         return start_state(self, frame)
 
@@ -283,7 +283,7 @@ class Store:
 
     def select(self, split: str | None = None, generalization: str | None = None, *, status: str | None = "ok", where: pl.Expr | None = None) -> pl.DataFrame:
         """Manifest rows of a split / generalization group (``ok`` rows by default)."""
-        from e2t.source import split_filter
+        from e2t.source.emg2pose import split_filter
 
         df = self.manifest.filter(split_filter(split, generalization))
         if status is not None:

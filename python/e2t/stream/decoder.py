@@ -694,7 +694,7 @@ def _run_mlp(plan: list, h: torch.Tensor) -> torch.Tensor:
 
 
 def _task_of(model, task_name: str | None):
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     return task(task_name) if task_name else None
 
@@ -773,7 +773,7 @@ class Decoder:
     def from_checkpoint(path, then=None, **kwargs) -> Decoder:
         """A decoder from an e2t checkpoint (read with weights_only=True); with `then`,
         the two-step chain (an emg2tendon checkpoint, then a tendon2pose one)."""
-        from e2t.train import load
+        from e2t.learn.train import load
 
         model, name = load(path)
         if then is not None:

@@ -58,7 +58,7 @@ class ReplaySource:
     None: unpaced), stamped `t0 + i / 2000` with t0 the clock at the start."""
 
     def __init__(self, store, session: str, *, speed: float | None = 1.0, chunk: int = 40, start: float = 0.0, seconds: float | None = None):
-        from e2t.session_window import resolve_session
+        from e2t.store.session_window import resolve_session
         from e2t.store import open_store
 
         self.store = open_store(store) if isinstance(store, (str, Path)) else store

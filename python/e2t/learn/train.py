@@ -1,6 +1,6 @@
 """Training and evaluating the benchmark regressors from an e2t store (PyTorch Lightning).
 
-`fit` trains one of `e2t.models`' networks for a task of `e2t.tasks` with emg2pose's
+`fit` trains one of `e2t.models`' networks for a task of `e2t.learn.tasks` with emg2pose's
 recipe (`Recipe`): Adam at 1e-3, batches of 64 windows of the target length plus the
 network's left context, validation windows of 10,000 samples plus context every epoch,
 gradient norm clipped to 1, emg2pose's rotation augmentation of the 16 electrodes
@@ -11,7 +11,7 @@ CSV and TensorBoard logs. The networks stay plain `torch.nn` modules; `LitRegres
 `e2t.loader.WindowDataset`) wrap them. Loss and metrics count only the task's valid
 samples (IK-failure and tendon-validity masks), as emg2pose's (`config/base.yaml`
 `loss_weights`): for joint angles L1 (the angular MAE, rad) + 0.01 x the mean fingertip
-distance (mm) of UmeTrack's hand (`e2t.umetrack.fingertips_torch`, from the user's
+distance (mm) of UmeTrack's hand (`e2t.hand.umetrack.fingertips_torch`, from the user's
 emg2pose checkout: `emg2pose=` / ``E2T_EMG2POSE``; without one, L1 alone, and the run
 says so); for controls L1 (`control_loss="mse"`: mean squared error). The same loss is
 `val_loss`, which picks the best checkpoint and stops early. A window, training or
@@ -26,7 +26,7 @@ uninterrupted one. ``last.ckpt`` is written at every epoch's end and after the s
 reaches max_steps, with the loader's position in the epoch (`_loader`'s
 `state_dict`), so a run stopped mid-epoch resumes mid-epoch.
 
-`evaluate` scores a model per user on a split or test group (`e2t.tasks.report`);
+`evaluate` scores a model per user on a split or test group (`e2t.learn.tasks.report`);
 `save` / `load` write and read e2t checkpoints (plain dicts, no Lightning needed);
 `load` also reads Lightning's `.ckpt` files written by `fit`.
 """
@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from e2t.errors import TrainError
-from e2t.tasks import Task, report, task, window_sums
+from e2t.learn.tasks import Task, report, task, window_sums
 
 FORMAT = "e2t-model/2"  # adds the network's name, the recipe and the validation loss to e2t-model/1
 FORMATS = ("e2t-model/1", FORMAT)
@@ -277,7 +277,7 @@ FINGERTIP_STRIDE = 40  # emg2pose computes the fingertips on every 40th sample (
 class Loss:
     """What a task is trained on: `control` ("l1" or "mse") for muscle controls; for
     joint angles L1 + `fingertip_weight` x the mean fingertip distance of `hand` (a
-    `e2t.umetrack.HandModel`; None: L1 alone). `note` says which, for the run's log."""
+    `e2t.hand.umetrack.HandModel`; None: L1 alone). `note` says which, for the run's log."""
 
     control: str = "l1"
     fingertip_weight: float = 0.0
@@ -298,7 +298,7 @@ def loss_for(t: Task, *, control_loss: str = "l1", fingertip_weight: float = 0.0
         return Loss(control=control_loss, note=f"controls: {'L1' if control_loss == 'l1' else 'mean squared error'}")
     if not fingertip_weight:
         return Loss(control=control_loss, note="joint angles: L1 (fingertip term off)")
-    from e2t.umetrack import HandModelError, default_checkout, load_hand_model
+    from e2t.hand.umetrack import HandModelError, default_checkout, load_hand_model
 
     path = emg2pose or default_checkout()
     if path is None:
@@ -314,7 +314,7 @@ def _fingertip_distance(torch, loss: Loss, pred, target, mask):
     """emg2pose's `fingertip_distance`: the mean Euclidean distance (mm) between the
     fingertips of the predicted and the true angles, on every 40th sample that the mask
     keeps."""
-    from e2t.umetrack import fingertips_torch
+    from e2t.hand.umetrack import fingertips_torch
 
     sl = slice(None, None, FINGERTIP_STRIDE)
     m = mask[:, sl].to(torch.bool)
@@ -871,7 +871,7 @@ def two_step(first, second):
 
 
 # ---------------------------------------------------------------------------
-# experiments (python/e2t/experiments/*.toml)
+# experiments (python/e2t/learn/experiments/*.toml)
 
 
 def experiments() -> dict[str, dict]:
@@ -880,7 +880,7 @@ def experiments() -> dict[str, dict]:
     from importlib import resources
 
     out = {}
-    for f in sorted(resources.files("e2t.experiments").iterdir(), key=lambda p: p.name):
+    for f in sorted(resources.files("e2t.learn.experiments").iterdir(), key=lambda p: p.name):
         if f.name.endswith(".toml"):
             with f.open("rb") as fh:
                 out[f.name[: -len(".toml")]] = tomllib.load(fh)
@@ -1017,9 +1017,9 @@ def _cmd_evaluate(args) -> int:
         if name != "emg2tendon":
             raise TrainError(f"--simulate drives MyoHand with an emg2tendon model's controls; {args.model} is a {name} model")
         try:
-            from e2t.sim_eval import evaluate_simulated
+            from e2t.learn.sim_eval import evaluate_simulated
         except ImportError:
-            raise TrainError("--simulate needs e2t.simulate (the two-step simulation), which this e2t does not have") from None
+            raise TrainError("--simulate needs e2t.tendon.simulate (the two-step simulation), which this e2t does not have") from None
         per_user, summary = evaluate_simulated(model, args.store, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size)
         name = "emg2pose"
     else:
@@ -1045,7 +1045,7 @@ def _devices(v: str):
 
 def add_commands(sub) -> None:
     from e2t.models import network_names
-    from e2t.tasks import TASKS
+    from e2t.learn.tasks import TASKS
 
     tr = sub.add_parser("train", help="train a benchmark network for a task (PyTorch Lightning, emg2pose's recipe)")
     tr.add_argument("store", nargs="?", default=None)
@@ -1087,7 +1087,7 @@ def add_commands(sub) -> None:
     ev.add_argument("store")
     ev.add_argument("model", help="checkpoint written by e2t train (.pt, or a Lightning .ckpt of its run)")
     ev.add_argument("then", nargs="?", default=None, help="a second checkpoint fed the first's output: emg2tendon then tendon2pose scores the two-step EMG -> tendon -> pose regression")
-    ev.add_argument("--simulate", action="store_true", help="the two-step simulation: an emg2tendon model's controls drive MyoHand, the simulated pose is scored (needs e2t.simulate)")
+    ev.add_argument("--simulate", action="store_true", help="the two-step simulation: an emg2tendon model's controls drive MyoHand, the simulated pose is scored (needs e2t.tendon.simulate)")
     ev.add_argument("--split", choices=("train", "val", "test"), default="test")
     ev.add_argument("--generalization", choices=("user", "stage", "user_stage"), default=None)
     ev.add_argument("--window", type=int, default=10000)

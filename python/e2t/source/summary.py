@@ -9,8 +9,8 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import SourceError
-from e2t.myohand import SAMPLE_RATE
-from e2t.source import Problem, open_source, read_session
+from e2t.hand.myohand import SAMPLE_RATE
+from e2t.source.emg2pose import Problem, open_source, read_session
 
 
 def scan_sessions(source, progress: bool = True) -> tuple[pl.DataFrame, list[Problem]]:

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from e2t.errors import E2TError
-from e2t.myohand import JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
+from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
 
 
 def _osmesa_loadable() -> bool:
@@ -684,7 +684,7 @@ def render_trajectory(
 
 
 def render_data(data: dict[str, Any], out: str | os.PathLike, *, reference: bool = True, rate: float = MODEL_RATE, **kw) -> RenderInfo:
-    """Render a dict as `StoredSession.read` returns it (or `e2t.plot.session_data`
+    """Render a dict as `StoredSession.read` returns it (or `e2t.pictures.plot.session_data`
     makes from a Session and its TendonResult): the achieved pose ``tendon_joint_angles``
     with activations ``tendon_act``, beside the reference ``joint_angles`` at the frames'
     instants."""
@@ -711,7 +711,7 @@ def render_session(store, name: str, out: str | os.PathLike, *, start: float = 0
     """Render a stored session's window [start, start + seconds) (seconds from its first
     sample) to `out`. `store`: an `e2t.store.Store` or its URL; `name`: a session name
     or a part of one that only one session has."""
-    from e2t.session_window import check_window, resolve_session
+    from e2t.store.session_window import check_window, resolve_session
     from e2t.store import open_store
 
     if isinstance(store, (str, os.PathLike)):

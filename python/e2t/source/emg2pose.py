@@ -24,7 +24,7 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import SourceError
-from e2t.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE
+from e2t.hand.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE
 
 GROUP = "emg2pose"
 DATASET = "timeseries"

@@ -12,11 +12,11 @@ and the simulated pose is scored as emg2pose scores poses. Three layers:
   exact (float64) state every `KEYFRAME_EVERY` frames of each valid run
   (``tendon/keyframe*``); the state at any frame is that keyframe resumed with the stored
   controls, which are exactly the controls the tracking loop applied
-  (`e2t.tendon.Params.ctrl_bits`). A window that reaches the end of its run stops there
+  (`e2t.tendon.loop.Params.ctrl_bits`). A window that reaches the end of its run stops there
   (NaN after it).
-- `e2t.sim_eval.evaluate_simulated(model, store)` (its own module, above the store and
+- `e2t.learn.sim_eval.evaluate_simulated(model, store)` (its own module, above the store and
   the loader): the setting's scores, per user, as
-  `e2t.train.evaluate` gives them for the emg2pose task; ``model=None`` uses the stored
+  `e2t.learn.train.evaluate` gives them for the emg2pose task; ``model=None`` uses the stored
   (ground-truth) controls.
 
 Why exact states and exact controls: MyoHand driven open loop is unstable (the
@@ -25,7 +25,7 @@ every 0.3-0.5 s), so float32 states or controls rounded after the fact reproduce
 recorded motion for a second or two, not for a 5 s window (docs/tendon.md, "Simulating
 stored sessions").
 
-The simulation model is the tracking loop's model (`e2t.tendon.Engine`: the same
+The simulation model is the tracking loop's model (`e2t.tendon.loop.Engine`: the same
 myo-sim MyoHand, `tausmooth`, hand) with two changes that provably change nothing in
 the dynamics and are checked when it is built: the 864 sites no tendon passes through
 are removed (MuJoCo computes every site's pose at every step), and contact is switched
@@ -50,7 +50,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from e2t.errors import E2TError
-from e2t.myohand import JOINT_NAMES, JointMap
+from e2t.hand.myohand import JOINT_NAMES, JointMap
 
 KEYFRAME_EVERY = 100
 """Model frames between stored start states in a run (0.2 s at 500 Hz): a window starts
@@ -76,13 +76,13 @@ class SimModel:
     nv: int
     na: int
     nu: int
-    changed: dict  # what differs from e2t.tendon.Engine's model, and why it changes nothing
+    changed: dict  # what differs from e2t.tendon.loop.Engine's model, and why it changes nothing
     qpos_adr: int  # where qpos starts in a mjSTATE_FULLPHYSICS state
 
 
 def _tendon_params(params) -> object:
-    """An e2t.tendon.Params from a Params, a stored parameter dict, or None (default)."""
-    from e2t.tendon import Params
+    """An e2t.tendon.loop.Params from a Params, a stored parameter dict, or None (default)."""
+    from e2t.tendon.loop import Params
 
     if params is None:
         return Params()
@@ -91,14 +91,14 @@ def _tendon_params(params) -> object:
     if isinstance(params, Mapping):
         names = {f.name for f in dataclasses.fields(Params)}
         return Params(**{k: v for k, v in params.items() if k in names})
-    raise TypeError(f"params must be an e2t.tendon.Params or a dict, got {type(params).__name__}")
+    raise TypeError(f"params must be an e2t.tendon.loop.Params or a dict, got {type(params).__name__}")
 
 
 def _spec(hand: str):
-    """The uncompiled MjSpec of the MyoHand `e2t.myohand.load_model` compiles."""
+    """The uncompiled MjSpec of the MyoHand `e2t.hand.myohand.load_model` compiles."""
     import myo_sim
 
-    from e2t.myohand import myo_sim_build
+    from e2t.hand.myohand import myo_sim_build
 
     with myo_sim_build():  # myo-sim's build without BLAS, as load_model's
         if hand == "right":
@@ -218,7 +218,7 @@ def _swept_distance(m, mov: int, sta: int, samples: int = 721) -> float:
 def _sim_model(hand: str, tausmooth: float) -> SimModel:
     import mujoco
 
-    from e2t.tendon import Params, engine
+    from e2t.tendon.loop import Params, engine
 
     ref = engine(Params(tausmooth=tausmooth, hand=hand)).model
     changed: dict = {}
@@ -237,12 +237,12 @@ def _sim_model(hand: str, tausmooth: float) -> SimModel:
         m.actuator_dynprm[:, 2] = tausmooth
         why = _same_physics(ref, m)
         if why is not None:
-            warnings.warn(f"e2t.simulate: the model without unused sites differs from the tracking loop's in {why}; simulating the loop's model (slower)", stacklevel=3)
+            warnings.warn(f"e2t.tendon.simulate: the model without unused sites differs from the tracking loop's in {why}; simulating the loop's model (slower)", stacklevel=3)
             m = None
         else:
             changed["sites"] = f"{dropped} sites no tendon passes through removed ({m.nsite} kept)"
     except Exception as e:  # an unexpected myo-sim: the loop's own model is always right
-        warnings.warn(f"e2t.simulate: could not build the reduced model ({type(e).__name__}: {e}); simulating the loop's model (slower)", stacklevel=3)
+        warnings.warn(f"e2t.tendon.simulate: could not build the reduced model ({type(e).__name__}: {e}); simulating the loop's model (slower)", stacklevel=3)
         m = None
     if m is None:
         m = copy.copy(ref)
@@ -257,7 +257,7 @@ def _sim_model(hand: str, tausmooth: float) -> SimModel:
 
 
 def sim_model(params=None) -> SimModel:
-    """The simulation model for tendon parameters `params` (an `e2t.tendon.Params`, a
+    """The simulation model for tendon parameters `params` (an `e2t.tendon.loop.Params`, a
     store's parameter dict, or None for the defaults), built once per process."""
     p = _tendon_params(params)
     return _sim_model(p.hand, float(p.tausmooth))
@@ -343,7 +343,7 @@ def _rollout(sm: SimModel, st: dict[str, np.ndarray], ctrl: np.ndarray, threads:
             state, _ = pool.rollout(m, datas, s0, np.ascontiguousarray(ctrl, dtype=np.float64), initial_warmstart=np.zeros((b, m.nv)))
             q[:, 1:] = state[:, :, sm.qpos_adr : sm.qpos_adr + sm.nq]
             if any(dd.warning[mujoco.mjtWarning.mjWARN_BADQACC.value].number for dd in datas):
-                warnings.warn("e2t.simulate: MuJoCo reported an unstable simulation (bad qacc) in this batch; its poses after that are not meaningful", stacklevel=3)
+                warnings.warn("e2t.tendon.simulate: MuJoCo reported an unstable simulation (bad qacc) in this batch; its poses after that are not meaningful", stacklevel=3)
     return q
 
 
@@ -354,7 +354,7 @@ def simulate(init_states, ctrl, *, threads: int | None = None, at_source: bool =
     list of B such dicts, or one state without the B axis). `ctrl`: (B, n, 39) controls in
     [0, 1] at the model rate (500 Hz), ``ctrl[:, k]`` applied from frame k to k+1 (the
     last one is not used), or (n, 39) for one window. `params`: the tendon parameters
-    of the run (an `e2t.tendon.Params` or a store's parameter dict: ``tausmooth`` and
+    of the run (an `e2t.tendon.loop.Params` or a store's parameter dict: ``tausmooth`` and
     ``hand`` decide the model); `joint_map`: the map of the run (default: e2t's).
     `threads`: rollout threads (default: the cores this process may use).
 

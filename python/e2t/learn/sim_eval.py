@@ -1,8 +1,8 @@
 """The paper's two-step simulation setting, scored: an emg2tendon model's predicted
-controls drive MyoHand (`e2t.simulate`) from the recorded state, reset as a protocol
+controls drive MyoHand (`e2t.tendon.simulate`) from the recorded state, reset as a protocol
 says (`PROTOCOLS`: at each test window's start, or once per run of valid frames, and
 optionally every N seconds), and the simulated pose is scored per user as
-`e2t.train.evaluate` scores poses.
+`e2t.learn.train.evaluate` scores poses.
 `e2t evaluate STORE A.pt --simulate` and `e2t benchmark` use it."""
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ import sys
 import numpy as np
 
 from e2t.errors import TrainError
-from e2t.simulate import SimulateError
+from e2t.tendon.simulate import SimulateError
 
 
 PROTOCOLS = ("window", "run")
 """How a simulation is reset to the recorded state (the paper leaves it open):
-``"window"``: at the start of every test window (the windows `e2t.train.evaluate`
+``"window"``: at the start of every test window (the windows `e2t.learn.train.evaluate`
 scores), and every `reset_s` seconds within it when given; ``"run"``: the model
 predicts each whole run of valid frames at once, and MyoHand starts from the recorded
 state at the run's first predicted frame, then every `reset_s` seconds (None: once per
@@ -27,7 +27,7 @@ run)."""
 def _model_controls(pred_2k: np.ndarray, o: int, n: int) -> np.ndarray:
     """A model's (39, samples) 2 kHz output from sample `o` on -> (n, 39) controls at
     500 Hz: clipped to [0, 1], resampled, clipped again (the filter's overshoot)."""
-    from e2t.resample import to_model_rate
+    from e2t.tendon.resample import to_model_rate
 
     return np.clip(to_model_rate(np.clip(pred_2k[:, o:], 0.0, 1.0).T, 4)[:n], 0.0, 1.0)
 
@@ -37,7 +37,7 @@ def _simulate_spans(s, spans, reset_frames: int | None, threads):
     model frame on or after the first sample, or None for the stored controls). Each span
     simulated from the recorded state at that frame, and again every `reset_frames`
     frames. Returns per span the (20, samples) 2 kHz poses (NaN where not simulated)."""
-    from e2t.simulate import simulate_session
+    from e2t.tendon.simulate import simulate_session
 
     f = 4
     k0s, ctrls, where = [], [], []
@@ -67,13 +67,13 @@ def evaluate_simulated(
     threads: int | None = None, progress: bool = True, protocol: str = "window", reset_s: float | None = None,
 ):  # fmt: skip
     """The two-step simulation setting: scores, per user, of the pose MyoHand reaches
-    under an emg2tendon `model`'s predicted controls, as `e2t.train.evaluate` scores the
+    under an emg2tendon `model`'s predicted controls, as `e2t.learn.train.evaluate` scores the
     emg2pose task (angular MAE in degrees over valid samples; mean and std across users,
     and pooled).
 
     `protocol` (`PROTOCOLS`) ``"window"``: every window of `window` 2 kHz samples (plus
     the model's left context, the whole span inside one valid tendon run, as
-    `e2t.train.evaluate` cuts them) is a test window, simulated from the recorded state
+    `e2t.learn.train.evaluate` cuts them) is a test window, simulated from the recorded state
     at its first frame (and every `reset_s` seconds when given); ``"run"``: every valid
     tendon run whole, the model's controls for all of it, simulated from the recorded
     state at its first predicted frame and every `reset_s` seconds (None: once).
@@ -83,12 +83,12 @@ def evaluate_simulated(
     ``model=None``: the stored (ground-truth) controls instead, which reproduce the
     stored achieved pose (the floor: the score is the tracking error of the stored run).
 
-    Returns ``(per_user, summary)`` as `e2t.train.evaluate`."""
+    Returns ``(per_user, summary)`` as `e2t.learn.train.evaluate`."""
     from tqdm import tqdm
 
     from e2t.loader import WindowDataset
     from e2t.store import Store, open_store
-    from e2t.tasks import report, window_sums
+    from e2t.learn.tasks import report, window_sums
 
     if protocol not in PROTOCOLS:
         raise SimulateError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")

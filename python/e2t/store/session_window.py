@@ -1,6 +1,6 @@
 """What the pictures show: a stored session picked by its name (or a part of it only one
-session has) and a window of it checked against its length. Shared by `e2t.plot` and
-`e2t.render`, so neither needs the other."""
+session has) and a window of it checked against its length. Shared by `e2t.pictures.plot` and
+`e2t.pictures.render`, so neither needs the other."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The local worker pool of `e2t convert`: spawned processes, each converting one session
-at a time (`e2t.session_task.run_task`), that die with their parent, can be killed and
+at a time (`e2t.convert.task.run_task`), that die with their parent, can be killed and
 replaced, and load MyoHand while the driver plans."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from multiprocessing.connection import wait as mp_wait
 from typing import Any, Callable
 
 from e2t import store as st
-from e2t.session_task import _load, _split_params, run_task
+from e2t.convert.task import _load, _split_params, run_task
 
 _WORKER: dict[str, Any] = {}
 
@@ -53,7 +53,7 @@ def _worker_init(init: dict) -> None:
     _WORKER.update(init)
     if init.get("warm"):  # load MyoHand now, while the driver is still planning
         with contextlib.suppress(Exception):
-            from e2t.tendon import Params, engine
+            from e2t.tendon.loop import Params, engine
 
             preset, tendon, _ = _split_params(init["warm"])
             engine(Params.preset_(preset, **tendon))
@@ -105,7 +105,7 @@ class Pool:
     def _new(self) -> _Worker:
         # one thread per worker: parallelism is across processes (BLAS/OpenMP pools would
         # oversubscribe). Results do not depend on it: each task pins its own thread pools
-        # (e2t.session_task.one_thread) and the conversion makes no BLAS call.
+        # (e2t.convert.task.one_thread) and the conversion makes no BLAS call.
         # No GL in the workers (they never render): with MUJOCO_GL=osmesa, `import mujoco`
         # loads libOSMesa, which brings the system's libzstd into the global symbol scope,
         # and Blosc's own zstd calls then bind to that library: valid but other bytes

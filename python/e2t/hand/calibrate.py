@@ -1,7 +1,7 @@
 """Calibrating the emg2pose -> MyoHand joint map from the two hand models' geometry.
 
 Both hands are put through poses and compared where their bones point, each in its own
-palm frame: UmeTrack's (emg2pose's hand model, `e2t.umetrack`, e2t's own forward
+palm frame: UmeTrack's (emg2pose's hand model, `e2t.hand.umetrack`, e2t's own forward
 kinematics) and MyoHand's (MuJoCo, `MyoHandKinematics`). The map
 ``q_myohand = A q_emg2pose + b`` is fitted so that the bone directions agree:
 
@@ -28,7 +28,7 @@ kinematics) and MyoHand's (MuJoCo, `MyoHandKinematics`). The map
   UmeTrack one: what no map, however complex, can beat, since the two models' bones
   and joint axes differ).
 
-The result is a joint map (`e2t.myohand.JointMap`) whose ``calibration`` records how it
+The result is a joint map (`e2t.hand.myohand.JointMap`) whose ``calibration`` records how it
 was obtained; `e2t calibrate-joints --emg2pose PATH -o FILE` writes it.
 """
 
@@ -43,8 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from e2t.errors import E2TError
-from e2t.myohand import JOINT_NAMES, JointMap, load_model, model_versions
-from e2t.umetrack import DIGITS, HAND_MODEL_RELPATH, HandModel, load_hand_model, segment_directions
+from e2t.hand.myohand import JOINT_NAMES, JointMap, load_model, model_versions
+from e2t.hand.umetrack import DIGITS, HAND_MODEL_RELPATH, HandModel, load_hand_model, segment_directions
 
 TIP_SITES: tuple[str, ...] = ("THtip", "IFtip", "MFtip", "RFtip", "LFtip")
 PALM_BODY = "capitate"  # the metacarpals 2-5 are welded to it
@@ -492,7 +492,7 @@ def calibrate_joint_map(emg2pose: str, *, structure: str = DEFAULT_STRUCTURE, se
     A, b = cal.A, cal.b
     A[np.abs(A) < 1e-12] = 0.0
     provenance = {
-        "method": "bone-segment directions of UmeTrack's hand model (e2t's forward kinematics) and MyoHand's (MuJoCo), each in its palm frame; least squares per digit over every sign pattern, then the palm rotation and all digits together (e2t.calibrate, docs/joint-map.md)",
+        "method": "bone-segment directions of UmeTrack's hand model (e2t's forward kinematics) and MyoHand's (MuJoCo), each in its palm frame; least squares per digit over every sign pattern, then the palm rotation and all digits together (e2t.hand.calibrate, docs/joint-map.md)",
         "command": command or f"e2t calibrate-joints --emg2pose PATH --structure {structure} --palm {refine_rotation} --seed {seed}",
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
         "hand_model": {"file": HAND_MODEL_RELPATH, "sha256": hand.sha256, "handedness": hand.handedness(), "mirrored": source is not hand},

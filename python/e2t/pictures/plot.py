@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from e2t.errors import E2TError
-from e2t.myohand import JOINT_NAMES, SAMPLE_RATE
-from e2t.session_window import check_window, resolve_session
+from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.store.session_window import check_window, resolve_session
 
 FINGERS: tuple[str, ...] = ("THUMB", "INDEX", "MIDDLE", "RING", "PINKY")
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
@@ -589,7 +589,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from e2t.render import render_session
+    from e2t.pictures.render import render_session
 
     kw = {}
     if args.azimuth is not None:

@@ -7,7 +7,7 @@ it from a checkout the user has. The forward kinematics here is e2t's own, writt
 the model's description:
 
 - 20 hinge joints, 4 per digit in chain order (thumb, index, middle, ring, pinky), the
-  same order as emg2pose's angles (`e2t.myohand.JOINT_NAMES`).
+  same order as emg2pose's angles (`e2t.hand.myohand.JOINT_NAMES`).
 - Each joint is a rotation by its angle about its unit axis ``joint_rotation_axes[j]``
   through the point ``joint_rest_positions[j]``, both in the wrist (palm) frame of the
   rest pose (all angles zero). A digit's pose is the product of its four joint motions

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from e2t.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
+from e2t.hand.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
 
 STAGES = ("HandOpenClose", "FingerTaps", "ThumbSwipes", "Counting", "FreeForm", "PinchGrasp")
 GROUND_TRUTH = "ground_truth"

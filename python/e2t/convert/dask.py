@@ -10,7 +10,7 @@ resumes. A worker that dies mid-task: Dask reschedules the task on another worke
 (tasks are idempotent); a task that kills workers repeatedly (Dask's `KilledWorker`)
 becomes a failed row naming the file.
 
-Workers compute with `e2t.tendon.compute_tendons`, which builds MyoHand once per worker
+Workers compute with `e2t.tendon.loop.compute_tendons`, which builds MyoHand once per worker
 process and reuses it. Sources and the store must be reachable from every worker under
 the same path or URL (a shared filesystem, or object storage via fsspec).
 
@@ -42,14 +42,14 @@ def _task(task: dict) -> dict:
     import warnings
 
     warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-    from e2t.session_task import _load, run_task
+    from e2t.convert.task import _load, run_task
 
     compute = _load(task["compute"]) if task.get("compute") else None
     return run_task(task, compute=compute)
 
 
 class DaskPool:
-    """The interface of `e2t.pool.Pool` (run / pending / close) over a Dask client.
+    """The interface of `e2t.convert.pool.Pool` (run / pending / close) over a Dask client.
 
     `scheduler`: ``tcp://host:port`` of a running scheduler, or ``local`` to start a
     `LocalCluster` of `workers` single-threaded worker processes on this machine.

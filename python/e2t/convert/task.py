@@ -4,8 +4,8 @@ tendon outputs, write the session's group (or hand it back to the driver to writ
 A bad session never raises out of `run_task`: it comes back ``failed`` with a message
 naming its file. A fault of the destination (full, read-only) comes back
 ``destination``: not the session's fault, so the driver stops the run and leaves the
-sessions pending. Used by the local worker pool (`e2t.pool`), the Dask pool
-(`e2t.distributed`) and the driver itself when converting in-process (`e2t.convert`).
+sessions pending. Used by the local worker pool (`e2t.convert.pool`), the Dask pool
+(`e2t.convert.dask`) and the driver itself when converting in-process (`e2t.convert.driver`).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits  # a dependency: imported here, a mi
 from e2t import store as st
 from e2t.errors import E2TError, SourceError
 
-DEFAULT_COMPUTE = "e2t.tendon:compute_tendons"
+DEFAULT_COMPUTE = "e2t.tendon.loop:compute_tendons"
 
 
 def _split_params(params: dict) -> tuple[str, dict, int]:
@@ -108,7 +108,7 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
 
 
 def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> dict:
-    from e2t.source import UnreadableSource, read_session, source_checksum, source_stat
+    from e2t.source.emg2pose import UnreadableSource, read_session, source_checksum, source_stat
 
     t0 = time.perf_counter()
     name, path = task["filename"], task["path"]
@@ -130,7 +130,7 @@ def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> 
         session = read_session(path, row=meta_row, allow_external=allow_external)
         preset, tendon_params, keep_bits = _split_params(params)
         if "joint_map" in params:
-            from e2t.myohand import JointMap
+            from e2t.hand.myohand import JointMap
 
             tendon_params["joint_map"] = JointMap.from_record(params["joint_map"])
         fn = compute or _load(task.get("compute") or DEFAULT_COMPUTE)

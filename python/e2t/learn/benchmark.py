@@ -45,7 +45,7 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import E2TError
-from e2t.train import training_mean  # re-exported: the reference row's mean
+from e2t.learn.train import training_mean  # re-exported: the reference row's mean
 
 GROUPS = {"user": "User", "stage": "Stage", "user_stage": "User, Stage"}
 SETTINGS = {
@@ -60,7 +60,7 @@ MEAN, FLOOR = "train-mean", "recorded-controls"
 REFERENCES = (MEAN, FLOOR)
 LABELS = {"sensingdynamics": "SensingDynamics", "neuropose": "NeuroPose", "tds": "TDS", "vemg2pose": "vemg2pose", "cldm": "CLDM"}
 REF_LABELS = {MEAN: "Mean of the training split (reference)", FLOOR: "Recorded controls, simulated (floor)"}
-NO_SIM = "n/a (needs e2t.simulate)"
+NO_SIM = "n/a (needs e2t.tendon.simulate)"
 NO_EARLY_STOP = 10**6  # a patience (epochs) no run reaches
 PRESETS = {
     # 2 CPU cores: the small networks, windows of 1,000 + context (validation and test 2,000), batches of 16, and
@@ -87,7 +87,7 @@ class Plan:
     out: Path
     networks: tuple[str, ...]
     quick: bool
-    train_kw: dict  # for e2t.train.fit
+    train_kw: dict  # for e2t.learn.train.fit
     eval_window: int
     eval_batch: int
     device: str | None
@@ -142,7 +142,7 @@ def _simulator():
     import importlib
 
     try:
-        simulate = importlib.import_module("e2t.sim_eval")
+        simulate = importlib.import_module("e2t.learn.sim_eval")
     except ImportError:
         return None
     return getattr(simulate, "evaluate_simulated", None)
@@ -159,7 +159,7 @@ def _train_kw(network: str, task_name: str, plan: Plan) -> dict:
     """The recipe's settings, the experiment file's for (task, network) (full runs), then
     the benchmark's own (quick settings, steps, devices)."""
     from e2t.models import family
-    from e2t.train import RECIPE_KEYS, Recipe, experiments
+    from e2t.learn.train import RECIPE_KEYS, Recipe, experiments
 
     kw = Recipe().to_dict()
     if plan.use_config:
@@ -205,7 +205,7 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
     """The trained model for (task, network): loaded from DIR, or trained (resuming an
     interrupted run) and saved. A CLDM is loaded once per run of the grid and its
     outputs memoised (`_Memo`)."""
-    from e2t import train
+    from e2t.learn import train
 
     path = plan.out / "models" / task_name / f"{network}.pt"
     if network.startswith("cldm"):
@@ -355,7 +355,7 @@ def _scores(plan: Plan, setting: str, network: str, group: str, compute):
         return pl.read_parquet(path)
     if empty.is_file():
         return None
-    from e2t.train import TrainError
+    from e2t.learn.train import TrainError
 
     try:
         per_user, _ = compute()
@@ -383,8 +383,8 @@ def _unit_cells(network: str) -> list[str]:
 def _evaluate_unit(plan: Plan, network: str, group: str, bar=None, simulate: bool = True) -> dict:
     """{(setting, network, group): per-user frame or None or a note} for one row in one
     test group (the CLDM's outputs memoised across its cells). `simulate` False: the
-    simulation columns say they need e2t.simulate (the parent had none)."""
-    from e2t import train
+    simulation columns say they need e2t.tendon.simulate (the parent had none)."""
+    from e2t.learn import train
     from e2t.models import POSE_ONLY, family
 
     sim = _simulator() if simulate else None
@@ -459,7 +459,7 @@ class _QueueBar:
 def _evaluate_worker(plan: Plan, network: str, group: str, simulate: bool, queue) -> dict:
     """One `--jobs` worker's unit of the evaluation, on `plan.threads` torch threads, its
     progress cell by cell on `queue`."""
-    from e2t import train
+    from e2t.learn import train
 
     try:
         with train._torch_threads(plan.threads):
@@ -478,7 +478,7 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
     (the slowest: sampling) first."""
     from tqdm import tqdm
 
-    from e2t import train
+    from e2t.learn import train
 
     units = [(n, g) for n in (*REFERENCES, *plan.networks) for g in GROUPS]
     total = sum(len(_unit_cells(n)) for n, _ in units)
@@ -640,7 +640,7 @@ def _cldm_stages(plan: Plan, task_name: str, network: str, steps: int | None) ->
     the diffusion model's steps and each autoencoder's steps and reconstruction R^2;
     and the diffusion model's best validation loss."""
     from e2t.models import cldm
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     folder = plan.out / "runs" / "cldm" / network
     diff = cldm.stage_report(folder / f"{network}-{task_name}.pt") or {}
@@ -661,7 +661,7 @@ def rows_legend(plan: Plan, tasks) -> str:
     (steps, best validation loss): what a cell of the tables is the work of. No times:
     they are not a function of the inputs (DIR/losses.json has them).
     Models DIR lacks are left out; the reference rows are not trained."""
-    from e2t import train
+    from e2t.learn import train
 
     got = json.loads((plan.out / "losses.json").read_text()) if (plan.out / "losses.json").is_file() else {}
     lines = ["| Row | task | parameters | left context (samples) | windows: train / validation | batch | Adam lr | loss | trained | best val_loss |",
@@ -808,7 +808,7 @@ def run(
     torch threads (the default 1: a model's bits are then the same on any machine and
     under any `jobs`; torch's own default, the machine's cores, would make them
     depend on the machine). Returns the paths written."""
-    from e2t import train
+    from e2t.learn import train
 
     train._lightning()
     out = Path(out)
@@ -902,7 +902,7 @@ def run(
 
 
 def preset_settings(preset: str, *, budget: bool = False, steps: int | None = None) -> tuple[dict, dict]:
-    """A preset's training settings (for `e2t.train.fit`, with its `eval_window`) and its
+    """A preset's training settings (for `e2t.learn.train.fit`, with its `eval_window`) and its
     settings of the plan: the CLDM's (`Plan.cldm_lr`, `Plan.cldm_samples`) and single
     networks' own (`Plan.per_network`). `steps` replaces its
     `max_steps`; under a time budget (`budget`) it has none, and no early stopping: the
@@ -940,7 +940,7 @@ def _stages_to_train(out: Path, nets) -> int:
     """What `--budget` is split over: each regressor still to train, and each stage of
     the CLDMs still to train (a diffusion model per task, and each autoencoder its
     tasks share, once)."""
-    from e2t.tasks import task
+    from e2t.learn.tasks import task
 
     todo = _models_to_train(out, nets)
     n = sum(1 for _, net in todo if not net.startswith("cldm"))
@@ -987,7 +987,7 @@ def _cmd_benchmark(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from e2t.train import _devices
+    from e2t.learn.train import _devices
 
     b = sub.add_parser("benchmark", help="the paper's Tables 1 and 2: train what is missing, evaluate every network in every setting (needs PyTorch Lightning)")
     b.add_argument("store")

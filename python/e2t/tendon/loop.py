@@ -27,9 +27,9 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from e2t import _core
-from e2t.myohand import JOINT_NAMES, SAMPLE_RATE, THUMB_JOINTS, JointMap, load_model, model_versions
-from e2t.resample import ratio, to_model_rate, to_times
-from e2t.source import time_breaks, time_report
+from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE, THUMB_JOINTS, JointMap, load_model, model_versions
+from e2t.tendon.resample import ratio, to_model_rate, to_times
+from e2t.source.emg2pose import time_breaks, time_report
 
 QP_STATUS: tuple[str, ...] = ("masked", "converged", "stalled", "max_iterations", "failed", "final")
 """Per-frame status codes (uint8 index into this tuple): the status of the QP solve that

@@ -1,9 +1,9 @@
 """`e2t convert`: an emg2pose dataset into an e2t store (and the command-line wiring
 of `e2t convert`, `e2t validate` and `e2t info`).
 
-The pieces, one job each: `e2t.session_task` (one session, as a worker converts it),
-`e2t.pool` (the local worker processes), `e2t.distributed` (the same on Dask),
-`e2t.validate` and `e2t.info` (checking and summarising a store); this module is the
+The pieces, one job each: `e2t.convert.task` (one session, as a worker converts it),
+`e2t.convert.pool` (the local worker processes), `e2t.convert.dask` (the same on Dask),
+`e2t.convert.validate` and `e2t.store.info` (checking and summarising a store); this module is the
 driver.
 
 The driver (this process) selects sessions, decides what is already done, hands the
@@ -37,10 +37,10 @@ import polars as pl
 
 from e2t import store as st
 from e2t.errors import E2TError, SourceError
-from e2t.info import _group_table, info, section
-from e2t.myohand import SAMPLE_RATE
-from e2t.pool import Pool, _pool_size, default_workers
-from e2t.session_task import (
+from e2t.store.info import _group_table, info, section
+from e2t.hand.myohand import SAMPLE_RATE
+from e2t.convert.pool import Pool, _pool_size, default_workers
+from e2t.convert.task import (
     DEFAULT_COMPUTE,
     _destination_message,
     _load,
@@ -48,11 +48,11 @@ from e2t.session_task import (
     run_task,
     write_payload,
 )
-from e2t.validate import ValidationReport, validate
+from e2t.convert.validate import ValidationReport, validate
 
 __all__ = ["ConvertError", "ConvertReport", "DEFAULT_COMPUTE", "ValidationReport", "add_commands", "conversion_params", "convert", "info", "validate"]
-"""`validate`, `info` and `DEFAULT_COMPUTE` live in e2t.validate, e2t.info and
-e2t.session_task; they are named here too, where the command line's users look."""
+"""`validate`, `info` and `DEFAULT_COMPUTE` live in e2t.convert.validate, e2t.store.info and
+e2t.convert.task; they are named here too, where the command line's users look."""
 
 MANIFEST_EVERY_S = 10.0  # rewrite the manifest at most this often during a run
 BYTES_PER_SAMPLE = 152  # float64 time + 20 float32 angles + 16 float32 EMG: for ETA estimates
@@ -68,11 +68,11 @@ class ConvertError(E2TError):
 
 def conversion_params(preset: str = "track", overrides: dict | None = None, keep_bits: int = st.DEFAULT_KEEP_BITS, layout: str = st.DEFAULT_LAYOUT, joint_map=None) -> dict:
     """Every parameter that decides a converted session's content: the tendon method's
-    (`e2t.tendon.Params`, in full), the store's rounding of tendon outputs, and the
+    (`e2t.tendon.loop.Params`, in full), the store's rounding of tendon outputs, and the
     array layout (`e2t.store.LAYOUTS`), and the joint map (name and content digest;
     ``calibrated``, the default, ``identity`` or a file, docs/joint-map.md)."""
-    from e2t.myohand import JointMap
-    from e2t.tendon import Params
+    from e2t.hand.myohand import JointMap
+    from e2t.tendon.loop import Params
 
     if not 1 <= int(keep_bits) <= 23:
         raise ConvertError(f"--keep-bits must be in 1..23, got {keep_bits}")
@@ -160,7 +160,7 @@ class ConvertReport:
 
 def _select(source, *, sessions=None, users=None, split=None, generalization=None) -> tuple[pl.DataFrame, pl.DataFrame]:
     """(present rows, metadata rows without a file) of the selection."""
-    from e2t.source import read_metadata, split_filter
+    from e2t.source.emg2pose import read_metadata, split_filter
 
     present = source.metadata
     full, _ = read_metadata(source.metadata_path) if source.metadata_path else (present, [])
@@ -300,11 +300,11 @@ def convert(
     Resumable and idempotent: sessions whose group is complete with the same source
     checksum and parameters are not redone. `workers`: processes (default: the cores;
     0 converts in this process). `compute`: ``"module:function"`` replacing
-    `e2t.tendon.compute_tendons` (for tests). `pool`: an object with `Pool`'s
+    `e2t.tendon.loop.compute_tendons` (for tests). `pool`: an object with `Pool`'s
     interface (``run(tasks, stop)`` yielding results, ``close(kill)``, and ``workers``
     or ``n_workers``) to use instead of local worker processes; it is closed at the end.
     `scheduler`: run the sessions on a Dask cluster instead (``tcp://host:port``, or
-    ``local`` for a LocalCluster of `workers` processes; see `e2t.distributed`).
+    ``local`` for a LocalCluster of `workers` processes; see `e2t.convert.dask`).
     `layout`: ``"compact"`` (default: smallest store) or ``"fast"`` (faster random
     windows when the data does not fit the loader's cache; docs/store.md).
     `joint_map`: ``"calibrated"`` (default), ``"identity"``, a joint-map file or a
@@ -318,7 +318,7 @@ def convert(
     Returns a `ConvertReport`; its `exit_code` is non-zero if any session failed or was
     left unfinished.
     """
-    from e2t.source import open_source
+    from e2t.source.emg2pose import open_source
 
     t_start = time.perf_counter()
     src, dst = os.fspath(src), os.fspath(dst)
@@ -339,7 +339,7 @@ def convert(
     report = ConvertReport(src=src, dst=dst)
     report.source_problems = [str(p) for p in source.problems if "metadata row has no file" not in p.message]
     if scheduler is not None and pool is None:
-        from e2t.distributed import DaskPool
+        from e2t.convert.dask import DaskPool
 
         pool = DaskPool(scheduler, workers)
     if pool is None:
@@ -642,7 +642,7 @@ def _bool(s: str) -> bool:
 
 
 def _param_fields() -> list[tuple[str, type, Any, str]]:
-    from e2t.tendon import Params
+    from e2t.tendon.loop import Params
 
     out = []
     default = Params()
@@ -710,7 +710,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def add_commands(subparsers) -> None:
     """Add ``convert``, ``validate`` and ``info`` to an argparse subparsers object."""
-    from e2t.tendon import DEFAULT_PRESET, PRESETS
+    from e2t.tendon.loop import DEFAULT_PRESET, PRESETS
 
     c = subparsers.add_parser(
         "convert",

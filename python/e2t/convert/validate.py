@@ -111,7 +111,7 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
         if k in data and not np.all(np.isfinite(data[k])):
             P(f"{where}/{k}: NaN or inf values ({int(np.sum(~np.isfinite(data[k])))} of {data[k].size})")
     if "joint_angles" in data and "ik_valid" in data:
-        from e2t.source import ik_valid
+        from e2t.source.emg2pose import ik_valid
 
         if not np.array_equal(ik_valid(data["joint_angles"]), data["ik_valid"]):
             P(f"{where}/ik_valid: disagrees with the IK-failure rule applied to joint_angles")
@@ -146,7 +146,7 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
                 P(f"{where}/{k}: values outside [0, 1]")
         status = data.get("tendon/status")
         if status is not None:
-            from e2t.tendon import QP_STATUS
+            from e2t.tendon.loop import QP_STATUS
 
             if np.any(status >= len(QP_STATUS)):
                 P(f"{where}/tendon/status: codes outside 0..{len(QP_STATUS) - 1}")
@@ -157,7 +157,7 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
 
 
 def _check_keyframes(data: dict, valid: np.ndarray, where: str, P) -> None:
-    """The start states (e2t.simulate), when the session has them: frames inside valid
+    """The start states (e2t.tendon.simulate), when the session has them: frames inside valid
     runs, increasing, every run's first frame among them; states finite, one per frame."""
     kf = data.get("tendon/keyframe")
     if kf is None:
@@ -220,7 +220,7 @@ def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None,
     rows = {r["filename"]: r for r in man.iter_rows(named=True)}
     src_files: dict[str, str] = {}
     if source is not None:
-        from e2t.source import open_source
+        from e2t.source.emg2pose import open_source
 
         try:
             s = open_source(source)
@@ -245,7 +245,7 @@ def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None,
                 if p is None:
                     P(f"{where}: no source file for it under {source}")
                 else:
-                    from e2t.source import source_checksum
+                    from e2t.source.emg2pose import source_checksum
 
                     try:
                         sha, _ = source_checksum(p, allow_external=True)  # the same bytes convert checksummed
