@@ -112,7 +112,8 @@ def size(args) -> None:
     import zarr
 
     from e2t import store as est
-    from e2t.store import _array_spec, round_mantissa, session_payload
+    from e2t.convert.payload import session_payload
+    from e2t.store import _array_spec, round_mantissa
 
     with TemporaryDirectory() as tmp:
         tmp = Path(tmp)

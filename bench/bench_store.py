@@ -297,6 +297,7 @@ def _tiny_writer(args) -> int:
     root, lo, hi = args
     warnings.filterwarnings("ignore")
     from e2t import store as st
+    from e2t.convert.payload import session_payload
     from e2t.tendon.loop import Params, TendonResult
 
     loc = st.location(root)
@@ -314,7 +315,7 @@ def _tiny_writer(args) -> int:
         split = splits[i % 5]
         mrow = {"filename": name, "user": f"u{i % 193:03d}", "session": name.split("-recording-")[0], "stage": "FingerTaps", "side": "left" if i % 2 else "right", "split": split, "generalization": ("user", "stage", "user_stage")[i % 3] if split == "test" else None, "held_out_user": False, "held_out_stage": False}
         src = {"path": f"/data/{name}.hdf5", "size": 6080, "mtime_ns": 0, "sha256": f"{i:064x}"}
-        p = st.session_payload(s, r, row=mrow, source=src, params=params, phash=phash)
+        p = session_payload(s, r, row=mrow, source=src, params=params, phash=phash)
         row = st.manifest_row(mrow, status="ok", source=src, params=params, phash=phash, payload=p)
         p.attrs["row"] = st.jsonable(row)
         st.write_session(loc, p)

@@ -42,9 +42,9 @@ def _task(task: dict) -> dict:
     import warnings
 
     warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-    from e2t.convert.task import _load, run_task
+    from e2t.convert.task import load_compute, run_task
 
-    compute = _load(task["compute"]) if task.get("compute") else None
+    compute = load_compute(task["compute"]) if task.get("compute") else None
     return run_task(task, compute=compute)
 
 

@@ -37,13 +37,13 @@ import polars as pl
 
 from e2t import store as st
 from e2t.errors import E2TError, SourceError
-from e2t.store.info import _group_table, info, section
+from e2t.store.info import group_table, info, section
 from e2t.hand.myohand import SAMPLE_RATE
 from e2t.convert.pool import Pool, _pool_size, default_workers
 from e2t.convert.task import (
     DEFAULT_COMPUTE,
     _destination_message,
-    _load,
+    load_compute,
     destination_error,
     run_task,
     write_payload,
@@ -146,7 +146,7 @@ class ConvertReport:
             lines.append(f"  stopped: {self.stopped}")
         if self.manifest is not None and self.manifest.height and self.names:
             lines.append("")
-            lines.append(_group_table(self.manifest.filter(pl.col("filename").is_in(self.names))))
+            lines.append(group_table(self.manifest.filter(pl.col("filename").is_in(self.names))))
         lines += section("failed", [f"{n}: {e}" for n, e in self.failures], None)
         lines += section("the rerun failed, the converted version kept as it was (manifest column rerun_error)", [n for n, _ in self.kept_failed])
         lines += section("source unreadable, the converted version kept as it was", [f"{n}: {e}" for n, e in self.kept])
@@ -612,7 +612,7 @@ def _run(loc, tasks, rows, report, old, pool, strict, progress, keep=None) -> in
             for t in tasks:
                 if stop["why"]:
                     break
-                handle(run_task(t, compute=_load(t["compute"]) if t.get("compute") else None, loc=loc))
+                handle(run_task(t, compute=load_compute(t["compute"]) if t.get("compute") else None, loc=loc))
         else:
             for res in pool.run(tasks, stop=lambda: stop["why"] is not None):
                 handle(res)

@@ -16,7 +16,7 @@ from multiprocessing.connection import wait as mp_wait
 from typing import Any, Callable
 
 from e2t import store as st
-from e2t.convert.task import _load, _split_params, run_task
+from e2t.convert.task import load_compute, split_params, run_task
 
 _WORKER: dict[str, Any] = {}
 
@@ -55,13 +55,13 @@ def _worker_init(init: dict) -> None:
         with contextlib.suppress(Exception):
             from e2t.tendon.loop import Params, engine
 
-            preset, tendon, _ = _split_params(init["warm"])
+            preset, tendon, _ = split_params(init["warm"])
             engine(Params.preset_(preset, **tendon))
 
 
 def _worker_main(conn, init: dict) -> None:
     _worker_init(init)
-    compute = _load(init["compute"]) if init.get("compute") else None
+    compute = load_compute(init["compute"]) if init.get("compute") else None
     while True:
         try:
             task = conn.recv()

@@ -20,17 +20,18 @@ from typing import Any, Callable
 from threadpoolctl import threadpool_limits  # a dependency: imported here, a missing one fails at once
 
 from e2t import store as st
+from e2t.convert.payload import session_payload
 from e2t.errors import E2TError, SourceError
 
 DEFAULT_COMPUTE = "e2t.tendon.loop:compute_tendons"
 
 
-def _split_params(params: dict) -> tuple[str, dict, int]:
+def split_params(params: dict) -> tuple[str, dict, int]:
     tendon = {k: v for k, v in params.items() if k not in ("keep_bits", "preset", "layout", "joint_map")}
     return params["preset"], tendon, int(params["keep_bits"])
 
 
-def _load(ref: str) -> Callable:
+def load_compute(ref: str) -> Callable:
     mod, _, fn = ref.partition(":")
     return getattr(importlib.import_module(mod), fn)
 
@@ -128,14 +129,14 @@ def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> 
         if task.get("verify_sha256") and task["verify_sha256"] == source["sha256"]:
             return {"filename": name, "status": "unchanged", "source": source, "seconds": time.perf_counter() - t0, "frames": 0}
         session = read_session(path, row=meta_row, allow_external=allow_external)
-        preset, tendon_params, keep_bits = _split_params(params)
+        preset, tendon_params, keep_bits = split_params(params)
         if "joint_map" in params:
             from e2t.hand.myohand import JointMap
 
             tendon_params["joint_map"] = JointMap.from_record(params["joint_map"])
-        fn = compute or _load(task.get("compute") or DEFAULT_COMPUTE)
+        fn = compute or load_compute(task.get("compute") or DEFAULT_COMPUTE)
         result = fn(session, preset, **tendon_params)
-        payload = st.session_payload(session, result, row=meta_row, source=source, params=params, phash=phash, keep_bits=keep_bits, layout=params.get("layout", st.DEFAULT_LAYOUT))
+        payload = session_payload(session, result, row=meta_row, source=source, params=params, phash=phash, keep_bits=keep_bits, layout=params.get("layout", st.DEFAULT_LAYOUT))
         row = st.manifest_row(meta_row, status="ok", source=source, params=params, phash=phash, payload=payload)
         row["convert_seconds"] = time.perf_counter() - t0
         payload.attrs["row"] = st.jsonable(row)

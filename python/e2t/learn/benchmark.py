@@ -233,7 +233,7 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
             kw["cldm_lr"] = plan.cldm_lr
     elif plan.max_time_s:
         kw["callbacks"] = (_timer(plan.max_time_s),)
-    with train._torch_threads(plan.threads):
+    with train.torch_threads(plan.threads):
         res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
         if res.is_global_zero:
             train.save(res, path, task_name, network=network)
@@ -462,7 +462,7 @@ def _evaluate_worker(plan: Plan, network: str, group: str, simulate: bool, queue
     from e2t.learn import train
 
     try:
-        with train._torch_threads(plan.threads):
+        with train.torch_threads(plan.threads):
             return _evaluate_unit(plan, network, group, _QueueBar(queue), simulate=simulate)
     except E2TError:
         raise
@@ -487,7 +487,7 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
     _reference_means(plan)  # DIR/reference.json, written once before any worker reads it
     try:
         if jobs <= 1:
-            with train._torch_threads(plan.threads):
+            with train.torch_threads(plan.threads):
                 for n, g in units:
                     cells.update(_evaluate_unit(plan, n, g, bar))
         else:
@@ -810,7 +810,7 @@ def run(
     depend on the machine). Returns the paths written."""
     from e2t.learn import train
 
-    train._lightning()
+    train.lightning_module()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     from e2t.models import network_names
@@ -987,7 +987,7 @@ def _cmd_benchmark(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from e2t.learn.train import _devices
+    from e2t.learn.train import parse_devices
 
     b = sub.add_parser("benchmark", help="the paper's Tables 1 and 2: train what is missing, evaluate every network in every setting (needs PyTorch Lightning)")
     b.add_argument("store")
@@ -1006,7 +1006,7 @@ def add_commands(sub) -> None:
     b.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="how the networks' outputs start: at the training split's mean (default: the controls, and the 0.01-scaled pose decoders of TDS and vemg2pose) or PyTorch's initialisation")
     b.add_argument("--emg2pose", default=None, metavar="PATH", help="an emg2pose checkout for the fingertip loss (default $E2T_EMG2POSE; without one: L1 alone, noted in losses.json)")
     b.add_argument("--accelerator", default="auto")
-    b.add_argument("--devices", type=_devices, default="auto")
+    b.add_argument("--devices", type=parse_devices, default="auto")
     b.add_argument("--precision", default="auto")
     b.add_argument("--workers", type=int, default=0, help="DataLoader workers per device for training")
     b.add_argument("--quiet", action="store_true")

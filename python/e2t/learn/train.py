@@ -57,7 +57,7 @@ def _torch():
 
 
 @contextlib.contextmanager
-def _torch_threads(n: int | None):
+def torch_threads(n: int | None):
     """torch on `n` intra-op threads inside the block (None: as it is), its own count
     restored after: the order of float32 sums, so a model's last bits, follow it."""
     torch = _torch()
@@ -70,7 +70,7 @@ def _torch_threads(n: int | None):
         torch.set_num_threads(was)
 
 
-def _lightning():
+def lightning_module():
     _torch()
     try:
         import lightning
@@ -359,7 +359,7 @@ def _step_seed(seed: int, step: int, rank: int) -> int:
 
 
 def _lit_classes():
-    L = _lightning()
+    L = lightning_module()
     torch = _torch()
 
     class LitRegressor(L.LightningModule):
@@ -513,7 +513,7 @@ def _precision(precision: str | None, accelerator: str) -> str:
 def _best_in_memory():
     """A callback keeping the weights of the lowest validation loss in memory (runs
     without a run directory write no checkpoints)."""
-    L = _lightning()
+    L = lightning_module()
 
     class BestState(L.Callback):
         def __init__(self):
@@ -540,7 +540,7 @@ def _last_checkpoint(path: Path):
     stopped mid-epoch resumed at the next one. A checkpoint written at the step's end
     resumes mid-epoch.) The step's randomness needs no saved state: it is seeded by
     (seed, step, rank), the window order and jitter by (seed, epoch)."""
-    L = _lightning()
+    L = lightning_module()
 
     def save(trainer):
         tmp = path.with_name(f".{path.name}.part")
@@ -563,7 +563,7 @@ def _last_checkpoint(path: Path):
 def _trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, extra=()):
     """A Trainer with the recipe's callbacks; `run_dir` None: no files (no checkpoints,
     no logs), the best weights kept in memory."""
-    L = _lightning()
+    L = lightning_module()
     from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
 
     if run_dir is None:
@@ -649,7 +649,7 @@ def fit(
     recipe's ``loss`` and, without a progress bar hidden, onto stderr). Returns the best
     model (by validation loss) and every step's loss."""
     torch = _torch()
-    L = _lightning()
+    L = lightning_module()
     from e2t.models import build, suits
 
     t = task(task_name)
@@ -724,7 +724,7 @@ def fit(
 def score(checkpoint, store, task_name: str | None = None, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, accelerator: str = "cpu", progress: bool = False):
     """The scores of a Lightning checkpoint written by `fit`, computed through
     Lightning (`Trainer.test`): the same `(per_user, summary)` as `evaluate`."""
-    _lightning()
+    lightning_module()
     import lightning as L
 
     from e2t.models import from_description
@@ -994,7 +994,7 @@ def _cmd_train(args) -> int:
         resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
     if args.threads is not None and args.threads < 1:
         raise TrainError(f"--threads must be >= 1, got {args.threads}")
-    with _torch_threads(args.threads):
+    with torch_threads(args.threads):
         res = _train_for_cli(args, taskname, network, run_dir, resume, kw)
     if not res.is_global_zero:
         return 0
@@ -1039,7 +1039,7 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _devices(v: str):
+def parse_devices(v: str):
     return v if v == "auto" or not v.lstrip("-").isdigit() else int(v)
 
 
@@ -1073,7 +1073,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--output-init", dest="output_init", choices=("mean", "default"), default=None, help="mean (default): the outputs start at the training split's mean (controls: the bias is the mean's logit; the 0.01-scaled pose decoders of tds and vemg2pose-regression: mean / 0.01); default: PyTorch's initialisation")
     tr.add_argument("--max-steps", type=int, default=None, help="stop after this many training steps")
     tr.add_argument("--accelerator", default="auto", help="Lightning's: auto, cpu, gpu, ... (default auto)")
-    tr.add_argument("--devices", type=_devices, default="auto", help="Lightning's: a count, a list such as 0,1, or auto")
+    tr.add_argument("--devices", type=parse_devices, default="auto", help="Lightning's: a count, a list such as 0,1, or auto")
     tr.add_argument("--precision", default="auto", help="Lightning's (32-true, bf16-mixed, 16-mixed); auto: bf16-mixed on GPUs, else 32-true")
     tr.add_argument("--strategy", default="auto", help="Lightning's (ddp, ...); auto picks DDP for several devices")
     tr.add_argument("--num-nodes", dest="num_nodes", type=int, default=1)

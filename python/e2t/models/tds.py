@@ -198,7 +198,7 @@ class TdsNetwork(nn.Module):
                 layers += [TdsConvBlock(s.channels, s.feature_width, s.kernel), TdsFcBlock(f)]
             c = f
             if s.out_channels is not None:
-                layers.append(_Pointwise(f, s.out_channels))
+                layers.append(Pointwise(f, s.out_channels))
                 c = s.out_channels
         self.layers = nn.Sequential(*layers)
         self.left_context = cfg.left_context
@@ -209,7 +209,7 @@ class TdsNetwork(nn.Module):
         return self.layers(x)
 
 
-class _Pointwise(nn.Module):
+class Pointwise(nn.Module):
     def __init__(self, in_features: int, out_features: int):
         super().__init__()
         self.linear = nn.Linear(in_features, out_features)

@@ -87,7 +87,6 @@ from e2t.store.payload import (
     DEFAULT_KEEP_BITS,
     round_mantissa,
     SessionPayload,
-    session_payload,
 )
 from e2t.store.markers import (
     TEMP_PREFIX,
@@ -201,7 +200,6 @@ __all__ = [
     "DEFAULT_KEEP_BITS",
     "round_mantissa",
     "SessionPayload",
-    "session_payload",
     "_e2t_attrs",
     "read_root_attrs",
     "session_key",

@@ -35,7 +35,7 @@ def section(title: str, items: list[str], limit: int | None = 20) -> list[str]:
     return ["", f"{title} ({len(items)}):", *(f"  {x}" for x in shown), *more]
 
 
-def _group_table(df: pl.DataFrame) -> str:
+def group_table(df: pl.DataFrame) -> str:
     """Sessions and hours by split and generalization, by status."""
     if df.height == 0:
         return "(no sessions)"
@@ -131,7 +131,7 @@ def info(url: str | os.PathLike, *, storage_options: dict | None = None, failure
         ratio = f" = {size / src:.2f}x the {src / 1e9:,.3f} GB of their source files" if src else ""
         lines.append(f"stored: {size / 1e9:,.3f} GB in the ok sessions' groups{ratio}")
     lines.append("")
-    lines.append(_group_table(m))
+    lines.append(group_table(m))
     if ok.height:
         lines.append("")
         lines.append(f"fidelity over {ok.height} ok sessions (tracking error of the achieved pose, degrees):")

@@ -243,7 +243,7 @@ class StreamingTdsRunner:
     incremental = True
 
     def __init__(self, step: TdsStep, partial_weights: int = PARTIAL_WEIGHTS):
-        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, _Pointwise
+        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, Pointwise
 
         self.step, self.partial_weights = step, int(partial_weights)
         self.plan = []  # (kind, params): built once; push walks it
@@ -262,7 +262,7 @@ class StreamingTdsRunner:
             elif isinstance(layer, TdsFcBlock):
                 p = (layer.fc1.weight.detach().t(), layer.fc1.bias.detach()[None], layer.fc2.weight.detach().t(), layer.fc2.bias.detach()[None], _ln(layer.norm))
                 self.plan.append(("fc", p))
-            elif isinstance(layer, _Pointwise):
+            elif isinstance(layer, Pointwise):
                 self.plan.append(("linear", (layer.linear.weight.detach().t(), layer.linear.bias.detach()[None])))
             else:
                 raise StreamError(f"a TDS layer the streaming decoder does not know: {type(layer).__name__}")

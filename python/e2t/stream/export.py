@@ -85,14 +85,14 @@ class TimeMajorTdsStep(nn.Module):
     def forward(self, x, *state):
         import torch
 
-        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, _Pointwise
+        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, Pointwise
 
         h, new, i = x[0].t(), [], 0
         for layer, spec in zip(self.step.layers, self.step.specs):
             if isinstance(layer, TdsFcBlock):
                 h = _ln(layer.norm, h + layer.fc2(torch.relu(layer.fc1(h))))
                 continue
-            if isinstance(layer, _Pointwise):
+            if isinstance(layer, Pointwise):
                 h = layer.linear(h)
                 continue
             if spec is None:
