@@ -5,7 +5,7 @@
 - `e2t.stream.export`: the steps as ONNX (state in, state out: the frame step and a
   stateful decoder's step); `e2t.stream.onnx_step` runs such files in onnxruntime.
 - `e2t.stream.lsl`: Lab Streaming Layer in and out, replay of a stored session, the
-  stream log; `e2t stream` and `e2t export` (`e2t.stream.commands`).
+  stream log; `e2t stream` and `e2t export` (`e2t.cli.stream`).
 
 See docs/stream.md. Needs PyTorch (the models extra); ONNX and LSL the stream extra.
 """
@@ -16,7 +16,7 @@ __all__ = ["Decoder", "Output", "StreamError", "offline_outputs"]
 
 
 def __getattr__(name: str):
-    # lazy: `e2t.stream.commands` (the command line) is imported without torch
+    # lazy: `e2t.cli.stream` (the command line) is imported without torch
     if name in __all__:
         from e2t.stream import decoder
 

@@ -1,12 +1,10 @@
-"""The `e2t` command line."""
+"""The command line of `e2t synth`, `e2t inspect`."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
-
-from e2t.errors import E2TError
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -35,13 +33,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="e2t", description="emg2tendon: MyoHand muscle controls from emg2pose data.")
-    from e2t._core import __version__
-
-    p.add_argument("--version", action="version", version=f"e2t {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def add_commands(sub) -> None:
     s = sub.add_parser("synth", help="write a synthetic emg2pose-format dataset with ground truth")
     s.add_argument("out", help="output folder")
     s.add_argument("--sessions", type=int, default=6, help="number of session files (default 6)")
@@ -67,89 +59,3 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("inspect", help="summarise an emg2pose dataset folder or one session file")
     i.add_argument("src", help="dataset folder or .hdf5 file")
     i.set_defaults(func=_cmd_inspect)
-
-    from e2t.convert.driver import add_commands
-
-    add_commands(sub)
-
-    from e2t.pictures.plot import add_commands as add_picture_commands
-
-    add_picture_commands(sub)
-
-    from e2t.learn.train import add_commands as add_training_commands
-
-    add_training_commands(sub)
-
-    from e2t.learn.benchmark import add_commands as add_benchmark_commands
-
-    add_benchmark_commands(sub)
-
-    from e2t.hand.calibrate import add_commands as add_calibration_commands
-
-    add_calibration_commands(sub)
-
-    from e2t.stream.commands import add_commands as add_stream_commands
-
-    add_stream_commands(sub)
-    return p
-
-
-_OS_PROBLEMS = {
-    "EROFS": "the file system is read-only",
-    "ENOSPC": "no space left on the device",
-    "EDQUOT": "disk quota exceeded",
-    "EACCES": "permission denied",
-    "EPERM": "operation not permitted",
-    "ELOOP": "too many levels of symbolic links (a link loop?)",
-    "ENOENT": "no such file or folder",
-    "ENOTDIR": "a part of the path is not a folder",
-    "EISDIR": "is a folder",
-    "ENAMETOOLONG": "the name is too long",
-}
-
-
-def _os_message(e: OSError) -> str:
-    """One line for an OS error: the path(s) and the problem in words."""
-    import errno
-
-    name = errno.errorcode.get(e.errno or -1, "")
-    problem = _OS_PROBLEMS.get(name) or e.strerror or str(e) or type(e).__name__
-    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
-    return f"{where}: {problem}" if where else f"{problem} ({type(e).__name__}: {e})"
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run one command. It ends with a message, never a traceback: e2t's own errors,
-    OS errors (the path and the problem in words) and any other failure are one line on
-    stderr with exit status 2 (3 for an error inside e2t: please report it;
-    ``E2T_DEBUG=1`` shows its traceback); Ctrl-C exits with 130."""
-    import os
-
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except E2TError as e:
-        print(f"e2t {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:  # h5py's and the file system's errors: the path and the problem
-        if os.environ.get("E2T_DEBUG"):
-            raise
-        print(f"e2t {args.command}: error: {_os_message(e)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"e2t {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, TypeError) as e:  # a bad value that reached a library unchecked
-        if os.environ.get("E2T_DEBUG"):
-            raise
-        print(f"e2t {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:
-        if os.environ.get("E2T_DEBUG"):
-            raise
-        print(f"e2t {args.command}: internal error: {type(e).__name__}: {e} (please report it; E2T_DEBUG=1 shows the traceback)"[:2000], file=sys.stderr)
-        return 3
-
-
-if __name__ == "__main__":
-    sys.exit(main())
