@@ -75,7 +75,7 @@ DATA_TESTS = tests/test_source.py tests/test_store.py tests/test_store_faults.py
 py313-test:
 	@if [ -z "$(PYTHON313)" ]; then echo "no Python 3.13 found: the data side's tests on 3.13 are skipped"; else \
 	  ( [ -x $(VENV313)/bin/maturin ] || ($(PYTHON313) -m venv $(VENV313) && $(VENV313)/bin/python -m pip install -q --upgrade pip "maturin>=1.8,<2") ) && \
-	  VIRTUAL_ENV=$(abspath $(VENV313)) $(VENV313)/bin/maturin develop --release -q --extras test && \
+	  VIRTUAL_ENV=$(abspath $(VENV313)) $(VENV313)/bin/maturin develop --release -q --extras test,plot && \
 	  $(VENV313)/bin/python -c "import numpy, zarr, numcodecs, scipy, mujoco; print('Python 3.13:', ', '.join(f'{m.__name__} {m.__version__}' for m in (numpy, zarr, numcodecs, scipy, mujoco)))" && \
 	  $(VENV313)/bin/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile -p no:cacheprovider $(DATA_TESTS); fi
 

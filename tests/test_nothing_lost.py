@@ -222,3 +222,44 @@ def test_metadata_moving_a_session_moves_its_marker_and_its_row(two):
     assert rep.up_to_date == 2 and rep.converted == 0, rep.table()
     assert marker(dst, stem(0))["row"]["split"] == "val" and row(dst, stem(0))["split"] == "val"
     assert st.open_store(dst).sessions("val") == [stem(0)] and validate(dst).ok
+
+
+_READERS = r"""
+import sys, warnings
+warnings.simplefilter("ignore")
+from e2t.errors import E2TError
+from e2t import store as st
+from e2t.loader import WindowDataset
+from e2t.convert import validate
+dst, name = sys.argv[1], sys.argv[2]
+said = []
+for what, f in (("Store.session", lambda: [st.open_store(dst).session(name).emg[...]]), ("validate", lambda: validate(dst)),
+                ("WindowDataset", lambda: [WindowDataset(dst, window=200, skip_invalid=False, fields=("emg",))[i] for i in range(3)])):
+    try:
+        r = f()
+        said.append(f"{what}: {'problems' if getattr(r, 'ok', True) is False else 'read'}")
+    except E2TError as e:
+        said.append(f"{what}: {type(e).__name__}")
+print("; ".join(said))
+"""
+
+
+@pytest.mark.parametrize("where", ["marker", "manifest", "array document", "shard"])
+def test_a_fifo_in_a_store_is_an_error_never_a_read_that_blocks(two, where):
+    """Regular files only: a FIFO in place of a store file (opening it for reading would
+    wait for a writer forever) is an error naming it, for every reader."""
+    import os
+    import subprocess
+    import sys
+
+    _, dst = two
+    g = dst / "sessions" / stem(0)
+    target = {"marker": g / "zarr.json", "manifest": dst / st.MANIFEST, "array document": g / "emg" / "zarr.json",
+              "shard": next(p for p in (g / "emg" / "c").rglob("*") if p.is_file())}[where]  # fmt: skip
+    target.unlink()
+    os.mkfifo(target)
+    p = subprocess.run([sys.executable, "-c", _READERS, str(dst), stem(0)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    said = p.stdout.strip()
+    assert "Store.session: StoreError" in said or "Store.session: LoaderError" in said, said
+    assert "validate: read" not in said, said  # an error or problems

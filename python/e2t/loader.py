@@ -35,6 +35,8 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import E2TError
+from e2t.regular import NotRegular
+from e2t.regular import cat as regular_cat
 
 FIELDS = ("emg", "joint_angles", "ctrl", "act", "no_ik_failure", "tendon_valid")
 """Fields a window can carry. emg (C, T), joint_angles (20, T): the source; ctrl and act
@@ -165,8 +167,10 @@ class _Files:
             import mmap
             import os
 
+            from e2t.regular import open_regular
+
             try:
-                with open(path, "rb") as f:
+                with open_regular(path) as f:
                     st = os.fstat(f.fileno())
                     ident = (st.st_dev, st.st_ino)
                     if self.ids.setdefault(path, ident) != ident:
@@ -174,6 +178,10 @@ class _Files:
                     m = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)) if st.st_size else memoryview(b"")
             except (FileNotFoundError, NotADirectoryError):
                 return None
+            except NotRegular as e:
+                if e.errno in (2, 20):  # ENOENT, ENOTDIR
+                    return None
+                raise LoaderError(f"{path}: {e.strerror} (a store holds only regular files)") from None
             self.maps[path] = m
             while len(self.maps) > self.max_open:
                 self.maps.popitem(last=False)
@@ -339,7 +347,7 @@ class _Array:
         from e2t.store.remote import RemoteError
 
         try:
-            return self.fs.cat_file(f, start=start, end=end)
+            return regular_cat(self.fs, f, start=start, end=end)
         except FileNotFoundError as e:
             raise self._fail(f"{what}: the shard file is missing ({f})", c) from e
         except RemoteError as e:
@@ -853,7 +861,7 @@ class WindowDataset:
         s = self._open()
         f = f"{s['root']}/sessions/{session}/zarr.json"
         try:
-            raw = s["fs"].cat_file(f)
+            raw = regular_cat(s["fs"], f)
         except FileNotFoundError:
             raw = None
         except Exception as e:
@@ -907,7 +915,7 @@ class WindowDataset:
             path = f"{s['root']}/sessions/{session}/{name}"
             where = f"{self.url}: session {session!r}, array {name!r}"
             try:
-                raw = s["fs"].cat_file(f"{path}/zarr.json")
+                raw = regular_cat(s["fs"], f"{path}/zarr.json")
                 check_array_meta_digests(where, marker, {name: raw})
                 meta = json.loads(raw)
             except StoreError as e:

@@ -43,3 +43,36 @@ def open_regular(path: str | os.PathLike) -> BinaryIO:
     except BaseException:
         os.close(fd)
         raise
+
+
+def is_local(fs) -> bool:
+    """Whether an fsspec filesystem (or None: plain paths) is this machine's own."""
+    if fs is None:
+        return True
+    proto = getattr(fs, "protocol", None)
+    protos = proto if isinstance(proto, (tuple, list)) else (proto,)
+    return any(p in ("file", "local") for p in protos)
+
+
+def cat(fs, path: str, start: int | None = None, end: int | None = None) -> bytes:
+    """The bytes of `path` (``start..end`` if given), through `fs` (fsspec) or the local
+    file system: local files through `open_regular`, so that a FIFO or a device in a
+    store is `NotRegular`, not a read that never returns. A missing file raises
+    FileNotFoundError, as fsspec's ``cat_file`` does."""
+    if not is_local(fs):
+        return fs.cat_file(path, start=start, end=end)
+    p = path.split("://", 1)[1] if "://" in path else path
+    try:
+        f = open_regular(p)
+    except NotRegular as e:
+        if e.errno in (2, 20):  # ENOENT, ENOTDIR
+            raise FileNotFoundError(e.errno, e.strerror, p) from None
+        raise
+    with f:
+        if start is None and end is None:
+            return f.read()
+        size = os.fstat(f.fileno()).st_size
+        a = 0 if start is None else (start if start >= 0 else max(0, size + start))
+        b = size if end is None else (end if end >= 0 else size + end)
+        f.seek(a)
+        return f.read(max(0, b - a))

@@ -93,6 +93,10 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
             continue
         if quick:
             continue
+        odd = _not_regular(loc, f"{st.session_key(name)}/{path}")
+        if odd:
+            P(f"{where}/{path}: {odd} (a store holds only regular files and folders)")
+            continue
         try:
             x = np.asarray(a[...])
         except Exception as e:
@@ -262,3 +266,25 @@ def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None,
             P(f"{where}: manifest says {status} and a partial group is left")
     rep.seconds = time.perf_counter() - t0
     return rep
+
+
+def _not_regular(loc, key: str) -> str | None:
+    """What under a local store's `key` is not a regular file or a folder (zarr-python
+    would open a FIFO there and wait forever), or None."""
+    import stat
+
+    from e2t.regular import is_local, kind
+
+    if not (loc.fs is None or is_local(loc.fs)):
+        return None
+    root = loc._path(key)
+    for d, dirs, files in os.walk(root):
+        for f in files:
+            p = os.path.join(d, f)
+            try:
+                mode = os.lstat(p).st_mode
+            except OSError:
+                continue
+            if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode) and os.path.isfile(p)):
+                return f"{os.path.relpath(p, root)} is {kind(mode)}"
+    return None

@@ -84,14 +84,19 @@ class Location:
         return f"{self.root}/{key}" if key else self.root
 
     def read_bytes(self, key: str) -> bytes | None:
+        """A raw file's bytes; None if there is none (or a folder is there). Local files
+        only if regular (`e2t.regular`): a FIFO or a device is a StoreError naming it."""
+        from e2t.regular import NotRegular, cat
+
         p = self._path(key)
         try:
-            if self.fs is None:
-                with open(p, "rb") as f:
-                    return f.read()
-            return self.fs.cat_file(p)
+            return cat(self.fs, p)
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
             return None
+        except NotRegular as e:
+            if os.path.isdir(p):
+                return None
+            raise StoreError(self.url, f"{key}: {e.strerror} (a store holds only regular files and folders)") from None
 
     def read_many(self, keys: list[str]) -> dict[str, bytes | None]:
         if self.fs is None or not keys:
