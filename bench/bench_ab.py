@@ -30,7 +30,7 @@ _RUN = r"""
 import json, sys, time, warnings, tempfile, os
 import numpy as np
 warnings.simplefilter("ignore")
-from e2t.convert.driver import convert
+from e2t.convert import convert  # (both layouts: a module before, a package re-exporting it now)
 from e2t.loader import WindowDataset
 store, window, reads, src = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 with tempfile.TemporaryDirectory() as tmp:
