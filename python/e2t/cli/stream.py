@@ -29,7 +29,7 @@ def _decoder(args, initial_pose=None):
 def _initial_pose(args, src):
     """The recorded pose at the first output sample, for the tracking models."""
     from e2t.stream.decoder import Decoder
-    from e2t.learn.train import load_checkpoint
+    from e2t.learn.checkpoint import load_checkpoint
 
     last = args.then or args.model
     model, _ = load_checkpoint(last)
@@ -115,7 +115,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     from e2t.stream.decoder import Decoder, frame_step
     from e2t.stream.export import OnnxRunner, export_onnx
-    from e2t.learn.train import load
+    from e2t.learn.checkpoint import load
 
     model, name = load(args.model)
     quantize = None if args.quantize == "none" else args.quantize

@@ -773,7 +773,7 @@ class Decoder:
     def from_checkpoint(path, then=None, **kwargs) -> Decoder:
         """A decoder from an e2t checkpoint (read with weights_only=True); with `then`,
         the two-step chain (an emg2tendon checkpoint, then a tendon2pose one)."""
-        from e2t.learn.train import load
+        from e2t.learn.checkpoint import load
 
         model, name = load(path)
         if then is not None:
