@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 
@@ -31,3 +32,22 @@ class ModelError(E2TError):
     """The MyoHand model e2t builds from myo-sim is not the one it was checked against
     (other bits on this machine, or a myo-sim it cannot build the same everywhere):
     names the library versions and both digests."""
+
+
+_OS_PROBLEMS = {
+    errno.EROFS: "the file system is read-only",
+    errno.ENOSPC: "no space left on the device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.ELOOP: "a symbolic link where e2t follows none, or a loop of symbolic links",
+    errno.ENOENT: "no such file or folder",
+    errno.ENOTDIR: "a part of the path is not a folder",
+    errno.EISDIR: "is a folder",
+    errno.ENAMETOOLONG: "the name is too long",
+}
+
+
+def os_problem(e: OSError) -> str:
+    """An OS error's problem in words (the ones a user meets named plainly)."""
+    return _OS_PROBLEMS.get(e.errno) or e.strerror or str(e) or type(e).__name__

@@ -179,8 +179,6 @@ class _Files:
             except (FileNotFoundError, NotADirectoryError):
                 return None
             except NotRegular as e:
-                if e.errno in (2, 20):  # ENOENT, ENOTDIR
-                    return None
                 raise LoaderError(f"{path}: {e.strerror} (a store holds only regular files)") from None
             self.maps[path] = m
             while len(self.maps) > self.max_open:
@@ -874,18 +872,13 @@ class WindowDataset:
             raise LoaderError(f"{self.url}: session {session!r}: the store changed: the session was converted again (write id {m.get('write_id')!r}, the manifest this dataset read says {want!r}); open the dataset again")
         return m
 
-    def _check_against_marker(self, session: str, name: str, a: _Array, marker: dict, where: str) -> None:
-        """An array as its session's marker records it: data type, shape (rows: the
-        marker's samples or frames, whatever the manifest says) and, where the marker
-        says arrays carry it, the session version's write id."""
-        spec = (marker.get("arrays") or {}).get(name)
-        if not isinstance(spec, dict):
-            raise LoaderError(f"{where}: the session's marker records no such array")
-        try:
-            shape, dtype = tuple(int(x) for x in spec["shape"]), np.dtype(str(spec["dtype"]))
-        except (KeyError, TypeError, ValueError):
-            raise LoaderError(f"{where}: the session's marker has no usable shape and data type for it") from None
-        if a.dtype != dtype:
+    @staticmethod
+    def _check_against_marker(a: _Array, want: tuple[tuple[int, ...], str], marker: dict, where: str) -> None:
+        """An array as its session's marker records it (`want`: shape and data type from
+        `e2t.store.expected_arrays`) and, where the marker says arrays carry it, with the
+        session version's write id."""
+        shape, dtype = want
+        if a.dtype != np.dtype(dtype):
             raise LoaderError(f"{where}: data type {a.dtype} in zarr.json, but the session's marker says {dtype}: the array is not the one converted")
         if tuple(a.shape) != shape:
             raise LoaderError(f"{where}: shape {list(a.shape)} in zarr.json, but the session's marker says {list(shape)}: the array is not the one converted")
@@ -901,15 +894,16 @@ class WindowDataset:
         got = s["sessions"].get(session)
         if got is not None:
             return got
-        from e2t.store import StoreError, check_array_meta_digests
+        from e2t.store import StoreError, check_array_meta_digests, expected_arrays
 
         if session not in s["row"]:
             raise LoaderError(f"{self.url}: session {session!r} is not in this dataset's selection")
         k = s["row"][session]
         marker = self._marker_check(session)
-        for what, have in (("samples", self.lengths[k]), ("frames", self.frames[k])):
-            if marker.get(what) is not None and int(marker[what]) != int(have):
-                raise LoaderError(f"{self.url}: session {session!r}: the manifest says {int(have)} {what}, its marker {marker[what]}: the manifest does not describe this group")
+        try:  # the marker's record of each array, the manifest's lengths agreeing with it (as Store.session checks)
+            expected = expected_arrays({"filename": session, "samples": int(self.lengths[k]), "frames": int(self.frames[k])}, marker)
+        except StoreError as e:
+            raise LoaderError(f"{self.url}: session {session!r}: {e.problem}") from None
         arrays = {}
         for name in self._arrays_of():
             path = f"{s['root']}/sessions/{session}/{name}"
@@ -932,7 +926,9 @@ class WindowDataset:
                 raise LoaderError(f"{where}: zarr.json is not a JSON object")
             a = _Array(self, s["fs"], path, meta, s["cache"], s["files"], where)
             a.session = session
-            self._check_against_marker(session, name, a, marker, where)
+            if name not in expected:
+                raise LoaderError(f"{where}: the session's marker records no such array")
+            self._check_against_marker(a, expected[name], marker, where)
             rows = int(self.frames[k]) if name.startswith("tendon/") else int(self.lengths[k])
             ndim = 2 if name in ("emg", "joint_angles", "tendon/ctrl", "tendon/act") else 1
             if len(a.shape) != ndim or a.shape[0] != rows:

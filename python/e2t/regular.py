@@ -18,8 +18,8 @@ _KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (s
 
 
 class NotRegular(OSError):
-    """The path is not a regular file (or cannot be opened): `filename` names it and
-    `strerror` says what it is."""
+    """The path is not a regular file: `filename` names it and `strerror` says what it
+    is."""
 
 
 def kind(mode: int) -> str:
@@ -28,12 +28,11 @@ def kind(mode: int) -> str:
 
 def open_regular(path: str | os.PathLike) -> BinaryIO:
     """`path` opened for reading in binary, if it is a regular file (symbolic links
-    followed). Raises `NotRegular` (an OSError naming the path) otherwise."""
+    followed). Raises `NotRegular` (an OSError naming the path) if it is something
+    else, and the OS's own error (FileNotFoundError, PermissionError, ...) if it cannot
+    be opened."""
     p = os.fspath(path)
-    try:
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except OSError as e:
-        raise NotRegular(e.errno, e.strerror, p) from None
+    fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
@@ -62,13 +61,7 @@ def cat(fs, path: str, start: int | None = None, end: int | None = None) -> byte
     if not is_local(fs):
         return fs.cat_file(path, start=start, end=end)
     p = path.split("://", 1)[1] if "://" in path else path
-    try:
-        f = open_regular(p)
-    except NotRegular as e:
-        if e.errno in (2, 20):  # ENOENT, ENOTDIR
-            raise FileNotFoundError(e.errno, e.strerror, p) from None
-        raise
-    with f:
+    with open_regular(p) as f:
         if start is None and end is None:
             return f.read()
         size = os.fstat(f.fileno()).st_size

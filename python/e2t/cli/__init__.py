@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from e2t.errors import E2TError
+from e2t.errors import E2TError, os_problem
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,26 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_OS_PROBLEMS = {
-    "EROFS": "the file system is read-only",
-    "ENOSPC": "no space left on the device",
-    "EDQUOT": "disk quota exceeded",
-    "EACCES": "permission denied",
-    "EPERM": "operation not permitted",
-    "ELOOP": "too many levels of symbolic links (a link loop?)",
-    "ENOENT": "no such file or folder",
-    "ENOTDIR": "a part of the path is not a folder",
-    "EISDIR": "is a folder",
-    "ENAMETOOLONG": "the name is too long",
-}
-
-
 def _os_message(e: OSError) -> str:
     """One line for an OS error: the path(s) and the problem in words."""
-    import errno
-
-    name = errno.errorcode.get(e.errno or -1, "")
-    problem = _OS_PROBLEMS.get(name) or e.strerror or str(e) or type(e).__name__
+    problem = os_problem(e)
     where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
     return f"{where}: {problem}" if where else f"{problem} ({type(e).__name__}: {e})"
 

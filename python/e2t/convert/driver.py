@@ -92,10 +92,6 @@ def conversion_params(preset: str = "track", overrides: dict | None = None, keep
 
 
 # ---------------------------------------------------------------------------
-# the lock: one conversion per store at a time (local stores)
-
-
-# ---------------------------------------------------------------------------
 # the driver
 
 
@@ -348,13 +344,11 @@ def convert(
         pool = Pool(n_workers, {"parent_pid": os.getpid(), "compute": compute, "warm": None if compute else cparams}) if n_workers else None
     try:
         loc = _locate_target(dst, storage_options)
-        try:
-            lock = st.store_lock(loc)
-            lock.__enter__()
-        except st.StoreError as e:
-            raise ConvertError(str(e)) from None
-        with contextlib.ExitStack() as held:  # first: nothing is deleted or written before the lock is held
-            held.push(lock)
+        with contextlib.ExitStack() as held:
+            try:
+                held.enter_context(st.store_lock(loc))  # first: nothing is deleted or written before the lock is held
+            except st.StoreError as e:
+                raise ConvertError(str(e)) from None
             _prepare_target(loc, overwrite, src)
             return _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start, allow_external)
     finally:

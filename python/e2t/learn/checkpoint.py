@@ -54,15 +54,17 @@ def read_checkpoint(path) -> dict:
     torch = _torch()
     import pickle
 
-    from e2t.regular import NotRegular, open_regular
+    from e2t.regular import open_regular
 
     try:
-        with open_regular(path) as f:
+        f = open_regular(path)
+    except OSError as e:  # missing, not a regular file (NotRegular), no permission
+        raise TrainError(f"{path}: cannot read the checkpoint: {e.strerror or e}") from None
+    with f:
+        try:
             ck = torch.load(f, map_location="cpu", weights_only=True)
-    except NotRegular as e:
-        raise TrainError(f"{path}: cannot read the checkpoint: {e.strerror}") from None
-    except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as e:
-        raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
+        except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as e:
+            raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
     if not isinstance(ck, dict):
         raise TrainError(f"{path}: not an e2t model checkpoint")
     return ck

@@ -196,7 +196,9 @@ def _sha256_regular(path: str, h, bufsize: int = 1 << 22) -> None:
     try:
         f = open_regular(path)
     except NotRegular as e:
-        raise UnreadableSource(path, f"cannot open the file: {e.strerror}" if e.errno else f"{e.strerror}: only regular files are read") from None
+        raise UnreadableSource(path, f"{e.strerror}: only regular files are read") from None
+    except OSError as e:
+        raise UnreadableSource(path, f"cannot open the file: {e.strerror or e}") from None
     with f:
         try:
             while True:

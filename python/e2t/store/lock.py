@@ -15,7 +15,6 @@ On object stores (s3://, gs://, memory://, ...) there is no such lock; see
 from __future__ import annotations
 
 import contextlib
-import errno
 import fcntl
 import json
 import os
@@ -23,6 +22,7 @@ import socket
 from collections.abc import Iterator
 from pathlib import Path
 
+from e2t.errors import os_problem
 from e2t.store.common import LOCK, StoreError, utcnow
 from e2t.store.location import Location
 
@@ -59,18 +59,6 @@ def _describe(holder: dict) -> str:
     )
 
 
-def _os_problem(e: OSError) -> str:
-    return {
-        errno.EROFS: "the file system is read-only",
-        errno.EACCES: "permission denied",
-        errno.EPERM: "permission denied",
-        errno.ENOSPC: "no space left on the device",
-        errno.EDQUOT: "disk quota exceeded",
-        errno.ELOOP: "it is a symbolic link (refused: e2t does not follow links out of a store)",
-        errno.ENOTDIR: "a part of the path is not a folder",
-    }.get(e.errno, e.strerror or str(e))
-
-
 def _lock_file(loc: Location, path: Path) -> int:
     """The lock file open and locked. The file is never deleted by e2t; if it was
     replaced between the open and the lock (by hand), the lock is taken again on the file
@@ -80,7 +68,7 @@ def _lock_file(loc: Location, path: Path) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0), 0o644)
         except OSError as e:
-            raise StoreError(loc.url, f"cannot open the store's lock file {path}: {_os_problem(e)}") from None
+            raise StoreError(loc.url, f"cannot open the store's lock file {path}: {os_problem(e)}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -89,7 +77,7 @@ def _lock_file(loc: Location, path: Path) -> int:
             raise StoreLocked(loc.url, f"{_describe(holder)} is writing this store") from None
         except OSError as e:
             os.close(fd)
-            raise StoreError(loc.url, f"cannot lock the store's lock file {path}: {_os_problem(e)}") from None
+            raise StoreError(loc.url, f"cannot lock the store's lock file {path}: {os_problem(e)}") from None
         try:
             same = os.stat(path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
         except OSError:

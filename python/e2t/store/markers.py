@@ -163,7 +163,7 @@ def foreign_entries(loc: Location, limit: int = 20) -> list[str]:
     for n in loc.list_dir(""):
         if n not in _ROOT_ENTRIES and not is_temp_name(n, ""):
             out.append(n)
-    for n in loc.list_dir(SESSIONS) if SESSIONS not in out else []:
+    for n in loc.list_dir(SESSIONS):
         if n == "zarr.json" or is_temp_name(n):
             continue
         key = f"{SESSIONS}/{n}"
