@@ -13,7 +13,9 @@ import pytest
 from PIL import Image
 
 import e2t
-from e2t.pictures import render
+from e2t.errors import RenderError
+from e2t.pictures import frames, render
+from e2t.pictures import gl as glctx
 from e2t.convert.driver import convert
 from e2t.hand.myohand import JOINT_NAMES
 from e2t.store import open_store
@@ -23,9 +25,9 @@ W, H = 160, 120
 
 @pytest.fixture(scope="module")
 def gl():
-    ok, why = render.gl_available()
+    ok, why = glctx.gl_available()
     if not ok:
-        pytest.skip(f"no offscreen OpenGL here (MUJOCO_GL={render.gl_backend()}): {why}")
+        pytest.skip(f"no offscreen OpenGL here (MUJOCO_GL={glctx.gl_backend()}): {why}")
     return why
 
 
@@ -106,26 +108,26 @@ def test_frame_indices_and_hold():
     assert len(idx) == 26 and idx[0] == 0 and idx[-1] == 500 and np.all(np.diff(idx) == 20)
     assert list(render.frame_indices(100, 500.0, 25.0, still=True)) == [0]
     poses = np.arange(5, dtype=float)[:, None] * np.ones((1, 20))
-    held = render._hold(poses, np.array([False, True, False, False, True]))
+    held = render.hold_valid(poses, np.array([False, True, False, False, True]))
     assert list(held[:, 0]) == [1, 1, 1, 1, 4]
 
 
 def test_compose_dims_a_panel_without_a_pose():
     rng = np.random.default_rng(1)
     a = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
-    ok = render.compose_frame(a, a, t=1.0)
-    bad = render.compose_frame(a, a, t=1.0, achieved_ok=False)
+    ok = frames.compose_frame(a, a, t=1.0)
+    bad = frames.compose_frame(a, a, t=1.0, achieved_ok=False)
     assert ok.shape == bad.shape == (H, 2 * W + 2, 3)
     assert bad[:, :W].mean() < 0.6 * ok[:, :W].mean()
     np.testing.assert_array_equal(bad[:, W + 2 :], ok[:, W + 2 :])
-    c = render.activation_rgb(np.array([0.0, 0.25, 1.0]))
+    c = frames.activation_rgb(np.array([0.0, 0.25, 1.0]))
     assert c.shape == (3, 3) and c[2, 0] > 0.9 and c[2, 2] < 0.1 and c[0, 2] > c[0, 0]
 
 
 def test_bad_output_is_an_error_before_rendering(tmp_path):
-    with pytest.raises(render.RenderError, match="use .mp4, .gif or .png"):
+    with pytest.raises(RenderError, match="use .mp4, .gif or .png"):
         render.render_trajectory(tmp_path / "x.avi", np.zeros((10, 20)))
-    with pytest.raises(render.RenderError, match="folder does not exist"):
+    with pytest.raises(RenderError, match="folder does not exist"):
         render.render_trajectory(tmp_path / "no" / "x.gif", np.zeros((10, 20)))
 
 
@@ -240,8 +242,8 @@ def test_cli_render_errors(store_path, stored, tmp_path, capsys, extra, words):
 
 _EXIT_SCRIPT = """
 import sys
-from e2t.pictures import render
-ok, why = render.gl_available()
+from e2t.pictures import gl
+ok, why = gl.gl_available()
 if not ok:
     print("NO-GL", why)
     sys.exit(0)
@@ -250,14 +252,14 @@ model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="0.1"/></w
 scene = mujoco.MjvScene(model, maxgeom=10)
 mujoco.mjv_updateScene(model, mujoco.MjData(model), mujoco.MjvOption(), None, mujoco.MjvCamera(), mujoco.mjtCatBit.mjCAT_ALL, scene)
 kept = []
-left = render._Offscreen(model, 32, 24)  # the render target of HandRenderer, never closed: freed at exit
+left = gl.Offscreen(model, 32, 24)  # the render target of HandRenderer, never closed: freed at exit
 assert left.render(scene).shape == (24, 32, 3)
-closed = render._Offscreen(model, 32, 24)
+closed = gl.Offscreen(model, 32, 24)
 closed.render(scene)
 closed.close()
 closed.close()  # twice is fine
 kept.append(closed)  # a closed one alive at exit
-ctx = render._context_class()(8, 8)  # a bare context, made current and left for __del__
+ctx = gl.context_class()(8, 8)  # a bare context, made current and left for __del__
 ctx.make_current()
 kept.append(ctx)
 print("DREW")
@@ -274,7 +276,7 @@ def test_no_traceback_at_interpreter_exit():
 
     p = subprocess.run([sys.executable, "-c", _EXIT_SCRIPT], capture_output=True, text=True, timeout=120)
     if p.stdout.startswith("NO-GL"):
-        pytest.skip(f"no offscreen OpenGL here (MUJOCO_GL={render.gl_backend()}): {p.stdout[6:].strip()}")
+        pytest.skip(f"no offscreen OpenGL here (MUJOCO_GL={glctx.gl_backend()}): {p.stdout[6:].strip()}")
     assert p.returncode == 0, p.stderr
     assert "DREW" in p.stdout
     assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr

@@ -440,7 +440,8 @@ def test_inspect_a_file_declaring_1e10_rows_is_a_clear_error(tmp_path, capsys):
 
 
 def test_virtual_dataset_is_refused_unless_allowed(tmp_path):
-    from e2t.source.emg2pose import read_session, source_checksum
+    from e2t.source.emg2pose import read_session
+    from e2t.source.files import source_checksum
 
     name = stem(0)
     src = make_dataset(tmp_path / "src", [name])

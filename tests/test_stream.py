@@ -617,7 +617,7 @@ def test_paced_replay_gives_a_late_consumer_the_chunks_due():
 def test_replay_simulate_and_the_log_plot(synth_store, tendon_ckpt, tmp_path, capsys):
     pytest.importorskip("matplotlib", reason="the log's plot needs matplotlib (the plot extra)")
     from e2t.cli import main
-    from e2t.pictures.render import gl_available
+    from e2t.pictures.gl import gl_available
 
     ok, why = gl_available()
     if not ok:

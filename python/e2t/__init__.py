@@ -8,7 +8,8 @@ from e2t.tendon import simulate  # the module: e2t.tendon.simulate.simulate, .si
 from e2t._core import __version__
 from e2t.errors import E2TError, SourceError
 from e2t.loader import WindowDataset
-from e2t.source.emg2pose import Problem, Session, SessionMeta, Source, open_source, read_session, split_filter
+from e2t.source.emg2pose import Session, SessionMeta, read_session
+from e2t.source.metadata import Problem, Source, open_source, split_filter
 from e2t.store import Store, open_store
 from e2t.tendon.loop import PRESETS, Params, TendonResult, compute_tendons
 

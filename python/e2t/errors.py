@@ -34,6 +34,16 @@ class ModelError(E2TError):
     names the library versions and both digests."""
 
 
+class RenderError(E2TError):
+    """Rendering cannot be done: names what (the store, the session, the file, the GL
+    backend) and why."""
+
+    def __init__(self, where: str, problem: str) -> None:
+        self.where = str(where)
+        self.problem = problem
+        super().__init__(f"{self.where}: {problem}")
+
+
 _OS_PROBLEMS = {
     errno.EROFS: "the file system is read-only",
     errno.ENOSPC: "no space left on the device",

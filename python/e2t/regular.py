@@ -5,7 +5,7 @@ where a file belongs is an error naming it, never a read that blocks forever.
 `open_regular` opens without blocking (``O_NONBLOCK``: opening a FIFO for reading
 would wait for a writer) and checks the type on the open descriptor, so a file swapped
 for a FIFO between a check and the open is caught too. Source session files go through
-`e2t.source.emg2pose.source_stat` and its non-blocking open, which report `UnreadableSource`.
+`e2t.source.files.source_stat` and its non-blocking open, which report `UnreadableSource`.
 """
 
 from __future__ import annotations

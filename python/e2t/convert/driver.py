@@ -154,7 +154,7 @@ class ConvertReport:
 
 def _select(source, *, sessions=None, users=None, split=None, generalization=None) -> tuple[pl.DataFrame, pl.DataFrame]:
     """(present rows, metadata rows without a file) of the selection."""
-    from e2t.source.emg2pose import read_metadata, split_filter
+    from e2t.source.metadata import read_metadata, split_filter
 
     present = source.metadata
     full, _ = read_metadata(source.metadata_path) if source.metadata_path else (present, [])
@@ -312,7 +312,7 @@ def convert(
     Returns a `ConvertReport`; its `exit_code` is non-zero if any session failed or was
     left unfinished.
     """
-    from e2t.source.emg2pose import open_source
+    from e2t.source.metadata import open_source
 
     t_start = time.perf_counter()
     src, dst = os.fspath(src), os.fspath(dst)

@@ -109,7 +109,8 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
 
 
 def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> dict:
-    from e2t.source.emg2pose import UnreadableSource, read_session, source_checksum, source_stat
+    from e2t.source.emg2pose import read_session
+    from e2t.source.files import UnreadableSource, source_checksum, source_stat
 
     t0 = time.perf_counter()
     name, path = task["filename"], task["path"]

@@ -224,7 +224,7 @@ def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None,
     rows = {r["filename"]: r for r in man.iter_rows(named=True)}
     src_files: dict[str, str] = {}
     if source is not None:
-        from e2t.source.emg2pose import open_source
+        from e2t.source.metadata import open_source
 
         try:
             s = open_source(source)
@@ -249,7 +249,7 @@ def validate(url: str | os.PathLike, *, source: str | os.PathLike | None = None,
                 if p is None:
                     P(f"{where}: no source file for it under {source}")
                 else:
-                    from e2t.source.emg2pose import source_checksum
+                    from e2t.source.files import source_checksum
 
                     try:
                         sha, _ = source_checksum(p, allow_external=True)  # the same bytes convert checksummed

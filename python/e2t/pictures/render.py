@@ -7,68 +7,28 @@ paths coloured by activation, and beside it the *reference* pose the session rec
 ``libosmesa6``, installed by ``make setup``) unless ``MUJOCO_GL`` says otherwise
 (``egl`` for a GPU or software EGL). docs/pictures.md has the choices and the timings.
 
-The GL backend is chosen by e2t here, not by MuJoCo's import-time default: this module
-sets ``MUJOCO_GL=osmesa`` (and ``PYOPENGL_PLATFORM=osmesa``) when the user has not set
-them, and creates the context of that backend itself, so it works even when MuJoCo was
-imported earlier in the process with another default.
+The GL backend is chosen by e2t (`e2t.pictures.gl`), not by MuJoCo's import-time
+default; the frames and their files are `e2t.pictures.frames`'.
 """
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import copy
-import functools
 import math
 import os
 import sys
 import time as _time
-import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from e2t.errors import E2TError
+from e2t.errors import RenderError
 from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
-
-
-def _osmesa_loadable() -> bool:
-    import ctypes
-    import ctypes.util
-
-    for name in (ctypes.util.find_library("OSMesa"), "libOSMesa.so.8", "libOSMesa.so"):
-        if name:
-            try:
-                ctypes.CDLL(name)
-                return True
-            except OSError:
-                pass
-    return False
-
-
-def _gl_defaults() -> None:
-    """MUJOCO_GL=osmesa (and PYOPENGL_PLATFORM=osmesa) unless the user chose, but only
-    when the OSMesa library loads: with MUJOCO_GL=osmesa and no library, `import mujoco`
-    itself fails (in this process and in every child that inherits the variable)."""
-    if not os.environ.get("MUJOCO_GL", "").strip() and _osmesa_loadable():
-        os.environ["MUJOCO_GL"] = "osmesa"
-    if os.environ.get("MUJOCO_GL", "").strip().lower() == "osmesa" and not os.environ.get("PYOPENGL_PLATFORM"):
-        os.environ["PYOPENGL_PLATFORM"] = "osmesa"
-
-
-_gl_defaults()
-
-try:
-    import mujoco  # after the GL defaults, on purpose
-except ImportError:
-    raise
-except Exception as _e:  # MuJoCo imports the MUJOCO_GL backend, and PyOpenGL fails with AttributeError when its library is missing
-    raise E2TError(
-        f"MUJOCO_GL={os.environ.get('MUJOCO_GL')}: importing MuJoCo failed ({type(_e).__name__}: {_e}); install Debian's libosmesa6 "
-        "(`make setup` does) or set MUJOCO_GL to a backend this machine has (egl, glfw)"
-    ) from None
+from e2t.pictures.gl import Offscreen, mujoco
+from e2t.pictures.frames import BACKDROP, activation_rgb, compose_frame, writer_for
 
 
 FORMATS = (".mp4", ".gif", ".png")
@@ -81,158 +41,11 @@ _TENDON_WIDTH = 0.6  # muscle paths drawn thinner than the model's, so the bones
 _TENDON_ALPHA = 1.0  # opaque: transparency costs 40% more time a frame
 _SLICES, _STACKS = 12, 4  # capsule tessellation of the muscle paths (MuJoCo's 28, 16 look the same here, 3x slower)
 _HIDDEN_GROUP = 5  # geoms of everything but the forearm and hand go here, and group 5 is not drawn
-_BACKDROP = (0.13, 0.14, 0.17)
 
-
-class RenderError(E2TError):
-    """Rendering cannot be done: names what (the store, the session, the file, the GL
-    backend) and why."""
-
-    def __init__(self, where: str, problem: str) -> None:
-        self.where = str(where)
-        self.problem = problem
-        super().__init__(f"{self.where}: {problem}")
-
-
-# ---------------------------------------------------------------------------
-# the GL context
-
-
-def gl_backend() -> str:
-    """The backend e2t renders with: ``MUJOCO_GL``, or ``osmesa`` when it is not set."""
-    return os.environ.get("MUJOCO_GL", "osmesa").strip().lower() or "osmesa"
-
-
-def _install_hint(backend: str) -> str:
-    if backend == "osmesa":
-        return "install Debian's OSMesa (`make setup` does: apt-get install -y libosmesa6), or set MUJOCO_GL=egl"
-    if backend == "egl":
-        return "install an EGL driver (Debian: libegl1 and libgl1-mesa-dri), or set MUJOCO_GL=osmesa"
-    return "set MUJOCO_GL=osmesa (software, needs Debian's libosmesa6) or MUJOCO_GL=egl"
-
-
-def _context_class():
-    backend = gl_backend()
-    try:
-        if backend == "osmesa":
-            from mujoco.osmesa import GLContext
-        elif backend == "egl":
-            from mujoco.egl import GLContext
-        elif backend == "glfw":
-            from mujoco.glfw import GLContext
-        else:
-            raise RenderError(f"MUJOCO_GL={backend}", "not a backend e2t render can use (osmesa, egl or glfw)")
-    except RenderError:
-        raise
-    except Exception as e:  # PyOpenGL raises several kinds when the library is missing
-        raise RenderError(f"MUJOCO_GL={backend}", f"cannot load the OpenGL library ({type(e).__name__}: {e}); {_install_hint(backend)}") from None
-    return _freed_once(GLContext)
-
-
-@functools.cache
-def _freed_once(base: type) -> type:
-    """MuJoCo's GL context class with a `free` that does nothing the second time and a
-    `__del__` that never raises. MuJoCo's own `__del__` frees again, also after an
-    explicit `free`, and at interpreter exit, when the OpenGL module it calls is already
-    torn down, that prints a traceback ('NoneType' object has no attribute
-    'OSMesaDestroyContext'); e2t frees its contexts itself (`_Offscreen.close`, at exit
-    `_close_all`)."""
-
-    class Context(base):  # type: ignore[misc, valid-type]
-        def free(self) -> None:
-            if getattr(self, "_context", None) is None:  # freed already, or never made
-                return
-            super().free()
-
-        def __del__(self) -> None:
-            try:  # plain try: at interpreter exit even contextlib may be gone
-                self.free()
-            except Exception:  # nothing to report to; the process frees it
-                pass
-
-    Context.__name__ = Context.__qualname__ = f"{base.__module__}.{base.__name__} (freed once)"
-    return Context
-
-
-_OPEN: weakref.WeakSet = weakref.WeakSet()  # render targets not closed yet
-
-
-@atexit.register
-def _close_all() -> None:
-    """Close the render targets still open at interpreter exit, while the GL modules
-    are still there."""
-    for off in list(_OPEN):
-        with contextlib.suppress(Exception):
-            off.close()
-
-
-_AVAILABLE: tuple[bool, str] | None = None
-
-
-def gl_available() -> tuple[bool, str]:
-    """Whether an offscreen GL context of the backend in force can be made here:
-    ``(True, backend)`` or ``(False, the reason)``. Tried once per process."""
-    global _AVAILABLE
-    if _AVAILABLE is None:
-        try:
-            ctx = _context_class()(8, 8)
-            ctx.make_current()
-            ctx.free()
-            _AVAILABLE = (True, gl_backend())
-        except Exception as e:
-            _AVAILABLE = (False, str(e))
-    return _AVAILABLE
-
-
-class _Offscreen:
-    """An offscreen MuJoCo render target of one size (GL context, mjrContext, buffers)."""
-
-    def __init__(self, model, width: int, height: int):
-        try:
-            self.gl = _context_class()(width, height)
-            self.gl.make_current()
-        except RenderError:
-            raise
-        except Exception as e:
-            backend = gl_backend()
-            raise RenderError(f"MUJOCO_GL={backend}", f"cannot create an offscreen GL context ({type(e).__name__}: {e}); {_install_hint(backend)}") from None
-        self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
-        self.rect = mujoco.MjrRect(0, 0, width, height)
-        self.rgb = np.empty((height, width, 3), dtype=np.uint8)
-        _OPEN.add(self)
-
-    def render(self, scene) -> np.ndarray:
-        self.gl.make_current()
-        mujoco.mjr_render(self.rect, scene, self.con)
-        mujoco.mjr_readPixels(self.rgb, None, self.rect, self.con)
-        return np.flipud(self.rgb).copy()  # GL's rows go bottom-up
-
-    def close(self) -> None:
-        """Free the mjrContext, then the GL context (idempotent; also done at exit)."""
-        _OPEN.discard(self)
-        if getattr(self, "con", None) is not None:
-            self.gl.make_current()
-            self.con.free()
-            self.con = None
-        if getattr(self, "gl", None) is not None:
-            self.gl.free()
-            self.gl = None
 
 
 # ---------------------------------------------------------------------------
 # the hand
-
-
-def activation_rgb(a: np.ndarray) -> np.ndarray:
-    """(..., ) activations in [0, 1] -> (..., 3) RGB in [0, 1]: slate grey (at rest)
-    through orange to red (fully active), on the square root of the activation so the
-    small activations of a relaxed hand still show."""
-    stops = np.array([[0.52, 0.58, 0.68], [0.99, 0.62, 0.16], [0.93, 0.09, 0.07]])
-    s = np.sqrt(np.clip(np.nan_to_num(np.asarray(a, dtype=np.float64)), 0.0, 1.0)) * 2.0
-    i = np.minimum(s.astype(int), 1)
-    f = (s - i)[..., None]
-    return stops[i] * (1.0 - f) + stops[i + 1] * f
 
 
 def _body(model, stem: str) -> int:
@@ -326,7 +139,7 @@ class HandRenderer:
         self.opt.sitegroup[:] = 0
         self.scene = mujoco.MjvScene(m, maxgeom=4000)
         self.camera = Camera(lookat=np.zeros(3), distance=1.0, azimuth=DEFAULT_AZIMUTH, elevation=DEFAULT_ELEVATION)
-        self._offscreen = _Offscreen(m, self.width, self.height)
+        self._offscreen = Offscreen(m, self.width, self.height)
 
     def close(self) -> None:
         self._offscreen.close()
@@ -384,7 +197,7 @@ class HandRenderer:
         half = (self.camera.distance + behind) * math.tan(math.radians(float(self.model.vis.global_.fovy)) / 2) * 2.5 * max(1.0, self.width / self.height)
         mat = np.column_stack([right, up, fwd]).reshape(-1)
         g = s.geoms[s.ngeom]
-        mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_BOX, np.array([half, half, 0.001]), self.camera.lookat + fwd * behind, mat, np.array([*_BACKDROP, 1.0], dtype=np.float32))
+        mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_BOX, np.array([half, half, 0.001]), self.camera.lookat + fwd * behind, mat, np.array([*BACKDROP, 1.0], dtype=np.float32))
         g.emission = 0.0
         g.specular = 0.0
         g.shininess = 0.0
@@ -409,149 +222,6 @@ class HandRenderer:
         self._backdrop()
         return self._offscreen.render(self.scene)
 
-
-# ---------------------------------------------------------------------------
-# frames: the two hands side by side, with labels
-
-
-@functools.lru_cache(maxsize=8)
-def _font(size: int):
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:  # Pillow < 10.1 has only the bitmap font
-        return ImageFont.load_default()
-
-
-def _colorbar(width: int, height: int) -> np.ndarray:
-    x = np.linspace(0.0, 1.0, width)
-    row = (activation_rgb(x) * 255).astype(np.uint8)
-    return np.repeat(row[None], height, axis=0)
-
-
-def compose_frame(achieved: np.ndarray, reference: np.ndarray | None, *, t: float | None = None, achieved_ok: bool = True, reference_ok: bool = True, title: str | None = None, error_deg: float | None = None) -> np.ndarray:
-    """One video frame: the achieved image (and the reference image beside it), labelled;
-    a panel whose pose is missing is dimmed and says why."""
-    from PIL import Image, ImageDraw
-
-    h, w = achieved.shape[:2]
-    size = max(10, h // 16)
-    font, small = _font(size), _font(max(9, int(size * 0.8)))
-    panels = [np.asarray(achieved, dtype=np.uint8)]
-    if reference is not None:
-        panels.append(np.asarray(reference, dtype=np.uint8))
-    oks = [achieved_ok, reference_ok][: len(panels)]
-    out = []
-    for i, (p, ok) in enumerate(zip(panels, oks)):
-        if not ok:
-            p = (p.astype(np.float32) * 0.35).astype(np.uint8)
-        if i == 0:  # activation colour bar, bottom right
-            bw, bh = max(30, w // 5), max(4, h // 40)
-            y0, x0 = h - bh - max(5, h // 30), w - bw - 16
-            p = p.copy()
-            p[y0 : y0 + bh, x0 : x0 + bw] = _colorbar(bw, bh)
-        im = Image.fromarray(p)
-        dr = ImageDraw.Draw(im)
-
-        def text(xy, msg, fnt, fill=(235, 235, 235), anchor="la"):
-            # on a patch of the backdrop's colour, so it reads over bones and muscles too
-            x0_, y0_, x1_, y1_ = dr.textbbox(xy, msg, font=fnt, anchor=anchor)
-            dr.rectangle((x0_ - 2, y0_ - 1, x1_ + 2, y1_ + 1), fill=tuple(int(c * 255 * (0.35 if not ok else 1)) for c in _BACKDROP))
-            dr.text(xy, msg, fill=fill, font=fnt, anchor=anchor)
-
-        text((6, 4), "MyoHand: achieved" if i == 0 else "recorded: reference", font)
-        if i == 0:
-            text((x0 - 4, y0 + bh / 2), "activation 0", small, (200, 200, 200), "rm")
-            text((x0 + bw + 4, y0 + bh / 2), "1", small, (200, 200, 200), "lm")
-            if title:
-                text((6, 7 + size), title, small, (170, 170, 170))
-        if not ok:
-            text((6, h // 2), "not simulated (IK failure)" if i == 0 else "IK failure: no pose", font, (255, 200, 80), "lm")
-        if i == len(panels) - 1 and t is not None:
-            text((6, h - 5), f"t = {t:6.2f} s", font, anchor="lb")
-        if i == 1 and error_deg is not None and ok and oks[0]:
-            text((w - 6, h - 5), f"mean error {error_deg:.2g}\u00b0", small, (200, 200, 200), "rb")
-        out.append(np.asarray(im))
-    if len(out) == 2:
-        sep = np.full((h, 2, 3), 60, dtype=np.uint8)
-        return np.concatenate([out[0], sep, out[1]], axis=1)
-    return out[0]
-
-
-# ---------------------------------------------------------------------------
-# writers
-
-
-class _GifWriter:
-    """One palette for every frame (the first frame's 255 colours): a still part of the
-    picture keeps its pixels from frame to frame, and the file stays small."""
-
-    def __init__(self, path: Path, fps: float):
-        self.path, self.fps, self.frames, self.palette = path, fps, [], None
-
-    def add(self, frame: np.ndarray) -> None:
-        from PIL import Image
-
-        im = Image.fromarray(frame)
-        if self.palette is None:
-            self.palette = im.quantize(colors=255, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
-        self.frames.append(im.quantize(palette=self.palette, dither=Image.Dither.NONE))
-
-    def close(self) -> None:
-        if not self.frames:
-            return
-        duration = max(20, int(round(100.0 / self.fps)) * 10)  # GIF counts in 1/100 s
-        first, *rest = self.frames
-        first.save(self.path, format="GIF", save_all=True, append_images=rest, duration=duration, loop=0, optimize=False, disposal=1)
-
-
-class _Mp4Writer:
-    def __init__(self, path: Path, fps: float, width: int, height: int):
-        try:
-            import imageio_ffmpeg
-        except ImportError:
-            raise RenderError(str(path), "writing .mp4 needs imageio-ffmpeg (pip install 'e2t[plot]'); or write a .gif") from None
-        self.size = (width + width % 2, height + height % 2)  # H.264 in yuv420p wants even sides
-        self.gen = imageio_ffmpeg.write_frames(
-            str(path), self.size, fps=fps, quality=7, macro_block_size=1, ffmpeg_log_level="error", output_params=["-movflags", "+faststart"]
-        )
-        self.gen.send(None)
-
-    def add(self, frame: np.ndarray) -> None:
-        h, w = frame.shape[:2]
-        if (w, h) != self.size:
-            frame = np.pad(frame, ((0, self.size[1] - h), (0, self.size[0] - w), (0, 0)), mode="edge")
-        self.gen.send(np.ascontiguousarray(frame))
-
-    def close(self) -> None:
-        self.gen.close()
-
-
-class _PngWriter:
-    def __init__(self, path: Path):
-        self.path, self.frame = path, None
-
-    def add(self, frame: np.ndarray) -> None:
-        if self.frame is None:
-            self.frame = frame
-
-    def close(self) -> None:
-        from PIL import Image
-
-        if self.frame is not None:
-            Image.fromarray(self.frame).save(self.path, format="PNG", optimize=True)
-
-
-def _writer(path: Path, fps: float, width: int, height: int):
-    kind = path.suffix.lower()
-    if kind == ".gif":
-        return _GifWriter(path, fps)
-    if kind == ".mp4":
-        return _Mp4Writer(path, fps, width, height)
-    if kind == ".png":
-        return _PngWriter(path)
-    raise RenderError(str(path), f"unknown output kind {path.suffix or '(no suffix)'!r}: use .mp4, .gif or .png")
 
 
 # ---------------------------------------------------------------------------
@@ -585,7 +255,7 @@ def frame_indices(n: int, rate: float, fps: float, *, still: bool = False) -> np
     return np.minimum(np.rint(np.arange(count) * rate / fps).astype(np.intp), n - 1)
 
 
-def _hold(poses: np.ndarray, ok: np.ndarray) -> np.ndarray:
+def hold_valid(poses: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Each row replaced by the last row where `ok` (the first such row before any)."""
     idx = np.where(ok, np.arange(len(ok)), -1)
     idx = np.maximum.accumulate(idx) if len(idx) else idx
@@ -652,8 +322,8 @@ def render_trajectory(
         act = np.asarray(act, dtype=np.float64)
     still = out.suffix.lower() == ".png"
     idx = frame_indices(n, rate, fps, still=still)
-    shown = _hold(achieved, ok)
-    shown_ref = _hold(reference, ref_ok) if reference is not None else None
+    shown = hold_valid(achieved, ok)
+    shown_ref = hold_valid(reference, ref_ok) if reference is not None else None
     tmp = out.with_name(f".{out.stem}.part{out.suffix}")
     t_start = _time.perf_counter()
     from tqdm import tqdm
@@ -663,7 +333,7 @@ def render_trajectory(
         sample = idx[:: max(1, len(idx) // 24)]
         poses = [shown[sample]] + ([shown_ref[sample]] if shown_ref is not None else [])
         r.aim(np.concatenate(poses), azimuth=azimuth, elevation=elevation)
-        writer = _writer(tmp, fps, frame_width, height)
+        writer = writer_for(tmp, fps, frame_width, height)
         try:
             for k in tqdm(idx, desc=f"render {out.name}", unit="frame", disable=not progress, file=sys.stderr, dynamic_ncols=True):
                 a = r.draw(shown[k], None if act is None or not ok[k] else act[k], tendons=True)

@@ -1,4 +1,5 @@
-"""Reading emg2pose source data: session HDF5 files and the dataset's metadata.csv.
+"""Reading one emg2pose session file: its attributes (`read_meta`) and its samples
+(`read_session`), checked.
 
 Strict about the format (group, dataset, fields, shapes, time, finite values, sample
 rate, side), lenient where real recordings vary (float widths, attributes stored as
@@ -13,25 +14,18 @@ Which value wins when two places disagree:
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
-import stat as _stat
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import polars as pl
 
 from e2t.errors import SourceError
 from e2t.hand.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE
+from e2t.source.files import DATASET, GROUP, open_h5
 
-GROUP = "emg2pose"
-DATASET = "timeseries"
 FIELDS = ("time", "joint_angles", "emg")
-METADATA_NAMES = ("metadata.csv", "emg2pose_metadata.csv")
-SPLITS = ("train", "val", "test")
-GENERALIZATIONS = ("user", "stage", "user_stage")
 RATE_TOLERANCE = 0.01  # relative: median sample interval vs. 1/2000 s
 IK_TOLERANCE = 1e-6  # rad: a frame whose 20 angles are all within this of 0 is an IK failure
 TIME_TOLERANCE = 0.75  # of a sample period: a step further from 1/2000 s than this breaks a run (a missing sample makes it 1; jitter stays well below)
@@ -159,172 +153,6 @@ def _attr_float(path: str, attrs, key: str) -> float | None:
         raise SourceError(path, f"attribute {key!r} is not a number: {attrs[key]!r}") from None
 
 
-class UnreadableSource(SourceError):
-    """The file could not be found, stat'ed, opened or read (an OS error: a dangling
-    symbolic link, an unmounted disk, no permission), or is not a regular file (a FIFO,
-    a device, a directory): as opposed to read and found bad. `e2t convert` keeps an
-    earlier converted version of such a session as it was."""
-
-
-
-
-def source_stat(path: str | os.PathLike) -> os.stat_result:
-    """`os.stat` of a session file (symbolic links followed), refusing what is not a
-    regular file by its type, without opening it (a FIFO would block). Raises
-    `UnreadableSource`."""
-    path = os.fspath(path)
-    try:
-        st = os.stat(path)
-    except OSError as e:
-        if os.path.islink(path):
-            raise UnreadableSource(path, f"a symbolic link to a missing file ({os.readlink(path)})") from None
-        if isinstance(e, FileNotFoundError):
-            raise UnreadableSource(path, "no such file") from None
-        raise UnreadableSource(path, f"cannot stat the file: {e.strerror or e}") from None
-    if not _stat.S_ISREG(st.st_mode):
-        from e2t.regular import kind
-
-        raise UnreadableSource(path, f"{kind(st.st_mode)}, not a regular file: only regular files are read")
-    return st
-
-
-def _sha256_regular(path: str, h, bufsize: int = 1 << 22) -> None:
-    """Feed a regular file's bytes to `h`: opened non-blocking (a FIFO put in its place
-    since the stat cannot block) and checked again on the open descriptor."""
-    from e2t.regular import NotRegular, open_regular
-
-    try:
-        f = open_regular(path)
-    except NotRegular as e:
-        raise UnreadableSource(path, f"{e.strerror}: only regular files are read") from None
-    except OSError as e:
-        raise UnreadableSource(path, f"cannot open the file: {e.strerror or e}") from None
-    with f:
-        try:
-            while True:
-                b = f.read(bufsize)
-                if not b:
-                    break
-                h.update(b)
-        except OSError as e:
-            raise UnreadableSource(path, f"cannot read the file: {e.strerror or e}") from None
-
-
-def _outside(f) -> tuple[list[str], list[str]]:
-    """(files, descriptions) of what reading the timeseries of open file `f` would read
-    from other files: an external link (or a soft link through one) to the group or the
-    dataset, external raw storage, virtual-dataset sources."""
-    import h5py
-
-    base = Path(f.filename).parent
-    files: list[str] = []
-    what: list[str] = []
-
-    def add(name: str, desc: str) -> None:
-        files.append(str((base / name).absolute()))
-        what.append(desc)
-
-    glink = f.get(GROUP, getlink=True)
-    if isinstance(glink, h5py.ExternalLink):
-        add(glink.filename, f"/{GROUP} is an external link to {glink.filename}")
-    try:
-        g = f.get(GROUP)
-    except (KeyError, OSError):  # a link that does not resolve
-        return files, what
-    if not isinstance(g, h5py.Group):
-        return files, what
-    if g.file.filename != f.filename and not isinstance(glink, h5py.ExternalLink):
-        add(g.file.filename, f"/{GROUP} resolves into another file, {g.file.filename}")
-    dlink = g.get(DATASET, getlink=True)
-    if isinstance(dlink, h5py.ExternalLink):
-        add(dlink.filename, f"/{GROUP}/{DATASET} is an external link to {dlink.filename}")
-    try:
-        ds = g.get(DATASET)
-    except (KeyError, OSError):
-        return files, what
-    if not isinstance(ds, h5py.Dataset):
-        return files, what
-    if ds.file.filename != g.file.filename and not isinstance(dlink, h5py.ExternalLink):
-        add(ds.file.filename, f"/{GROUP}/{DATASET} resolves into another file, {ds.file.filename}")
-    plist = ds.id.get_create_plist()
-    for i in range(plist.get_external_count()):
-        n = plist.get_external(i)[0]
-        n = n.decode() if isinstance(n, bytes) else str(n)
-        add(n, f"/{GROUP}/{DATASET} keeps its bytes in the external file {n}")
-    if ds.is_virtual:
-        for vs in ds.virtual_sources():
-            if vs.file_name != ".":
-                add(vs.file_name, f"/{GROUP}/{DATASET} is a virtual dataset reading {vs.file_name}")
-    return files, what
-
-
-def external_files(path: str | os.PathLike) -> list[str]:
-    """The files outside `path` whose bytes reading its timeseries would read: HDF5
-    external links on the way to it, external raw storage, virtual-dataset sources
-    (absolute paths, in a fixed order, no repeats). Empty for an ordinary file."""
-    path = os.fspath(path)
-    with _open_h5(path, allow_external=True) as f:
-        files, _ = _outside(f)
-    me = str(Path(path).absolute())
-    return sorted({x for x in files if x != me})
-
-
-def source_checksum(path: str | os.PathLike, *, allow_external: bool = False) -> tuple[str, list[str]]:
-    """(SHA-256, external files) of a session file: the file's own bytes; with
-    `allow_external`, then each external file's (`external_files`, in order), so the
-    checksum covers every byte reading it uses. Without it a file that reads bytes from
-    elsewhere is refused (`SourceError`). A file with no externals has the plain
-    SHA-256 of its bytes either way."""
-    path = os.fspath(path)
-    source_stat(path)
-    h = hashlib.sha256()
-    _sha256_regular(path, h)
-    try:
-        with _open_h5(path, allow_external=True) as f:
-            files, what = _outside(f)
-    except SourceError:  # not readable as HDF5: its own bytes are all it has (reading it then says why)
-        return h.hexdigest(), []
-    me = str(Path(path).absolute())
-    ext = sorted({x for x in files if x != me})
-    if what and not allow_external:
-        raise SourceError(path, _external_message(what))
-    for e in ext:
-        source_stat(e)
-        _sha256_regular(e, h)
-    return h.hexdigest(), ext
-
-
-def _external_message(what: list[str]) -> str:
-    return (
-        f"reads data from outside the file ({'; '.join(what[:3])}" + (" ..." if len(what) > 3 else "")
-        + "): refused; pass --allow-external (allow_external=True) to read it (the outside files' bytes are then part of the recorded checksum)"
-    )
-
-
-def _open_h5(path: str, allow_external: bool = False):
-    import h5py
-
-    source_stat(path)
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise SourceError(path, f"not a readable HDF5 file (truncated or not HDF5): {e}") from None
-    if not allow_external:
-        try:
-            _refuse_external(path, f)
-        except BaseException:
-            f.close()
-            raise
-    return f
-
-
-def _refuse_external(path: str, f) -> None:
-    """SourceError if reading the timeseries would read bytes of another file."""
-    _, what = _outside(f)
-    if what:
-        raise SourceError(path, _external_message(what))
-
-
 def _check_dataset(path: str, f):
     """The timeseries dataset, checked for layout (group, fields, shapes, dtypes)."""
     import h5py
@@ -361,7 +189,7 @@ def read_meta(path: str | os.PathLike, row: dict | None = None, *, allow_externa
     `row` is its metadata.csv row, if known: it wins over the file's attributes.
     """
     path = os.fspath(path)
-    with _open_h5(path, allow_external) as f:
+    with open_h5(path, allow_external) as f:
         group, ds = _check_dataset(path, f)
         return _meta(path, group.attrs, ds.shape[0], row)
 
@@ -516,7 +344,7 @@ def read_session(
     links, external storage, virtual datasets) is refused unless `allow_external`.
     """
     path = os.fspath(path)
-    with _open_h5(path, allow_external) as f:
+    with open_h5(path, allow_external) as f:
         group, ds = _check_dataset(path, f)
         n = ds.shape[0]
         meta = _meta(path, group.attrs, n, row)
@@ -544,168 +372,3 @@ def read_session(
     _check_finite(path, "emg", emg, i0)
     _check_finite(path, "joint_angles", ja, i0)
     return Session(time=time, emg=emg, joint_angles=ja, meta=meta, offset=i0)
-
-
-# ---------------------------------------------------------------------------
-# datasets
-
-
-@dataclass(frozen=True)
-class Problem:
-    """Something wrong with a dataset that does not stop the rest from being read."""
-
-    path: str
-    message: str
-    level: str = "warning"  # "warning": reconciled or skipped; "error": unusable
-
-    def __str__(self) -> str:
-        return f"{self.level}: {self.path}: {self.message}"
-
-
-_BOOL_COLUMNS = ("held_out_user", "held_out_stage", "moving_hand_bool")
-_REQUIRED_COLUMNS = ("filename", "split")
-
-
-def split_filter(split: str | None = None, generalization: str | None = None) -> pl.Expr:
-    """A Polars filter for an emg2pose split (train / val / test) and, for the test set,
-    a generalization group (user / stage / user_stage)."""
-    expr = pl.lit(True)
-    if split is not None:
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        expr = expr & (pl.col("split") == split)
-    if generalization is not None:
-        if generalization not in GENERALIZATIONS:
-            raise ValueError(f"generalization must be one of {GENERALIZATIONS}, got {generalization!r}")
-        expr = expr & (pl.col("generalization") == generalization)
-    return expr
-
-
-def read_metadata(path: str | os.PathLike) -> tuple[pl.DataFrame, list[Problem]]:
-    """metadata.csv -> (DataFrame, problems). Strict on the key columns."""
-    path = os.fspath(path)
-    try:
-        df = pl.read_csv(path, infer_schema_length=0)  # all strings; typed below
-    except Exception as e:  # polars raises several kinds for unreadable CSV
-        raise SourceError(path, f"not a readable CSV file: {e}") from None
-    missing = [c for c in _REQUIRED_COLUMNS if c not in df.columns]
-    if missing:
-        raise SourceError(path, f"missing column(s) {missing} (has {df.columns})")
-    problems: list[Problem] = []
-    casts = []
-    for c in df.columns:
-        if c in _BOOL_COLUMNS or c.startswith("held_out"):
-            casts.append(
-                pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(
-                    {"true": True, "false": False, "1": True, "0": False, "": None}, default=None,
-                    return_dtype=pl.Boolean,
-                )
-            )
-        elif c in ("start", "end"):
-            casts.append(pl.col(c).cast(pl.Float64, strict=False))
-        else:
-            casts.append(pl.col(c).str.strip_chars())
-    df = df.with_columns(casts)
-    df = df.with_columns(pl.col("filename").str.replace(r"\.hdf5$", ""))
-    for c in ("user", "session", "stage", "side", "generalization"):
-        if c not in df.columns:
-            df = df.with_columns(pl.lit(None, dtype=pl.String).alias(c))
-    if df["generalization"].dtype != pl.String:
-        df = df.with_columns(pl.col("generalization").cast(pl.String))
-    df = df.with_columns(pl.when(pl.col("generalization") == "").then(None).otherwise(pl.col("generalization")).alias("generalization"))
-
-    bad_split = df.filter(~pl.col("split").is_in(SPLITS) | pl.col("split").is_null())
-    for r in bad_split.iter_rows(named=True):
-        problems.append(Problem(path, f"row {r['filename']!r}: split {r['split']!r} is not one of {SPLITS}; row dropped"))
-    bad_gen = df.filter(pl.col("generalization").is_not_null() & ~pl.col("generalization").is_in(GENERALIZATIONS))
-    for r in bad_gen.iter_rows(named=True):
-        problems.append(Problem(path, f"row {r['filename']!r}: generalization {r['generalization']!r} is not one of {GENERALIZATIONS}"))
-    dup = df.filter(pl.col("filename").is_duplicated())["filename"].unique().sort()
-    for name in dup:
-        problems.append(Problem(path, f"filename {name!r} appears in more than one row; the first is used"))
-    df = df.filter(pl.col("split").is_in(SPLITS)).unique("filename", keep="first", maintain_order=True)
-    return df, problems
-
-
-@dataclass
-class Source:
-    """An emg2pose dataset folder: its files and metadata, reconciled.
-
-    `metadata` has one row per session present both as a file and as a metadata row,
-    with a ``path`` column. Everything that did not reconcile is in `problems`.
-    """
-
-    root: str
-    metadata: pl.DataFrame
-    problems: list[Problem] = field(default_factory=list)
-    metadata_path: str | None = None
-
-    def select(self, split: str | None = None, generalization: str | None = None, where: pl.Expr | None = None) -> pl.DataFrame:
-        """Rows of a split / generalization group, optionally filtered further."""
-        df = self.metadata.filter(split_filter(split, generalization))
-        return df.filter(where) if where is not None else df
-
-    def paths(self, **selection) -> list[str]:
-        return self.select(**selection)["path"].to_list()
-
-    def row(self, filename: str) -> dict:
-        rows = self.metadata.filter(pl.col("filename") == filename)
-        if rows.height == 0:
-            raise KeyError(f"no session {filename!r} in {self.root}")
-        return rows.row(0, named=True)
-
-    def read(self, filename: str, start: float | None = None, end: float | None = None) -> Session:
-        r = self.row(filename)
-        return read_session(r["path"], start, end, row=r)
-
-    def __len__(self) -> int:
-        return self.metadata.height
-
-
-def _scan(root: Path) -> tuple[dict[str, Path], list[Problem]]:
-    files: dict[str, Path] = {}
-    problems: list[Problem] = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "ground_truth")
-        for name in sorted(filenames):
-            if name.startswith("._") or name.startswith("."):
-                continue
-            if not name.endswith(".hdf5"):
-                continue
-            p = Path(dirpath) / name
-            stem = name[: -len(".hdf5")]
-            if stem in files:
-                problems.append(Problem(str(p), f"same file name as {files[stem]}; this one is ignored"))
-                continue
-            files[stem] = p
-    return files, problems
-
-
-def open_source(root: str | os.PathLike) -> Source:
-    """Scan an emg2pose dataset folder and reconcile its files with metadata.csv.
-
-    Files without a metadata row and rows without a file are reported in
-    ``.problems``, not fatal. A folder without metadata.csv is an error.
-    """
-    root_path = Path(root)
-    if not root_path.is_dir():
-        raise SourceError(root_path, "not a directory")
-    meta_path = next((root_path / n for n in METADATA_NAMES if (root_path / n).is_file()), None)
-    if meta_path is None:
-        raise SourceError(root_path, f"no metadata file ({' or '.join(METADATA_NAMES)}) in the dataset folder")
-    df, problems = read_metadata(meta_path)
-    files, scan_problems = _scan(root_path)
-    problems.extend(scan_problems)
-    listed = set(df["filename"].to_list())
-    for stem, p in files.items():
-        if stem not in listed:
-            problems.append(Problem(str(p), "file has no row in the metadata; skipped"))
-    for stem in df["filename"].to_list():
-        if stem not in files:
-            problems.append(Problem(str(root_path / f"{stem}.hdf5"), "metadata row has no file; skipped"))
-    present = df.filter(pl.col("filename").is_in(list(files)))
-    present = present.with_columns(
-        pl.col("filename").replace_strict({k: str(v) for k, v in files.items()}, default=None).alias("path")
-    )
-    return Source(root=str(root_path), metadata=present, problems=problems, metadata_path=str(meta_path))
-

@@ -10,7 +10,8 @@ import polars as pl
 
 from e2t.errors import SourceError
 from e2t.hand.myohand import SAMPLE_RATE
-from e2t.source.emg2pose import Problem, open_source, read_session
+from e2t.source.emg2pose import read_session
+from e2t.source.metadata import Problem, open_source
 
 
 def scan_sessions(source, progress: bool = True) -> tuple[pl.DataFrame, list[Problem]]:

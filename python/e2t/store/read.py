@@ -283,7 +283,7 @@ class Store:
 
     def select(self, split: str | None = None, generalization: str | None = None, *, status: str | None = "ok", where: pl.Expr | None = None) -> pl.DataFrame:
         """Manifest rows of a split / generalization group (``ok`` rows by default)."""
-        from e2t.source.emg2pose import split_filter
+        from e2t.source.metadata import split_filter
 
         df = self.manifest.filter(split_filter(split, generalization))
         if status is not None:
