@@ -19,6 +19,10 @@ class SourceError(E2TError):
         super().__init__(f"{self.path}: {problem}")
 
 
+class ConvertError(E2TError):
+    """A conversion cannot start (bad source, bad store, bad options)."""
+
+
 class TrainError(E2TError):
     """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
 

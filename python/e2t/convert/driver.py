@@ -34,13 +34,14 @@ from typing import Any
 import polars as pl
 
 from e2t import store as st
-from e2t.errors import E2TError, SourceError
+from e2t.errors import ConvertError, E2TError, SourceError
+from e2t.convert.target import check_free_space, locate_target, prepare_target
 from e2t.store.info import group_table, info, section
 from e2t.hand.myohand import SAMPLE_RATE
-from e2t.convert.pool import Pool, _pool_size, default_workers
+from e2t.convert.pool import Pool, pool_size, default_workers
 from e2t.convert.task import (
     DEFAULT_COMPUTE,
-    _destination_message,
+    destination_message,
     load_compute,
     destination_error,
     run_task,
@@ -54,10 +55,6 @@ e2t.convert.task; they are named here too, where the command line's users look."
 
 MANIFEST_EVERY_S = 10.0  # rewrite the manifest at most this often during a run
 BYTES_PER_SAMPLE = 152  # float64 time + 20 float32 angles + 16 float32 EMG: for ETA estimates
-
-
-class ConvertError(E2TError):
-    """A conversion cannot start (bad source, bad store, bad options)."""
 
 
 # ---------------------------------------------------------------------------
@@ -153,26 +150,12 @@ class ConvertReport:
 
 
 def _select(source, *, sessions=None, users=None, split=None, generalization=None) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """(present rows, metadata rows without a file) of the selection."""
-    from e2t.source.metadata import read_metadata, split_filter
-
-    present = source.metadata
-    full, _ = read_metadata(source.metadata_path) if source.metadata_path else (present, [])
-    missing = full.filter(~pl.col("filename").is_in(present["filename"].to_list()))
-
-    def sel(df: pl.DataFrame) -> pl.DataFrame:
-        try:
-            df = df.filter(split_filter(split, generalization))
-        except ValueError as e:
-            raise ConvertError(str(e)) from None
-        if users:
-            df = df.filter(pl.col("user").is_in(list(users)))
-        if sessions:
-            names = list(sessions)
-            df = df.filter(pl.col("filename").is_in(names) | pl.col("session").is_in(names))
-        return df
-
-    present, missing = sel(present), sel(missing)
+    """(present rows, metadata rows without a file) of the selection, as `Source.select` has them."""
+    try:
+        present = source.select(split, generalization, users=users, sessions=sessions)
+        missing = source.select(split, generalization, users=users, sessions=sessions, absent=True)
+    except ValueError as e:
+        raise ConvertError(str(e)) from None
     if sessions:
         known = set(present["filename"].to_list()) | set(missing["filename"].to_list()) | set(present["session"].to_list()) | set(missing["session"].to_list())
         unknown = [n for n in sessions if n not in known]
@@ -206,63 +189,6 @@ def _refresh_meta(row: dict, meta: dict) -> dict:
         if k in st.BASE_COLUMNS or k.startswith("held_out"):
             r[k] = v
     return r
-
-
-def _locate_target(dst: str, storage_options: dict | None) -> st.Location:
-    """The destination's Location; nothing in it is read or changed yet."""
-    try:
-        loc = st.Location(dst, storage_options)
-    except st.StoreError as e:
-        raise ConvertError(str(e)) from None
-    if loc.local and os.path.exists(loc.root) and not os.path.isdir(loc.root):
-        raise ConvertError(f"{dst}: exists and is a file, not a store folder")
-    return loc
-
-
-def _overlap(src: str, loc: st.Location) -> str | None:
-    """How the source and a local destination overlap (one inside the other, or the
-    same folder), or None."""
-    if not (loc.local or loc.protocol in ("file", "local")) or st.is_url(src):
-        return None
-    a, b = os.path.realpath(src), os.path.realpath(loc.root)
-    if a == b:
-        return "the destination is the source folder"
-    if a.startswith(b.rstrip(os.sep) + os.sep):
-        return f"the source {src} is inside the destination"
-    if b.startswith(a.rstrip(os.sep) + os.sep):
-        return f"the destination is inside the source {src}"
-    return None
-
-
-def _prepare_target(loc: st.Location, overwrite: bool, src: str) -> None:
-    """Check the destination and create its root if needed; with `overwrite`, delete an
-    existing e2t store's contents first, and only if everything in it is e2t's (it is
-    refused, naming what is not, and where the source and the destination overlap).
-    Called only while holding the store's lock (`store_lock`): a concurrent run is
-    refused before anything is deleted."""
-    dst = loc.url
-    attrs = st.read_root_attrs(loc)
-    if attrs is None:
-        if not loc.is_empty():
-            raise ConvertError(f"{dst}: exists and is not an e2t store (no zarr.json with e2t attributes); choose another destination or empty it")
-    elif overwrite:
-        why = _overlap(src, loc)
-        if why is not None:
-            raise ConvertError(f"{dst}: --overwrite refused: {why}, and e2t deletes nothing it did not make; choose another destination")
-        foreign = st.foreign_entries(loc)
-        if foreign:
-            raise ConvertError(
-                f"{dst}: --overwrite refused: the store holds what e2t did not make ({', '.join(foreign)}), "
-                "and e2t deletes nothing it did not make; move those away or choose another destination"
-            )
-        for name in loc.list_dir(""):
-            if name != st.LOCK:
-                loc.delete(name)
-        attrs = None
-    elif not str(attrs.get("format")) == st.FORMAT:
-        raise ConvertError(f"{dst}: store format {attrs.get('format')!r}, this e2t writes {st.FORMAT!r}; use --overwrite to replace it")
-    if attrs is None:
-        st.create_root(loc)
 
 
 def convert(
@@ -343,13 +269,13 @@ def convert(
         # touch the store only when given a session, after the lock is taken
         pool = Pool(n_workers, {"parent_pid": os.getpid(), "compute": compute, "warm": None if compute else cparams}) if n_workers else None
     try:
-        loc = _locate_target(dst, storage_options)
+        loc = locate_target(dst, storage_options)
         with contextlib.ExitStack() as held:
             try:
                 held.enter_context(st.store_lock(loc))  # first: nothing is deleted or written before the lock is held
             except st.StoreError as e:
                 raise ConvertError(str(e)) from None
-            _prepare_target(loc, overwrite, src)
+            prepare_target(loc, overwrite, src)
             return _convert_locked(loc, source, present, missing, report, cparams, phash, pool, strict, progress, compute, t_start, allow_external)
     finally:
         if pool is not None:
@@ -431,7 +357,7 @@ def _convert_locked(loc, source, present, missing, report, cparams, phash, pool,
             st.set_marker_split(loc, name, r)
     manifest = st.merge_manifest(old, list(rows.values()))
     _write_manifest(loc, manifest)
-    _check_free_space(loc, tasks, old)
+    check_free_space(loc, tasks, old)
 
     report.workers = 0
     tasks.sort(key=lambda t: -t["estimate"])  # longest first: the last ones to finish are short
@@ -483,52 +409,13 @@ def _write_manifest(loc: st.Location, manifest: pl.DataFrame) -> None:
         dest = destination_error(e)
         if dest is None:
             raise
-        raise ConvertError(f"cannot write the manifest: {_destination_message(loc, dest)}") from None
-
-
-STORE_RATIO_GUESS = {"compact": 0.80, "fast": 1.20}
-"""Stored bytes per source byte assumed, per layout, before a store has converted
-sessions of its own (measured 0.73-0.76 compact, 1.14 fast: docs/store.md), a little
-above the measurements so the warning comes early rather than late."""
-
-
-def _check_free_space(loc: st.Location, tasks: list[dict], old: pl.DataFrame) -> int | None:
-    """Before converting: compare the destination's free space with the bytes the
-    selection will need (its source sizes times the store's measured ratio, or the
-    layout's `STORE_RATIO_GUESS`); warn when it will not fit. Returns the estimate (bytes)."""
-    import shutil
-
-    if not loc.local or not tasks:
-        return None
-    sizes = 0
-    for t in tasks:
-        with contextlib.suppress(OSError):
-            sizes += os.stat(t["path"]).st_size
-    ratio = STORE_RATIO_GUESS.get(tasks[0]["params"].get("layout", st.DEFAULT_LAYOUT), max(STORE_RATIO_GUESS.values()))
-    ok = old.filter(pl.col("status") == "ok") if old.height else old
-    if ok.height and "stored_bytes" in ok.columns:
-        sb, ss = ok["stored_bytes"].sum() or 0, ok["source_size"].sum() or 0
-        if sb and ss:
-            ratio = float(sb) / float(ss)
-    need = int(sizes * ratio)
-    try:
-        free = shutil.disk_usage(loc.root).free
-    except OSError:
-        return need
-    if need > free:
-        print(
-            f"e2t convert: warning: the {len(tasks)} session(s) to convert need about {need / 1e9:,.2f} GB "
-            f"({sizes / 1e9:,.2f} GB of source x {ratio:.2f}), and {loc.url} has {free / 1e9:,.2f} GB free: "
-            "the run will stop when the disk is full (what is converted by then is kept)",
-            file=sys.stderr,
-        )
-    return need
+        raise ConvertError(f"cannot write the manifest: {destination_message(loc, dest)}") from None
 
 
 def _run(loc, tasks, rows, report, old, pool, strict, progress, keep=None) -> int:
     from tqdm import tqdm
 
-    n_workers = 0 if pool is None else min(_pool_size(pool), len(tasks))
+    n_workers = 0 if pool is None else min(pool_size(pool), len(tasks))
     total = sum(t["estimate"] for t in tasks)
     bar = tqdm(total=total, unit="frame", unit_scale=True, desc="convert", disable=not progress, dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
     done = 0

@@ -192,7 +192,8 @@ class Pool:
                 w.conn.close()
 
 
-def _pool_size(pool) -> int:
+def pool_size(pool) -> int:
+    """How many workers a pool (e2t's `Pool` or a Dask client) runs."""
     w = getattr(pool, "workers", None)
     return len(w) if isinstance(w, list) else int(getattr(pool, "n_workers", 1) or 1)
 

@@ -72,7 +72,8 @@ def destination_error(e: BaseException) -> OSError | None:
     return None
 
 
-def _destination_message(loc: st.Location, e: OSError) -> str:
+def destination_message(loc: st.Location, e: OSError) -> str:
+    """A destination's OS error in words, with what to do (the run stopped; the rest is pending)."""
     what = {errno.ENOSPC: "is full", errno.EDQUOT: "is over its quota", errno.EROFS: "is read-only", errno.EFBIG: "cannot hold a file this large"}.get(e.errno, "cannot be written")
     return f"the destination {loc.url} {what} ({e.strerror or e}): the run stopped; the sessions not converted are pending; free space (or fix the permissions) and run the same command again"
 
@@ -87,7 +88,7 @@ def write_payload(loc: st.Location, payload) -> str | None:
         dest = destination_error(e)
         if dest is None:
             raise
-        return _destination_message(loc, dest)
+        return destination_message(loc, dest)
     return None
 
 

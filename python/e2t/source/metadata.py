@@ -106,10 +106,23 @@ class Source:
     metadata: pl.DataFrame
     problems: list[Problem] = field(default_factory=list)
     metadata_path: str | None = None
+    absent: pl.DataFrame | None = None
+    """metadata.csv's rows that have no file in the folder (reported in `problems` too)."""
 
-    def select(self, split: str | None = None, generalization: str | None = None, where: pl.Expr | None = None) -> pl.DataFrame:
-        """Rows of a split / generalization group, optionally filtered further."""
-        df = self.metadata.filter(split_filter(split, generalization))
+    def select(
+        self, split: str | None = None, generalization: str | None = None, where: pl.Expr | None = None, *,
+        users=None, sessions=None, absent: bool = False,
+    ) -> pl.DataFrame:
+        """Rows of a split / generalization group, optionally only those of some users, or
+        of some sessions (by file name or by emg2pose session), filtered further by `where`.
+        With `absent`, the same selection among the rows that have no file."""
+        df = self.metadata if not absent else (self.absent if self.absent is not None else self.metadata.clear())
+        df = df.filter(split_filter(split, generalization))
+        if users:
+            df = df.filter(pl.col("user").is_in(list(users)))
+        if sessions:
+            names = list(sessions)
+            df = df.filter(pl.col("filename").is_in(names) | pl.col("session").is_in(names))
         return df.filter(where) if where is not None else df
 
     def paths(self, **selection) -> list[str]:
@@ -174,4 +187,5 @@ def open_source(root: str | os.PathLike) -> Source:
     present = present.with_columns(
         pl.col("filename").replace_strict({k: str(v) for k, v in files.items()}, default=None).alias("path")
     )
-    return Source(root=str(root_path), metadata=present, problems=problems, metadata_path=str(meta_path))
+    absent = df.filter(~pl.col("filename").is_in(list(files)))
+    return Source(root=str(root_path), metadata=present, problems=problems, metadata_path=str(meta_path), absent=absent)
