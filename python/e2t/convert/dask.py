@@ -114,7 +114,7 @@ class DaskPool:
 
 
 def _failed(t: dict, msg: str) -> dict:
-    from e2t import store as st
+    import e2t.store as st
 
     row = st.manifest_row(t["row"], status="failed", error=msg, source={"path": t["path"]}, params=t["params"], phash=t["params_hash"])
     return {"filename": t["filename"], "status": "failed", "error": msg, "row": row, "frames": 0, "seconds": 0.0}

@@ -33,7 +33,7 @@ from typing import Any
 
 import polars as pl
 
-from e2t import store as st
+import e2t.store as st
 from e2t.errors import ConvertError, E2TError, SourceError
 from e2t.convert.target import check_free_space, locate_target, prepare_target
 from e2t.store.info import group_table, info, section

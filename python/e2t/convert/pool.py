@@ -15,7 +15,7 @@ from collections import deque
 from multiprocessing.connection import wait as mp_wait
 from typing import Any, Callable
 
-from e2t import store as st
+import e2t.store as st
 from e2t.convert.task import load_compute, split_params, run_task
 
 _WORKER: dict[str, Any] = {}

@@ -10,7 +10,7 @@ import sys
 
 import polars as pl
 
-from e2t import store as st
+import e2t.store as st
 from e2t.errors import ConvertError
 
 

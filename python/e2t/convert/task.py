@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from threadpoolctl import threadpool_limits  # a dependency: imported here, a missing one fails at once
 
-from e2t import store as st
+import e2t.store as st
 from e2t.convert.payload import session_payload
 from e2t.errors import E2TError, SourceError
 

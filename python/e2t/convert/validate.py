@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import polars as pl
 
-from e2t import store as st
+import e2t.store as st
 from e2t.errors import SourceError
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from e2t import _core
+import e2t._core as _core
 from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE, THUMB_JOINTS, JointMap, load_model, model_versions
 from e2t.tendon.resample import ratio, to_model_rate, to_times
 from e2t.source.emg2pose import time_breaks, time_report

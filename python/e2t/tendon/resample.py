@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2t import _core
+import e2t._core as _core
 
 
 def ratio(source_rate: float, model_rate: float) -> int:

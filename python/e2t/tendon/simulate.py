@@ -388,7 +388,7 @@ def upsample(angles: np.ndarray, factor: int = 4) -> np.ndarray:
     polyphase resampler (as the loader brings the stored controls to 2 kHz): sample j is
     at frame j / factor. The samples after the last simulated frame are NaN (and so is a
     NaN tail: a window stopped at the end of its run)."""
-    from e2t import _core
+    import e2t._core as _core
 
     a = np.asarray(angles, dtype=np.float64)
     ok = np.flatnonzero(~np.isnan(a).any(axis=1))
