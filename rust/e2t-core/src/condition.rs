@@ -19,36 +19,20 @@
 //! - [`white_noise_std`]: the standard deviation of white noise on a channel estimated
 //!   from its second differences (1.4826 x MAD / sqrt(6)), robust to smooth motion.
 
-use std::fmt;
+use crate::error::{bad_shape, invalid, Error};
 
-/// A conditioning error (bad parameters or shapes).
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConditionError(pub String);
-
-impl fmt::Display for ConditionError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for ConditionError {}
-
-fn err<T>(msg: impl Into<String>) -> Result<T, ConditionError> {
-    Err(ConditionError(msg.into()))
-}
-
-fn check_block(x: &[f64], frames: usize, channels: usize) -> Result<(), ConditionError> {
+fn check_block(x: &[f64], frames: usize, channels: usize) -> Result<(), Error> {
     if channels == 0 {
-        return err("the block needs at least one channel");
+        return bad_shape("the block needs at least one channel");
     }
     if frames.checked_mul(channels) != Some(x.len()) {
-        return err(format!(
+        return bad_shape(format!(
             "the block has {} values, not frames x channels = {frames} x {channels}",
             x.len()
         ));
     }
     if let Some(i) = x.iter().position(|v| !v.is_finite()) {
-        return err(format!(
+        return invalid(format!(
             "non-finite value at frame {}, channel {}",
             i / channels,
             i % channels
@@ -144,13 +128,13 @@ pub fn hampel(
     half: usize,
     threshold: f64,
     floor: f64,
-) -> Result<Vec<usize>, ConditionError> {
+) -> Result<Vec<usize>, Error> {
     check_block(x, frames, channels)?;
     if half == 0 {
-        return err("hampel: the half window must be at least 1 sample");
+        return invalid("hampel: the half window must be at least 1 sample");
     }
     if !(threshold > 0.0 && threshold.is_finite() && floor >= 0.0 && floor.is_finite()) {
-        return err("hampel: threshold must be > 0 and floor >= 0, both finite");
+        return invalid("hampel: threshold must be > 0 and floor >= 0, both finite");
     }
     let mut replaced = vec![0usize; channels];
     let mut col = vec![0.0; frames];
@@ -216,17 +200,17 @@ pub struct Butterworth {
 impl Butterworth {
     /// Low-pass of even `order` with its -3 dB point at `cutoff_hz` (one pass; run
     /// forwards and backwards the -3 dB point becomes -6 dB) for samples at `rate_hz`.
-    pub fn lowpass(order: usize, cutoff_hz: f64, rate_hz: f64) -> Result<Self, ConditionError> {
+    pub fn lowpass(order: usize, cutoff_hz: f64, rate_hz: f64) -> Result<Self, Error> {
         if order == 0 || order % 2 == 1 || order > 16 {
-            return err(format!(
+            return invalid(format!(
                 "butterworth: order must be even and in 2..=16, got {order}"
             ));
         }
         if !(rate_hz > 0.0 && rate_hz.is_finite()) {
-            return err(format!("butterworth: rate must be > 0, got {rate_hz}"));
+            return invalid(format!("butterworth: rate must be > 0, got {rate_hz}"));
         }
         if !(cutoff_hz > 0.0 && cutoff_hz < 0.5 * rate_hz) {
-            return err(format!(
+            return invalid(format!(
                 "butterworth: cutoff must be in (0, {}) Hz (below Nyquist), got {cutoff_hz}",
                 0.5 * rate_hz
             ));
@@ -309,7 +293,7 @@ pub fn filtfilt(
     x: &mut [f64],
     frames: usize,
     channels: usize,
-) -> Result<(), ConditionError> {
+) -> Result<(), Error> {
     check_block(x, frames, channels)?;
     if frames < 3 {
         return Ok(());
@@ -341,11 +325,7 @@ pub fn filtfilt(
 /// Per channel, the standard deviation of white noise on a `(frames, channels)` block,
 /// estimated from the second differences (which remove smooth motion):
 /// `1.4826 MAD(d2) / sqrt(6)`. NaN for channels of fewer than 3 frames.
-pub fn white_noise_std(
-    x: &[f64],
-    frames: usize,
-    channels: usize,
-) -> Result<Vec<f64>, ConditionError> {
+pub fn white_noise_std(x: &[f64], frames: usize, channels: usize) -> Result<Vec<f64>, Error> {
     check_block(x, frames, channels)?;
     if frames < 3 {
         return Ok(vec![f64::NAN; channels]);

@@ -9,13 +9,19 @@
 //! - [`window`]: the window index of the training loaders.
 //! - [`blosc`]: decoding parts of Blosc-compressed chunks (the loaders' read path).
 //! - [`checksum`]: the CRC32C checksums of Zarr v3 chunks and shard indexes.
+//!
+//! Argument checks fail with [`Error`] (one message), except where an error carries
+//! more: [`resample::ResampleError`], [`blosc::BloscError`], [`checksum::ChecksumError`].
 
 pub mod blosc;
 pub mod boxqp;
 pub mod checksum;
 pub mod condition;
+pub mod error;
 pub mod muscle;
 pub mod resample;
 pub mod tendon;
 pub mod track;
 pub mod window;
+
+pub use error::Error;

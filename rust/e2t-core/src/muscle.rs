@@ -21,6 +21,8 @@
 //!   (clamped) activation, switched hard on the sign of `ctrl - act`
 //!   (`tausmooth = 0`) or blended with the quintic smooth step (`tausmooth > 0`).
 
+use crate::error::{bad_shape, Error};
+
 /// MuJoCo's `mjMINVAL`: the floor of every denominator in the muscle functions.
 pub const MINVAL: f64 = 1e-15;
 
@@ -188,33 +190,20 @@ pub fn next_activation_scalar(
     }
 }
 
-/// Shapes of the per-muscle parameter arrays do not match.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ShapeError(pub String);
-
-impl std::fmt::Display for ShapeError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for ShapeError {}
-
-fn check_len(name: &str, got: usize, want: usize) -> Result<(), ShapeError> {
+/// Shapes of the per-muscle arrays must agree.
+fn check_len(name: &str, got: usize, want: usize) -> Result<(), Error> {
     if got == want {
         Ok(())
     } else {
-        Err(ShapeError(format!("{name}: length {got}, expected {want}")))
+        bad_shape(format!("{name}: length {got}, expected {want}"))
     }
 }
 
-fn check_stride(name: &str, got: usize, min: usize) -> Result<(), ShapeError> {
+fn check_stride(name: &str, got: usize, min: usize) -> Result<(), Error> {
     if got >= min {
         Ok(())
     } else {
-        Err(ShapeError(format!(
-            "{name}: row stride {got}, at least {min} expected"
-        )))
+        bad_shape(format!("{name}: row stride {got}, at least {min} expected"))
     }
 }
 
@@ -229,7 +218,7 @@ pub fn muscle_gain(
     prm: &[f64],
     stride: usize,
     out: &mut [f64],
-) -> Result<(), ShapeError> {
+) -> Result<(), Error> {
     let n = len.len();
     check_len("velocity", vel.len(), n)?;
     check_len("lengthrange", lengthrange.len(), n)?;
@@ -257,7 +246,7 @@ pub fn muscle_bias(
     prm: &[f64],
     stride: usize,
     out: &mut [f64],
-) -> Result<(), ShapeError> {
+) -> Result<(), Error> {
     let n = len.len();
     check_len("lengthrange", lengthrange.len(), n)?;
     check_len("acc0", acc0.len(), n)?;
@@ -283,7 +272,7 @@ pub fn muscle_dynamics(
     prm: &[f64],
     stride: usize,
     out: &mut [f64],
-) -> Result<(), ShapeError> {
+) -> Result<(), Error> {
     let n = ctrl.len();
     check_len("act", act.len(), n)?;
     check_stride("dynprm", stride, NDYN)?;
@@ -305,7 +294,7 @@ pub fn next_activation(
     dt: f64,
     actrange: Option<&[[f64; 2]]>,
     out: &mut [f64],
-) -> Result<(), ShapeError> {
+) -> Result<(), Error> {
     let n = ctrl.len();
     check_len("act", act.len(), n)?;
     check_stride("dynprm", stride, NDYN)?;

@@ -34,32 +34,17 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::boxqp::{self, BoxQp, Info, Solver, Status};
+use crate::error::{bad_shape, invalid, Error};
 use crate::muscle::{self, NDYN, NPRM};
-
-/// Errors of shape or parameter validation (numerical outcomes are [`Status`]es).
-#[derive(Debug, Clone, PartialEq)]
-pub struct TendonError(pub String);
-
-impl std::fmt::Display for TendonError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for TendonError {}
-
-pub(crate) fn err<T>(msg: String) -> Result<T, TendonError> {
-    Err(TendonError(msg))
-}
 
 /// Checks the model time step (positive, finite) and the effort weight (>= 0, finite)
 /// that every stepper takes.
-pub(crate) fn check_step_params(dt: f64, effort: f64) -> Result<(), TendonError> {
+pub(crate) fn check_step_params(dt: f64, effort: f64) -> Result<(), Error> {
     if !(dt > 0.0 && dt.is_finite()) {
-        return err(format!("dt must be positive and finite, got {dt}"));
+        return invalid(format!("dt must be positive and finite, got {dt}"));
     }
     if !(effort >= 0.0 && effort.is_finite()) {
-        return err(format!("effort must be >= 0 and finite, got {effort}"));
+        return invalid(format!("effort must be >= 0 and finite, got {effort}"));
     }
     Ok(())
 }
@@ -87,7 +72,7 @@ impl MuscleParams {
         gainprm: Vec<[f64; NPRM]>,
         biasprm: Vec<[f64; NPRM]>,
         dynprm: Vec<[f64; NDYN]>,
-    ) -> Result<Self, TendonError> {
+    ) -> Result<Self, Error> {
         let nu = acc0.len();
         for (name, len) in [
             ("lengthrange", lengthrange.len()),
@@ -96,7 +81,7 @@ impl MuscleParams {
             ("dynprm", dynprm.len()),
         ] {
             if len != nu {
-                return err(format!("{name} has {len} rows, acc0 has {nu} muscles"));
+                return bad_shape(format!("{name} has {len} rows, acc0 has {nu} muscles"));
             }
         }
         let finite = lengthrange.iter().flatten().all(|v| v.is_finite())
@@ -105,17 +90,17 @@ impl MuscleParams {
             && biasprm.iter().flatten().all(|v| v.is_finite())
             && dynprm.iter().flatten().all(|v| v.is_finite());
         if !finite {
-            return err("muscle parameters must be finite".into());
+            return invalid("muscle parameters must be finite");
         }
         if let Some(i) = dynprm.iter().position(|d| d[2].is_nan() || d[2] <= 0.0) {
-            return err(format!(
+            return invalid(format!(
                 "dynprm[{i}, 2] (tausmooth) = {} must be > 0: the tendon QP linearises \
                  MuJoCo's smooth activation switch (the paper sets 5)",
                 dynprm[i][2]
             ));
         }
         if let Some(i) = dynprm.iter().position(|d| !(d[0] > 0.0 && d[1] > 0.0)) {
-            return err(format!(
+            return invalid(format!(
                 "dynprm[{i}, :2] (tau_act, tau_deact) must be > 0, got {:?}",
                 &dynprm[i][..2]
             ));
@@ -187,12 +172,7 @@ pub struct TendonStepper {
 
 impl TendonStepper {
     /// `dt` is the model time step (> 0); `effort >= 0` the Tikhonov weight.
-    pub fn new(
-        params: MuscleParams,
-        dt: f64,
-        solver: Solver,
-        effort: f64,
-    ) -> Result<Self, TendonError> {
+    pub fn new(params: MuscleParams, dt: f64, solver: Solver, effort: f64) -> Result<Self, Error> {
         check_step_params(dt, effort)?;
         let nu = params.nu();
         Ok(TendonStepper {
@@ -277,11 +257,11 @@ impl TendonStepper {
         act: &[f64],
         ctrl: &mut [f64],
         act_next: &mut [f64],
-    ) -> Result<StepInfo, TendonError> {
+    ) -> Result<StepInfo, Error> {
         let nu = self.nu();
         let nv = qfrc.len();
         if moment.len() != nu * nv {
-            return err(format!(
+            return bad_shape(format!(
                 "moment has {} entries, expected nu * nv = {nu} * {nv}",
                 moment.len()
             ));
@@ -294,7 +274,7 @@ impl TendonStepper {
             ("act_next", act_next.len()),
         ] {
             if len != nu {
-                return err(format!("{name} has {len} entries, expected nu = {nu}"));
+                return bad_shape(format!("{name} has {len} entries, expected nu = {nu}"));
             }
         }
         if self.k.len() != nv {
@@ -489,10 +469,10 @@ impl TendonStepper {
         ctrl: &mut [f64],
         act: &mut [f64],
         infos: &mut Vec<StepInfo>,
-    ) -> Result<(), TendonError> {
+    ) -> Result<(), Error> {
         let nu = self.nu();
         if nv == 0 || qfrc.len() % nv != 0 {
-            return err(format!(
+            return bad_shape(format!(
                 "qfrc has {} entries, not a multiple of nv = {nv}",
                 qfrc.len()
             ));
@@ -507,7 +487,7 @@ impl TendonStepper {
             ("act", act.len(), t * nu),
         ] {
             if len != want {
-                return err(format!(
+                return bad_shape(format!(
                     "{name} has {len} entries, expected {want} ({t} frames)"
                 ));
             }

@@ -31,8 +31,9 @@
 #![allow(clippy::needless_range_loop)] // index arithmetic over muscles and joints reads best as indices
 
 use crate::boxqp::{self, BoxQp, Info, Solver, Status};
+use crate::error::{bad_shape, invalid, Error};
 use crate::muscle;
-use crate::tendon::{check_step_params, err, MuscleParams, TendonError};
+use crate::tendon::{check_step_params, MuscleParams};
 
 /// The tracking step with its workspaces and warm start.
 #[derive(Debug, Clone)]
@@ -70,12 +71,7 @@ pub struct TrackStepper {
 const INVERT_TOL: f64 = 1e-14;
 
 impl TrackStepper {
-    pub fn new(
-        params: MuscleParams,
-        dt: f64,
-        solver: Solver,
-        effort: f64,
-    ) -> Result<Self, TendonError> {
+    pub fn new(params: MuscleParams, dt: f64, solver: Solver, effort: f64) -> Result<Self, Error> {
         check_step_params(dt, effort)?;
         let nu = params.nu();
         Ok(TrackStepper {
@@ -109,9 +105,9 @@ impl TrackStepper {
 
     /// Per-joint weights of the force fit, each finite and >= 0 (an empty slice: all 1).
     /// They stay until set again; the length must be nv at the next solve.
-    pub fn set_weights(&mut self, weights: &[f64]) -> Result<(), TendonError> {
+    pub fn set_weights(&mut self, weights: &[f64]) -> Result<(), Error> {
         if let Some(w) = weights.iter().find(|w| !(w.is_finite() && **w >= 0.0)) {
-            return err(format!("weights must be finite and >= 0, got {w}"));
+            return invalid(format!("weights must be finite and >= 0, got {w}"));
         }
         self.weights.clear();
         self.weights.extend_from_slice(weights);
@@ -134,24 +130,24 @@ impl TrackStepper {
         moment: &[f64],
         length: &[f64],
         velocity: &[f64],
-    ) -> Result<(), TendonError> {
+    ) -> Result<(), Error> {
         let nu = self.nu();
         let nv = qfrc.len();
         if !self.weights.is_empty() && self.weights.len() != nv {
-            return err(format!(
+            return bad_shape(format!(
                 "weights have {} entries, expected nv = {nv}",
                 self.weights.len()
             ));
         }
         if moment.len() != nu * nv {
-            return err(format!(
+            return bad_shape(format!(
                 "moment has {} entries, expected nu * nv = {nu} * {nv}",
                 moment.len()
             ));
         }
         for (name, len) in [("length", length.len()), ("velocity", velocity.len())] {
             if len != nu {
-                return err(format!("{name} has {len} entries, expected nu = {nu}"));
+                return bad_shape(format!("{name} has {len} entries, expected nu = {nu}"));
             }
         }
         Ok(())
@@ -252,10 +248,10 @@ impl TrackStepper {
         length: &[f64],
         velocity: &[f64],
         act: &mut [f64],
-    ) -> Result<Info, TendonError> {
+    ) -> Result<Info, Error> {
         self.check(qfrc, moment, length, velocity)?;
         if act.len() != self.nu() {
-            return err(format!(
+            return bad_shape(format!(
                 "act has {} entries, expected nu = {}",
                 act.len(),
                 self.nu()
@@ -287,7 +283,7 @@ impl TrackStepper {
         act: &[f64],
         ctrl: &mut [f64],
         act_next: &mut [f64],
-    ) -> Result<Info, TendonError> {
+    ) -> Result<Info, Error> {
         self.check(qfrc, moment, length, velocity)?;
         let nu = self.nu();
         for (name, len) in [
@@ -296,7 +292,7 @@ impl TrackStepper {
             ("act_next", act_next.len()),
         ] {
             if len != nu {
-                return err(format!("{name} has {len} entries, expected nu = {nu}"));
+                return bad_shape(format!("{name} has {len} entries, expected nu = {nu}"));
             }
         }
         let finite = qfrc
@@ -358,7 +354,7 @@ impl TrackStepper {
         act: &[f64],
         ctrl: &mut [f64],
         act_next: &mut [f64],
-    ) -> Result<Info, TendonError> {
+    ) -> Result<Info, Error> {
         let (qpos, qvel) = dyn_state;
         let nv = c.len();
         let nu = self.nu();
@@ -370,11 +366,11 @@ impl TrackStepper {
             ("qfrc_passive", qfrc_passive.len()),
         ] {
             if len != nv {
-                return err(format!("{name} has {len} entries, expected nv = {nv}"));
+                return bad_shape(format!("{name} has {len} entries, expected nv = {nv}"));
             }
         }
         if mass.len() != nv * nv {
-            return err(format!(
+            return bad_shape(format!(
                 "mass has {} entries, expected nv * nv = {}",
                 mass.len(),
                 nv * nv
@@ -382,8 +378,8 @@ impl TrackStepper {
         }
         let (values, rownnz, rowadr, colind) = sparse_moment;
         if rownnz.len() != nu || rowadr.len() != nu || colind.len() != values.len() {
-            return err(
-                "sparse moment: rownnz and rowadr need nu entries, colind as many as values".into(),
+            return bad_shape(
+                "sparse moment: rownnz and rowadr need nu entries, colind as many as values",
             );
         }
         self.qacc.resize(nv, 0.0);
@@ -404,12 +400,12 @@ impl TrackStepper {
         for i in 0..nu {
             let (adr, nnz) = (rowadr[i] as usize, rownnz[i] as usize);
             if adr + nnz > values.len() {
-                return err(format!("sparse moment: row {i} runs past the values"));
+                return invalid(format!("sparse moment: row {i} runs past the values"));
             }
             for k in adr..adr + nnz {
                 let col = colind[k] as usize;
                 if col >= nv {
-                    return err(format!("sparse moment: column {col} out of range"));
+                    return invalid(format!("sparse moment: column {col} out of range"));
                 }
                 self.moment[i * nv + col] = values[k];
             }

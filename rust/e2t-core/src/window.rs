@@ -13,17 +13,7 @@
 //! session, run)`: the index is deterministic for a given seed and epoch, different per
 //! epoch, and independent of how many sessions or runs come before.
 
-/// Errors of invalid arguments.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct WindowError(pub String);
-
-impl std::fmt::Display for WindowError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for WindowError {}
+use crate::error::{invalid, Error};
 
 /// How to cut windows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -85,7 +75,7 @@ fn cut(
     hi: u64,
     total: u64,
     out: &mut Vec<(u32, u64)>,
-) -> Result<(), WindowError> {
+) -> Result<(), Error> {
     // the core must lie in [lo, hi), the padded window in [0, total)
     let first = lo.max(spec.pad_left);
     let last_end = hi.min(total.saturating_sub(spec.pad_right));
@@ -96,13 +86,13 @@ fn cut(
     let start = first + offset(spec, session, run, slack);
     let n = (last_end - start - spec.window) / spec.stride + 1;
     if n > (MAX_WINDOWS - out.len()) as u64 {
-        return Err(WindowError(format!(
+        return invalid(format!(
             "the window index would hold more than {MAX_WINDOWS} windows (session {session} alone has {n}): \
              a larger stride, fewer sessions, or a session length that is wrong"
-        )));
+        ));
     }
     out.try_reserve(n as usize)
-        .map_err(|e| WindowError(format!("no memory for {n} windows: {e}")))?;
+        .map_err(|e| Error::Invalid(format!("no memory for {n} windows: {e}")))?;
     out.extend((0..n).map(|k| (session, start + k * spec.stride)));
     Ok(())
 }
@@ -114,12 +104,12 @@ pub fn window_index(
     lengths: &[u64],
     runs: &[Run],
     spec: &WindowSpec,
-) -> Result<Vec<(u32, u64)>, WindowError> {
+) -> Result<Vec<(u32, u64)>, Error> {
     if spec.window == 0 {
-        return Err(WindowError("window must be at least 1 sample".into()));
+        return invalid("window must be at least 1 sample");
     }
     if spec.stride == 0 {
-        return Err(WindowError("stride must be at least 1 sample".into()));
+        return invalid("stride must be at least 1 sample");
     }
     let mut out = Vec::new();
     if spec.require_valid {
@@ -129,20 +119,20 @@ pub fn window_index(
         let mut prev = u32::MAX;
         for r in &sorted {
             let total = *lengths.get(r.session as usize).ok_or_else(|| {
-                WindowError(format!(
+                Error::Invalid(format!(
                     "run of session {} but only {} sessions",
                     r.session,
                     lengths.len()
                 ))
             })?;
             if r.start.checked_add(r.len).is_none_or(|end| end > total) {
-                return Err(WindowError(format!(
+                return invalid(format!(
                     "run [{}, {}) of session {} is past its {} samples",
                     r.start,
                     r.start.saturating_add(r.len),
                     r.session,
                     total
-                )));
+                ));
             }
             if r.session != prev {
                 k = 0;
@@ -330,7 +320,7 @@ mod tests {
         let mut sp = spec(2000, 2000);
         sp.require_valid = false;
         let e = window_index(&[1u64 << 40], &[], &sp).unwrap_err();
-        assert!(e.0.contains("more than"), "{e}");
+        assert!(e.message().contains("more than"), "{e}");
         sp.require_valid = true;
         let runs = [Run {
             session: 0,

@@ -37,7 +37,7 @@ fn hampel<'py>(
     let (mut v, n, c) = block(&x);
     let replaced = py
         .detach(|| core::hampel(&mut v, n, c, half, threshold, floor))
-        .map_err(|e| value_error(e.0))?;
+        .map_err(|e| value_error(e.to_string()))?;
     let counts: Vec<u64> = replaced.into_iter().map(|r| r as u64).collect();
     Ok((to_array(py, v, n, c)?, counts.into_pyarray(py)))
 }
@@ -53,10 +53,11 @@ fn lowpass_zero_phase<'py>(
     rate_hz: f64,
     order: usize,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let filter = Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(|e| value_error(e.0))?;
+    let filter =
+        Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(|e| value_error(e.to_string()))?;
     let (mut v, n, c) = block(&x);
     py.detach(|| core::filtfilt(&filter, &mut v, n, c))
-        .map_err(|e| value_error(e.0))?;
+        .map_err(|e| value_error(e.to_string()))?;
     to_array(py, v, n, c)
 }
 
@@ -71,7 +72,8 @@ fn lowpass_gain<'py>(
     rate_hz: f64,
     order: usize,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-    let filter = Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(|e| value_error(e.0))?;
+    let filter =
+        Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(|e| value_error(e.to_string()))?;
     let g: Vec<f64> = freqs.iter().map(|&f| filter.zero_phase_gain(f)).collect();
     Ok(g.into_pyarray(py))
 }
@@ -83,7 +85,7 @@ fn white_noise_std<'py>(py: Python<'py>, x: In2<'py>) -> PyResult<Bound<'py, PyA
     let (v, n, c) = block(&x);
     let sd = py
         .detach(|| core::white_noise_std(&v, n, c))
-        .map_err(|e| value_error(e.0))?;
+        .map_err(|e| value_error(e.to_string()))?;
     Ok(sd.into_pyarray(py))
 }
 

@@ -103,7 +103,7 @@ pub(crate) fn muscle_params(
         rows::<NPRM>("biasprm", &biasprm, n)?,
         rows::<NDYN>("dynprm", &dynprm, n)?,
     )
-    .map_err(|e| value_error(e.0))
+    .map_err(|e| value_error(e.to_string()))
 }
 
 pub(crate) fn solver_of(name: &str) -> PyResult<Solver> {
@@ -142,7 +142,7 @@ fn muscle_gain<'py>(
         NPRM,
         &mut out,
     )
-    .map_err(|e| value_error(e.0))?;
+    .map_err(|e| value_error(e.to_string()))?;
     Ok(out.into_pyarray(py))
 }
 
@@ -161,7 +161,7 @@ fn muscle_bias<'py>(
     let prm = flat(&rows::<NPRM>("biasprm", &biasprm, n)?);
     let mut out = vec![0.0; n];
     muscle::muscle_bias(&data(&length), &lr, &data(&acc0), &prm, NPRM, &mut out)
-        .map_err(|e| value_error(e.0))?;
+        .map_err(|e| value_error(e.to_string()))?;
     Ok(out.into_pyarray(py))
 }
 
@@ -178,7 +178,7 @@ fn muscle_dynamics<'py>(
     let prm = flat(&rows::<NDYN>("dynprm", &dynprm, n)?);
     let mut out = vec![0.0; n];
     muscle::muscle_dynamics(&data(&ctrl), &data(&act), &prm, NDYN, &mut out)
-        .map_err(|e| value_error(e.0))?;
+        .map_err(|e| value_error(e.to_string()))?;
     Ok(out.into_pyarray(py))
 }
 
@@ -211,7 +211,7 @@ fn next_activation<'py>(
         ar.as_deref(),
         &mut out,
     )
-    .map_err(|e| value_error(e.0))?;
+    .map_err(|e| value_error(e.to_string()))?;
     Ok(out.into_pyarray(py))
 }
 
@@ -278,7 +278,8 @@ impl PyTendonStepper {
     ) -> PyResult<Self> {
         let solver = solver_of(solver)?;
         let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
-        let inner = TendonStepper::new(params, dt, solver, effort).map_err(|e| value_error(e.0))?;
+        let inner = TendonStepper::new(params, dt, solver, effort)
+            .map_err(|e| value_error(e.to_string()))?;
         Ok(PyTendonStepper { inner, last: None })
     }
 
@@ -313,7 +314,7 @@ impl PyTendonStepper {
         let inner = &mut self.inner;
         let info = py
             .detach(|| inner.step(&qf, &mo, &le, &ve, &ac, &mut ctrl, &mut act_next))
-            .map_err(|e| value_error(e.0))?;
+            .map_err(|e| value_error(e.to_string()))?;
         self.last = Some(info);
         Ok((
             ctrl.into_pyarray(py),
@@ -375,7 +376,7 @@ impl PyTendonStepper {
         let mut infos = Vec::with_capacity(t);
         let inner = &mut self.inner;
         py.detach(|| inner.run(nv, &qf, &mo, &le, &ve, &a0, &mut ctrl, &mut act, &mut infos))
-            .map_err(|e| value_error(e.0))?;
+            .map_err(|e| value_error(e.to_string()))?;
         self.last = infos.last().copied();
         let statuses = infos.iter().map(|i| i.status.as_str()).collect();
         let iters: Vec<i64> = infos.iter().map(|i| i.iterations as i64).collect();

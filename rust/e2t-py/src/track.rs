@@ -33,7 +33,8 @@ impl PyTrackStepper {
     ) -> PyResult<Self> {
         let solver = solver_of(solver)?;
         let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
-        let inner = TrackStepper::new(params, dt, solver, effort).map_err(|e| value_error(e.0))?;
+        let inner = TrackStepper::new(params, dt, solver, effort)
+            .map_err(|e| value_error(e.to_string()))?;
         Ok(PyTrackStepper { inner })
     }
 
@@ -58,7 +59,7 @@ impl PyTrackStepper {
                 &data(&velocity),
                 &mut act,
             )
-            .map_err(|e| value_error(e.0))?;
+            .map_err(|e| value_error(e.to_string()))?;
         Ok((act.into_pyarray(py), info.status.as_str(), info.iterations))
     }
 
@@ -94,7 +95,7 @@ impl PyTrackStepper {
                 &mut ctrl,
                 &mut act_next,
             )
-            .map_err(|e| value_error(e.0))?;
+            .map_err(|e| value_error(e.to_string()))?;
         Ok((
             ctrl.into_pyarray(py),
             act_next.into_pyarray(py),
@@ -171,7 +172,7 @@ impl PyTrackStepper {
                 ctrl_s,
                 act_next_s,
             )
-            .map_err(|e| value_error(e.0))?;
+            .map_err(|e| value_error(e.to_string()))?;
         Ok((info.status.as_str(), info.iterations))
     }
 
@@ -184,7 +185,7 @@ impl PyTrackStepper {
     fn set_weights(&mut self, weights: Vec<f64>) -> PyResult<()> {
         self.inner
             .set_weights(&weights)
-            .map_err(|e| value_error(e.0))
+            .map_err(|e| value_error(e.to_string()))
     }
 
     #[getter]

@@ -70,7 +70,7 @@ fn window_index<'py>(
     };
     let w = py
         .detach(|| window::window_index(&lengths, &runs, &spec))
-        .map_err(|e| value_error(e.0))?;
+        .map_err(|e| value_error(e.to_string()))?;
     let (s, t): (Vec<i64>, Vec<i64>) = w.into_iter().map(|(s, t)| (s as i64, t as i64)).unzip();
     Ok((s.into_pyarray(py), t.into_pyarray(py)))
 }
