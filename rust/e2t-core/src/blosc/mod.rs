@@ -12,9 +12,17 @@
 //!
 //! Every buffer is validated (`blosc_cbuffer_validate`: the header's sizes against the
 //! buffer's length) before any decompression; decoding never reads past the buffer.
+//!
+//! The loaders decode in batches: [`gather_windows`] (rows of many chunks into the
+//! windows of one output) and [`decompress_into`] (whole chunks into their own outputs),
+//! each split between threads that own disjoint parts of the output.
 
 use std::fmt;
 use std::os::raw::{c_int, c_void};
+
+mod batch;
+
+pub use batch::{decompress_into, gather_windows, BatchError, GatherTask};
 
 /// What went wrong decoding a chunk.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -182,9 +190,7 @@ pub fn gather_rows(
     }
     for c in 0..cols {
         let out = &mut dest[c * stride + offset..c * stride + offset + n];
-        // SAFETY: f32 has no invalid bit patterns; the byte view covers exactly `out`.
-        let bytes = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, n * 4) };
-        chunk.get_items(c * rows + r0, n, bytes)?;
+        chunk.get_items(c * rows + r0, n, bytes_mut(out))?;
     }
     Ok(())
 }
@@ -223,11 +229,18 @@ pub fn compress(
     Ok(out)
 }
 
+/// The bytes of f32 values, the view `get_items` writes into.
+pub(crate) fn bytes_mut(x: &mut [f32]) -> &mut [u8] {
+    // SAFETY: f32 has no invalid bit patterns and no padding; the byte view covers
+    // exactly `x` and borrows it mutably for its lifetime.
+    unsafe { std::slice::from_raw_parts_mut(x.as_mut_ptr() as *mut u8, std::mem::size_of_val(x)) }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn signal(rows: usize, cols: usize) -> Vec<f32> {
+    pub(super) fn signal(rows: usize, cols: usize) -> Vec<f32> {
         // channel-major, smooth plus a little structure
         (0..cols * rows)
             .map(|k| {
@@ -237,7 +250,7 @@ mod tests {
             .collect()
     }
 
-    fn bytes(x: &[f32]) -> Vec<u8> {
+    pub(super) fn bytes(x: &[f32]) -> Vec<u8> {
         x.iter().flat_map(|v| v.to_le_bytes()).collect()
     }
 
