@@ -8,7 +8,7 @@ use numpy::{PyArray1, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
 
-use crate::qp::value_error;
+use crate::errors::{raise, value_error};
 
 /// A chunk's bytes, exported by its Python object for as long as this lives.
 struct Bytes(PyBuffer<u8>);
@@ -36,10 +36,6 @@ fn bytes_of(k: usize, src: &Bound<'_, PyAny>) -> PyResult<Bytes> {
         )));
     }
     Ok(Bytes(buf))
-}
-
-fn batch_error(e: BatchError) -> PyErr {
-    value_error(e.to_string())
 }
 
 /// Decode window rows from Blosc chunks into `out` (float32, C-contiguous, shape
@@ -72,7 +68,7 @@ fn blosc_gather<'py>(
             offset,
         };
         task.check(shape)
-            .map_err(|error| batch_error(BatchError::Task { task: k, error }))?;
+            .map_err(|error| raise(BatchError::Task { task: k, error }))?;
         plan.push(task);
     }
     let mut rw = out.try_readwrite()?;
@@ -80,7 +76,7 @@ fn blosc_gather<'py>(
         .as_slice_mut()
         .map_err(|_| value_error("out must be a C-contiguous float32 array"))?;
     py.detach(|| blosc::gather_windows(&plan, out, shape, threads))
-        .map_err(batch_error)
+        .map_err(raise)
 }
 
 /// Decompress whole Blosc buffers into float32 arrays, in place: `tasks` is a list of
@@ -110,7 +106,7 @@ fn blosc_decompress_into<'py>(
         jobs.push((src, out));
     }
     py.detach(|| blosc::decompress_into(jobs, threads))
-        .map_err(batch_error)
+        .map_err(raise)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -4,7 +4,7 @@ use e2t_core::checksum;
 use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
 
-use crate::qp::value_error;
+use crate::errors::value_error;
 
 /// CRC32C (Castagnoli) of a bytes-like object (bytes, memoryview of an mmap, ndarray),
 /// computed with the CPU's CRC instructions where it has them; the GIL is released.

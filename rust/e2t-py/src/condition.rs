@@ -4,21 +4,15 @@
 //! released.
 
 use e2t_core::condition::{self as core, Butterworth};
-use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-use crate::qp::{data, value_error, In2};
+use crate::arrays::{array2, data, In2};
+use crate::errors::raise;
 
 fn block(x: &In2<'_>) -> (Vec<f64>, usize, usize) {
     let s = x.shape();
     (data(x).into_owned(), s[0], s[1])
-}
-
-/// A processed run back as a `(frames, channels)` array.
-fn to_array(py: Python<'_>, v: Vec<f64>, n: usize, c: usize) -> PyResult<Bound<'_, PyArray2<f64>>> {
-    let out = Array2::from_shape_vec((n, c), v).map_err(|e| value_error(e.to_string()))?;
-    Ok(out.into_pyarray(py))
 }
 
 type Cleaned<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<u64>>);
@@ -37,9 +31,9 @@ fn hampel<'py>(
     let (mut v, n, c) = block(&x);
     let replaced = py
         .detach(|| core::hampel(&mut v, n, c, half, threshold, floor))
-        .map_err(|e| value_error(e.to_string()))?;
+        .map_err(raise)?;
     let counts: Vec<u64> = replaced.into_iter().map(|r| r as u64).collect();
-    Ok((to_array(py, v, n, c)?, counts.into_pyarray(py)))
+    Ok((array2(py, v, n, c)?, counts.into_pyarray(py)))
 }
 
 /// Zero-phase Butterworth low-pass (forwards and backwards, odd-reflected ends, steady
@@ -53,12 +47,11 @@ fn lowpass_zero_phase<'py>(
     rate_hz: f64,
     order: usize,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let filter =
-        Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(|e| value_error(e.to_string()))?;
+    let filter = Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(raise)?;
     let (mut v, n, c) = block(&x);
     py.detach(|| core::filtfilt(&filter, &mut v, n, c))
-        .map_err(|e| value_error(e.to_string()))?;
-    to_array(py, v, n, c)
+        .map_err(raise)?;
+    array2(py, v, n, c)
 }
 
 /// The zero-phase response `1 / (1 + (f_a / fc)^(2 order))` of `lowpass_zero_phase` at
@@ -72,8 +65,7 @@ fn lowpass_gain<'py>(
     rate_hz: f64,
     order: usize,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-    let filter =
-        Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(|e| value_error(e.to_string()))?;
+    let filter = Butterworth::lowpass(order, cutoff_hz, rate_hz).map_err(raise)?;
     let g: Vec<f64> = freqs.iter().map(|&f| filter.zero_phase_gain(f)).collect();
     Ok(g.into_pyarray(py))
 }
@@ -85,7 +77,7 @@ fn white_noise_std<'py>(py: Python<'py>, x: In2<'py>) -> PyResult<Bound<'py, PyA
     let (v, n, c) = block(&x);
     let sd = py
         .detach(|| core::white_noise_std(&v, n, c))
-        .map_err(|e| value_error(e.to_string()))?;
+        .map_err(raise)?;
     Ok(sd.into_pyarray(py))
 }
 

@@ -1,11 +1,16 @@
 //! The private compiled module `e2t._core`: thin wrappers around `e2t-core`.
 use pyo3::prelude::*;
 
+mod arrays;
 mod blosc;
+mod boxqp;
 mod checksum;
 mod condition;
-mod qp;
+mod errors;
+mod muscle;
 mod resample;
+mod stepper;
+mod tendon;
 mod track;
 mod window;
 
@@ -16,7 +21,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     blosc::register(m)?;
     checksum::register(m)?;
     condition::register(m)?;
-    qp::register(m)?;
+    muscle::register(m)?;
+    boxqp::register(m)?;
+    tendon::register(m)?;
     track::register(m)?;
     window::register(m)?;
     Ok(())

@@ -4,23 +4,19 @@
 //! outputs are float64. Every validation failure raises `ValueError`. The numeric work runs
 //! with the GIL released.
 
-use std::borrow::Cow;
-
 use e2t_core::resample::{
     self as core, nominal_ratio, ResampleError, ResampleOptions, Resampler as CoreResampler, Sample,
 };
 use numpy::ndarray::{Array1, Array2};
 use numpy::prelude::*;
 use numpy::{PyArray1, PyArray2, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
-use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+
+use crate::arrays::{array2, c_order};
+use crate::errors::{raise, value_error};
 
 // The Python defaults `atten_db = 80.0, transition = 0.2` are `ResampleOptions::default()`
 // (literals in the signatures so that Python shows them).
-
-fn value_error(e: ResampleError) -> PyErr {
-    PyValueError::new_err(e.to_string())
-}
 
 /// A validated numpy signal: its values in C order (borrowed when already contiguous) and
 /// its shape as (frames, channels, ndim).
@@ -53,7 +49,7 @@ impl<'py> Signal<'py> {
     /// `name` must be a float64/float32 ndarray, 1-D or 2-D with at least one column.
     fn extract(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<(Self, Shape)> {
         let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
-            PyValueError::new_err(format!(
+            value_error(format!(
                 "{name} must be a numpy ndarray of float64 or float32, got {}",
                 obj.get_type()
                     .name()
@@ -64,33 +60,34 @@ impl<'py> Signal<'py> {
         let shape = arr.shape().to_vec();
         let ndim = shape.len();
         if ndim != 1 && ndim != 2 {
-            return Err(PyValueError::new_err(format!(
+            return Err(value_error(format!(
                 "{name} must be 1-D (T,) or 2-D (T, C), got {ndim}-D array of shape {}",
                 shape_str(&shape)
             )));
         }
         let channels = if ndim == 2 { shape[1] } else { 1 };
         if channels == 0 {
-            return Err(PyValueError::new_err(format!(
+            return Err(value_error(format!(
                 "{name} must have at least one channel, got shape {}",
                 shape_str(&shape)
             )));
         }
-        let sig =
-            if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
-                Signal::F64(a.try_readonly().map_err(|e| {
-                    PyValueError::new_err(format!("{name} cannot be borrowed: {e}"))
-                })?)
-            } else if let Ok(a) = obj.cast::<PyArrayDyn<f32>>() {
-                Signal::F32(a.try_readonly().map_err(|e| {
-                    PyValueError::new_err(format!("{name} cannot be borrowed: {e}"))
-                })?)
-            } else {
-                return Err(PyValueError::new_err(format!(
-                    "{name} must have dtype float64 or float32, got {}",
-                    arr.dtype()
-                )));
-            };
+        let sig = if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
+            Signal::F64(
+                a.try_readonly()
+                    .map_err(|e| value_error(format!("{name} cannot be borrowed: {e}")))?,
+            )
+        } else if let Ok(a) = obj.cast::<PyArrayDyn<f32>>() {
+            Signal::F32(
+                a.try_readonly()
+                    .map_err(|e| value_error(format!("{name} cannot be borrowed: {e}")))?,
+            )
+        } else {
+            return Err(value_error(format!(
+                "{name} must have dtype float64 or float32, got {}",
+                arr.dtype()
+            )));
+        };
         Ok((
             sig,
             Shape {
@@ -100,17 +97,6 @@ impl<'py> Signal<'py> {
             },
         ))
     }
-}
-
-/// Values in C order, without a copy when the array is already C-contiguous.
-fn c_order<'a, T: numpy::Element + Copy>(a: &'a PyReadonlyArrayDyn<'_, T>) -> Cow<'a, [T]> {
-    // `as_slice` also accepts Fortran-contiguous arrays: check the order first.
-    if a.is_c_contiguous() {
-        if let Ok(s) = a.as_slice() {
-            return Cow::Borrowed(s);
-        }
-    }
-    Cow::Owned(a.as_array().iter().copied().collect())
 }
 
 /// Dispatch on the sample type with the GIL released.
@@ -134,20 +120,18 @@ fn with_values<R: Send>(
 
 fn positive(v: i64, what: &str) -> PyResult<usize> {
     if v <= 0 {
-        return Err(PyValueError::new_err(format!(
-            "{what} must be positive, got {v}"
-        )));
+        return Err(value_error(format!("{what} must be positive, got {v}")));
     }
-    usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{what} is too large")))
+    usize::try_from(v).map_err(|_| value_error(format!("{what} is too large")))
 }
 
 fn ratio(up: i64, down: i64) -> PyResult<(usize, usize)> {
     if up <= 0 || down <= 0 {
-        return Err(PyValueError::new_err(format!(
+        return Err(value_error(format!(
             "up and down must be positive, got up={up}, down={down}"
         )));
     }
-    core::reduce_ratio(up as usize, down as usize).map_err(value_error)
+    core::reduce_ratio(up as usize, down as usize).map_err(raise)
 }
 
 fn options(atten_db: f64, transition: f64) -> ResampleOptions {
@@ -168,9 +152,7 @@ fn to_numpy<'py>(
         Ok(Array1::from_vec(v).into_pyarray(py).into_any())
     } else {
         let n = v.len() / channels;
-        let a = Array2::from_shape_vec((n, channels), v)
-            .map_err(|e| PyValueError::new_err(e.to_string()))?;
-        Ok(a.into_pyarray(py).into_any())
+        Ok(array2(py, v, n, channels)?.into_any())
     }
 }
 
@@ -199,7 +181,7 @@ fn resample<'py>(
         |v| core::resample(v, c, up, down, &opts),
         |v| core::resample(v, c, up, down, &opts),
     )
-    .map_err(value_error)?;
+    .map_err(raise)?;
     debug_assert_eq!(y.len(), core::output_len(shape.frames, up, down) * c);
     to_numpy(py, y, c, shape.ndim)
 }
@@ -228,19 +210,19 @@ fn interp_to_times<'py>(
     let (sig, shape) = Signal::extract(x, "x")?;
     let t_arr = times
         .cast::<PyArrayDyn<f64>>()
-        .map_err(|_| PyValueError::new_err("times must be a 1-D numpy ndarray of float64"))?;
+        .map_err(|_| value_error("times must be a 1-D numpy ndarray of float64"))?;
     if t_arr.ndim() != 1 {
-        return Err(PyValueError::new_err(format!(
+        return Err(value_error(format!(
             "times must be 1-D, got shape {}",
             shape_str(t_arr.shape())
         )));
     }
     let t_ro = t_arr
         .try_readonly()
-        .map_err(|e| PyValueError::new_err(format!("times cannot be borrowed: {e}")))?;
+        .map_err(|e| value_error(format!("times cannot be borrowed: {e}")))?;
     let t = c_order(&t_ro);
     if !(rate.is_finite() && rate > 0.0) {
-        return Err(PyValueError::new_err(format!(
+        return Err(value_error(format!(
             "rate must be positive and finite, got {rate}"
         )));
     }
@@ -257,7 +239,7 @@ fn interp_to_times<'py>(
         |v| core::interp_to_times(v, c, t0, rate, t, up, down, &opts),
         |v| core::interp_to_times(v, c, t0, rate, t, up, down, &opts),
     )
-    .map_err(value_error)?;
+    .map_err(raise)?;
     to_numpy(py, y, c, shape.ndim)
 }
 
@@ -280,7 +262,7 @@ impl PyResampler {
         let channels = positive(channels, "channels")?;
         let (up, down) = ratio(up, down)?;
         let inner = CoreResampler::new(channels, up, down, &options(atten_db, transition))
-            .map_err(value_error)?;
+            .map_err(raise)?;
         Ok(Self { inner })
     }
 
@@ -298,7 +280,7 @@ impl PyResampler {
             } else {
                 format!("({}, {})", shape.frames, shape.channels)
             };
-            return Err(PyValueError::new_err(format!(
+            return Err(value_error(format!(
                 "block must have shape (n, {c}){}, got {got}",
                 if c == 1 { " or (n,)" } else { "" }
             )));
@@ -314,7 +296,7 @@ impl PyResampler {
                 py.detach(|| process_block(inner, &v))
             }
         }
-        .map_err(value_error)?;
+        .map_err(raise)?;
         let n = y.len() / c;
         Ok(Array2::from_shape_vec((n, c), y)
             .expect("whole frames")
@@ -330,7 +312,7 @@ impl PyResampler {
                 let mut out = Vec::new();
                 inner.finish(&mut out).map(|_| out)
             })
-            .map_err(value_error)?;
+            .map_err(raise)?;
         let n = y.len() / c;
         Ok(Array2::from_shape_vec((n, c), y)
             .expect("whole frames")

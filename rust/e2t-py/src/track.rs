@@ -8,7 +8,10 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::qp::{check_frame, check_len, data, muscle_params, solver_of, value_error, In1, In2};
+use crate::arrays::{check_len, data, In1, In2};
+use crate::boxqp::solver_of;
+use crate::errors::{raise, value_error};
+use crate::stepper::{check_frame, muscle_params};
 
 /// The tracking step (see `e2t_core::track`), with its warm start.
 #[pyclass(name = "TrackStepper", module = "e2t._core")]
@@ -33,8 +36,7 @@ impl PyTrackStepper {
     ) -> PyResult<Self> {
         let solver = solver_of(solver)?;
         let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
-        let inner = TrackStepper::new(params, dt, solver, effort)
-            .map_err(|e| value_error(e.to_string()))?;
+        let inner = TrackStepper::new(params, dt, solver, effort).map_err(raise)?;
         Ok(PyTrackStepper { inner })
     }
 
@@ -59,7 +61,7 @@ impl PyTrackStepper {
                 &data(&velocity),
                 &mut act,
             )
-            .map_err(|e| value_error(e.to_string()))?;
+            .map_err(raise)?;
         Ok((act.into_pyarray(py), info.status.as_str(), info.iterations))
     }
 
@@ -95,7 +97,7 @@ impl PyTrackStepper {
                 &mut ctrl,
                 &mut act_next,
             )
-            .map_err(|e| value_error(e.to_string()))?;
+            .map_err(raise)?;
         Ok((
             ctrl.into_pyarray(py),
             act_next.into_pyarray(py),
@@ -172,7 +174,7 @@ impl PyTrackStepper {
                 ctrl_s,
                 act_next_s,
             )
-            .map_err(|e| value_error(e.to_string()))?;
+            .map_err(raise)?;
         Ok((info.status.as_str(), info.iterations))
     }
 
@@ -183,9 +185,7 @@ impl PyTrackStepper {
 
     /// Per-joint weights of the force fit (nv values, finite, >= 0; empty: all 1).
     fn set_weights(&mut self, weights: Vec<f64>) -> PyResult<()> {
-        self.inner
-            .set_weights(&weights)
-            .map_err(|e| value_error(e.to_string()))
+        self.inner.set_weights(&weights).map_err(raise)
     }
 
     #[getter]

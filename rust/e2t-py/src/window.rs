@@ -4,7 +4,7 @@ use e2t_core::window::{self, Run, WindowSpec};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1};
 use pyo3::prelude::*;
 
-use crate::qp::value_error;
+use crate::errors::{raise, value_error};
 
 type Pair<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
 
@@ -70,7 +70,7 @@ fn window_index<'py>(
     };
     let w = py
         .detach(|| window::window_index(&lengths, &runs, &spec))
-        .map_err(|e| value_error(e.to_string()))?;
+        .map_err(raise)?;
     let (s, t): (Vec<i64>, Vec<i64>) = w.into_iter().map(|(s, t)| (s as i64, t as i64)).unzip();
     Ok((s.into_pyarray(py), t.into_pyarray(py)))
 }
