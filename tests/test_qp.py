@@ -351,6 +351,14 @@ def test_run_equals_steps_and_reset(hand):
     assert it > 0
 
 
+def test_both_steppers_show_their_settings(hand):
+    m = hand
+    args = (m.actuator_lengthrange, m.actuator_acc0, m.actuator_gainprm, m.actuator_biasprm, m.actuator_dynprm, 0.002)
+    for cls in (_core.TendonStepper, _core.TrackStepper):
+        st = cls(*args, solver="clarabel", effort=0.5)
+        assert repr(st) == f'{cls.__name__}(nu={m.nu}, dt=0.002, solver="clarabel", effort=0.5)'
+
+
 def test_stepper_validation(hand):
     m = hand
     with pytest.raises(ValueError, match="tausmooth"):

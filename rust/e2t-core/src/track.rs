@@ -103,6 +103,18 @@ impl TrackStepper {
         self.params.nu()
     }
 
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    pub fn effort(&self) -> f64 {
+        self.effort
+    }
+
+    pub fn solver(&self) -> Solver {
+        self.solver
+    }
+
     /// Per-joint weights of the force fit, each finite and >= 0 (an empty slice: all 1).
     /// They stay until set again; the length must be nv at the next solve.
     pub fn set_weights(&mut self, weights: &[f64]) -> Result<(), Error> {

@@ -6,9 +6,9 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 use crate::arrays::{array2, check_len, data, In1, In2, In3};
-use crate::boxqp::{solver_name, solver_of};
+use crate::boxqp::solver_name;
 use crate::errors::{raise, value_error};
-use crate::stepper::{check_frame, muscle_params};
+use crate::stepper::{self, Frame};
 
 /// The per-frame tendon step (see `e2t_core::tendon`), with its warm start.
 #[pyclass(name = "TendonStepper", module = "e2t._core")]
@@ -32,14 +32,20 @@ impl PyTendonStepper {
         solver: &str,
         effort: f64,
     ) -> PyResult<Self> {
-        let solver = solver_of(solver)?;
-        let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
-        let inner = TendonStepper::new(params, dt, solver, effort).map_err(raise)?;
+        let inner = stepper::build(
+            lengthrange,
+            acc0,
+            gainprm,
+            biasprm,
+            dynprm,
+            dt,
+            solver,
+            effort,
+        )?;
         Ok(PyTendonStepper { inner, last: None })
     }
 
     /// One frame: returns `(ctrl, act_next, status, iterations)`.
-    #[allow(clippy::type_complexity)]
     fn step<'py>(
         &mut self,
         py: Python<'py>,
@@ -48,35 +54,11 @@ impl PyTendonStepper {
         length: In1<'py>,
         velocity: In1<'py>,
         act: In1<'py>,
-    ) -> PyResult<(
-        Bound<'py, PyArray1<f64>>,
-        Bound<'py, PyArray1<f64>>,
-        &'static str,
-        usize,
-    )> {
-        let nu = self.inner.nu();
-        check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
-        check_len("act", act.len(), nu)?;
-        let (qf, mo, le, ve, ac) = (
-            data(&qfrc),
-            data(&moment),
-            data(&length),
-            data(&velocity),
-            data(&act),
-        );
-        let mut ctrl = vec![0.0; nu];
-        let mut act_next = vec![0.0; nu];
-        let inner = &mut self.inner;
-        let info = py
-            .detach(|| inner.step(&qf, &mo, &le, &ve, &ac, &mut ctrl, &mut act_next))
-            .map_err(raise)?;
+    ) -> PyResult<Frame<'py>> {
+        let (frame, info) =
+            stepper::step(py, &mut self.inner, qfrc, moment, length, velocity, act)?;
         self.last = Some(info);
-        Ok((
-            ctrl.into_pyarray(py),
-            act_next.into_pyarray(py),
-            info.status.as_str(),
-            info.iterations,
-        ))
+        Ok(frame)
     }
 
     /// Frames `T` in a row with the activation chained internally: `qfrc` (T, nv),
@@ -176,13 +158,7 @@ impl PyTendonStepper {
     }
 
     fn __repr__(&self) -> String {
-        format!(
-            "TendonStepper(nu={}, dt={}, solver={:?}, effort={})",
-            self.inner.nu(),
-            self.inner.dt(),
-            solver_name(self.inner.solver()),
-            self.inner.effort()
-        )
+        stepper::repr(&self.inner)
     }
 }
 

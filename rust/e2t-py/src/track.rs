@@ -1,6 +1,6 @@
-//! Bindings of `e2t_core::track`: the `track` preset's per-frame step.
+//! Bindings of `e2t_core::track`: the `track` preset's per-frame step. The numeric work
+//! runs with the GIL released.
 
-use e2t_core::boxqp::Info;
 use e2t_core::track::TrackStepper;
 use numpy::{
     IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
@@ -8,15 +8,23 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::arrays::{check_len, data, In1, In2};
-use crate::boxqp::solver_of;
+use crate::arrays::{data, In1, In2};
 use crate::errors::{raise, value_error};
-use crate::stepper::{check_frame, muscle_params};
+use crate::stepper::{self, check_frame, Frame};
 
 /// The tracking step (see `e2t_core::track`), with its warm start.
 #[pyclass(name = "TrackStepper", module = "e2t._core")]
 struct PyTrackStepper {
     inner: TrackStepper,
+}
+
+/// A 1-D array's values, which must be C-contiguous (as MjData's are).
+fn contiguous<'a, T: numpy::Element>(
+    name: &str,
+    a: &'a PyReadonlyArray1<'_, T>,
+) -> PyResult<&'a [T]> {
+    a.as_slice()
+        .map_err(|_| value_error(format!("{name} must be C-contiguous")))
 }
 
 #[pymethods]
@@ -34,9 +42,16 @@ impl PyTrackStepper {
         solver: &str,
         effort: f64,
     ) -> PyResult<Self> {
-        let solver = solver_of(solver)?;
-        let params = muscle_params(lengthrange, acc0, gainprm, biasprm, dynprm)?;
-        let inner = TrackStepper::new(params, dt, solver, effort).map_err(raise)?;
+        let inner = stepper::build(
+            lengthrange,
+            acc0,
+            gainprm,
+            biasprm,
+            dynprm,
+            dt,
+            solver,
+            effort,
+        )?;
         Ok(PyTrackStepper { inner })
     }
 
@@ -51,22 +66,16 @@ impl PyTrackStepper {
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, &'static str, usize)> {
         let nu = self.inner.nu();
         check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
+        let (qf, mo, le, ve) = (data(&qfrc), data(&moment), data(&length), data(&velocity));
         let mut act = vec![0.0; nu];
-        let info: Info = self
-            .inner
-            .initial(
-                &data(&qfrc),
-                &data(&moment),
-                &data(&length),
-                &data(&velocity),
-                &mut act,
-            )
+        let inner = &mut self.inner;
+        let info = py
+            .detach(|| inner.initial(&qf, &mo, &le, &ve, &mut act))
             .map_err(raise)?;
         Ok((act.into_pyarray(py), info.status.as_str(), info.iterations))
     }
 
     /// One frame: returns `(ctrl, act_next, status, iterations)`.
-    #[allow(clippy::type_complexity)]
     fn step<'py>(
         &mut self,
         py: Python<'py>,
@@ -75,35 +84,9 @@ impl PyTrackStepper {
         length: In1<'py>,
         velocity: In1<'py>,
         act: In1<'py>,
-    ) -> PyResult<(
-        Bound<'py, PyArray1<f64>>,
-        Bound<'py, PyArray1<f64>>,
-        &'static str,
-        usize,
-    )> {
-        let nu = self.inner.nu();
-        check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
-        check_len("act", act.len(), nu)?;
-        let mut ctrl = vec![0.0; nu];
-        let mut act_next = vec![0.0; nu];
-        let info = self
-            .inner
-            .step(
-                &data(&qfrc),
-                &data(&moment),
-                &data(&length),
-                &data(&velocity),
-                &data(&act),
-                &mut ctrl,
-                &mut act_next,
-            )
-            .map_err(raise)?;
-        Ok((
-            ctrl.into_pyarray(py),
-            act_next.into_pyarray(py),
-            info.status.as_str(),
-            info.iterations,
-        ))
+    ) -> PyResult<Frame<'py>> {
+        let (frame, _) = stepper::step(py, &mut self.inner, qfrc, moment, length, velocity, act)?;
+        Ok(frame)
     }
 
     /// One frame from MuJoCo's raw arrays (see `e2t_core::track::TrackStepper::frame`):
@@ -113,6 +96,7 @@ impl PyTrackStepper {
     #[pyo3(signature = (c, kp, kd, qpos, qvel, mass, damping, qfrc_bias, qfrc_passive, moment, rownnz, rowadr, colind, length, velocity, act, ctrl, act_next))]
     fn frame(
         &mut self,
+        py: Python<'_>,
         c: PyReadonlyArray1<'_, f64>,
         kp: f64,
         kd: f64,
@@ -132,13 +116,6 @@ impl PyTrackStepper {
         mut ctrl: PyReadwriteArray1<'_, f64>,
         mut act_next: PyReadwriteArray1<'_, f64>,
     ) -> PyResult<(&'static str, usize)> {
-        fn sl<'a, T: numpy::Element>(
-            name: &str,
-            a: &'a PyReadonlyArray1<'_, T>,
-        ) -> PyResult<&'a [T]> {
-            a.as_slice()
-                .map_err(|_| value_error(format!("{name} must be C-contiguous")))
-        }
         if !mass.as_array().is_standard_layout() {
             return Err(value_error("mass must be C-contiguous"));
         }
@@ -151,29 +128,40 @@ impl PyTrackStepper {
         let act_next_s = act_next
             .as_slice_mut()
             .map_err(|_| value_error("act_next must be C-contiguous"))?;
-        let info = self
-            .inner
-            .frame(
-                sl("c", &c)?,
-                kp,
-                kd,
-                (sl("qpos", &qpos)?, sl("qvel", &qvel)?),
-                mass_s,
-                sl("damping", &damping)?,
-                sl("qfrc_bias", &qfrc_bias)?,
-                sl("qfrc_passive", &qfrc_passive)?,
-                (
-                    sl("moment", &moment)?,
-                    sl("rownnz", &rownnz)?,
-                    sl("rowadr", &rowadr)?,
-                    sl("colind", &colind)?,
-                ),
-                sl("length", &length)?,
-                sl("velocity", &velocity)?,
-                sl("act", &act)?,
-                ctrl_s,
-                act_next_s,
-            )
+        let c = contiguous("c", &c)?;
+        let dyn_state = (contiguous("qpos", &qpos)?, contiguous("qvel", &qvel)?);
+        let damping = contiguous("damping", &damping)?;
+        let qfrc_bias = contiguous("qfrc_bias", &qfrc_bias)?;
+        let qfrc_passive = contiguous("qfrc_passive", &qfrc_passive)?;
+        let sparse_moment = (
+            contiguous("moment", &moment)?,
+            contiguous("rownnz", &rownnz)?,
+            contiguous("rowadr", &rowadr)?,
+            contiguous("colind", &colind)?,
+        );
+        let length = contiguous("length", &length)?;
+        let velocity = contiguous("velocity", &velocity)?;
+        let act = contiguous("act", &act)?;
+        let inner = &mut self.inner;
+        let info = py
+            .detach(|| {
+                inner.frame(
+                    c,
+                    kp,
+                    kd,
+                    dyn_state,
+                    mass_s,
+                    damping,
+                    qfrc_bias,
+                    qfrc_passive,
+                    sparse_moment,
+                    length,
+                    velocity,
+                    act,
+                    ctrl_s,
+                    act_next_s,
+                )
+            })
             .map_err(raise)?;
         Ok((info.status.as_str(), info.iterations))
     }
@@ -196,6 +184,10 @@ impl PyTrackStepper {
     #[getter]
     fn nu(&self) -> usize {
         self.inner.nu()
+    }
+
+    fn __repr__(&self) -> String {
+        stepper::repr(&self.inner)
     }
 }
 
