@@ -89,6 +89,20 @@ def test_white_noise_estimate_ignores_smooth_motion():
     np.testing.assert_allclose(np.degrees(_core.white_noise_std(x)), 0.5, rtol=0.05)
 
 
+def test_fortran_ordered_runs_are_read_by_rows():
+    """A (frames, channels) run in Fortran order (the transpose of a channel-major block)
+    is filtered exactly as its C-ordered copy."""
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.standard_normal((3, 800)), axis=1).T
+    x[::97] += 5.0
+    assert x.flags.f_contiguous and not x.flags.c_contiguous
+    c = np.ascontiguousarray(x)
+    np.testing.assert_array_equal(_core.lowpass_zero_phase(x, 10.0, 500.0), _core.lowpass_zero_phase(c, 10.0, 500.0))
+    for got, want in zip(_core.hampel(x, 5, 3.0), _core.hampel(c, 5, 3.0)):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(_core.white_noise_std(x), _core.white_noise_std(c))
+
+
 def test_filters_reject_bad_input():
     with pytest.raises(ValueError, match="non-finite value at frame 3"):
         _core.lowpass_zero_phase(np.array([[0.0], [1.0], [2.0], [np.nan]]), 10.0, 500.0)

@@ -303,6 +303,23 @@ def test_auto_decoding_follows_the_cache_size(store_dir):
     assert tiny.decoded_bytes == big.decoded_bytes > 0
 
 
+def test_gather_fills_only_a_c_ordered_output():
+    """blosc_gather writes each window as a C-ordered block: a Fortran-ordered output
+    (which it would fill in the wrong order) is refused, as a strided one is."""
+    numcodecs = pytest.importorskip("numcodecs")
+    from e2t import _core
+
+    x = np.arange(2 * 30, dtype=np.float32)  # a chunk of 30 rows, 2 channels, channel-major
+    chunk = numcodecs.Blosc(cname="lz4").encode(x)
+    task = (chunk, 30, 5, 15, 1, 0)
+    out = np.zeros((2, 2, 10), np.float32)
+    _core.blosc_gather([task], out)
+    np.testing.assert_array_equal(out[1], x.reshape(2, 30)[:, 5:15])
+    for bad in (np.asfortranarray(np.zeros((2, 2, 10), np.float32)), np.zeros((2, 2, 20), np.float32)[:, :, ::2]):
+        with pytest.raises(ValueError, match="out must be a C-contiguous float32 array"):
+            _core.blosc_gather([task], bad)
+
+
 def test_a_corrupt_chunk_names_the_array(blocks_store_dir, tmp_path):
     import shutil
 

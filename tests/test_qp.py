@@ -351,6 +351,28 @@ def test_run_equals_steps_and_reset(hand):
     assert it > 0
 
 
+def test_fortran_ordered_inputs_are_read_by_rows(hand):
+    """A moment matrix (or a run's block of them) in Fortran order, as a transpose gives,
+    steps exactly as its C-ordered copy: the data is read in C order, not memory order."""
+    m = hand
+    frames = myohand_frames(m, 6, seed=5)
+    act0 = np.full(m.nu, 0.1)
+    args = (m.actuator_lengthrange, m.actuator_acc0, m.actuator_gainprm, m.actuator_biasprm, m.actuator_dynprm, m.opt.timestep)
+    for cls in (_core.TendonStepper, _core.TrackStepper):
+        c_st, f_st = cls(*args), cls(*args)
+        for qfrc, moment, length, velocity in frames:
+            f_moment = np.asfortranarray(moment)
+            assert f_moment.flags.f_contiguous and not f_moment.flags.c_contiguous
+            want = c_st.step(qfrc, np.ascontiguousarray(moment), length, velocity, act0)
+            got = f_st.step(qfrc, f_moment, length, velocity, act0)
+            assert all(np.array_equal(g, w) for g, w in zip(got, want))
+    qfrc, moment, length, velocity = (np.stack([f[k] for f in frames]) for k in range(4))
+    want = stepper(m).run(qfrc, moment, length, velocity, act0)
+    got = stepper(m).run(np.asfortranarray(qfrc), np.asfortranarray(moment), np.asfortranarray(length),
+                         np.asfortranarray(velocity), act0)
+    assert all(np.array_equal(g, w) for g, w in zip(got, want))
+
+
 def test_both_steppers_show_their_settings(hand):
     m = hand
     args = (m.actuator_lengthrange, m.actuator_acc0, m.actuator_gainprm, m.actuator_biasprm, m.actuator_dynprm, 0.002)

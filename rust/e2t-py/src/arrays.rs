@@ -5,8 +5,8 @@ use std::borrow::Cow;
 
 use numpy::ndarray::{Array2, Dimension, Ix2};
 use numpy::{
-    AllowTypeChange, IntoPyArray, PyArray2, PyArrayLike1, PyArrayLike2, PyArrayLike3,
-    PyReadonlyArray, PyReadonlyArrayDyn, PyUntypedArrayMethods,
+    AllowTypeChange, Element, IntoPyArray, PyArray2, PyArrayLike1, PyArrayLike2, PyArrayLike3,
+    PyReadonlyArray, PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 
@@ -16,17 +16,9 @@ pub(crate) type In1<'py> = PyArrayLike1<'py, f64, AllowTypeChange>;
 pub(crate) type In2<'py> = PyArrayLike2<'py, f64, AllowTypeChange>;
 pub(crate) type In3<'py> = PyArrayLike3<'py, f64, AllowTypeChange>;
 
-/// The data of an array as a slice in C order (borrowed when it is contiguous).
-pub(crate) fn data<'a, D: Dimension>(a: &'a PyReadonlyArray<'_, f64, D>) -> Cow<'a, [f64]> {
-    match a.as_slice() {
-        Ok(s) => Cow::Borrowed(s),
-        Err(_) => Cow::Owned(a.as_array().iter().copied().collect()),
-    }
-}
-
-/// Values in C order, without a copy when the array is already C-contiguous.
-pub(crate) fn c_order<'a, T: numpy::Element + Copy>(
-    a: &'a PyReadonlyArrayDyn<'_, T>,
+/// The data of an array in C order, borrowed when the array is C-contiguous.
+pub(crate) fn data<'a, T: Element + Copy, D: Dimension>(
+    a: &'a PyReadonlyArray<'_, T, D>,
 ) -> Cow<'a, [T]> {
     // `as_slice` also accepts Fortran-contiguous arrays: check the order first.
     if a.is_c_contiguous() {

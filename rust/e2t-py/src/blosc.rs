@@ -71,10 +71,14 @@ fn blosc_gather<'py>(
             .map_err(|error| raise(BatchError::Task { task: k, error }))?;
         plan.push(task);
     }
+    // `as_slice_mut` also takes a Fortran-ordered array, whose windows would be
+    // filled in the wrong order.
+    let c_order = out.is_c_contiguous();
     let mut rw = out.try_readwrite()?;
-    let out = rw
-        .as_slice_mut()
-        .map_err(|_| value_error("out must be a C-contiguous float32 array"))?;
+    let out = match rw.as_slice_mut() {
+        Ok(s) if c_order => s,
+        _ => return Err(value_error("out must be a C-contiguous float32 array")),
+    };
     py.detach(|| blosc::gather_windows(&plan, out, shape, threads))
         .map_err(raise)
 }

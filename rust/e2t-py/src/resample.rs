@@ -12,7 +12,7 @@ use numpy::prelude::*;
 use numpy::{PyArray1, PyArray2, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
 use pyo3::prelude::*;
 
-use crate::arrays::{array2, c_order};
+use crate::arrays::{array2, data};
 use crate::errors::{raise, value_error};
 
 // The Python defaults `atten_db = 80.0, transition = 0.2` are `ResampleOptions::default()`
@@ -108,11 +108,11 @@ fn with_values<R: Send>(
 ) -> R {
     match sig {
         Signal::F64(a) => {
-            let v = c_order(a);
+            let v = data(a);
             py.detach(|| f64_fn(&v))
         }
         Signal::F32(a) => {
-            let v = c_order(a);
+            let v = data(a);
             py.detach(|| f32_fn(&v))
         }
     }
@@ -220,7 +220,7 @@ fn interp_to_times<'py>(
     let t_ro = t_arr
         .try_readonly()
         .map_err(|e| value_error(format!("times cannot be borrowed: {e}")))?;
-    let t = c_order(&t_ro);
+    let t = data(&t_ro);
     if !(rate.is_finite() && rate > 0.0) {
         return Err(value_error(format!(
             "rate must be positive and finite, got {rate}"
@@ -288,11 +288,11 @@ impl PyResampler {
         let inner = &mut self.inner;
         let y = match &sig {
             Signal::F64(a) => {
-                let v = c_order(a);
+                let v = data(a);
                 py.detach(|| process_block(inner, &v))
             }
             Signal::F32(a) => {
-                let v = c_order(a);
+                let v = data(a);
                 py.detach(|| process_block(inner, &v))
             }
         }
