@@ -10,12 +10,12 @@ use pyo3::prelude::*;
 
 use crate::arrays::{data, In1, In2};
 use crate::errors::{raise, value_error};
-use crate::stepper::{self, check_frame, Frame};
+use crate::stepper::{check_frame, stepper_class, Held};
 
 /// The tracking step (see `e2t_core::track`), with its warm start.
 #[pyclass(name = "TrackStepper", module = "e2t._core")]
 struct PyTrackStepper {
-    inner: TrackStepper,
+    held: Held<TrackStepper>,
 }
 
 /// A 1-D array's values, which must be C-contiguous (as MjData's are).
@@ -27,167 +27,116 @@ fn contiguous<'a, T: numpy::Element>(
         .map_err(|_| value_error(format!("{name} must be C-contiguous")))
 }
 
-#[pymethods]
-impl PyTrackStepper {
-    #[new]
-    #[pyo3(signature = (lengthrange, acc0, gainprm, biasprm, dynprm, dt, solver="newton", effort=0.0))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        lengthrange: In2<'_>,
-        acc0: In1<'_>,
-        gainprm: In2<'_>,
-        biasprm: In2<'_>,
-        dynprm: In2<'_>,
-        dt: f64,
-        solver: &str,
-        effort: f64,
-    ) -> PyResult<Self> {
-        let inner = stepper::build(
-            lengthrange,
-            acc0,
-            gainprm,
-            biasprm,
-            dynprm,
-            dt,
-            solver,
-            effort,
-        )?;
-        Ok(PyTrackStepper { inner })
-    }
-
-    /// The initial activation of a run: returns `(act, status, iterations)`.
-    fn initial<'py>(
-        &mut self,
-        py: Python<'py>,
-        qfrc: In1<'py>,
-        moment: In2<'py>,
-        length: In1<'py>,
-        velocity: In1<'py>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, &'static str, usize)> {
-        let nu = self.inner.nu();
-        check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
-        let (qf, mo, le, ve) = (data(&qfrc), data(&moment), data(&length), data(&velocity));
-        let mut act = vec![0.0; nu];
-        let inner = &mut self.inner;
-        let info = py
-            .detach(|| inner.initial(&qf, &mo, &le, &ve, &mut act))
-            .map_err(raise)?;
-        Ok((act.into_pyarray(py), info.status.as_str(), info.iterations))
-    }
-
-    /// One frame: returns `(ctrl, act_next, status, iterations)`.
-    fn step<'py>(
-        &mut self,
-        py: Python<'py>,
-        qfrc: In1<'py>,
-        moment: In2<'py>,
-        length: In1<'py>,
-        velocity: In1<'py>,
-        act: In1<'py>,
-    ) -> PyResult<Frame<'py>> {
-        let (frame, _) = stepper::step(py, &mut self.inner, qfrc, moment, length, velocity, act)?;
-        Ok(frame)
-    }
-
-    /// One frame from MuJoCo's raw arrays (see `e2t_core::track::TrackStepper::frame`):
-    /// writes `ctrl` and `act_next` in place, returns `(status, iterations)`. All arrays
-    /// must be C-contiguous float64 (int32 for the sparse indices), as MjData's are.
-    #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (c, kp, kd, qpos, qvel, mass, damping, qfrc_bias, qfrc_passive, moment, rownnz, rowadr, colind, length, velocity, act, ctrl, act_next))]
-    fn frame(
-        &mut self,
-        py: Python<'_>,
-        c: PyReadonlyArray1<'_, f64>,
-        kp: f64,
-        kd: f64,
-        qpos: PyReadonlyArray1<'_, f64>,
-        qvel: PyReadonlyArray1<'_, f64>,
-        mass: PyReadonlyArray2<'_, f64>,
-        damping: PyReadonlyArray1<'_, f64>,
-        qfrc_bias: PyReadonlyArray1<'_, f64>,
-        qfrc_passive: PyReadonlyArray1<'_, f64>,
-        moment: PyReadonlyArray1<'_, f64>,
-        rownnz: PyReadonlyArray1<'_, i32>,
-        rowadr: PyReadonlyArray1<'_, i32>,
-        colind: PyReadonlyArray1<'_, i32>,
-        length: PyReadonlyArray1<'_, f64>,
-        velocity: PyReadonlyArray1<'_, f64>,
-        act: PyReadonlyArray1<'_, f64>,
-        mut ctrl: PyReadwriteArray1<'_, f64>,
-        mut act_next: PyReadwriteArray1<'_, f64>,
-    ) -> PyResult<(&'static str, usize)> {
-        if !mass.as_array().is_standard_layout() {
-            return Err(value_error("mass must be C-contiguous"));
+stepper_class! {
+    PyTrackStepper(TrackStepper),
+    reset = "Drops the warm start.",
+    {
+        /// The initial activation of a run: returns `(act, status, iterations)`.
+        fn initial<'py>(
+            &mut self,
+            py: Python<'py>,
+            qfrc: In1<'py>,
+            moment: In2<'py>,
+            length: In1<'py>,
+            velocity: In1<'py>,
+        ) -> PyResult<(Bound<'py, PyArray1<f64>>, &'static str, usize)> {
+            let nu = self.held.stepper.nu();
+            check_frame(&moment, qfrc.len(), length.len(), velocity.len(), nu)?;
+            let (qf, mo, le, ve) = (data(&qfrc), data(&moment), data(&length), data(&velocity));
+            let mut act = vec![0.0; nu];
+            let inner = &mut self.held.stepper;
+            let info = py
+                .detach(|| inner.initial(&qf, &mo, &le, &ve, &mut act))
+                .map_err(raise)?;
+            Ok((act.into_pyarray(py), info.status.as_str(), info.iterations))
         }
-        let mass_s = mass
-            .as_slice()
-            .map_err(|_| value_error("mass must be C-contiguous"))?;
-        let ctrl_s = ctrl
-            .as_slice_mut()
-            .map_err(|_| value_error("ctrl must be C-contiguous"))?;
-        let act_next_s = act_next
-            .as_slice_mut()
-            .map_err(|_| value_error("act_next must be C-contiguous"))?;
-        let c = contiguous("c", &c)?;
-        let dyn_state = (contiguous("qpos", &qpos)?, contiguous("qvel", &qvel)?);
-        let damping = contiguous("damping", &damping)?;
-        let qfrc_bias = contiguous("qfrc_bias", &qfrc_bias)?;
-        let qfrc_passive = contiguous("qfrc_passive", &qfrc_passive)?;
-        let sparse_moment = (
-            contiguous("moment", &moment)?,
-            contiguous("rownnz", &rownnz)?,
-            contiguous("rowadr", &rowadr)?,
-            contiguous("colind", &colind)?,
-        );
-        let length = contiguous("length", &length)?;
-        let velocity = contiguous("velocity", &velocity)?;
-        let act = contiguous("act", &act)?;
-        let inner = &mut self.inner;
-        let info = py
-            .detach(|| {
-                inner.frame(
-                    c,
-                    kp,
-                    kd,
-                    dyn_state,
-                    mass_s,
-                    damping,
-                    qfrc_bias,
-                    qfrc_passive,
-                    sparse_moment,
-                    length,
-                    velocity,
-                    act,
-                    ctrl_s,
-                    act_next_s,
-                )
-            })
-            .map_err(raise)?;
-        Ok((info.status.as_str(), info.iterations))
-    }
 
-    /// Drops the warm start.
-    fn reset(&mut self) {
-        self.inner.reset();
-    }
+        /// One frame from MuJoCo's raw arrays (see `e2t_core::track::TrackStepper::frame`):
+        /// writes `ctrl` and `act_next` in place, returns `(status, iterations)`. All arrays
+        /// must be C-contiguous float64 (int32 for the sparse indices), as MjData's are.
+        #[allow(clippy::too_many_arguments)]
+        #[pyo3(signature = (c, kp, kd, qpos, qvel, mass, damping, qfrc_bias, qfrc_passive, moment, rownnz, rowadr, colind, length, velocity, act, ctrl, act_next))]
+        fn frame(
+            &mut self,
+            py: Python<'_>,
+            c: PyReadonlyArray1<'_, f64>,
+            kp: f64,
+            kd: f64,
+            qpos: PyReadonlyArray1<'_, f64>,
+            qvel: PyReadonlyArray1<'_, f64>,
+            mass: PyReadonlyArray2<'_, f64>,
+            damping: PyReadonlyArray1<'_, f64>,
+            qfrc_bias: PyReadonlyArray1<'_, f64>,
+            qfrc_passive: PyReadonlyArray1<'_, f64>,
+            moment: PyReadonlyArray1<'_, f64>,
+            rownnz: PyReadonlyArray1<'_, i32>,
+            rowadr: PyReadonlyArray1<'_, i32>,
+            colind: PyReadonlyArray1<'_, i32>,
+            length: PyReadonlyArray1<'_, f64>,
+            velocity: PyReadonlyArray1<'_, f64>,
+            act: PyReadonlyArray1<'_, f64>,
+            mut ctrl: PyReadwriteArray1<'_, f64>,
+            mut act_next: PyReadwriteArray1<'_, f64>,
+        ) -> PyResult<(&'static str, usize)> {
+            if !mass.as_array().is_standard_layout() {
+                return Err(value_error("mass must be C-contiguous"));
+            }
+            let mass_s = mass
+                .as_slice()
+                .map_err(|_| value_error("mass must be C-contiguous"))?;
+            let ctrl_s = ctrl
+                .as_slice_mut()
+                .map_err(|_| value_error("ctrl must be C-contiguous"))?;
+            let act_next_s = act_next
+                .as_slice_mut()
+                .map_err(|_| value_error("act_next must be C-contiguous"))?;
+            let c = contiguous("c", &c)?;
+            let dyn_state = (contiguous("qpos", &qpos)?, contiguous("qvel", &qvel)?);
+            let damping = contiguous("damping", &damping)?;
+            let qfrc_bias = contiguous("qfrc_bias", &qfrc_bias)?;
+            let qfrc_passive = contiguous("qfrc_passive", &qfrc_passive)?;
+            let sparse_moment = (
+                contiguous("moment", &moment)?,
+                contiguous("rownnz", &rownnz)?,
+                contiguous("rowadr", &rowadr)?,
+                contiguous("colind", &colind)?,
+            );
+            let length = contiguous("length", &length)?;
+            let velocity = contiguous("velocity", &velocity)?;
+            let act = contiguous("act", &act)?;
+            let inner = &mut self.held.stepper;
+            let info = py
+                .detach(|| {
+                    inner.frame(
+                        c,
+                        kp,
+                        kd,
+                        dyn_state,
+                        mass_s,
+                        damping,
+                        qfrc_bias,
+                        qfrc_passive,
+                        sparse_moment,
+                        length,
+                        velocity,
+                        act,
+                        ctrl_s,
+                        act_next_s,
+                    )
+                })
+                .map_err(raise)?;
+            Ok((info.status.as_str(), info.iterations))
+        }
 
-    /// Per-joint weights of the force fit (nv values, finite, >= 0; empty: all 1).
-    fn set_weights(&mut self, weights: Vec<f64>) -> PyResult<()> {
-        self.inner.set_weights(&weights).map_err(raise)
-    }
+        /// Per-joint weights of the force fit (nv values, finite, >= 0; empty: all 1).
+        fn set_weights(&mut self, weights: Vec<f64>) -> PyResult<()> {
+            self.held.stepper.set_weights(&weights).map_err(raise)
+        }
 
-    #[getter]
-    fn weights(&self) -> Vec<f64> {
-        self.inner.weights().to_vec()
-    }
-
-    #[getter]
-    fn nu(&self) -> usize {
-        self.inner.nu()
-    }
-
-    fn __repr__(&self) -> String {
-        stepper::repr(&self.inner)
+        #[getter]
+        fn weights(&self) -> Vec<f64> {
+            self.held.stepper.weights().to_vec()
+        }
     }
 }
 
