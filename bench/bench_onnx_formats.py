@@ -39,7 +39,7 @@ from torch import nn
 
 import e2t.stream.export as E
 from e2t.models import build
-from e2t.stream.decoder import RolloutStep, TdsStep, frame_step
+from e2t.stream.steps import RolloutStep, TdsStep, frame_step
 from e2t.stream.onnx_step import OnnxRunner
 from e2t.learn.tasks import task
 
@@ -93,21 +93,21 @@ class _Separate:
 
 class _TorchDecoder(_Separate):
     """0: the frame step (static time axis) in onnxruntime, the decoder steps in torch
-    (`e2t.stream.decoder._run_mlp`): the revision before the decoder step was exported."""
+    (`e2t.stream.runner.run_mlp`): the revision before the decoder step was exported."""
 
     def __init__(self, frame_path, model, shapes, names):
-        from e2t.stream.decoder import _mlp_plan
+        from e2t.stream.runner import mlp_plan
 
         self.fs, self.names, self.model = _session(frame_path), names, model
-        self.plan = _mlp_plan(model.head)
+        self.plan = mlp_plan(model.head)
         self.state = [np.zeros(s, np.float32) for s in shapes]
         self.fprev = self.d = None
 
     def _dec(self, fa, fb, w, d):
-        from e2t.stream.decoder import _run_mlp
+        from e2t.stream.runner import run_mlp
 
         feat = (1 - np.float32(w)) * fa + np.float32(w) * fb
-        o = _run_mlp(self.plan, torch.cat([torch.from_numpy(feat), torch.from_numpy(d)], -1))
+        o = run_mlp(self.plan, torch.cat([torch.from_numpy(feat), torch.from_numpy(d)], -1))
         return self.model.next_state(o, torch.from_numpy(d), 0).numpy()
 
     def hop(self, x):

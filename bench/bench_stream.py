@@ -65,7 +65,7 @@ def step_mflop(model) -> float:
     modules: convolutions and matrix products), in millions."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from e2t.stream.decoder import frame_step
+    from e2t.stream.steps import frame_step
 
     step = frame_step(model).eval()
     st = step.initial_state()

@@ -18,7 +18,7 @@ torch = pytest.importorskip("torch", reason="the streaming decoder needs PyTorch
 _LSL_CFG = Path(__import__("tempfile").gettempdir()) / f"e2t-lsl-test-{os.getpid()}.cfg"
 
 from e2t.models import build  # noqa: E402
-from e2t.stream.decoder import Decoder, StreamError, offline_outputs  # noqa: E402
+from e2t.stream import Decoder, StreamError, offline_outputs  # noqa: E402
 from e2t.learn.tasks import task  # noqa: E402
 
 CHUNKS = (1, 7, 20, 40, 1000)
@@ -274,7 +274,8 @@ def test_streaming_runner_with_partial_sums_equals_the_step():
     taps ahead (every one, partial_weights=0), gives the step's frames (the step's own
     modules fed a stride at a time) for chunks of any length; so does it given whole
     strides only (spread=False)."""
-    from e2t.stream.decoder import FrameStream, StreamingTdsRunner, TorchRunner, frame_step
+    from e2t.stream.runner import FrameStream, StreamingTdsRunner, TorchRunner
+    from e2t.stream.steps import frame_step
 
     m = _model("tds-small", "emg2tendon")
     step = frame_step(m)

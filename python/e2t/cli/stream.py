@@ -113,7 +113,8 @@ def _simulate(args, dec, src, log) -> None:
 def _cmd_export(args: argparse.Namespace) -> int:
     torch = _torch()
 
-    from e2t.stream.decoder import Decoder, frame_step
+    from e2t.stream.decoder import Decoder
+    from e2t.stream.steps import frame_step
     from e2t.stream.export import OnnxRunner, export_onnx
     from e2t.learn.checkpoint import load
 
@@ -175,7 +176,7 @@ def _check_decoder_step(model, runner, rng) -> float:
     own previous state, over 30 steps (positions first where the model has them)."""
     import torch
 
-    from e2t.stream.decoder import RolloutStep
+    from e2t.stream.steps import RolloutStep
 
     rs = RolloutStep(model).eval()
     st_t = st_o = torch.zeros(1, rs.out_channels)

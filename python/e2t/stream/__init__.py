@@ -1,7 +1,11 @@
 """Live decoding: sEMG in, muscle controls (or the pose) out, as it arrives.
 
 - `e2t.stream.decoder`: `Decoder` (a chunk of any length in, the outputs it completes
-  out, equal to the offline model's), the exportable per-stride steps, `offline_outputs`.
+  out, equal to the offline model's), `Output`.
+- `e2t.stream.steps`: the exportable per-stride steps (`TdsStep`, `WindowStep`,
+  `RolloutStep`).
+- `e2t.stream.runner`: the steps run over samples of any chunk length in torch
+  (`StreamingTdsRunner`, `FrameStream`); `e2t.stream.offline`: `offline_outputs`.
 - `e2t.stream.export`: the steps as ONNX (state in, state out: the frame step and a
   stateful decoder's step); `e2t.stream.onnx_step` runs such files in onnxruntime.
 - `e2t.stream.lsl`: Lab Streaming Layer in and out, replay of a stored session, the
@@ -14,11 +18,13 @@ from __future__ import annotations
 
 __all__ = ["Decoder", "Output", "StreamError", "offline_outputs"]
 
+_WHERE = {"Decoder": "decoder", "Output": "decoder", "StreamError": "decoder", "offline_outputs": "offline"}
+
 
 def __getattr__(name: str):
     # lazy: `e2t.cli.stream` (the command line) is imported without torch
     if name in __all__:
-        from e2t.stream import decoder
+        import importlib
 
-        return getattr(decoder, name)
+        return getattr(importlib.import_module(f"e2t.stream.{_WHERE[name]}"), name)
     raise AttributeError(f"module 'e2t.stream' has no attribute {name!r}")

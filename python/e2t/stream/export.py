@@ -1,7 +1,7 @@
 """The streaming step as ONNX, and onnxruntime running it.
 
 `export_onnx(model, path)` writes the frame step of a streaming model (`e2t.stream.
-decoder.frame_step`), one network stride a call: inputs `x` (1, in_channels, stride)
+steps.frame_step`), one network stride a call: inputs `x` (1, in_channels, stride)
 and `state0..` (the per-layer left context), outputs `frame` and `state0_out..` (the
 new state, the same shapes). A TDS is exported time-major, every convolution one
 matrix product of its windows (`TimeMajorTdsStep`: each state (frames, channels),
@@ -27,7 +27,7 @@ from pathlib import Path
 from torch import nn
 
 from e2t.errors import StreamError
-from e2t.stream.decoder import TdsStep, frame_step
+from e2t.stream.steps import RolloutStep, TdsStep, frame_step
 from e2t.stream.onnx_step import OnnxRunner, read_metadata  # re-exported: the writer and its reader in one place
 from e2t.stream.onnx_step import need as _need
 
@@ -156,8 +156,6 @@ class FoldedStep(nn.Module):
 
     def __init__(self, model, step):
         super().__init__()
-        from e2t.stream.decoder import RolloutStep
-
         cfg = model.config
         every = int(round(cfg.sample_hz / cfg.rollout_hz))
         self.step, self.rs, self.m = step, RolloutStep(model), step.stride // every
@@ -204,7 +202,6 @@ def export_onnx(model, path, opset: int = 17, quantize: str | None = None) -> Pa
     import torch
 
     from e2t.models.vemg2pose import StatefulPose
-    from e2t.stream.decoder import RolloutStep
 
     _need("onnx", "ONNX export")
     if quantize not in (None, "int8"):

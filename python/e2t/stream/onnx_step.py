@@ -52,7 +52,7 @@ def _session(path, threads: int):
 
 class OnnxRunner:
     """An exported step in onnxruntime (one thread): `(x (stride, channels), state) ->
-    (frame (features,), state)`, as `e2t.stream.decoder.TorchRunner`, through
+    (frame (features,), state)`, as `e2t.stream.runner.TorchRunner`, through
     onnxruntime's I/O binding (`_Bindings`); a `batched` step (an earlier e2t's TDS
     export, a dynamic time axis) takes n whole strides, `(x (n * stride, channels),
     state) -> (frames (n, features), state)`. A `fold` step (a stateful decoder's frame step with
@@ -222,7 +222,7 @@ class _FoldedSteps:
 
 
 class OnnxRolloutRunner:
-    """An exported decoder step (`e2t.stream.decoder.RolloutStep`) in onnxruntime (one
+    """An exported decoder step (`e2t.stream.steps.RolloutStep`) in onnxruntime (one
     thread): `(fa, fb, w, state, position, hidden) -> (state (1, out), hidden)`, hidden
     the LSTM's [h, c] (None: zeros) or None for the MLP."""
 
