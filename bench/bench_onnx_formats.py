@@ -11,7 +11,7 @@ A frame hop is what onnxruntime does for the hop that completes a frame: the fra
 - B: A with a static time axis;
 - C: B with the decoder's steps folded into the frame step's graph (one call a frame);
 - D: C time-major, every convolution a matrix product over its windows (`e2t.stream.
-  export.TimeMajorTdsStep`, `FoldedStep`: what `e2t export` writes now), run with
+  steps.TdsStep(time_major=True)`, `FoldedStep`: what `e2t export` writes now), run with
   numpy feeds;
 - E: D run by e2t's runner (`OnnxRunner`: onnxruntime's I/O binding, double-buffered);
 - F, G: D and E with `--quantize int8`;
@@ -39,7 +39,7 @@ from torch import nn
 
 import e2t.stream.export as E
 from e2t.models import build
-from e2t.stream.steps import RolloutStep, TdsStep, frame_step
+from e2t.stream.steps import RolloutStep, TdsStep, frame_step, time_major_shape
 from e2t.stream.onnx_step import OnnxRunner
 from e2t.learn.tasks import task
 
@@ -174,7 +174,7 @@ def main() -> None:
     E._export(_ConvFold(m).eval(), (x0, torch.zeros(1, 64), torch.zeros(1, 39), torch.zeros(1, 1), *st0), d / "conv-fold.onnx", ["x", "fprev", "dstate", "first", *names], ["frame", "steps", *outs[1:]], {}, 17)
     f32, q8 = E.export_onnx(m, d / "f32.onnx"), E.export_onnx(m, d / "int8.onnx", quantize="int8")
     cm = [tuple(s) for s in step.state_shapes]
-    tm = [E.time_major(s) for s in step.state_shapes]
+    tm = [time_major_shape(s) for s in step.state_shapes]
     variants = {
         "0: static time axis, the decoder in torch (the revision before the decoder step was exported)": _TorchDecoder(d / "static.onnx", m, cm, names),
         "A: dynamic time axis, decoder a second session (at the start of this work)": _Separate(d / "dynamic.onnx", d / "decoder.onnx", cm, names),

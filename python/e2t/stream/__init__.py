@@ -2,8 +2,8 @@
 
 - `e2t.stream.decoder`: `Decoder` (a chunk of any length in, the outputs it completes
   out, equal to the offline model's), `Output`.
-- `e2t.stream.steps`: the exportable per-stride steps (`TdsStep`, `WindowStep`,
-  `RolloutStep`).
+- `e2t.stream.steps`: the exportable per-stride steps (`TdsStep`, whose layers' arithmetic
+  serves the torch runner and the ONNX export alike; `WindowStep`, `RolloutStep`).
 - `e2t.stream.runner`: the steps run over samples of any chunk length in torch
   (`StreamingTdsRunner`, `FrameStream`); `e2t.stream.offline`: `offline_outputs`.
 - `e2t.stream.export`: the steps as ONNX (state in, state out: the frame step and a

@@ -3,20 +3,24 @@
 `export_onnx(model, path)` writes the frame step of a streaming model (`e2t.stream.
 steps.frame_step`), one network stride a call: inputs `x` (1, in_channels, stride)
 and `state0..` (the per-layer left context), outputs `frame` and `state0_out..` (the
-new state, the same shapes). A TDS is exported time-major, every convolution one
-matrix product of its windows (`TimeMajorTdsStep`: each state (frames, channels),
-metadata `state_layout`). The graph's metadata holds what a runtime needs to feed it
-(`left_context`, `stride`, `in_channels`, the state shapes). For a TDS read-out or
-SensingDynamics the frame is the network's output before its interpolation (and the
-sigmoid of muscle controls). For the stateful decoders (`StatefulPose`) the frame is
-the TDS features, and the decoder's steps are exported too: where the TDS stride is a
-whole number m of rollout steps (the full-size networks: 80 samples, 2 steps) folded
-into the frame step's graph (`FoldedStep`, metadata `fold`: m; one onnxruntime call
-per frame), else as a second file beside it (`decoder_path`, `RolloutStep`).
-`quantize="int8"` writes onnxruntime's dynamic int8 quantization of the same graphs
-instead (`e2t.stream.quantize`: an explicit, approximate option). `e2t.stream.
-onnx_step.OnnxRunner` runs such a file in onnxruntime on one thread, in place of the
-torch step inside `Decoder(..., backend="onnx")`.
+new state, the same shapes). A TDS is exported time-major (`TdsStep(...,
+time_major=True)`: its layers the ops the torch runner runs, every convolution one
+matrix product of its windows gathered by constant indices; each state (frames,
+channels), metadata `state_layout`). onnxruntime runs these products faster than its
+`Conv` (full TDS emg2tendon, the frame step and its two decoder steps, one core: 0.79
+against 1.30 ms a frame) and quantizes them (`--quantize int8`). The graph's metadata
+holds what a runtime needs to feed it (`left_context`, `stride`, `in_channels`, the
+state shapes). For a TDS read-out or SensingDynamics the frame is the network's output
+before its interpolation (and the sigmoid of muscle controls). For the stateful
+decoders (`StatefulPose`) the frame is the TDS features, and the decoder's steps are
+exported too: where the TDS stride is a whole number m of rollout steps (the
+full-size networks: 80 samples, 2 steps) folded into the frame step's graph
+(`FoldedStep`, metadata `fold`: m; one onnxruntime call per frame), else as a second
+file beside it (`decoder_path`, `RolloutStep`). `quantize="int8"` writes
+onnxruntime's dynamic int8 quantization of the same graphs instead (`e2t.stream.
+quantize`: an explicit, approximate option). `e2t.stream.onnx_step.OnnxRunner` runs
+such a file in onnxruntime on one thread, in place of the torch step inside
+`Decoder(..., backend="onnx")`.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ def _export(module, args, path: Path, inputs: list[str], outputs: list[str], met
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(module, args, str(tmp), input_names=inputs, output_names=outputs, opset_version=opset, dynamo=False, do_constant_folding=True, dynamic_axes=dynamic_axes)
-    m = onnx.load(str(tmp))
+    m = constants_as_initializers(onnx.load(str(tmp)))
     if quantize:
         from e2t.stream.quantize import quantize_int8
 
@@ -63,82 +67,24 @@ def _export(module, args, path: Path, inputs: list[str], outputs: list[str], met
     return path
 
 
-class TimeMajorTdsStep(nn.Module):
-    """A `TdsStep` as exported: the same numbers (to float rounding), time-major
-    throughout, every convolution one matrix product. `forward(x, *state)`: x (1,
-    in_channels, stride) -> (frame (1, features, 1), *new_state), state i (kernel -
-    stride, channels) per convolution (`TdsStep`'s state transposed). A strided
-    convolution is the product of its windows (q, kernel * channels), gathered tap-major
-    by constant indices, with its weights; a TDS block's convolution over time the
-    product of its windows per feature column (q, width, kernel * channels); the fully
-    connected blocks plain products. Measured against the convolutions as onnxruntime's
-    `Conv` in one process (full TDS emg2tendon, the frame step and its two decoder
-    steps, one core): float32 0.79 against 1.30 ms a frame; and onnxruntime quantizes
-    products, not its slower integer convolutions (`--quantize int8`)."""
+def constants_as_initializers(model):
+    """The graph's `Constant` tensors as initializers (in place; returns the model): a
+    time-major `TdsStep`'s weights are its ops' reordered tensors, which the trace
+    records as constants; as initializers they are where tools look for weights (the
+    int8 quantizer among them), as a module's parameters would be."""
+    from onnx import helper
 
-    def __init__(self, step: TdsStep):
-        super().__init__()
-        self.step = step
-        self.stride, self.left_context, self.in_channels = step.stride, step.left_context, step.in_channels
-        self.state_shapes = [time_major(s) for s in step.state_shapes]
-
-    def forward(self, x, *state):
-        import torch
-
-        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, Pointwise
-
-        h, new, i = x[0].t(), [], 0
-        for layer, spec in zip(self.step.layers, self.step.specs):
-            if isinstance(layer, TdsFcBlock):
-                h = _ln(layer.norm, h + layer.fc2(torch.relu(layer.fc1(h))))
-                continue
-            if isinstance(layer, Pointwise):
-                h = layer.linear(h)
-                continue
-            if spec is None:
-                raise StreamError(f"a TDS layer the ONNX export does not know: {type(layer).__name__}")
-            k, s = spec
-            buf = torch.cat([state[i], h], 0)
-            t, c = int(buf.shape[0]), int(buf.shape[1])
-            new.append(buf[t - (k - s) :])
-            i += 1
-            q = (t - k) // s + 1
-            idx = (torch.arange(q)[:, None] * s + torch.arange(k)[None]).reshape(-1)
-            if isinstance(layer, ConvBlock):
-                w = layer.conv.weight  # (out, c, k): rows tap-major as the windows
-                h = _norm(layer.norm, torch.relu(torch.matmul(buf[idx].reshape(q, k * c), w.permute(2, 1, 0).reshape(k * c, w.shape[0])) + layer.conv.bias))
-            elif isinstance(layer, TdsConvBlock):  # stride 1, per feature column (features = channels * width, channels outer)
-                ch, wd = int(layer.channels), int(layer.width)
-                win = buf[idx].reshape(q, k, ch, wd).permute(0, 3, 1, 2).reshape(q, wd, k * ch)
-                w = layer.conv.weight[:, :, 0]  # (out, ch, k)
-                y = torch.relu(torch.matmul(win, w.permute(2, 1, 0).reshape(k * ch, ch)) + layer.conv.bias)  # (q, width, ch)
-                h = _ln(layer.norm, y.permute(0, 2, 1).reshape(q, ch * wd) + buf[k - 1 :])
-            else:
-                raise StreamError(f"a TDS layer the ONNX export does not know: {type(layer).__name__}")
-        if self.step.head is not None:
-            h = torch.matmul(h, self.step.head.weight[:, :, 0].t()) + self.step.head.bias
-        return (h.t()[None], *new)
-
-
-def _ln(norm, h):
-    import torch
-
-    return torch.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
-
-
-def _norm(norm, h):
-    """A strided convolution's norm on time-major frames (q, channels): layer norm, or
-    batch norm with its running statistics (the model in eval mode)."""
-    import torch
-
-    if isinstance(norm, torch.nn.BatchNorm1d):
-        return torch.nn.functional.batch_norm(h, norm.running_mean, norm.running_var, norm.weight, norm.bias, False, 0.0, norm.eps)
-    return _ln(norm, h)
-
-
-def time_major(shape) -> tuple[int, int]:
-    """`TdsStep`'s state shape (1, channels, frames) as the exported step's (frames, channels)."""
-    return (int(shape[2]), int(shape[1]))
+    g, nodes = model.graph, []
+    for n in g.node:
+        if n.op_type == "Constant" and len(n.attribute) == 1 and n.attribute[0].name == "value":
+            t = helper.get_attribute_value(n.attribute[0])
+            t.name = n.output[0]
+            g.initializer.append(t)
+        else:
+            nodes.append(n)
+    del g.node[:]
+    g.node.extend(nodes)
+    return model
 
 
 class FoldedStep(nn.Module):
@@ -184,7 +130,7 @@ def fold_steps(model, step) -> int:
     frame step (the TDS stride a whole number of rollout steps), else 0."""
     from e2t.models.vemg2pose import StatefulPose
 
-    if not isinstance(model, StatefulPose) or not isinstance(step, (TdsStep, TimeMajorTdsStep)):
+    if not isinstance(model, StatefulPose) or not isinstance(step, TdsStep):
         return 0
     cfg = model.config
     every = cfg.sample_hz / cfg.rollout_hz
@@ -207,18 +153,14 @@ def export_onnx(model, path, opset: int = 17, quantize: str | None = None) -> Pa
     if quantize not in (None, "int8"):
         raise StreamError(f"quantize must be None or 'int8', got {quantize!r}")
     path = Path(path)
-    step = frame_step(model).eval()
-    if isinstance(step, TdsStep):  # time-major matrix products (state (frames, channels)), one stride a call
-        step = TimeMajorTdsStep(step).eval()
-        state = [torch.zeros(s) for s in step.state_shapes]
-    else:
-        state = step.initial_state()
+    step = frame_step(model, time_major=True).eval()  # a TDS time-major: its ops, the state (frames, channels)
+    state = step.initial_state()
     x = torch.zeros(1, step.in_channels, step.stride)
     names = [f"state{i}" for i in range(len(state))]
     meta = {
         "e2t": "stream-step/1", "left_context": step.left_context, "stride": step.stride, "in_channels": step.in_channels,
         "state_shapes": [list(s) for s in step.state_shapes], "network": type(model).__name__, "batched": False,
-        "state_layout": "time-major" if isinstance(step, TimeMajorTdsStep) else "channels-major",
+        "state_layout": "time-major" if getattr(step, "time_major", False) else "channels-major",
     }  # fmt: skip
     if quantize:
         meta["quantize"] = quantize
@@ -245,4 +187,4 @@ def export_onnx(model, path, opset: int = 17, quantize: str | None = None) -> Pa
     return _export(step, (x, *state), path, ["x", *names], ["frame", *(n + "_out" for n in names)], meta, opset, quantize=quantize)
 
 
-__all__ = ["FoldedStep", "OnnxRunner", "TimeMajorTdsStep", "decoder_path", "export_onnx", "fold_steps", "read_metadata", "time_major"]
+__all__ = ["FoldedStep", "OnnxRunner", "constants_as_initializers", "decoder_path", "export_onnx", "fold_steps", "read_metadata"]

@@ -1,7 +1,7 @@
 """Running a step over samples of any chunk length, in torch.
 
 `TorchRunner` runs a step module a stride at a time; `StreamingTdsRunner` runs a
-`TdsStep` column by column as the samples arrive (the same numbers); `FrameStream`
+`TdsStep`'s ops column by column as the samples arrive (the same numbers); `FrameStream`
 feeds either (or onnxruntime's `e2t.stream.onnx_step.OnnxRunner`) samples of any chunk
 length and gives the frames completed. The plans of a stateful decoder's MLP and LSTM
 (`mlp_plan`, `lstm_plan`, run a step at a time by `run_mlp`, `run_lstm`) are its torch
@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from e2t.errors import StreamError
-from e2t.stream.steps import TdsStep
+from e2t.stream.steps import TdsStep, layer_norm_args
 
 
 class TorchRunner:
@@ -80,54 +80,27 @@ class StreamingTdsRunner:
     frame's work in the frame's hop; and a push that completes no frame sums, for
     each strided convolution of at least `partial_weights` weights, the taps of its
     next window whose rows are in (the full TDS's last two: the hop that completes a
-    frame does the rest). A convolution is one `addmm` over its windows (a strided view
-    of its input rows, the weights reordered tap-major); the same numbers as the step
-    to float rounding. `push(x (n, channels))` -> the frames completed (k, features),
-    frame by frame those of `TdsStep` fed the same samples a stride at a time from its
-    zero state."""
+    frame does the rest). The layers are the step's `ops` (`e2t.stream.steps`: a
+    convolution one `addmm` over its windows, a strided view of its input rows, the
+    weights reordered tap-major), the same numbers as the step to float rounding.
+    `push(x (n, channels))` -> the frames completed (k, features), frame by frame those
+    of `TdsStep` fed the same samples a stride at a time from its zero state."""
 
     incremental = True
 
     def __init__(self, step: TdsStep, partial_weights: int = PARTIAL_WEIGHTS):
-        from e2t.models.tds import ConvBlock, TdsConvBlock, TdsFcBlock, Pointwise
-
         self.step, self.partial_weights = step, int(partial_weights)
-        self.plan = []  # (kind, params): built once; push walks it
-        for layer, spec in zip(step.layers, step.specs):
-            if isinstance(layer, ConvBlock):
-                k, s = spec
-                w = layer.conv.weight.detach()  # (out, in, k)
-                wt = w.permute(0, 2, 1).reshape(w.shape[0], -1).contiguous().t()  # (k*in, out), tap-major rows
-                self.plan.append(("conv", (k, s, int(w.shape[1]), wt, layer.conv.bias.detach()[None], _conv_norm(layer.norm))))
-            elif isinstance(layer, TdsConvBlock):
-                k = spec[0]
-                ch, width = int(layer.channels), int(layer.width)
-                w = layer.conv.weight.detach()[:, :, 0]  # (ch_out, ch_in, k)
-                wk = w.permute(0, 2, 1).reshape(ch, -1).contiguous()  # (ch_out, k*ch_in), tap-major: a window's rows (k, ch_in, width) are (k*ch_in, width) as they lie
-                self.plan.append(("tds", (k, ch, width, wk, layer.conv.bias.detach()[:, None], _ln(layer.norm))))
-            elif isinstance(layer, TdsFcBlock):
-                p = (layer.fc1.weight.detach().t(), layer.fc1.bias.detach()[None], layer.fc2.weight.detach().t(), layer.fc2.bias.detach()[None], _ln(layer.norm))
-                self.plan.append(("fc", p))
-            elif isinstance(layer, Pointwise):
-                self.plan.append(("linear", (layer.linear.weight.detach().t(), layer.linear.bias.detach()[None])))
-            else:
-                raise StreamError(f"a TDS layer the streaming decoder does not know: {type(layer).__name__}")
-        if step.head is not None:
-            self.plan.append(("linear", (step.head.weight.detach()[:, :, 0].t(), step.head.bias.detach()[None])))
+        self.ops = step.ops  # built once; push walks them
         self.reset()
 
     def reset(self) -> None:
         self.rows = []  # per convolution its input rows, from its zero left context
         self.partial: dict[int, list] = {}
-        for kind, p in self.plan:
-            if kind == "conv":
-                k, s, c = p[:3]
-                self.rows.append(_Rows(c, k - s))
-                if s > 1 and p[3].numel() >= self.partial_weights:
-                    self.partial[len(self.rows) - 1] = [None, 0]  # (the sum so far, the taps in it)
-            elif kind == "tds":
-                k, ch, width = p[:3]
-                self.rows.append(_Rows(ch * width, k - 1))
+        for op in self.ops:
+            if op.kind == "conv" or op.kind == "tds":
+                self.rows.append(_Rows(op.c, op.k - op.s))
+                if op.kind == "conv" and op.s > 1 and op.wt.numel() >= self.partial_weights:
+                    self.partial[len(self.rows) - 1] = [None, 0]  # (the sum so far, the rows in it)
             else:
                 self.rows.append(None)
 
@@ -136,65 +109,42 @@ class StreamingTdsRunner:
         taps of its next window whose rows are in (so that the push completing the
         frame has only the rest to do); returns no frames."""
         for j, part in self.partial.items():
-            rows, (_, _, c, wt, b, _) = self.rows[j], self.plan[j][1]
+            rows = self.rows[j]
             n = rows.hi - rows.lo
             if n > part[1]:
-                seg, ws = rows.buf[rows.lo + part[1] : rows.hi].reshape(1, -1), wt[part[1] * c : n * c]
-                part[0] = torch.addmm(b, seg, ws) if part[0] is None else part[0].addmm_(seg, ws)
+                part[0] = self.ops[j].ahead(part[0], rows.buf[rows.lo + part[1] : rows.hi].reshape(1, -1), part[1], n)
                 part[1] = n
         return _NO_FRAMES
 
     def push(self, x: np.ndarray) -> np.ndarray:
         h = torch.from_numpy(x)
-        for j, ((kind, p), rows) in enumerate(zip(self.plan, self.rows)):
+        for j, (op, rows) in enumerate(zip(self.ops, self.rows)):
+            kind = op.kind
             if kind == "conv":
-                k, s, c, wt, b, (norm, norm_args) = p
                 rows.append(h)
-                u, q = rows.windows(k, s)
-                part = self.partial.get(j)
+                u, q = rows.windows(op.k, op.s)
                 if q == 0:
                     return self._ahead()
+                part = self.partial.get(j)
                 if part is not None and part[0] is not None:
-                    y = part[0].addmm_(u[:1, part[1] * c :], wt[part[1] * c :])
-                    if q > 1:
-                        y = torch.cat([y, torch.addmm(b, u[1:], wt)])
+                    h = op.run(u, part)
                     part[0], part[1] = None, 0
                 else:
-                    y = torch.addmm(b, u, wt)
-                h = norm(y.relu_(), *norm_args)
+                    h = op.run(u)
             elif kind == "tds":
-                k, ch, width, wk, b, ln = p
+                k = op.k
                 rows.append(h)
                 lo = rows.lo
                 _, q = rows.windows(k, 1)
                 if q == 0:
                     return self._ahead()
-                f = ch * width
-                if q == 1:  # (ch_out, k*ch_in) @ (k*ch_in, width): the window as it lies
-                    y = torch.addmm(b, wk, rows.buf[lo : lo + k].view(k * ch, width))
-                else:
-                    y = torch.matmul(wk, rows.buf.as_strided((q, k * ch, width), (f, width, 1), lo * f)).add_(b)
-                h = torch.layer_norm(y.relu_().reshape(q, f).add_(rows.buf[lo + k - 1 : lo + k - 1 + q]), *ln)
-            elif kind == "fc":
-                w1, b1, w2, b2, ln = p
-                h = torch.layer_norm(torch.addmm(b2, torch.addmm(b1, h, w1).relu_(), w2).add_(h), *ln)
+                f, width = op.c, op.width
+                # one window as its rows lie (k*ch_in, width); more a strided view (q, k*ch_in, width)
+                win = rows.buf[lo : lo + k].view(k * op.ch, width) if q == 1 else rows.buf.as_strided((q, k * op.ch, width), (f, width, 1), lo * f)
+                h = op.run(win, rows.buf[lo + k - 1 : lo + k - 1 + q])
             else:
-                h = torch.addmm(p[1], h, p[0])
+                h = op.run(h)
         return h.numpy()
-
-
-def _ln(norm: nn.LayerNorm) -> tuple:
-    """torch.layer_norm's arguments after the input (the op itself: no Python wrapper per call)."""
-    return (tuple(norm.normalized_shape), norm.weight.detach(), norm.bias.detach(), float(norm.eps), False)
-
-
-def _conv_norm(norm: nn.Module) -> tuple:
-    """A strided convolution's norm as (op, its arguments after the input) for
-    time-major frames (q, channels): torch.layer_norm, or torch.batch_norm with the
-    running statistics (the model in eval mode)."""
-    if isinstance(norm, nn.BatchNorm1d):
-        return (torch.batch_norm, (norm.weight.detach(), norm.bias.detach(), norm.running_mean, norm.running_var, False, 0.0, float(norm.eps), False))
-    return (torch.layer_norm, _ln(norm))
 
 
 _NO_FRAMES = np.zeros((0, 0), np.float32)
@@ -290,7 +240,7 @@ def mlp_plan(head: nn.Sequential) -> list:
         if isinstance(layer, nn.Linear):
             plan.append(("linear", (layer.bias.detach()[None], layer.weight.detach().t())))
         elif isinstance(layer, nn.LayerNorm):
-            plan.append(("ln", _ln(layer)))
+            plan.append(("ln", layer_norm_args(layer)))
         elif isinstance(layer, nn.LeakyReLU):
             plan.append(("leaky", float(layer.negative_slope)))
         else:
