@@ -168,10 +168,10 @@ def main() -> None:
     names = [f"state{i}" for i in range(len(st0))]
     outs = ["frame", *(n + "_out" for n in names)]
     x0, rs = torch.zeros(1, 16, 80), RolloutStep(m).eval()
-    E._export(step, (x0, *st0), d / "static.onnx", ["x", *names], outs, {}, 17)
-    E._export(step, (x0, *st0), d / "dynamic.onnx", ["x", *names], outs, {}, 17, {"x": {2: "samples"}, "frame": {2: "frames"}})
-    E._export(rs, (torch.zeros(1, 64), torch.zeros(1, 64), torch.zeros(1, 1), torch.zeros(1, 39), torch.zeros(1, 1)), d / "decoder.onnx", ["fa", "fb", "w", "state", "position"], ["state_out"], {}, 17)
-    E._export(_ConvFold(m).eval(), (x0, torch.zeros(1, 64), torch.zeros(1, 39), torch.zeros(1, 1), *st0), d / "conv-fold.onnx", ["x", "fprev", "dstate", "first", *names], ["frame", "steps", *outs[1:]], {}, 17)
+    E.write_graph(step, (x0, *st0), d / "static.onnx", ["x", *names], outs, {}, 17)
+    E.write_graph(step, (x0, *st0), d / "dynamic.onnx", ["x", *names], outs, {}, 17, {"x": {2: "samples"}, "frame": {2: "frames"}})
+    E.write_graph(rs, (torch.zeros(1, 64), torch.zeros(1, 64), torch.zeros(1, 1), torch.zeros(1, 39), torch.zeros(1, 1)), d / "decoder.onnx", ["fa", "fb", "w", "state", "position"], ["state_out"], {}, 17)
+    E.write_graph(_ConvFold(m).eval(), (x0, torch.zeros(1, 64), torch.zeros(1, 39), torch.zeros(1, 1), *st0), d / "conv-fold.onnx", ["x", "fprev", "dstate", "first", *names], ["frame", "steps", *outs[1:]], {}, 17)
     f32, q8 = E.export_onnx(m, d / "f32.onnx"), E.export_onnx(m, d / "int8.onnx", quantize="int8")
     cm = [tuple(s) for s in step.state_shapes]
     tm = [time_major_shape(s) for s in step.state_shapes]

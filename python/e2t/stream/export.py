@@ -43,7 +43,10 @@ def decoder_path(path) -> Path:
     return path.with_name(f"{path.stem}.decoder.onnx")
 
 
-def _export(module, args, path: Path, inputs: list[str], outputs: list[str], meta: dict, opset: int, dynamic_axes=None, quantize: str | None = None) -> Path:
+def write_graph(module, args, path: Path, inputs: list[str], outputs: list[str], meta: dict, opset: int, dynamic_axes=None, quantize: str | None = None) -> Path:
+    """`module` traced on `args` to ONNX at `path` (written whole, then moved into place):
+    the named inputs and outputs, `meta` as JSON metadata, its constants as initializers,
+    `quantize="int8"` quantized; returns `path`."""
     import warnings
 
     import torch
@@ -179,12 +182,12 @@ def export_onnx(model, path, opset: int = 17, quantize: str | None = None) -> Pa
             args = (x, torch.zeros(1, rs.features), torch.zeros(1, rs.out_channels), torch.zeros(1, 1), torch.zeros(1, m), *state, *rs.initial_hidden())
             ins = ["x", "fprev", "dstate", "first", "position", *names, *hid]
             outs = ["frame", "steps", *(n + "_out" for n in names), *(h + "_out" for h in hid)]
-            return _export(fs, args, path, ins, outs, meta, opset, quantize=quantize)
+            return write_graph(fs, args, path, ins, outs, meta, opset, quantize=quantize)
         args = (torch.zeros(1, rs.features), torch.zeros(1, rs.features), torch.zeros(1, 1), torch.zeros(1, rs.out_channels), torch.zeros(1, 1), *rs.initial_hidden())
         dmeta = {"e2t": "stream-decoder/1", **dmeta, **({"quantize": quantize} if quantize else {})}
-        dp = _export(rs, args, decoder_path(path), ["fa", "fb", "w", "state", "position", *hid], ["state_out", *(h + "_out" for h in hid)], dmeta, opset, quantize=quantize)
+        dp = write_graph(rs, args, decoder_path(path), ["fa", "fb", "w", "state", "position", *hid], ["state_out", *(h + "_out" for h in hid)], dmeta, opset, quantize=quantize)
         meta["decoder"] = dp.name
-    return _export(step, (x, *state), path, ["x", *names], ["frame", *(n + "_out" for n in names)], meta, opset, quantize=quantize)
+    return write_graph(step, (x, *state), path, ["x", *names], ["frame", *(n + "_out" for n in names)], meta, opset, quantize=quantize)
 
 
-__all__ = ["FoldedStep", "OnnxRunner", "constants_as_initializers", "decoder_path", "export_onnx", "fold_steps", "read_metadata"]
+__all__ = ["FoldedStep", "OnnxRunner", "constants_as_initializers", "decoder_path", "export_onnx", "fold_steps", "read_metadata", "write_graph"]
