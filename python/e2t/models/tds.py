@@ -210,6 +210,10 @@ class TdsNetwork(nn.Module):
 
 
 class Pointwise(nn.Module):
+    """A linear map of each frame's features, (N, in_features, T) -> (N, out_features,
+    T): a stage's projection to `StageSpec.out_channels` (`linear`, read by the
+    streaming decoder's ops, `e2t.stream.steps`)."""
+
     def __init__(self, in_features: int, out_features: int):
         super().__init__()
         self.linear = nn.Linear(in_features, out_features)
