@@ -80,7 +80,10 @@ def compare_baseline(path: str, hops: int, blocks: int = 6) -> None:
     process (the same machine state for both); split into the hops that complete a
     frame and those that do not."""
     import importlib.util
+    from pathlib import Path
 
+    if "from e2t.stream." in Path(path).read_text():  # a decoder of the split package: its steps and runner would be this tree's
+        raise SystemExit(f"--baseline {path}: it imports other e2t.stream modules, which would load from this tree; time such a revision in its own process (PYTHONPATH=OLD/python)")
     spec = importlib.util.spec_from_file_location("e2t_stream_decoder_baseline", path)
     base = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(base)
@@ -211,7 +214,7 @@ def main() -> None:
     ap.add_argument("--no-lsl", action="store_true")
     ap.add_argument("--variants", default="tds", help="networks whose torch float32, ONNX float32 and ONNX int8 decoders are timed against each other in one process ('' for none; default tds)")
     ap.add_argument("--int8-error", nargs=3, default=None, metavar=("CKPT", "STORE", "SESSION"), help="int8 against float32 on a stored session, for a trained checkpoint")
-    ap.add_argument("--baseline", default=None, metavar="DECODER_PY", help="an earlier revision's e2t/stream/decoder.py (git show REV:python/e2t/stream/decoder.py > FILE): its full TDS decoder timed against this one, interleaved in one process")
+    ap.add_argument("--baseline", default=None, metavar="DECODER_PY", help="an earlier revision's e2t/stream/decoder.py, from before it was split into steps, runner and decoder (git show REV:python/e2t/stream/decoder.py > FILE): its full TDS decoder timed against this one, interleaved in one process")
     args = ap.parse_args()
     unknown = [n for n in filter(None, args.networks.split(",")) if n not in NETWORKS]
     if unknown:
