@@ -11,7 +11,7 @@ A frame hop is what onnxruntime does for the hop that completes a frame: the fra
 - B: A with a static time axis;
 - C: B with the decoder's steps folded into the frame step's graph (one call a frame);
 - D: C time-major, every convolution a matrix product over its windows (`e2t.stream.
-  export.TimeMajorTdsStep`, `FoldedStep`: what `e2t export` writes now), run with
+  steps.TdsStep(time_major=True)`, `FoldedStep`: what `e2t export` writes now), run with
   numpy feeds;
 - E: D run by e2t's runner (`OnnxRunner`: onnxruntime's I/O binding, double-buffered);
 - F, G: D and E with `--quantize int8`;
@@ -39,7 +39,7 @@ from torch import nn
 
 import e2t.stream.export as E
 from e2t.models import build
-from e2t.stream.decoder import RolloutStep, TdsStep, frame_step
+from e2t.stream.steps import RolloutStep, TdsStep, frame_step, time_major_shape
 from e2t.stream.onnx_step import OnnxRunner
 from e2t.learn.tasks import task
 
@@ -93,21 +93,21 @@ class _Separate:
 
 class _TorchDecoder(_Separate):
     """0: the frame step (static time axis) in onnxruntime, the decoder steps in torch
-    (`e2t.stream.decoder._run_mlp`): the revision before the decoder step was exported."""
+    (`e2t.stream.runner.run_mlp`): the revision before the decoder step was exported."""
 
     def __init__(self, frame_path, model, shapes, names):
-        from e2t.stream.decoder import _mlp_plan
+        from e2t.stream.runner import mlp_plan
 
         self.fs, self.names, self.model = _session(frame_path), names, model
-        self.plan = _mlp_plan(model.head)
+        self.plan = mlp_plan(model.head)
         self.state = [np.zeros(s, np.float32) for s in shapes]
         self.fprev = self.d = None
 
     def _dec(self, fa, fb, w, d):
-        from e2t.stream.decoder import _run_mlp
+        from e2t.stream.runner import run_mlp
 
         feat = (1 - np.float32(w)) * fa + np.float32(w) * fb
-        o = _run_mlp(self.plan, torch.cat([torch.from_numpy(feat), torch.from_numpy(d)], -1))
+        o = run_mlp(self.plan, torch.cat([torch.from_numpy(feat), torch.from_numpy(d)], -1))
         return self.model.next_state(o, torch.from_numpy(d), 0).numpy()
 
     def hop(self, x):
@@ -168,13 +168,13 @@ def main() -> None:
     names = [f"state{i}" for i in range(len(st0))]
     outs = ["frame", *(n + "_out" for n in names)]
     x0, rs = torch.zeros(1, 16, 80), RolloutStep(m).eval()
-    E._export(step, (x0, *st0), d / "static.onnx", ["x", *names], outs, {}, 17)
-    E._export(step, (x0, *st0), d / "dynamic.onnx", ["x", *names], outs, {}, 17, {"x": {2: "samples"}, "frame": {2: "frames"}})
-    E._export(rs, (torch.zeros(1, 64), torch.zeros(1, 64), torch.zeros(1, 1), torch.zeros(1, 39), torch.zeros(1, 1)), d / "decoder.onnx", ["fa", "fb", "w", "state", "position"], ["state_out"], {}, 17)
-    E._export(_ConvFold(m).eval(), (x0, torch.zeros(1, 64), torch.zeros(1, 39), torch.zeros(1, 1), *st0), d / "conv-fold.onnx", ["x", "fprev", "dstate", "first", *names], ["frame", "steps", *outs[1:]], {}, 17)
+    E.write_graph(step, (x0, *st0), d / "static.onnx", ["x", *names], outs, {}, 17)
+    E.write_graph(step, (x0, *st0), d / "dynamic.onnx", ["x", *names], outs, {}, 17, {"x": {2: "samples"}, "frame": {2: "frames"}})
+    E.write_graph(rs, (torch.zeros(1, 64), torch.zeros(1, 64), torch.zeros(1, 1), torch.zeros(1, 39), torch.zeros(1, 1)), d / "decoder.onnx", ["fa", "fb", "w", "state", "position"], ["state_out"], {}, 17)
+    E.write_graph(_ConvFold(m).eval(), (x0, torch.zeros(1, 64), torch.zeros(1, 39), torch.zeros(1, 1), *st0), d / "conv-fold.onnx", ["x", "fprev", "dstate", "first", *names], ["frame", "steps", *outs[1:]], {}, 17)
     f32, q8 = E.export_onnx(m, d / "f32.onnx"), E.export_onnx(m, d / "int8.onnx", quantize="int8")
     cm = [tuple(s) for s in step.state_shapes]
-    tm = [E.time_major(s) for s in step.state_shapes]
+    tm = [time_major_shape(s) for s in step.state_shapes]
     variants = {
         "0: static time axis, the decoder in torch (the revision before the decoder step was exported)": _TorchDecoder(d / "static.onnx", m, cm, names),
         "A: dynamic time axis, decoder a second session (at the start of this work)": _Separate(d / "dynamic.onnx", d / "decoder.onnx", cm, names),
