@@ -181,17 +181,17 @@ def test_fast_layout_chunks_are_verified_once(synth_dir, tmp_path):
     ds = WindowDataset(dst, window=500, stride=500, fields=("emg",))
     name = ds.sessions[0]
     first = ds.read_batch(range(len(ds)))["emg"].copy()
-    arr = ds._array(name, "emg")
+    arr = ds.array(name, "emg")
     assert arr.raw_f32 and arr.chunk_crc and len(arr.verified) == arr.n_chunks
     calls = []
-    import e2t.loader as L
+    import e2t.store.shards as shards
 
-    orig = L._crc32c
-    L._crc32c = lambda b: calls.append(len(b)) or orig(b)
+    orig = shards.crc32c
+    shards.crc32c = lambda b: calls.append(len(b)) or orig(b)
     try:
         np.testing.assert_array_equal(ds.read_batch(range(len(ds)))["emg"], first)
     finally:
-        L._crc32c = orig
+        shards.crc32c = orig
     assert calls == []
     shard = _shard(dst, name)
     meta = json.loads((dst / "sessions" / name / "emg" / "zarr.json").read_text())
@@ -403,7 +403,7 @@ def test_a_reader_open_across_a_reconvert_never_mixes_versions(small_chunks, syn
     np.testing.assert_array_equal(again["ctrl"], before["ctrl"])
     np.testing.assert_array_equal(again["emg"], before["emg"])
     # a shard map dropped and opened again finds another file: refused
-    files = reading._open()["files"]
+    files = reading.reader.files
     files.maps.clear()
     with pytest.raises(LoaderError, match=r"the store changed"):
         reading.read_batch(range(len(reading)))

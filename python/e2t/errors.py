@@ -19,6 +19,11 @@ class SourceError(E2TError):
         super().__init__(f"{self.path}: {problem}")
 
 
+class LoaderError(E2TError):
+    """A store cannot be read as asked (the training loader, `e2t.loader.WindowDataset`,
+    and its shard reader, `e2t.store.shards`): names session, array and chunk."""
+
+
 class TrainError(E2TError):
     """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
 
