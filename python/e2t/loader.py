@@ -25,8 +25,6 @@ array and chunk.
 
 from __future__ import annotations
 
-import sys
-import threading
 import warnings
 from collections.abc import Iterator, Sequence
 
@@ -46,32 +44,6 @@ UP_ROWS = 16384
 """Source samples per cached stretch of ctrl/act brought to 2 kHz (chunk decoding)."""
 MAX_SAMPLES = 1 << 36
 """Longest session the manifest may declare (397 days at 2 kHz)."""
-
-
-class _Outputs:
-    """Output buffers handed out again once nothing refers to them any more: a batch of
-    windows is megabytes of fresh memory otherwise, and first touches of fresh pages
-    (page faults) cost as much as the copy itself. A buffer is reused only when its
-    reference count says no array, view, tensor or memoryview of it is alive."""
-
-    KEEP = 4  # buffers kept per shape
-
-    def __init__(self) -> None:
-        self.free: dict[tuple, list[np.ndarray]] = {}
-        self.lock = threading.Lock()
-
-    def get(self, shape: tuple, dtype=np.float32) -> np.ndarray:
-        key = (tuple(shape), np.dtype(dtype).str)
-        with self.lock:  # (threads reading batches at once must not get one buffer)
-            pool = self.free.setdefault(key, [])
-            for b in pool:
-                # referenced by the pool's list, `b` and getrefcount's argument only: unused
-                if sys.getrefcount(b) <= 3:
-                    return b
-            b = np.empty(shape, dtype=dtype)
-            if len(pool) < self.KEEP:
-                pool.append(b)
-            return b
 
 
 def _runs_from_manifest(df: pl.DataFrame, col: str):
@@ -209,7 +181,7 @@ class WindowDataset:
         self.factor = 4
         self._runs = self._valid_runs(st, rows)
         self._build_index()
-        self._reader = self._outputs = self._row = None
+        self._reader = self._row = None
         # decoded bytes of the fields read, over the selection: "auto" caches whole
         # chunks only when all of them fit the cache
         per_sample = {"emg": 64, "joint_angles": 80, "no_ik_failure": 1}
@@ -223,8 +195,9 @@ class WindowDataset:
     def _checked_rows(self, st, rows: pl.DataFrame) -> pl.DataFrame:
         """The manifest rows to read: names usable as in `Store.session`, lengths
         bounded, and only sessions whose group is complete and is the one the manifest
-        describes (others left out with a warning)."""
-        from e2t.store import SPLIT_FIELDS, StoreError, check_name, read_markers, split_disagreement
+        describes (`e2t.store.check_lengths` and `check_marker`; others left out with a
+        warning)."""
+        from e2t.store import SPLIT_FIELDS, MarkerDisagrees, StoreError, check_lengths, check_marker, check_name, read_markers
 
         for col in ("filename", "samples", "frames"):
             if col not in rows.columns:
@@ -241,24 +214,20 @@ class WindowDataset:
             return rows
         names = rows["filename"].to_list()
         markers = read_markers(st.loc, names, keep=("write_id", "params_hash", "source", "samples", "frames", "row"))
-        splits = dict(zip(names, rows.select(*[c for c in SPLIT_FIELDS if c in rows.columns]).to_dicts()))
-        wid = rows["write_id"].to_list() if "write_id" in rows.columns else [None] * len(names)
-        lengths = rows.select("samples", "frames").iter_rows()
+        cols = [c for c in ("filename", "samples", "frames", "write_id", "params_hash", "source_sha256", *SPLIT_FIELDS) if c in rows.columns]
         keep, left = [], []
-        for name, w, row, (n, nf) in zip(names, wid, rows.select("params_hash", "source_sha256").iter_rows() if {"params_hash", "source_sha256"} <= set(rows.columns) else [(None, None)] * len(names), lengths):
-            m = markers.get(name)
+        for row in rows.select(cols).iter_rows(named=True):  # the checks of Store.session and Store.complete
+            name, m = row["filename"], markers.get(row["filename"])
             if m is None:
                 left.append(f"{name} (its group is missing or incomplete)")
-            elif (m.get("samples") is not None and m["samples"] != n) or (m.get("frames") is not None and m["frames"] != nf):
-                left.append(f"{name} (the manifest says {n} samples and {nf} frames, its marker {m.get('samples')} and {m.get('frames')})")
-            elif split_disagreement(m, splits[name]) is not None:
-                left.append(f"{name} ({split_disagreement(m, splits[name])})")
-            elif w is not None and m.get("write_id") != w:
-                left.append(f"{name} (its group was written by another convert than the manifest's: a convert running?)")
-            elif row[0] is not None and (m.get("params_hash") != row[0] or (m.get("source") or {}).get("sha256") != row[1]):
-                left.append(f"{name} (its group does not match the manifest's source checksum or parameters)")
-            else:
-                keep.append(name)
+                continue
+            try:
+                check_lengths(row, m)
+                check_marker(self.url, name, row, m)
+            except MarkerDisagrees as e:
+                left.append(f"{name} ({e.reason})")
+                continue
+            keep.append(name)
         if left:
             warnings.warn(f"{self.url}: {len(left)} session(s) left out: {'; '.join(left[:5])}{' ...' if len(left) > 5 else ''}", stacklevel=3)
             rows = rows.filter(pl.col("filename").is_in(keep))
@@ -321,14 +290,14 @@ class WindowDataset:
 
     def __getstate__(self):
         d = self.__dict__.copy()
-        d["_reader"] = d["_outputs"] = d["_row"] = None  # file handles and caches are per process
+        d["_reader"] = d["_row"] = None  # file handles and caches are per process
         return d
 
     def _open(self) -> ShardReader:
         r = self._reader
         if r is None:
             r = ShardReader(self.url, self.storage_options, int(self.cache_mb * 2**20), verify_checksums=self.verify_checksums)
-            self._reader, self._outputs = r, _Outputs()
+            self._reader = r
             self._row = {n: k for k, n in enumerate(self.sessions)}
         return r
 
@@ -407,7 +376,7 @@ class WindowDataset:
             if f in ("emg", "joint_angles"):
                 arrs = [self.array(nm, f) for nm in names]
                 cols = arrs[0].shape[1] if arrs else (16 if f == "emg" else 20)
-                buf = self._outputs.get((nw, cols, length))
+                buf = self._reader.outputs.get((nw, cols, length))
                 for w, (a, i0) in enumerate(zip(arrs, i0s)):
                     if a.shape[1] != cols:
                         raise LoaderError(f"{self.url}: {names[w]}/{f} has {a.shape[1]} columns, others {cols}")
@@ -470,7 +439,7 @@ class WindowDataset:
         cols = arrs[0].shape[1] if arrs else 39
         nw = len(names)
         if self.tendon_rate == "source" and whole:
-            res = self._outputs.get((nw, cols, length))
+            res = self._reader.outputs.get((nw, cols, length))
             for w, (a, i0) in enumerate(zip(arrs, i0s)):
                 for c in range(i0 // UP_ROWS, (i0 + length - 1) // UP_ROWS + 1):
                     x = self._upsampled(a, c)
@@ -492,7 +461,7 @@ class WindowDataset:
                 for w, n in enumerate(n_each):
                     buf[w, :, n:] = np.nan
             return buf
-        res = self._outputs.get((nw, cols, length))
+        res = self._reader.outputs.get((nw, cols, length))
         for w, (i0, k0) in enumerate(zip(i0s, k0s)):
             # NaN frames (outside valid runs) held from the nearest valid frame
             y = _fill_nan(buf[w].T.astype(np.float64))

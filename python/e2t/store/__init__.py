@@ -58,6 +58,7 @@ from e2t.store.arraymeta import (
     MAX_CHUNKS_PER_SHARD,
     MAX_ROWS,
     check_array_meta,
+    check_record,
 )
 from e2t.store.location import (
     is_url,
@@ -128,13 +129,18 @@ from e2t.store.write import (
     write_session,
     _write_arrays,
 )
-from e2t.store.read import (
+from e2t.store.checks import (
     FRAME_ARRAYS,
     SAMPLE_ARRAYS,
+    MarkerDisagrees,
+    array_write_id,
+    check_lengths,
     check_marker,
     check_array_meta_digests,
     check_session_arrays,
     expected_arrays,
+)
+from e2t.store.read import (
     TendonArrays,
     StoredSession,
     Store,
@@ -148,9 +154,13 @@ __all__ = [
     "MAX_CHUNKS_PER_SHARD",
     "MAX_ROWS",
     "check_array_meta",
+    "check_record",
     "TEMP_PREFIX",
     "FRAME_ARRAYS",
     "SAMPLE_ARRAYS",
+    "MarkerDisagrees",
+    "array_write_id",
+    "check_lengths",
     "check_marker",
     "check_array_meta_digests",
     "foreign_entries",

@@ -1,7 +1,8 @@
 """An array's ``zarr.json``, checked before anything is allocated from it: valid JSON,
 a Zarr v3 array of a known data type, a regular chunk grid, known codecs, and shapes and
 chunk sizes within bounds. One function, `check_array_meta`, for every reader (`Store`,
-`e2t validate`, the training loader): a bad document is a `StoreError` naming the array
+`e2t validate`; the training loader's shard reader knows its own layouts and checks the
+marker's record with `check_record`): a bad document is a `StoreError` naming the array
 and the problem, never a ``KeyError``, ``JSONDecodeError``, ``MemoryError`` or an abort.
 """
 
@@ -120,15 +121,7 @@ def check_array_meta(raw: bytes | str | dict | None, where: str, *, shape: tuple
     nbytes = math.prod(chunk) * itemsize
     if nbytes > MAX_CHUNK_BYTES:
         raise StoreError(where, f"zarr.json: a chunk of shape {list(chunk)} is {nbytes:,} bytes decoded (more than {MAX_CHUNK_BYTES:,})")
-    if shape is not None and tuple(shape) != shp:
-        raise StoreError(where, f"shape {list(shp)} in zarr.json, but the manifest and marker say {list(shape)}")
-    if dtype is not None and str(dtype) != dt:
-        raise StoreError(where, f"data type {dt} in zarr.json, but the manifest and marker say {dtype}")
-    if write_id is not None:
-        attrs = doc.get("attributes")
-        got = attrs.get("write_id") if isinstance(attrs, dict) else None
-        if got != write_id:
-            raise StoreError(where, f"the array belongs to another session or version (write id {got!r} in its zarr.json, the session's marker says {write_id!r})")
+    check_record(doc, where, shape=shape, dtype=dtype, write_id=write_id)
     return {
         "shape": shp,
         "dtype": dt,
@@ -140,3 +133,21 @@ def check_array_meta(raw: bytes | str | dict | None, where: str, *, shape: tuple
         "fill_value": doc.get("fill_value"),
         "doc": doc,
     }
+
+
+def check_record(doc: dict, where: str, *, shape: tuple[int, ...] | None = None, dtype: str | None = None, write_id: str | None = None) -> None:
+    """An array's parsed ``zarr.json`` (shape and data type already found well formed)
+    against its session marker's record: the `shape` and `dtype` the marker records
+    (`e2t.store.checks.expected_arrays`) and, with `write_id`, the session version its
+    attributes must name (an array moved from another session or version is refused).
+    Raises `StoreError` naming the array (`where`)."""
+    shp, dt = tuple(doc.get("shape") or ()), doc.get("data_type")
+    if shape is not None and tuple(shape) != shp:
+        raise StoreError(where, f"shape {list(shp)} in zarr.json, but the manifest and marker say {list(shape)}")
+    if dtype is not None and str(dtype) != dt:
+        raise StoreError(where, f"data type {dt} in zarr.json, but the manifest and marker say {dtype}")
+    if write_id is not None:
+        attrs = doc.get("attributes")
+        got = attrs.get("write_id") if isinstance(attrs, dict) else None
+        if got != write_id:
+            raise StoreError(where, f"the array belongs to another session or version (write id {got!r} in its zarr.json, the session's marker says {write_id!r})")

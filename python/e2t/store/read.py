@@ -10,12 +10,12 @@ import numpy as np
 import polars as pl
 
 from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
-from e2t.store.arraymeta import check_array_meta
+from e2t.store.checks import check_marker, check_session_arrays
 from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
 from e2t.store.layout import regular_time
 from e2t.store.location import Location
 from e2t.store.manifest import read_manifest
-from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key, split_disagreement
+from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key
 
 
 class CheckedArray:
@@ -358,83 +358,6 @@ class Store:
 
     def __iter__(self):
         return iter(self.sessions())
-
-
-def check_marker(url: str, name: str, row: dict, marker: dict) -> None:
-    """A complete session marker against its manifest row: source checksum, parameter
-    hash and ``write_id`` (one per written version; stores written before it have none
-    in either). Raises StoreError."""
-    if marker.get("write_id") != row.get("write_id"):
-        raise StoreError(url, f"session {name!r}: the store changed since it was opened (its group is version {marker.get('write_id')}, the manifest read describes {row.get('write_id')}); open the store again")
-    if marker.get("params_hash") != row.get("params_hash") or (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
-        raise StoreError(url, f"session {name!r}: its group does not match the manifest (source checksum or parameters differ)")
-    why = split_disagreement(marker, row)
-    if why is not None:
-        raise StoreError(url, f"session {name!r}: {why}: the manifest does not describe this group")
-
-
-SAMPLE_ARRAYS = ("emg", "joint_angles", "ik_valid", "time")
-FRAME_ARRAYS = ("tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status", "tendon/valid", "tendon/time", "tendon/tracking_error")
-
-
-def expected_arrays(row: dict, marker: dict) -> dict[str, tuple[tuple[int, ...], str]]:
-    """The shape and data type each array of a session must have: the marker's record.
-    The manifest is an index: its ``samples`` (2 kHz arrays) and ``frames`` (500 Hz
-    tendon arrays) must agree with the marker's, or the session is refused (StoreError)."""
-    arrays = marker.get("arrays")
-    where = f"sessions/{row.get('filename')}"
-    if not isinstance(arrays, dict):
-        raise StoreError(where, "the marker has no array list")
-    for what in ("samples", "frames"):
-        if row.get(what) is not None and marker.get(what) is not None and int(row[what]) != int(marker[what]):
-            raise StoreError(where, f"the manifest says {row[what]} {what}, the session's marker {marker[what]}: the manifest does not describe this group")
-    samples, frames = marker.get("samples", row.get("samples")), marker.get("frames", row.get("frames"))
-    out = {}
-    for path, spec in arrays.items():
-        try:
-            shape = tuple(int(x) for x in spec["shape"])
-            dt = str(spec["dtype"])
-        except (KeyError, TypeError, ValueError):
-            raise StoreError(f"{where}/{path}", "the marker's record of this array has no usable shape and dtype") from None
-        n = samples if path in SAMPLE_ARRAYS else frames if path in FRAME_ARRAYS else None
-        if n is not None and shape and int(n) != shape[0]:
-            raise StoreError(f"{where}/{path}", f"the marker records {shape[0]} rows, but {n} {'samples' if path in SAMPLE_ARRAYS else 'frames'}: a damaged marker")
-        out[path] = (shape, dt)
-    return out
-
-
-def check_session_arrays(loc: Location, name: str, row: dict, marker: dict) -> dict[str, dict]:
-    """Every array of a session: its zarr.json checked (`check_array_meta`) against the
-    marker's shapes and dtypes with the manifest's ``samples``/``frames`` as first
-    dimension. One concurrent read of the small zarr.json files. Returns
-    `check_array_meta`'s result per array path. Raises StoreError naming the array."""
-    want = expected_arrays(row, marker)
-    for k in ("emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/valid"):
-        if k not in want:
-            raise StoreError(f"{loc.url}/{session_key(name)}", f"the marker lists no {k!r} array")
-    keys = {p: f"{session_key(name)}/{p}/zarr.json" for p in want}
-    raw = loc.read_many(list(keys.values()))
-    wid = marker.get("write_id") if marker.get("array_identity") == "write_id" else None
-    out = {p: check_array_meta(raw.get(k), f"{loc.url}/{session_key(name)}/{p}", shape=want[p][0], dtype=want[p][1], write_id=wid) for p, k in keys.items()}
-    check_array_meta_digests(f"{loc.url}/{session_key(name)}", marker, {p: raw.get(k) for p, k in keys.items()})
-    return out
-
-
-def check_array_meta_digests(where: str, marker: dict, docs: dict[str, bytes | None]) -> None:
-    """Each array's ``zarr.json`` bytes against the SHA-256 the marker recorded when it
-    was written (`array_meta_sha256`; stores written before it have none): any change
-    to an array's document (data type, shape, codecs, order, attributes) or an array
-    moved in from another session is refused. Raises StoreError naming the array."""
-    import hashlib
-
-    want = marker.get("array_meta_sha256")
-    if want is None:
-        return
-    if not isinstance(want, dict):
-        raise StoreError(where, "the marker's array_meta_sha256 is not a table")
-    for p, raw in docs.items():
-        if raw is None or want.get(p) != hashlib.sha256(raw).hexdigest():
-            raise StoreError(f"{where}/{p}", "zarr.json is not the document written with this session (the marker records another SHA-256): the array was changed or replaced since it was converted")
 
 
 def open_store(url: str | os.PathLike, *, storage_options: dict | None = None) -> Store:

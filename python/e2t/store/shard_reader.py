@@ -1,6 +1,7 @@
 """What one process keeps to read an e2t store's shards (`ShardReader`): the fsspec
 file system, a bounded cache of decoded chunks (`ChunkCache`), read-only memory maps of
-local shard files (`MappedFiles`) and the sessions opened, each checked against its
+local shard files (`MappedFiles`), output buffers reused (`OutputBuffers`) and the
+sessions opened, each checked against its
 marker before its arrays are read (`ShardReader.open_session`) and again whenever a
 read fetched remote chunks (`ShardReader.after_read`)."""
 
@@ -85,6 +86,32 @@ class ChunkCache:
 
 
 
+class OutputBuffers:
+    """Output buffers handed out again once nothing refers to them any more: a batch of
+    windows is megabytes of fresh memory otherwise, and first touches of fresh pages
+    (page faults) cost as much as the copy itself. A buffer is reused only when its
+    reference count says no array, view, tensor or memoryview of it is alive."""
+
+    KEEP = 4  # buffers kept per shape
+
+    def __init__(self) -> None:
+        self.free: dict[tuple, list[np.ndarray]] = {}
+        self.lock = threading.Lock()
+
+    def get(self, shape: tuple, dtype=np.float32) -> np.ndarray:
+        key = (tuple(shape), np.dtype(dtype).str)
+        with self.lock:  # (threads reading batches at once must not get one buffer)
+            pool = self.free.setdefault(key, [])
+            for b in pool:
+                # referenced by the pool's list, `b` and getrefcount's argument only: unused
+                if sys.getrefcount(b) <= 3:
+                    return b
+            b = np.empty(shape, dtype=dtype)
+            if len(pool) < self.KEEP:
+                pool.append(b)
+            return b
+
+
 class StoreChanged(LoaderError):
     """A file of the store was replaced since the session was checked."""
 
@@ -136,8 +163,9 @@ class MappedFiles:
 class ShardReader:
     """The reading state of one store in one process (not picklable: each DataLoader
     worker makes its own): `fs` and `root` (fsspec), `cache` (a `ChunkCache` of
-    `cache_bytes`), `files` (`MappedFiles`, local stores only, else None), `verify`
-    (CRC32C checked), and `sessions`: the arrays of each session opened, by name."""
+    `cache_bytes`), `files` (`MappedFiles`, local stores only, else None), `outputs`
+    (`OutputBuffers` for the batches read), `verify` (CRC32C checked), and `sessions`:
+    the arrays of each session opened, by name."""
 
     def __init__(self, url: str, storage_options: dict | None, cache_bytes: int, *, verify_checksums: bool = True):
         import fsspec
@@ -148,6 +176,7 @@ class ShardReader:
         self.verify = bool(verify_checksums)
         self.cache = ChunkCache(int(cache_bytes))
         self.files = MappedFiles() if local else None
+        self.outputs = OutputBuffers()
         self.sessions: dict[str, dict[str, ShardArray]] = {}
         self.write_ids: dict[str, str | None] = {}
         self.recheck: set[str] = set()
@@ -172,29 +201,18 @@ class ShardReader:
             raise LoaderError(f"{self.url}: session {session!r}: the store changed: the session was converted again (write id {m.get('write_id')!r}, the manifest this dataset read says {want!r}); open the dataset again")
         return m
 
-    @staticmethod
-    def _check_against_marker(a: ShardArray, want: tuple[tuple[int, ...], str], marker: dict, where: str) -> None:
-        """An array as its session's marker records it (`want`: shape and data type from
-        `e2t.store.expected_arrays`) and, where the marker says arrays carry it, with the
-        session version's write id."""
-        shape, dtype = want
-        if a.dtype != np.dtype(dtype):
-            raise LoaderError(f"{where}: data type {a.dtype} in zarr.json, but the session's marker says {dtype}: the array is not the one converted")
-        if tuple(a.shape) != shape:
-            raise LoaderError(f"{where}: shape {list(a.shape)} in zarr.json, but the session's marker says {list(shape)}: the array is not the one converted")
-        if marker.get("array_identity") == "write_id" and a.write_id != marker.get("write_id"):
-            raise LoaderError(f"{where}: the array belongs to another session or version (write id {a.write_id!r}, the session's marker says {marker.get('write_id')!r})")
-
     def open_session(self, session: str, names: list[str], *, samples: int, frames: int, write_id: str | None) -> dict[str, ShardArray]:
         """The arrays `names` of a session (the manifest says `samples`, `frames` and
         `write_id`), opened once and checked: its marker complete and of that write id,
-        every array's zarr.json against the marker's record and SHA-256, the manifest's
-        lengths and the reader's bounds, the shard files (local) mapped, then the marker
+        the manifest's lengths against the marker's (`e2t.store.expected_arrays`), every
+        array's zarr.json against the marker's SHA-256 (`check_array_meta_digests`), the
+        reader's layouts and bounds (`ShardArray`) and the marker's record of it
+        (`check_record`), the shard files (local) mapped, then the marker
         checked again, so that what was opened is the version the manifest describes."""
         got = self.sessions.get(session)
         if got is not None:
             return got
-        from e2t.store import StoreError, check_array_meta_digests, expected_arrays
+        from e2t.store import StoreError, array_write_id, check_array_meta_digests, check_record, expected_arrays
 
         self.write_ids[session] = write_id
         marker = self.check_version(session)
@@ -202,6 +220,7 @@ class ShardReader:
             expected = expected_arrays({"filename": session, "samples": samples, "frames": frames}, marker)
         except StoreError as e:
             raise LoaderError(f"{self.url}: session {session!r}: {e.problem}") from None
+        wid = array_write_id(marker)
         arrays = {}
         for name in names:
             path = f"{self.root}/sessions/{session}/{name}"
@@ -225,7 +244,10 @@ class ShardReader:
             a = ShardArray(self, path, meta, where, session)
             if name not in expected:
                 raise LoaderError(f"{where}: the session's marker records no such array")
-            self._check_against_marker(a, expected[name], marker, where)
+            try:  # as the marker records it, of this version (as Store.session checks)
+                check_record(meta, where, shape=expected[name][0], dtype=expected[name][1], write_id=wid)
+            except StoreError as e:
+                raise LoaderError(str(e)) from None
             rows = frames if name.startswith("tendon/") else samples
             ndim = 2 if name in ("emg", "joint_angles", "tendon/ctrl", "tendon/act") else 1
             if len(a.shape) != ndim or a.shape[0] != rows:
