@@ -7,7 +7,7 @@ why the states and controls must be exact.
 
 speed: model steps/s of batched rollouts (windows of 5 s from stored states) on 1 and 2
 threads, for e2t's simulation model and for the tracking loop's stock model; one 5 s
-window through `StoredSession.simulate` (the keyframe replay included), median of 7.
+window through `simulate_session` (the keyframe replay included), median of 7.
 size: bytes of the stored start states (keyframes every K frames) and of the other ways
 to keep them, against the store and the sources, with the store's own codecs.
 sensitivity: open-loop MyoHand from an exact state under the applied controls, under
@@ -65,7 +65,7 @@ def speed(args) -> None:
             raise SystemExit("no valid run of 5 s in the synthetic store: use more --seconds")
         s0 = wins[0][0]
         sm = sim.sim_model(s0.params)
-        states = [s.start_state(k) for s, k in wins]
+        states = [sim.start_state(s, k) for s, k in wins]
         ctrl = np.stack([np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64) for s, k in wins])
         b = len(wins)
         print(f"{b} windows of {n} frames (5 s) from stored states; simulation model: {sm.changed}")
@@ -97,12 +97,12 @@ def speed(args) -> None:
         times, cpus = [], []
         for s, k in wins[:7]:
             c = np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64)
-            s.simulate(c, k)  # keyframes read, pool built
+            sim.simulate_session(s, c, k)  # keyframes read, pool built
             t, c0 = time.perf_counter(), time.process_time()
-            s.simulate(c, k)
+            sim.simulate_session(s, c, k)
             times.append(time.perf_counter() - t)
             cpus.append(time.process_time() - c0)
-        print(f"  one 5 s window, StoredSession.simulate (replay from the keyframe included): median {statistics.median(times) * 1e3:.0f} ms, min {min(times) * 1e3:.0f} ms (CPU: median {statistics.median(cpus) * 1e3:.0f} ms)")
+        print(f"  one 5 s window, simulate_session (replay from the keyframe included): median {statistics.median(times) * 1e3:.0f} ms, min {min(times) * 1e3:.0f} ms (CPU: median {statistics.median(cpus) * 1e3:.0f} ms)")
         import os
 
         print(f"  load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")

@@ -27,8 +27,7 @@ def payloads(store: Path) -> list:
     out = []
     for name in s.sessions():
         ss = s.session(name)
-        g = ss._g
-        arrays = {p: np.asarray(g[p][...]) for p in ss.attrs["arrays"]}
+        arrays = {p: np.asarray(ss.array(p)[...]) for p in ss.attrs["arrays"]}
         attrs = dict(ss.attrs)
         out.append(st.SessionPayload(name=name, arrays=arrays, attrs=attrs, tendon_attrs=dict(ss.tendon.attrs), layout=attrs.get("layout", "compact")))
     return out

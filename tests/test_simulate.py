@@ -48,8 +48,8 @@ def _ctrl(s, k, n):
 def test_stored_controls_from_a_stored_state_give_back_the_stored_pose(long_run):
     s, f0, n = long_run
     k = f0 + 137  # not a keyframe: 37 frames replayed from the one before
-    assert k not in set(np.asarray(s.tendon._g["keyframe"][:]).tolist())
-    got = s.simulate(_ctrl(s, k, WINDOW), start_frame=k)
+    assert k not in set(np.asarray(s.array("tendon/keyframe")[:]).tolist())
+    got = sim.simulate_session(s, _ctrl(s, k, WINDOW), start_frame=k)
     assert got.shape == (WINDOW, 20)
     stored = np.asarray(s.tendon.joint_angles[k : k + WINDOW], dtype=np.float64)
     rms = np.degrees(np.sqrt(np.mean((got - stored) ** 2)))
@@ -63,7 +63,7 @@ def test_stored_controls_from_a_stored_state_give_back_the_stored_pose(long_run)
     want = jm.to_emg2pose(q[:, jm.qpos_index(eng.model)])
     assert np.max(np.abs(got - want)) < 1e-9
     # and the state at a frame is that replay's state
-    st = s.start_state(k)
+    st = sim.start_state(s, k)
     np.testing.assert_allclose(st["qpos"], q[0], rtol=0, atol=1e-12)
 
 
@@ -75,7 +75,7 @@ def test_rounding_the_controls_after_the_fact_would_not_do(long_run):
     c = _ctrl(s, k, WINDOW)
     rng = np.random.default_rng(0)
     nudged = np.clip(c * (1 + rng.choice([-1, 1], c.shape) * 2.0**-17), 0, 1)
-    a, b = s.simulate(c, k), s.simulate(nudged, k)
+    a, b = sim.simulate_session(s, c, k), sim.simulate_session(s, nudged, k)
     first, last = np.degrees(np.abs(a - b)[:250]).max(), np.degrees(np.abs(a - b)[-500:]).max()
     assert first < 0.01 and last > 10 * max(first, 1e-6), (first, last)
 
@@ -84,10 +84,10 @@ def test_a_changed_control_changes_the_pose_and_only_after_it(long_run):
     s, f0, n = long_run
     k = f0 + 250
     c = _ctrl(s, k, 1000)
-    base = s.simulate(c, k)
+    base = sim.simulate_session(s, c, k)
     c2 = c.copy()
     c2[300:400, :] = np.clip(c2[300:400, :] + 0.4, 0, 1)
-    changed = s.simulate(c2, k)
+    changed = sim.simulate_session(s, c2, k)
     # ctrl[300] acts on activation 301, hence on the pose from frame 302 on
     assert np.array_equal(base[:302], changed[:302])
     assert np.degrees(np.abs(changed[302:] - base[302:])).max() > 1.0
@@ -100,12 +100,12 @@ def test_batched_and_one_window_paths_agree_exactly(long_run, store):
     ctrls = [_ctrl(s, f0, 400), _ctrl(s, f0 + 211, 600), np.full((700, 39), 0.2)]
     batch = sim.simulate_session(s, ctrls, starts, threads=2)
     for k, c, b in zip(starts, ctrls, batch):
-        one = s.simulate(c, start_frame=k, threads=1)
+        one = sim.simulate_session(s, c, start_frame=k, threads=1)
         assert np.array_equal(one, b, equal_nan=True)
     last = batch[2]
     assert np.isfinite(last[:300]).all() and np.isnan(last[300:]).all()  # stopped at the run's end
     # the low-level simulate: a batch of states equals each alone
-    states = [s.start_state(k) for k in starts[:2]]
+    states = [sim.start_state(s, k) for k in starts[:2]]
     rng = np.random.default_rng(1)
     c = rng.uniform(0, 1, (2, 300, 39))
     both = sim.simulate({k: np.stack([x[k] for x in states]) for k in ("qpos", "qvel", "act")}, c, params=s.params, threads=2)
@@ -131,7 +131,7 @@ def test_the_reduced_model_steps_bitwise_like_the_loops(long_run):
     sm = sim.sim_model(s.params)
     assert "contact" in sm.changed and "sites" in sm.changed
     assert sm.model.nsite < tendon.engine(tendon.Params()).model.nsite
-    st = s.start_state(f0 + 50)
+    st = sim.start_state(s, f0 + 50)
     ref = tendon.engine(tendon.Params()).model
     d = mujoco.MjData(ref)
     d.qpos[:], d.qvel[:], d.act[:] = st["qpos"], st["qvel"], st["act"]
@@ -151,7 +151,7 @@ import numpy as np
 import e2t
 store, name, k, n, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 s = e2t.open_store(store).session(name)
-np.save(out, s.simulate(np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64), start_frame=k, threads=1))
+np.save(out, e2t.simulate_session(s, np.asarray(s.tendon.ctrl[k : k + n], dtype=np.float64), start_frame=k, threads=1))
 """
 
 
@@ -170,7 +170,7 @@ def test_simulating_on_a_cpu_without_fma_stays_within_1e_4_deg_over_5_s_cpu_depe
         pytest.skip("CPU-dependent: needs glibc on a CPU with FMA (to emulate one without)")
     s, f0, n = long_run
     k = f0 + 137
-    here = s.simulate(_ctrl(s, k, WINDOW), start_frame=k, threads=1)
+    here = sim.simulate_session(s, _ctrl(s, k, WINDOW), start_frame=k, threads=1)
     env = {kk: v for kk, v in os.environ.items() if kk != "GLIBC_TUNABLES"}
     env["GLIBC_TUNABLES"] = "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F"
     out = tmp_path / "nofma.npy"
@@ -191,11 +191,11 @@ def test_bad_controls_and_frames_are_errors_naming_the_window(long_run):
         sim.simulate_session(s, [c, bad], [f0, f0], threads=1)
     bad[10, 3] = 1.2
     with pytest.raises(sim.SimulateError, match=r"outside \[0, 1\].*frame 10, muscle 3"):
-        s.simulate(bad, f0)
+        sim.simulate_session(s, bad, f0)
     with pytest.raises(sim.SimulateError, match="not in a valid run"):
-        s.simulate(c, f0 + n)
+        sim.simulate_session(s, c, f0 + n)
     with pytest.raises(sim.SimulateError, match=r"window 0: values outside"):
-        sim.simulate(s.start_state(f0), np.full((5, 39), -0.1), params=s.params)
+        sim.simulate(sim.start_state(s, f0), np.full((5, 39), -0.1), params=s.params)
 
 
 def test_ground_truth_controls_score_the_stored_tracking_error(store):
@@ -264,7 +264,7 @@ def test_old_stores_open_and_say_what_is_missing(store_dir, tmp_path):
     s = e2t.open_store(old).session(name)
     assert s.tendon.frames > 0  # it opens and reads
     with pytest.raises(sim.SimulateError, match="no stored start states.*Convert it again"):
-        s.simulate(np.full((10, 39), 0.1), s.runs[0]["first_frame"])
+        sim.simulate_session(s, np.full((10, 39), 0.1), s.runs[0]["first_frame"])
 
 
 def test_validate_checks_the_start_states(store_dir, tmp_path):

@@ -116,7 +116,8 @@ def test_layout_and_bit_exact_sources(converted, synth_dir):
         assert np.array_equal(ja.view(np.uint32), np.ascontiguousarray(rec["joint_angles"]).view(np.uint32))
         assert np.array_equal(ss.time(), rec["time"])
         assert ss.attrs["time"]["storage"] == "regular"  # e2t synth writes start + k/2000 exactly
-        assert "time" not in ss._g  # so no time array
+        with pytest.raises(KeyError):  # so no time array
+            ss.array("time")
         iv = ss.ik_valid[...]
         assert iv.dtype == bool and np.array_equal(iv, np.any(np.abs(rec["joint_angles"]) > 1e-6, axis=1))
         # tendon outputs at 500 Hz

@@ -4,13 +4,14 @@ Reads emg2pose sessions, computes MyoHand muscle (tendon) controls that reproduc
 their hand pose, stores the result and feeds it to training code.
 """
 
-from e2t.tendon import simulate  # the module: e2t.tendon.simulate.simulate, .simulate_session (scores: e2t.learn.sim_eval)
+from e2t.tendon import simulate  # the module: e2t.tendon.simulate.simulate, .simulate_session, .start_state (scores: e2t.learn.sim_eval)
 from e2t._core import __version__
 from e2t.errors import E2TError, SourceError
 from e2t.loader import WindowDataset
 from e2t.source.emg2pose import Problem, Session, SessionMeta, Source, open_source, read_session, split_filter
 from e2t.store import Store, open_store
 from e2t.tendon.loop import PRESETS, Params, TendonResult, compute_tendons
+from e2t.tendon.simulate import simulate_session
 
 __all__ = [
     "E2TError",
@@ -30,5 +31,6 @@ __all__ = [
     "open_source",
     "read_session",
     "simulate",
+    "simulate_session",
     "split_filter",
 ]

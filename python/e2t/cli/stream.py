@@ -78,7 +78,7 @@ def _cmd_stream(args: argparse.Namespace) -> int:
 
 def _simulate(args, dec, src, log) -> None:
     from e2t.pictures.render import render_trajectory
-    from e2t.tendon.simulate import SimulateError
+    from e2t.tendon.simulate import SimulateError, simulate_session
     from e2t.stream.decoder import StreamError
 
     out = log.output()
@@ -92,7 +92,7 @@ def _simulate(args, dec, src, log) -> None:
     ref_ok = np.asarray(s.ik_valid[src.i0 + out.index[0] : src.i0 + out.index[-1] + 1 : f], dtype=bool)
     if dec.out_channels == 39:
         try:
-            pose = s.simulate(np.clip(out.values.astype(np.float64), 0.0, 1.0), start_frame=int(frames[0]))
+            pose = simulate_session(s, np.clip(out.values.astype(np.float64), 0.0, 1.0), start_frame=int(frames[0]))
         except SimulateError as e:
             raise StreamError(f"--simulate: {e}") from None
         what = "MyoHand driven by the streamed controls"

@@ -170,19 +170,11 @@ class StoredSession:
         """The simulated runs: first frame, frame count, initial qpos/qvel/act."""
         return self.tendon.attrs.get("runs") or []
 
-    def simulate(self, ctrl, start_frame: int = 0, *, threads: int | None = None) -> np.ndarray:
-        """MyoHand driven by `ctrl` ((n, 39) in [0, 1], 500 Hz) from the recorded state at
-        model frame `start_frame`: the (n, 20) emg2pose angles (radians) of frames
-        start_frame.. (NaN past the end of its valid run). See `e2t.tendon.simulate`."""
-        from e2t.tendon.simulate import simulate_session
-
-        return simulate_session(self, ctrl, int(start_frame), threads=threads)
-
-    def start_state(self, frame: int) -> dict[str, np.ndarray]:
-        """The recorded MyoHand state (qpos, qvel, act) at model frame `frame`."""
-        from e2t.tendon.simulate import start_state
-
-        return start_state(self, frame)
+    def array(self, path: str) -> CheckedArray:
+        """Any array of the session by its path in the group (``emg``,
+        ``tendon/keyframe_qpos``, ...), read as the others are (`CheckedArray`);
+        KeyError if the group has none."""
+        return CheckedArray(self, path, self._g[path])
 
     @property
     def channel_names(self) -> tuple[str, ...]:

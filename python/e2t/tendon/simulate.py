@@ -7,8 +7,9 @@ and the simulated pose is scored as emg2pose scores poses. Three layers:
 - `simulate(init_states, ctrl)`: batched open-loop forward simulation of MyoHand on
   MuJoCo's multithreaded `mujoco.rollout` (the GIL is released while it runs), returning
   the 20 emg2pose joint angles at the model rate (and at 2 kHz on request).
-- `simulate_session` (also `StoredSession.simulate(ctrl, start_frame=k)`): windows of a
-  stored session, each from the recorded state at its first frame. The store keeps the
+- `simulate_session(session, ctrl, start_frame=k)` (also `e2t.simulate_session`): windows
+  of a stored session (an `e2t.store.StoredSession`), each from the recorded state at its
+  first frame; `start_state(session, k)` is that state. The store keeps the
   exact (float64) state every `KEYFRAME_EVERY` frames of each valid run
   (``tendon/keyframe*``); the state at any frame is that keyframe resumed with the stored
   controls, which are exactly the controls the tracking loop applied
@@ -45,6 +46,7 @@ import functools
 import math
 import threading
 import warnings
+import weakref
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -438,14 +440,16 @@ def _missing(session) -> str:
     )
 
 
+_KEYFRAMES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _states(session) -> dict:
-    """A session's keyframes, read once (cached on the session object)."""
-    got = getattr(session, "_keyframes", None)
+    """A session's keyframes, read once per session object (kept while it lives)."""
+    got = _KEYFRAMES.get(session)
     if got is not None:
         return got
-    g = session.tendon._g
     try:
-        arrs = {k.split("/", 1)[1]: np.asarray(g[k.split("/", 1)[1]][...]) for k in KEYFRAME_ARRAYS}
+        arrs = {k.split("/", 1)[1]: np.asarray(session.array(k)[...]) for k in KEYFRAME_ARRAYS}
     except KeyError:
         raise SimulateError(_missing(session)) from None
     p = session.params
@@ -454,7 +458,7 @@ def _states(session) -> dict:
     runs = [(int(r["first_frame"]), int(r["frames"])) for r in session.runs]
     jm = (session.report.get("model") or {}).get("joint_map")
     got = {**arrs, "runs": runs, "params": p, "joint_map": JointMap.from_dict(jm) if jm else JointMap.default()}
-    session._keyframes = got
+    _KEYFRAMES[session] = got
     return got
 
 
