@@ -22,16 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-JOINT_NAMES: tuple[str, ...] = (
-    "THUMB_CMC_FE", "THUMB_CMC_AA", "THUMB_MCP_FE", "THUMB_IP_FE",
-    *(f"{f}_{j}" for f in ("INDEX", "MIDDLE", "RING", "PINKY")
-      for j in ("MCP_AA", "MCP_FE", "PIP_FE", "DIP_FE")),
-)  # fmt: skip
-"""The 20 emg2pose joint angles, in file order."""
+from e2t import dataformat
+
+# emg2pose's (e2t.dataformat, below every stage), here too for the hand's users
+JOINT_NAMES, EMG_CHANNELS, SAMPLE_RATE = dataformat.JOINT_NAMES, dataformat.EMG_CHANNELS, dataformat.SAMPLE_RATE
 
 THUMB_JOINTS: tuple[int, ...] = (0, 1, 2, 3)
-EMG_CHANNELS: int = 16
-SAMPLE_RATE: float = 2000.0
 
 
 @functools.cache

@@ -24,14 +24,13 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import SourceError
+from e2t.dataformat import GENERALIZATIONS, SPLITS, split_filter  # re-exported: e2t.split_filter
 from e2t.hand.myohand import EMG_CHANNELS, JOINT_NAMES, SAMPLE_RATE
 
 GROUP = "emg2pose"
 DATASET = "timeseries"
 FIELDS = ("time", "joint_angles", "emg")
 METADATA_NAMES = ("metadata.csv", "emg2pose_metadata.csv")
-SPLITS = ("train", "val", "test")
-GENERALIZATIONS = ("user", "stage", "user_stage")
 RATE_TOLERANCE = 0.01  # relative: median sample interval vs. 1/2000 s
 IK_TOLERANCE = 1e-6  # rad: a frame whose 20 angles are all within this of 0 is an IK failure
 TIME_TOLERANCE = 0.75  # of a sample period: a step further from 1/2000 s than this breaks a run (a missing sample makes it 1; jitter stays well below)
@@ -564,21 +563,6 @@ class Problem:
 
 _BOOL_COLUMNS = ("held_out_user", "held_out_stage", "moving_hand_bool")
 _REQUIRED_COLUMNS = ("filename", "split")
-
-
-def split_filter(split: str | None = None, generalization: str | None = None) -> pl.Expr:
-    """A Polars filter for an emg2pose split (train / val / test) and, for the test set,
-    a generalization group (user / stage / user_stage)."""
-    expr = pl.lit(True)
-    if split is not None:
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        expr = expr & (pl.col("split") == split)
-    if generalization is not None:
-        if generalization not in GENERALIZATIONS:
-            raise ValueError(f"generalization must be one of {GENERALIZATIONS}, got {generalization!r}")
-        expr = expr & (pl.col("generalization") == generalization)
-    return expr
 
 
 def read_metadata(path: str | os.PathLike) -> tuple[pl.DataFrame, list[Problem]]:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from e2t.errors import E2TError
-from e2t.hand.myohand import EMG_CHANNELS
+from e2t.dataformat import EMG_CHANNELS
 
 FORMAT = "e2t-store/1"
 SESSION_FORMAT = "e2t-session/1"

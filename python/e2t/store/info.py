@@ -10,7 +10,7 @@ from typing import Any
 import polars as pl
 
 from e2t import store as st
-from e2t.hand.myohand import JOINT_NAMES
+from e2t.dataformat import JOINT_NAMES
 
 
 def _fmt_table(header: list[str], rows: list[list[Any]], left: int = 2) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE
 from e2t.store.common import EMG_NAMES
 
 CHUNK_SAMPLES = 16384  # rows per chunk of the 2 kHz 2-D arrays: 1 MiB of EMG, 1.25 MiB of joint angles

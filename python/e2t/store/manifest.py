@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE
 from e2t.store.common import FORMAT, MANIFEST, StoreError, e2t_version, jsonable
 from e2t.store.location import Location
 from e2t.store.payload import SessionPayload

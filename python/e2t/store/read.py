@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import polars as pl
 
-from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
+from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE, split_filter
 from e2t.store.checks import check_marker, check_session_arrays
 from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
 from e2t.store.layout import regular_time
@@ -275,8 +275,6 @@ class Store:
 
     def select(self, split: str | None = None, generalization: str | None = None, *, status: str | None = "ok", where: pl.Expr | None = None) -> pl.DataFrame:
         """Manifest rows of a split / generalization group (``ok`` rows by default)."""
-        from e2t.source.emg2pose import split_filter
-
         df = self.manifest.filter(split_filter(split, generalization))
         if status is not None:
             df = df.filter(pl.col("status") == status)
