@@ -144,7 +144,7 @@ def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
 
     shutil.copytree(src, dst)
     old = st.layout.FAST_CODEC
-    st.layout.FAST_CODEC = codec  # the module _array_spec reads it from
+    st.layout.FAST_CODEC = codec  # the module array_spec reads it from
     try:
         for g in sorted(p for p in (dst / "sessions").iterdir() if p.is_dir()):
             grp = zarr.open_group(g, mode="r+")
@@ -152,7 +152,7 @@ def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
                 a = grp[name]
                 x, attrs, dims = a[...], dict(a.attrs), a.metadata.dimension_names
                 del grp[name]
-                b = grp.create_array(name, shape=x.shape, dtype=x.dtype, attributes=attrs, dimension_names=dims, **{k: v for k, v in st._array_spec(name, x, "fast").items() if k != "dimension_names"})
+                b = grp.create_array(name, shape=x.shape, dtype=x.dtype, attributes=attrs, dimension_names=dims, **{k: v for k, v in st.array_spec(name, x, "fast").items() if k != "dimension_names"})
                 b[...] = x
     finally:
         st.layout.FAST_CODEC = old

@@ -113,7 +113,7 @@ def size(args) -> None:
 
     from e2t import store as est
     from e2t.convert.payload import session_payload
-    from e2t.store import _array_spec, round_mantissa
+    from e2t.store import array_spec, round_mantissa
 
     with TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -140,7 +140,7 @@ def size(args) -> None:
             for label, arrs in alts.items():
                 for j, x in enumerate(arrs):
                     x = np.ascontiguousarray(x)
-                    spec = _array_spec("tendon/act" if x.dtype == np.float32 else "tendon/keyframe_qpos", x)
+                    spec = array_spec("tendon/act" if x.dtype == np.float32 else "tendon/keyframe_qpos", x)
                     a = extra.create_array(f"{label}/{i}/{j}".replace(" ", "_").replace("+", "_").replace("(", "").replace(")", ""), shape=x.shape, dtype=x.dtype, **{k: v for k, v in spec.items() if k != "dimension_names"})
                     a[...] = x
         total = loc.size_bytes("")

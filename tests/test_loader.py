@@ -210,17 +210,17 @@ def fast_store_dir(synth_dir, tmp_path_factory):
 
     dst = tmp_path_factory.mktemp("loader-fast") / "store.zarr"
     with pytest.MonkeyPatch.context() as mp_:
-        mp_.setattr(e2t.store.layout, "CHUNK_SAMPLES", 1024)  # the module _array_spec reads it from
+        mp_.setattr(e2t.store.layout, "CHUNK_SAMPLES", 1024)  # the module array_spec reads it from
         rep = convert(synth_dir, dst, workers=0, progress=False, layout="fast")
     assert rep.failed == 0
     return dst
 
 
 def test_fast_chunks_are_equal_and_barely_padded():
-    from e2t.store import CHUNK_SAMPLES, _array_spec
+    from e2t.store import CHUNK_SAMPLES, array_spec
 
     for rows in (1, 5000, CHUNK_SAMPLES, CHUNK_SAMPLES + 1, 120_000, 1_000_003):
-        spec = _array_spec("emg", np.zeros((rows, 16), np.float32), "fast")
+        spec = array_spec("emg", np.zeros((rows, 16), np.float32), "fast")
         chunk, shard = spec["chunks"][0], spec["shards"][0]
         n = -(-rows // chunk)
         assert chunk <= CHUNK_SAMPLES and n == -(-rows // CHUNK_SAMPLES)  # as many chunks as before

@@ -180,7 +180,7 @@ def test_a_failed_rewrite_leaves_the_old_version(one, monkeypatch):
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(w, "_write_arrays", full)
+    monkeypatch.setattr(w, "write_arrays", full)
     rep = convert(src, dst, workers=0, progress=False, keep_bits=12)  # new parameters: a rewrite
     assert rep.stopped and "is full" in rep.stopped
     assert marker(dst, name) == m0

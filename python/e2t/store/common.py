@@ -41,7 +41,7 @@ class StoreError(E2TError):
 
 
 @contextlib.contextmanager
-def _warnings_off():
+def warnings_off():
     """zarr warns about things this store does on purpose (a Parquet file at the root,
     no consolidated metadata, Numcodecs-free codecs): silence exactly those."""
     with warnings.catch_warnings():

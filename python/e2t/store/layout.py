@@ -49,7 +49,7 @@ shard index keeps its own ``crc32c`` index codec (the sharding default). False w
 the earlier chains (for benchmarks and tests of old stores)."""
 
 
-def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
+def array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
     """Chunks, shard and codecs of one array (the measured choice: docs/store.md). The
     inner chain is [transpose?, bytes, compressor?, crc32c] (`CHUNK_CRC32C`)."""
     from zarr.codecs import BloscCodec, Crc32cCodec, TransposeCodec, ZstdCodec
@@ -109,7 +109,7 @@ def _array_spec(path: str, x: np.ndarray, layout: str = DEFAULT_LAYOUT) -> dict:
     }
 
 
-_ARRAY_ATTRS = {
+ARRAY_ATTRS = {
     "emg": lambda p: {"channels": list(EMG_NAMES), "rate_hz": SAMPLE_RATE, "units": "as in the source (high-pass filtered sEMG)"},
     "joint_angles": lambda p: {"joints": list(JOINT_NAMES), "rate_hz": SAMPLE_RATE, "units": "rad"},
     "ik_valid": lambda p: {"rate_hz": SAMPLE_RATE, "meaning": "false where all 20 joint angles are within 1e-6 rad of zero (IK failure)"},
@@ -126,3 +126,5 @@ _ARRAY_ATTRS = {
     "tendon/keyframe_qvel": lambda p: {"meaning": "exact MyoHand qvel at each keyframe (MuJoCo order)", "units": "rad/s"},
     "tendon/keyframe_act": lambda p: {"muscles": p.tendon_attrs["muscles"], "meaning": "exact muscle activation at each keyframe", "units": "1"},
 }
+"""The attributes each array is written with, by path, from its `SessionPayload` (its
+``write_id`` is added by `e2t.store.write`)."""

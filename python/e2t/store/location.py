@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from e2t.store.common import LOCK, StoreError, _warnings_off
+from e2t.store.common import LOCK, StoreError, warnings_off
 
 
 def is_url(s: str) -> bool:
@@ -186,7 +186,7 @@ class Location:
     def group(self, path: str = "", mode: str = "r"):
         import zarr
 
-        with _warnings_off():
+        with warnings_off():
             return zarr.open_group(self.zstore, path=path, mode=mode, zarr_format=3, use_consolidated=False)
 
 

@@ -11,7 +11,7 @@ import polars as pl
 
 from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE, split_filter
 from e2t.store.checks import check_marker, check_session_arrays
-from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
+from e2t.store.common import EMG_NAMES, StoreError, warnings_off
 from e2t.store.layout import regular_time
 from e2t.store.location import Location
 from e2t.store.manifest import read_manifest
@@ -307,7 +307,7 @@ class Store:
             raise StoreError(self.url, f"session {name!r}: its group is missing or incomplete (interrupted conversion?); run e2t convert again")
         check_marker(self.url, name, row, marker)
         check_session_arrays(self.loc, name, row, marker)
-        with _warnings_off():
+        with warnings_off():
             g = self.loc.group(session_key(name), mode="r")
         s = StoredSession(self, name, row, g, marker)
         self._sessions[name] = s

@@ -30,8 +30,8 @@ import uuid
 
 import numpy as np
 
-from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, StoreError, _warnings_off, e2t_version, utcnow
-from e2t.store.layout import _ARRAY_ATTRS, _array_spec
+from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, StoreError, warnings_off, e2t_version, utcnow
+from e2t.store.layout import ARRAY_ATTRS, array_spec
 from e2t.store.location import Location
 from e2t.store.manifest import empty_manifest, write_manifest
 from e2t.store.markers import TEMP_PREFIX, check_name, session_key
@@ -72,11 +72,11 @@ def write_session(loc: Location, payload: SessionPayload) -> dict:
     check_name(name)
     tmp = f"{TEMP_PREFIX}new-{uuid.uuid4().hex}"
     try:
-        with _warnings_off():
+        with warnings_off():
             sessions = loc.group(SESSIONS, mode="a")
             g = sessions.create_group(tmp, attributes={"e2t": {"format": SESSION_FORMAT, "complete": False, "filename": name, "started_at": utcnow()}})
             g.create_group("tendon", attributes={"e2t": payload.tendon_attrs})
-            _write_arrays(loc, session_key(tmp), payload)
+            write_arrays(loc, session_key(tmp), payload)
             payload.attrs["array_meta_sha256"] = _array_meta_digests(loc, session_key(tmp), payload)
             stored = loc.size_bytes(session_key(tmp))
             payload.attrs["stored_bytes"] = stored
@@ -154,7 +154,7 @@ def _swap_in(loc: Location, tmp: str, name: str) -> None:
     loc.delete(new_key)
 
 
-def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
+def write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
     """Create and fill a session's arrays concurrently (one event-loop round trip:
     zarr's per-call overhead is milliseconds, which tiny sessions would feel)."""
     import asyncio
@@ -175,10 +175,10 @@ def _write_arrays(loc: Location, base: str, payload: SessionPayload) -> None:
             name=f"{base}/{path}",
             shape=x.shape,
             dtype=x.dtype,
-            attributes={**_ARRAY_ATTRS[path](payload), "write_id": payload.attrs["write_id"]},  # the version it belongs to (readers check it against the marker)
+            attributes={**ARRAY_ATTRS[path](payload), "write_id": payload.attrs["write_id"]},  # the version it belongs to (readers check it against the marker)
             config={"write_empty_chunks": True},
             overwrite=False,
-            **_array_spec(path, x, payload.layout),
+            **array_spec(path, x, payload.layout),
         )
         if x.size:
             await a.setitem(Ellipsis, x)
