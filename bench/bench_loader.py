@@ -19,6 +19,9 @@ e2t is measured in two regimes:
   compact store with EMG and joint angles re-encoded so), or nothing (`fast`:
   uncompressed, a copy out of the page cache); and the chunk-local shuffle
   `batches(pool_chunks=8)`.
+`--rows zarr`: the same windows through zarr-python (`Store.session`'s checked arrays,
+nothing cached), against the loader's reader decoding every read (why both readers
+exist: docs/loader.md "Reading").
 `--rows verify`: the cost of verifying the CRC32C checksums (shard indexes and chunks),
 the same reads with `verify_checksums` True and False alternated, in both regimes.
 Both readers are also measured through torch's DataLoader with 2 spawned workers
@@ -68,6 +71,23 @@ class Emg2poseStyle:
         k, t = self.index[i]
         rec = self.ds[k][t : t + self.window]
         return {"emg": rec["emg"].T, "joint_angles": rec["joint_angles"].T}
+
+
+class ZarrStyle:
+    """The windows of `ds` (a WindowDataset) read through zarr-python instead: each one
+    a slice of `Store.session(name).emg` and `.joint_angles` (the store's checked
+    arrays: shard files present, the marker's version after the read)."""
+
+    def __init__(self, ds):
+        self.ds, self.store, self.window = ds, e2t.open_store(ds.url), ds.window
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        s = self.store.session(self.ds.sessions[int(self.ds.index_session[i])])
+        t = int(self.ds.index_start[i])
+        return {"emg": np.asarray(s.emg[t : t + self.window]).T, "joint_angles": np.asarray(s.joint_angles[t : t + self.window]).T}
 
 
 def _nbytes(b) -> int:
@@ -193,7 +213,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="reuse a folder with src/ (e2t synth), store.zarr and store-fast.zarr")
     ap.add_argument("--construct", default=None, help="only time dataset construction over this store")
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers for the DataLoader rows (0: none)")
-    ap.add_argument("--rows", default="warm,cache,dataloader", help="which groups of rows: warm, cache (a third of the data), dataloader, verify (checksums on and off)")
+    ap.add_argument("--rows", default="warm,cache,dataloader", help="which groups of rows: warm, cache (a third of the data), dataloader, zarr (zarr-python's reads), verify (checksums on and off)")
     args = ap.parse_args()
     if args.construct:
         construct(args.construct)
@@ -232,6 +252,10 @@ def main() -> None:
                     row(f"e2t warm, {layout}: emg + joint_angles, ds[i]", *rate(WindowDataset(st, window=window, fields=ej), args.reads))
                     row(f"e2t warm, {layout}: emg + joint_angles, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ej), args.reads, batch=32))
                     row(f"e2t warm, {layout}: + ctrl at 2 kHz, read_batch(32)", *rate(WindowDataset(st, window=window, fields=ejc), args.reads, batch=32))
+            if "zarr" in rows:
+                ds = WindowDataset(stores["compact"], window=window, fields=ej, cache_mb=third, decode="window")
+                row("zarr-python, Store.session: emg + joint_angles, one by one", *rate(ZarrStyle(ds), max(100, args.reads // 4)))
+                row("e2t cache 1/3, compact: decode chunks, ds[i]", *rate(ds, args.reads))
             for layout in ("compact", "blocks", "fast") if "cache" in rows else ():
                 st = stores[layout]
                 how = {"compact": "decode chunks", "blocks": "decode blocks", "fast": "no decoding"}[layout]
