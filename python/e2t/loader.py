@@ -236,6 +236,13 @@ class WindowDataset:
     # -- the index ---------------------------------------------------------------
 
     @property
+    def runs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The valid runs the window index is built from (2 kHz samples; tendon runs
+        when a tendon field is read, else IK runs): per run, its session (an index into
+        `sessions`), first sample and length."""
+        return self._runs
+
+    @property
     def _needs_tendon(self) -> bool:
         return any(f in ("ctrl", "act", "tendon_valid") for f in self.fields)
 
