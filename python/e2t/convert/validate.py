@@ -277,7 +277,7 @@ def _not_regular(loc, key: str) -> str | None:
 
     if not (loc.fs is None or is_local(loc.fs)):
         return None
-    root = loc._path(key)
+    root = loc.path(key)
     for d, dirs, files in os.walk(root):
         for f in files:
             p = os.path.join(d, f)

@@ -80,7 +80,9 @@ class Location:
         return (self.url, self.storage_options)
 
     # raw files
-    def _path(self, key: str) -> str:
+    def path(self, key: str) -> str:
+        """Where `key` (``sessions/NAME/zarr.json``; "" for the root) is: a local path, or
+        the file system's path under the store's root."""
         return f"{self.root}/{key}" if key else self.root
 
     def read_bytes(self, key: str) -> bytes | None:
@@ -88,7 +90,7 @@ class Location:
         only if regular (`e2t.regular`): a FIFO or a device is a StoreError naming it."""
         from e2t.regular import NotRegular, cat
 
-        p = self._path(key)
+        p = self.path(key)
         try:
             return cat(self.fs, p)
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
@@ -101,7 +103,7 @@ class Location:
     def read_many(self, keys: list[str]) -> dict[str, bytes | None]:
         if self.fs is None or not keys:
             return {k: self.read_bytes(k) for k in keys}
-        paths = [self._path(k) for k in keys]
+        paths = [self.path(k) for k in keys]
         got = self.fs.cat(paths, on_error="omit")
         out = {}
         for k, p in zip(keys, paths):
@@ -114,7 +116,7 @@ class Location:
     def write_bytes(self, key: str, data: bytes) -> None:
         """Write a raw file atomically: temp then rename (local), temp then move (fsspec),
         plain write (memory://, whose writes are atomic already)."""
-        p = self._path(key)
+        p = self.path(key)
         tmp = f"{p}.tmp-{uuid.uuid4().hex[:12]}"
         if self.fs is None:
             Path(p).parent.mkdir(parents=True, exist_ok=True)
@@ -130,11 +132,11 @@ class Location:
             self.fs.mv(tmp, p)
 
     def exists(self, key: str) -> bool:
-        p = self._path(key)
+        p = self.path(key)
         return os.path.exists(p) if self.fs is None else bool(self.fs.exists(p))
 
     def delete(self, key: str) -> None:
-        p = self._path(key)
+        p = self.path(key)
         with contextlib.suppress(FileNotFoundError):
             if self.fs is None:
                 if os.path.isdir(p):
@@ -145,7 +147,7 @@ class Location:
                 self.fs.rm(p, recursive=True)
 
     def list_dir(self, key: str) -> list[str]:
-        p = self._path(key)
+        p = self.path(key)
         try:
             if self.fs is None:
                 return sorted(os.listdir(p))
@@ -158,7 +160,7 @@ class Location:
 
     def stored_size(self, key: str) -> int | None:
         """The size of the one object (file) at `key`, None if there is none."""
-        p = self._path(key)
+        p = self.path(key)
         try:
             if self.fs is None:
                 return os.path.getsize(p) if os.path.isfile(p) else None
@@ -169,7 +171,7 @@ class Location:
 
     def size_bytes(self, key: str = "") -> int | None:
         """Bytes stored under `key` (None if the filesystem cannot say)."""
-        p = self._path(key)
+        p = self.path(key)
         if self.fs is not None:
             try:
                 return int(self.fs.du(p))

@@ -133,7 +133,7 @@ def remove_temp_files(loc: Location) -> list[str]:
                 m = parse_marker(loc.read_bytes(f"{key}/zarr.json"))
                 target = m.get("filename") if m else None
                 if isinstance(target, str) and _usable(target) and not loc.exists(session_key(target)):
-                    os.rename(loc._path(key), loc._path(session_key(target)))
+                    os.rename(loc.path(key), loc.path(session_key(target)))
                     continue
             loc.delete(key)
             gone.append(key)
@@ -181,7 +181,7 @@ def foreign_entries(loc: Location, limit: int = 20) -> list[str]:
 def _only_zarr_names(loc: Location, key: str) -> bool:
     """Whether every file under `key` is a Zarr node's ``zarr.json`` or a chunk (under a
     ``c/`` folder), and there is at least one."""
-    root = loc._path(key)
+    root = loc.path(key)
     if loc.fs is None:
         files = [os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs]
     else:

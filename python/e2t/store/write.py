@@ -130,7 +130,7 @@ def _rename_exchange(a: str, b: str) -> bool:
 def _swap_in(loc: Location, tmp: str, name: str) -> None:
     """The complete group at ``sessions/<tmp>`` takes the place of session `name`."""
     new_key, key = session_key(tmp), session_key(name)
-    new, dst = loc._path(new_key), loc._path(key)
+    new, dst = loc.path(new_key), loc.path(key)
     if _local_root(loc):
         if not os.path.lexists(dst):
             os.rename(new, dst)
@@ -138,7 +138,7 @@ def _swap_in(loc: Location, tmp: str, name: str) -> None:
         if _rename_exchange(new, dst):  # `new` now holds the old version
             shutil.rmtree(new, ignore_errors=True)
             return
-        old = loc._path(session_key(f"{TEMP_PREFIX}old-{uuid.uuid4().hex}"))
+        old = loc.path(session_key(f"{TEMP_PREFIX}old-{uuid.uuid4().hex}"))
         os.rename(dst, old)  # kept complete: remove_temp_files puts it back if the next rename never happens
         os.rename(new, dst)
         shutil.rmtree(old, ignore_errors=True)
