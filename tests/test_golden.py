@@ -76,3 +76,16 @@ def test_myo_sims_product_is_computed_in_fixed_order_and_only_while_e2t_builds()
     with pytest.raises(RuntimeError), myo_sim_build():
         raise RuntimeError("a failed build")
     assert hand.rotate_by_inverse_quaternion is theirs
+
+
+def test_a_myo_sim_without_the_product_is_refused(monkeypatch):
+    """A myo-sim whose build has no `rotate_by_inverse_quaternion` (another version) cannot
+    be built the same on every CPU: a `ModelError` naming the fix, not a NameError."""
+    from myo_sim.build import hand
+
+    from e2t.errors import ModelError
+    from e2t.hand.myohand import myo_sim_build
+
+    monkeypatch.delattr(hand, "rotate_by_inverse_quaternion")
+    with pytest.raises(ModelError, match="install myo-sim"), myo_sim_build():
+        pass

@@ -23,6 +23,11 @@ class ConvertError(E2TError):
     """A conversion cannot start (bad source, bad store, bad options)."""
 
 
+class LoaderError(E2TError):
+    """A store cannot be read as asked (the training loader, `e2t.loader.WindowDataset`,
+    and its shard reader, `e2t.store.shards`): names session, array and chunk."""
+
+
 class TrainError(E2TError):
     """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
 

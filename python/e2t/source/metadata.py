@@ -9,12 +9,11 @@ from pathlib import Path
 
 import polars as pl
 
+from e2t.dataformat import GENERALIZATIONS, SPLITS, split_filter
 from e2t.errors import SourceError
 from e2t.source.emg2pose import Session, read_session
 
 METADATA_NAMES = ("metadata.csv", "emg2pose_metadata.csv")
-SPLITS = ("train", "val", "test")
-GENERALIZATIONS = ("user", "stage", "user_stage")
 
 
 @dataclass(frozen=True)
@@ -31,21 +30,6 @@ class Problem:
 
 _BOOL_COLUMNS = ("held_out_user", "held_out_stage", "moving_hand_bool")
 _REQUIRED_COLUMNS = ("filename", "split")
-
-
-def split_filter(split: str | None = None, generalization: str | None = None) -> pl.Expr:
-    """A Polars filter for an emg2pose split (train / val / test) and, for the test set,
-    a generalization group (user / stage / user_stage)."""
-    expr = pl.lit(True)
-    if split is not None:
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        expr = expr & (pl.col("split") == split)
-    if generalization is not None:
-        if generalization not in GENERALIZATIONS:
-            raise ValueError(f"generalization must be one of {GENERALIZATIONS}, got {generalization!r}")
-        expr = expr & (pl.col("generalization") == generalization)
-    return expr
 
 
 def read_metadata(path: str | os.PathLike) -> tuple[pl.DataFrame, list[Problem]]:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from e2t.errors import E2TError
-from e2t.hand.myohand import EMG_CHANNELS
+from e2t.dataformat import EMG_CHANNELS
 
 FORMAT = "e2t-store/1"
 SESSION_FORMAT = "e2t-session/1"
@@ -41,7 +41,7 @@ class StoreError(E2TError):
 
 
 @contextlib.contextmanager
-def _warnings_off():
+def warnings_off():
     """zarr warns about things this store does on purpose (a Parquet file at the root,
     no consolidated metadata, Numcodecs-free codecs): silence exactly those."""
     with warnings.catch_warnings():

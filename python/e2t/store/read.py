@@ -9,13 +9,13 @@ import warnings
 import numpy as np
 import polars as pl
 
-from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
-from e2t.store.arraymeta import check_array_meta
-from e2t.store.common import EMG_NAMES, StoreError, _warnings_off
+from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE, split_filter
+from e2t.store.checks import check_marker, check_session_arrays
+from e2t.store.common import EMG_NAMES, StoreError, warnings_off
 from e2t.store.layout import regular_time
 from e2t.store.location import Location
 from e2t.store.manifest import read_manifest
-from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key, split_disagreement
+from e2t.store.markers import check_name, parse_marker, read_markers, read_root_attrs, session_key
 
 
 class CheckedArray:
@@ -170,19 +170,11 @@ class StoredSession:
         """The simulated runs: first frame, frame count, initial qpos/qvel/act."""
         return self.tendon.attrs.get("runs") or []
 
-    def simulate(self, ctrl, start_frame: int = 0, *, threads: int | None = None) -> np.ndarray:
-        """MyoHand driven by `ctrl` ((n, 39) in [0, 1], 500 Hz) from the recorded state at
-        model frame `start_frame`: the (n, 20) emg2pose angles (radians) of frames
-        start_frame.. (NaN past the end of its valid run). See `e2t.tendon.simulate`."""
-        from e2t.tendon.simulate import simulate_session
-
-        return simulate_session(self, ctrl, int(start_frame), threads=threads)
-
-    def start_state(self, frame: int) -> dict[str, np.ndarray]:
-        """The recorded MyoHand state (qpos, qvel, act) at model frame `frame`."""
-        from e2t.tendon.simulate import start_state
-
-        return start_state(self, frame)
+    def array(self, path: str) -> CheckedArray:
+        """Any array of the session by its path in the group (``emg``,
+        ``tendon/keyframe_qpos``, ...), read as the others are (`CheckedArray`);
+        KeyError if the group has none."""
+        return CheckedArray(self, path, self._g[path])
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -283,8 +275,6 @@ class Store:
 
     def select(self, split: str | None = None, generalization: str | None = None, *, status: str | None = "ok", where: pl.Expr | None = None) -> pl.DataFrame:
         """Manifest rows of a split / generalization group (``ok`` rows by default)."""
-        from e2t.source.metadata import split_filter
-
         df = self.manifest.filter(split_filter(split, generalization))
         if status is not None:
             df = df.filter(pl.col("status") == status)
@@ -317,7 +307,7 @@ class Store:
             raise StoreError(self.url, f"session {name!r}: its group is missing or incomplete (interrupted conversion?); run e2t convert again")
         check_marker(self.url, name, row, marker)
         check_session_arrays(self.loc, name, row, marker)
-        with _warnings_off():
+        with warnings_off():
             g = self.loc.group(session_key(name), mode="r")
         s = StoredSession(self, name, row, g, marker)
         self._sessions[name] = s
@@ -358,83 +348,6 @@ class Store:
 
     def __iter__(self):
         return iter(self.sessions())
-
-
-def check_marker(url: str, name: str, row: dict, marker: dict) -> None:
-    """A complete session marker against its manifest row: source checksum, parameter
-    hash and ``write_id`` (one per written version; stores written before it have none
-    in either). Raises StoreError."""
-    if marker.get("write_id") != row.get("write_id"):
-        raise StoreError(url, f"session {name!r}: the store changed since it was opened (its group is version {marker.get('write_id')}, the manifest read describes {row.get('write_id')}); open the store again")
-    if marker.get("params_hash") != row.get("params_hash") or (marker.get("source") or {}).get("sha256") != row.get("source_sha256"):
-        raise StoreError(url, f"session {name!r}: its group does not match the manifest (source checksum or parameters differ)")
-    why = split_disagreement(marker, row)
-    if why is not None:
-        raise StoreError(url, f"session {name!r}: {why}: the manifest does not describe this group")
-
-
-SAMPLE_ARRAYS = ("emg", "joint_angles", "ik_valid", "time")
-FRAME_ARRAYS = ("tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status", "tendon/valid", "tendon/time", "tendon/tracking_error")
-
-
-def expected_arrays(row: dict, marker: dict) -> dict[str, tuple[tuple[int, ...], str]]:
-    """The shape and data type each array of a session must have: the marker's record.
-    The manifest is an index: its ``samples`` (2 kHz arrays) and ``frames`` (500 Hz
-    tendon arrays) must agree with the marker's, or the session is refused (StoreError)."""
-    arrays = marker.get("arrays")
-    where = f"sessions/{row.get('filename')}"
-    if not isinstance(arrays, dict):
-        raise StoreError(where, "the marker has no array list")
-    for what in ("samples", "frames"):
-        if row.get(what) is not None and marker.get(what) is not None and int(row[what]) != int(marker[what]):
-            raise StoreError(where, f"the manifest says {row[what]} {what}, the session's marker {marker[what]}: the manifest does not describe this group")
-    samples, frames = marker.get("samples", row.get("samples")), marker.get("frames", row.get("frames"))
-    out = {}
-    for path, spec in arrays.items():
-        try:
-            shape = tuple(int(x) for x in spec["shape"])
-            dt = str(spec["dtype"])
-        except (KeyError, TypeError, ValueError):
-            raise StoreError(f"{where}/{path}", "the marker's record of this array has no usable shape and dtype") from None
-        n = samples if path in SAMPLE_ARRAYS else frames if path in FRAME_ARRAYS else None
-        if n is not None and shape and int(n) != shape[0]:
-            raise StoreError(f"{where}/{path}", f"the marker records {shape[0]} rows, but {n} {'samples' if path in SAMPLE_ARRAYS else 'frames'}: a damaged marker")
-        out[path] = (shape, dt)
-    return out
-
-
-def check_session_arrays(loc: Location, name: str, row: dict, marker: dict) -> dict[str, dict]:
-    """Every array of a session: its zarr.json checked (`check_array_meta`) against the
-    marker's shapes and dtypes with the manifest's ``samples``/``frames`` as first
-    dimension. One concurrent read of the small zarr.json files. Returns
-    `check_array_meta`'s result per array path. Raises StoreError naming the array."""
-    want = expected_arrays(row, marker)
-    for k in ("emg", "joint_angles", "ik_valid", "tendon/ctrl", "tendon/valid"):
-        if k not in want:
-            raise StoreError(f"{loc.url}/{session_key(name)}", f"the marker lists no {k!r} array")
-    keys = {p: f"{session_key(name)}/{p}/zarr.json" for p in want}
-    raw = loc.read_many(list(keys.values()))
-    wid = marker.get("write_id") if marker.get("array_identity") == "write_id" else None
-    out = {p: check_array_meta(raw.get(k), f"{loc.url}/{session_key(name)}/{p}", shape=want[p][0], dtype=want[p][1], write_id=wid) for p, k in keys.items()}
-    check_array_meta_digests(f"{loc.url}/{session_key(name)}", marker, {p: raw.get(k) for p, k in keys.items()})
-    return out
-
-
-def check_array_meta_digests(where: str, marker: dict, docs: dict[str, bytes | None]) -> None:
-    """Each array's ``zarr.json`` bytes against the SHA-256 the marker recorded when it
-    was written (`array_meta_sha256`; stores written before it have none): any change
-    to an array's document (data type, shape, codecs, order, attributes) or an array
-    moved in from another session is refused. Raises StoreError naming the array."""
-    import hashlib
-
-    want = marker.get("array_meta_sha256")
-    if want is None:
-        return
-    if not isinstance(want, dict):
-        raise StoreError(where, "the marker's array_meta_sha256 is not a table")
-    for p, raw in docs.items():
-        if raw is None or want.get(p) != hashlib.sha256(raw).hexdigest():
-            raise StoreError(f"{where}/{p}", "zarr.json is not the document written with this session (the marker records another SHA-256): the array was changed or replaced since it was converted")
 
 
 def open_store(url: str | os.PathLike, *, storage_options: dict | None = None) -> Store:
