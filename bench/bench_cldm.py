@@ -26,7 +26,7 @@
 
 4. On a store: `cldm-small` for `emg2tendon` trained by `fit_stages` (each stage
    capped at `--minutes` of wall time, validated, early-stopped, EMA), a small
-   regressor (`--regressor`, `e2t.learn.train.fit`, `--regressor-steps` steps) and the
+   regressor (`--regressor`, `e2t.learn.fit.fit`, `--regressor-steps` steps) and the
    training split's per-channel mean, scored (RMSE, MAE over valid samples) on the same
    `--windows` evenly spaced windows of `--window` samples of `--split`, the CLDM
    with the mean of K samples for each K of `--samples` (1 2 4 8). Stages already in DIR are reused.
@@ -143,9 +143,9 @@ def store_run(args) -> None:
 
     import numpy as np
 
-    from e2t.learn import train
-    from e2t.loader import WindowDataset
+    from e2t.learn.fit import fit
     from e2t.learn.tasks import task
+    from e2t.loader import WindowDataset
 
     t = task("emg2tendon")
     out = Path(args.out)
@@ -157,7 +157,7 @@ def store_run(args) -> None:
     t0 = time.perf_counter()
     reg = None
     if args.regressor_steps:
-        reg = train.fit(args.store, t.name, network=args.regressor, max_steps=args.regressor_steps, window=2000, val_window=2000, batch_size=32, progress=False).model
+        reg = fit(args.store, t.name, network=args.regressor, max_steps=args.regressor_steps, window=2000, val_window=2000, batch_size=32, progress=False).model
         print(f"{args.regressor}: {args.regressor_steps} steps, {time.perf_counter() - t0:.0f} s")
     tr = WindowDataset(args.store, "train", window=args.window, fields=(t.target, t.mask), window_info=False)
     b = tr.read_batch(np.linspace(0, len(tr) - 1, min(len(tr), 256)).round().astype(int).tolist())

@@ -20,13 +20,13 @@ import argparse
 import numpy as np
 import torch
 
-from e2t.learn import train
+from e2t.learn.checkpoint import load_checkpoint
 from e2t.loader import WindowDataset
 from e2t.learn.tasks import task
 
 
 def layer_table(path: str, store: str, windows: int) -> list[str]:
-    model, meta = train.load_checkpoint(path)
+    model, meta = load_checkpoint(path)
     net = getattr(model, "net", None)
     if net is None or not hasattr(net, "layers"):
         raise SystemExit(f"{path}: not a network on the TDS featurizer")

@@ -178,7 +178,7 @@ def int8_error(ckpt: str, store: str, session: str, tmp: str) -> None:
     from e2t.store.session_window import resolve_session
     from e2t.store import open_store
     from e2t.stream.export import export_onnx
-    from e2t.learn.train import load
+    from e2t.learn.checkpoint import load
 
     model, tn = load(ckpt)
     st = open_store(store)

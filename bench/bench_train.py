@@ -6,7 +6,7 @@
 
 1. Throughput: training steps/s and windows/s of each network (batches of 16 windows of
    4,000 target samples plus the network's left context), after two warm-up steps.
-   `--lightning`: the same networks trained by `e2t.learn.train.fit` (Lightning, the store's
+   `--lightning`: the same networks trained by `e2t.learn.fit.fit` (Lightning, the store's
    windows through `WindowDataset` and `--workers` DataLoader processes) for
    `--lightning-steps` steps: steps/s, windows/s and the share of each step spent
    waiting for the loader (`StepTimer`). `--check` runs only that, for every network on
@@ -30,7 +30,8 @@ import torch
 
 import e2t.source.synth
 from e2t.learn import tasks
-from e2t.learn import train
+from e2t.learn.evaluate import evaluate
+from e2t.learn.fit import fit, train_network
 from e2t.convert.driver import convert
 from e2t.loader import WindowDataset
 from e2t.models import build, count_parameters
@@ -124,7 +125,7 @@ class StepTimer:
 
 
 def lightning_throughput(store, networks, task_names, steps, *, batch=16, window=4000, workers=2, accelerator="cpu", precision="32-true", fail_fast=False) -> int:
-    """Train each network on each task it suits for `steps` steps through e2t.learn.train.fit;
+    """Train each network on each task it suits for `steps` steps through e2t.learn.fit.fit;
     print steps/s, windows/s and the loader's share. Returns the number of failures."""
     import traceback
 
@@ -145,7 +146,7 @@ def lightning_throughput(store, networks, task_names, steps, *, batch=16, window
                 try:
                     with tempfile.TemporaryDirectory() as d:
                         t0 = time.perf_counter()
-                        train.train_network(store, name, net, d, max_steps=steps, batch_size=batch, workers=workers, accelerator=accelerator, devices=1, precision=precision, progress=False)
+                        train_network(store, name, net, d, max_steps=steps, batch_size=batch, workers=workers, accelerator=accelerator, devices=1, precision=precision, progress=False)
                         dt = time.perf_counter() - t0
                     print(f"| {name} | {net} | {steps / dt:.2f} (each stage, with set-up) | {batch * steps / dt:.1f} | n/a (staged) |", flush=True)
                 except Exception as e:  # noqa: BLE001
@@ -154,7 +155,7 @@ def lightning_throughput(store, networks, task_names, steps, *, batch=16, window
                     traceback.print_exc()
                 continue
             try:
-                train.fit(
+                fit(
                     store, name, network=net, val_split=None, window=window, batch_size=batch, epochs=10**6, max_steps=steps,
                     workers=workers, accelerator=accelerator, devices=1, precision=precision, progress=False, callbacks=[timer],
                 )  # fmt: skip
@@ -182,12 +183,12 @@ def learning(store, networks, task_names, steps, batch=16, window=2000):
         print(f"| model | train s | {head} |\n| --- | --- | " + " | ".join("---" for _ in groups) + " |")
         models = [("constant (train mean)", MeanPredictor(train_mean(store, t)), 0.0)]
         for net in networks:
-            res = train.fit(store, name, network=net, window=window, epochs=10**6, max_steps=steps, batch_size=batch, lr=1e-3, progress=False)
+            res = fit(store, name, network=net, window=window, epochs=10**6, max_steps=steps, batch_size=batch, lr=1e-3, progress=False)
             models.append((net, res.model, res.seconds))
         for label, model, secs in models:
             cells = []
             for split, g in groups:
-                _, s = train.evaluate(model, st, name, split=split, generalization=g, window=window)
+                _, s = evaluate(model, st, name, split=split, generalization=g, window=window)
                 cells.append(f"{s[metric]:.3f} +- {s[metric + '_std']:.3f}")
             print(f"| {label} | {secs:.0f} | " + " | ".join(cells) + " |", flush=True)
 
@@ -202,7 +203,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-learning", action="store_true")
-    ap.add_argument("--lightning", action="store_true", help="also time training through e2t.learn.train.fit with the store's windows")
+    ap.add_argument("--lightning", action="store_true", help="also time training through e2t.learn.fit.fit with the store's windows")
     ap.add_argument("--check", action="store_true", help="only the Lightning timing, every network on every task; exit 1 on any failure")
     ap.add_argument("--lightning-steps", type=int, default=30)
     ap.add_argument("--batch-size", type=int, default=16)

@@ -14,7 +14,8 @@ pytest.importorskip("lightning")
 pytest.importorskip("scipy")
 
 from e2t.learn import benchmark
-from e2t.learn import train  # noqa: E402
+from e2t.learn.checkpoint import load, save  # noqa: E402
+from e2t.learn.evaluate import evaluate, two_step  # noqa: E402
 from e2t.convert.driver import convert  # noqa: E402
 from e2t.store import open_store  # noqa: E402
 
@@ -115,7 +116,7 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
         assert t1_rows.count(f"| {lab} |") == 3  # one row per test group
     assert t2_rows.count(f"| {labels[3]} |") == 0 and t2_rows.count(f"| {labels[2]} |") == 3 and t2.count(benchmark.REF_LABELS[benchmark.FLOOR]) == 0
     # under each table, how each row's models were trained, read from their checkpoints
-    tds = train.load(out / "models" / "emg2pose" / "tds-small.pt")[0]
+    tds = load(out / "models" / "emg2pose" / "tds-small.pt")[0]
     row = next(line for line in legend1.splitlines() if line.startswith(f"| {labels[2]} | sEMG -> pose |"))
     assert f"| {sum(p.numel() for p in tds.parameters()):,} | {tds.left_context:,} | 600 / 1,000 | 4 | 0.001 |" in row and "| 1 steps |" in row
     assert legend2.count(f"| {labels[2]} | sEMG -> controls |") == 1 and "controls -> pose" not in legend2 and "| controls: L1 |" in legend2
@@ -130,16 +131,16 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
     st = open_store(store)
     direct = [np.asarray(st.session(n).joint_angles[:], dtype=np.float64)[np.asarray(st.session(n).ik_valid[:])] for n in st.sessions(split="train")]
     np.testing.assert_allclose(mean_pose, np.concatenate(direct).mean(axis=0), rtol=1e-9)
-    _, sm = train.evaluate(benchmark.constant_predictor(mean_pose, 16), store, "emg2pose", split="test", generalization="stage", window=1000)
+    _, sm = evaluate(benchmark.constant_predictor(mean_pose, 16), store, "emg2pose", split="test", generalization="stage", window=1000)
     cell = df.filter((pl.col("table") == 1) & (pl.col("group") == "stage") & (pl.col("network") == benchmark.MEAN) & (pl.col("setting") == "emg2pose"))
     assert cell["mean"][0] == pytest.approx(sm["angle_mae_deg"], rel=1e-9)
     # a cell is the model's score, as e2t evaluate gives it
-    model, _ = train.load(out / "models" / "emg2pose" / "tds-small.pt")
-    _, s = train.evaluate(model, store, "emg2pose", split="test", generalization="stage", window=1000)
+    model, _ = load(out / "models" / "emg2pose" / "tds-small.pt")
+    _, s = evaluate(model, store, "emg2pose", split="test", generalization="stage", window=1000)
     cell = df.filter((pl.col("table") == 1) & (pl.col("group") == "stage") & (pl.col("network") == "tds-small") & (pl.col("setting") == "emg2pose"))
     assert cell["mean"][0] == pytest.approx(s["angle_mae_deg"], rel=1e-9)
-    chain = train.two_step(train.load(out / "models" / "emg2tendon" / "tds-small.pt")[0], train.load(out / "models" / "tendon2pose" / "vemg2pose-regression-small.pt")[0])
-    _, s2 = train.evaluate(chain, store, "emg2pose", split="test", generalization="user", window=1000)
+    chain = two_step(load(out / "models" / "emg2tendon" / "tds-small.pt")[0], load(out / "models" / "tendon2pose" / "vemg2pose-regression-small.pt")[0])
+    _, s2 = evaluate(chain, store, "emg2pose", split="test", generalization="user", window=1000)
     cell = df.filter((pl.col("group") == "user") & (pl.col("network") == "vemg2pose-regression-small") & (pl.col("setting") == "two_step"))
     assert cell["mean"][0] == pytest.approx(s2["angle_mae_deg"], rel=1e-9)  # vemg2pose's first step is TDS's
 
@@ -147,14 +148,14 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
     models = sorted((out / "models").rglob("*.pt"))
     stamps = {p: p.stat().st_mtime_ns for p in models}
     lost = out / "models" / "emg2pose" / "neuropose-small.pt"
-    before, _ = train.load(lost)
+    before, _ = load(lost)
     lost.unlink()
     (out / "table1.md").unlink()
     (out / "scores" / "emg2pose" / "neuropose-small" / "user.parquet").unlink()
     assert main(args) == 0
     assert (out / "table1.md").read_text() == t1 and (out / "table2.md").read_text() == t2
     assert all(p.stat().st_mtime_ns == stamps[p] for p in models if p != lost)  # nothing else retrained
-    again, _ = train.load(lost)  # the interrupted run resumed from its last checkpoint: the same weights
+    again, _ = load(lost)  # the interrupted run resumed from its last checkpoint: the same weights
     for a, b in zip(before.state_dict().values(), again.state_dict().values()):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     assert main(["benchmark", str(store), "--out", str(out), "--networks", "tds,nothing"]) == 2
@@ -268,8 +269,8 @@ def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
     assert sorted(a) == sorted(b) and len(b) == 6 and all(b[k]["steps"] == a[k]["steps"] == 2 for k in b)
     assert {v["threads"] for v in a.values()} == {v["threads"] for v in b.values()} == {threads}  # to the end of each training
     for p in sorted((tmp_path / "serial" / "models").rglob("*.pt")):
-        m1, _ = train.load(p)
-        m2, _ = train.load(tmp_path / "jobs" / p.relative_to(tmp_path / "serial"))
+        m1, _ = load(p)
+        m2, _ = load(tmp_path / "jobs" / p.relative_to(tmp_path / "serial"))
         for (k, x), y in zip(m1.state_dict().items(), m2.state_dict().values()):
             np.testing.assert_array_equal(y.numpy(), x.numpy(), err_msg=f"{p} {k}")
 
@@ -316,6 +317,7 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
 
     if not cldm_available():
         pytest.skip("needs e2t.models.cldm (diffusers)")
+    from e2t.learn import fit as fitting
     from e2t.models import cldm
 
     seen: dict = {}
@@ -329,17 +331,17 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(cldm, "fit_stages", fake_stages)
-    monkeypatch.setattr(train, "fit", fake_fit)
+    monkeypatch.setattr(fitting, "fit", fake_fit)
     for net in ("cldm-small", "tds-small"):
         with pytest.raises(RuntimeError, match="stop here"):
-            train.train_network("STORE", "emg2tendon", net, tmp_path / net, lr=3e-3, cldm_lr=1e-3, progress=False)
+            fitting.train_network("STORE", "emg2tendon", net, tmp_path / net, lr=3e-3, cldm_lr=1e-3, progress=False)
     assert seen["stages"]["lr"] == 1e-3
     assert seen["fit"]["lr"] == 3e-3 and "cldm_lr" not in seen["fit"]
     p = benchmark.PRESETS["cpu"]
     plan = benchmark.Plan("STORE", tmp_path, ("cldm-small",), False, {}, 2000, 8, None, cldm_lr=p["cldm_lr"], cldm_samples=p["cldm_samples"])
     m = cldm.build("cldm-small", __import__("e2t.learn.tasks", fromlist=["task"]).task("emg2tendon"))
     path = tmp_path / "models" / "emg2tendon" / "cldm-small.pt"
-    train.save(m, path, "emg2tendon", network="cldm-small")
+    save(m, path, "emg2tendon", network="cldm-small")
     got = benchmark.model(plan, "emg2tendon", "cldm-small")
     assert got.samples == p["cldm_samples"] != m.cfg.samples
     assert isinstance(got.forward, benchmark._Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got
@@ -354,7 +356,7 @@ def test_rows_legend_reads_the_cldm_stages(tmp_path):
     from e2t.learn.tasks import task
 
     m = cldm.build("cldm-small", task("emg2tendon"))
-    train.save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")
+    save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")
     folder = tmp_path / "runs" / "cldm" / "cldm-small"
     folder.mkdir(parents=True)
     cldm._save_stage(folder / "cldm-small-emg2tendon.pt", {"stage": "diffusion"}, m, {"step": 7365, "val_loss": 0.21889})

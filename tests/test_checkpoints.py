@@ -14,7 +14,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("lightning")
 
 from conftest import write_h5  # noqa: E402
-from e2t.learn import train  # noqa: E402
+from e2t.learn.checkpoint import FORMAT, load, load_checkpoint, save  # noqa: E402
+from e2t.learn.evaluate import score  # noqa: E402
+from e2t.learn.fit import fit  # noqa: E402
 from e2t.convert.driver import convert  # noqa: E402
 from e2t.errors import TrainError  # noqa: E402
 
@@ -63,16 +65,16 @@ def evil(tmp_path, monkeypatch) -> tuple[Path, Path]:
 def test_resume_refuses_a_code_running_checkpoint(store, evil, tmp_path):
     path, marker = evil
     with pytest.raises(TrainError, match="refused: this checkpoint holds more than tensors"):
-        train.fit(store, "emg2pose", network="sensingdynamics-small", epochs=1, run_dir=tmp_path / "run", resume=path, window=600, val_window=1000, batch_size=2, progress=False)
+        fit(store, "emg2pose", network="sensingdynamics-small", epochs=1, run_dir=tmp_path / "run", resume=path, window=600, val_window=1000, batch_size=2, progress=False)
     assert not marker.exists()
 
 
 def test_score_and_load_refuse_a_code_running_checkpoint(store, evil):
     path, marker = evil
     with pytest.raises(TrainError, match="not a readable checkpoint"):
-        train.score(path, store)
+        score(path, store)
     with pytest.raises(TrainError):
-        train.load(path)
+        load(path)
     assert not marker.exists()
 
 
@@ -84,9 +86,9 @@ def mislabelled(tmp_path) -> Path:
 
     model = build("tds-small", task("emg2tendon"))
     path = tmp_path / "mislabelled.pt"
-    torch.save({"format": train.FORMAT, "task": "emg2pose", "network": describe(model), "state": model.state_dict(), "name": "tds-small", "recipe": {}, "val_loss": None}, path)
+    torch.save({"format": FORMAT, "task": "emg2pose", "network": describe(model), "state": model.state_dict(), "name": "tds-small", "recipe": {}, "val_loss": None}, path)
     with pytest.raises(TrainError, match="cannot be saved as task 'emg2pose'"):
-        train.save(model, tmp_path / "refused.pt", "emg2pose")
+        save(model, tmp_path / "refused.pt", "emg2pose")
     return path
 
 
@@ -96,7 +98,7 @@ def test_a_checkpoint_whose_network_does_not_match_its_task_is_refused_by_every_
 
     SESSION = open_store(store).sessions()[0]
     with pytest.raises(TrainError, match=r"labelled task 'emg2pose' \(emg -> joint_angles: 16 -> 20 channels\), but its network maps 16 -> 39"):
-        train.load_checkpoint(mislabelled)
+        load_checkpoint(mislabelled)
     for argv in (["evaluate", str(store), str(mislabelled)], ["export", str(mislabelled), "--onnx", str(tmp_path / "x.onnx")],
                  ["stream", "--replay", str(store), SESSION, str(mislabelled)]):  # fmt: skip
         assert main(argv) == 2, argv

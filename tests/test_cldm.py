@@ -200,7 +200,7 @@ def test_same_seed_same_sample_and_checkpoint_round_trip(trained, tmp_path):
     torch.testing.assert_close(again(x), a, rtol=0, atol=0)
     # through e2t's checkpoints, when the model dispatch knows the CLDM
     from e2t.errors import TrainError
-    from e2t.learn import train
+    from e2t.learn.checkpoint import load, save
     from e2t.models import describe
 
     try:
@@ -208,13 +208,13 @@ def test_same_seed_same_sample_and_checkpoint_round_trip(trained, tmp_path):
     except (ValueError, AttributeError, KeyError):
         pytest.skip("e2t.models.describe does not dispatch the CLDM yet")
     with pytest.raises(TrainError, match="a network of 3 -> 2 channels cannot be saved as task 'emg2pose'"):
-        train.save(model, tmp_path / "toy.pt", task_name="emg2pose")  # the toy's channels are no task's
+        save(model, tmp_path / "toy.pt", task_name="emg2pose")  # the toy's channels are no task's
     real = C.from_description({**C.describe(model), "in_channels": 16, "out_channels": 20})  # emg2pose's shape, untrained
     real.set_sampler("ddim", 5, seed=7)
     real.eval()
     x16 = torch.randn(2, 16, x.shape[-1], generator=torch.Generator().manual_seed(3))
-    path = train.save(real, tmp_path / "cldm.pt", task_name="emg2pose")
-    loaded, name = train.load(path)
+    path = save(real, tmp_path / "cldm.pt", task_name="emg2pose")
+    loaded, name = load(path)
     assert name == "emg2pose"
     torch.testing.assert_close(loaded(x16), real(x16), rtol=0, atol=0)
 
@@ -247,7 +247,7 @@ def test_stages_resume_from_out_dir(trained):
     for k, v in model.state_dict().items():
         torch.testing.assert_close(fresh.state_dict()[k], v, rtol=0, atol=0)
     # a stage file of another configuration is refused, by name
-    from e2t.learn.train import TrainError
+    from e2t.errors import TrainError
 
     other = C.Cldm(3, 2, C.CldmConfig(sample_size=64, overlap=16, unet_channels=(16, 32), input_ae=AutoencoderConfig(channels=(8, 16), latent=4, groups=4),
                                       output_ae=AutoencoderConfig.small()))  # fmt: skip

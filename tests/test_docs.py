@@ -77,11 +77,11 @@ def doc_data(tmp_path_factory):
     models.mkdir()
     try:
         from e2t.learn import tasks
-        from e2t.learn import train
+        from e2t.learn.checkpoint import save
         from e2t.models import build
 
         for name, t in (("emg2tendon", "emg2tendon"), ("tendon", "emg2tendon"), ("tendon2pose", "tendon2pose")):
-            train.save(build("tds-small", tasks.task(t)), models / f"{name}.pt", t)
+            save(build("tds-small", tasks.task(t)), models / f"{name}.pt", t)
     except ImportError:
         pass  # no PyTorch: the blocks that need it skip
     return base
@@ -130,18 +130,18 @@ def _bind(text: str, w: Path, url: str) -> str:
 def _tiny_python(monkeypatch):
     """The tiny settings for python blocks: the library's slow entry points wrapped."""
     try:
-        from e2t.learn import train
+        from e2t.learn import evaluate, fit as fitting
     except ImportError:
         return
-    fit = train.fit
+    fit = fitting.fit
 
     @functools.wraps(fit)
     def tiny_fit(*a, **kw):
         kw.update(max_steps=2, window=600, val_window=1000, batch_size=32, progress=False, accelerator="cpu")  # an epoch a step: validated, a best.ckpt
         return fit(*a, **kw)
 
-    monkeypatch.setattr(train, "fit", tiny_fit)
-    for mod, fn in ((train, "evaluate"), (train, "score")):
+    monkeypatch.setattr(fitting, "fit", tiny_fit)
+    for mod, fn in ((evaluate, "evaluate"), (evaluate, "score")):
         orig = getattr(mod, fn)
 
         def small_window(*a, _orig=orig, **kw):

@@ -163,33 +163,36 @@ def test_neuropose_keeps_the_window_and_pads_channels():
 def test_fit_learns_and_evaluate_scores_per_user(network, model_store, tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("lightning")
-    from e2t.learn import train
+    from e2t.errors import TrainError
+    from e2t.learn.checkpoint import load, save
+    from e2t.learn.evaluate import evaluate
+    from e2t.learn.fit import fit
     from e2t.models import build
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
     # from PyTorch's initialisation (a sigmoid at 0.5, far from the controls' 0.04), so that the loss has far to fall and
     # the untrained model below is where training started (the mean start is tested on its own below)
-    res = train.fit(model_store, "emg2tendon", network=network, split=split, window=1000, val_split=None, epochs=40, batch_size=4, lr=3e-3, output_init="default", progress=False)
+    res = fit(model_store, "emg2tendon", network=network, split=split, window=1000, val_split=None, epochs=40, batch_size=4, lr=3e-3, output_init="default", progress=False)
     assert len(res.losses) >= 40 and np.isfinite(res.losses).all()
     assert np.mean(res.losses[-5:]) < 0.5 * np.mean(res.losses[:3])
-    per_user, summary = train.evaluate(res.model, model_store, "emg2tendon", split=split, window=1000)
+    per_user, summary = evaluate(res.model, model_store, "emg2tendon", split=split, window=1000)
     torch.manual_seed(0)
     untrained = build(network, tasks.task("emg2tendon")).eval()
-    _, before = train.evaluate(untrained, model_store, "emg2tendon", split=split, window=1000)
+    _, before = evaluate(untrained, model_store, "emg2tendon", split=split, window=1000)
     assert summary["pooled_rmse"] < 0.7 * before["pooled_rmse"]
     users = set(st.manifest.filter(st.manifest["split"] == split)["user"])
     assert set(per_user["user"]) <= users and per_user["windows"].sum() > 0
     # a checkpoint gives the same model back
-    path = train.save(res, tmp_path / "m.pt")
-    again, name = train.load(path)
+    path = save(res, tmp_path / "m.pt")
+    again, name = load(path)
     assert name == "emg2tendon"
     x = torch.randn(2, 16, again.left_context + 500)
     with torch.no_grad():
         np.testing.assert_array_equal(again(x).numpy(), res.model(x).numpy())
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(train.TrainError, match="bad.pt"):
-        train.load(tmp_path / "bad.pt")
+    with pytest.raises(TrainError, match="bad.pt"):
+        load(tmp_path / "bad.pt")
 
 
 def test_cli_train_and_evaluate(model_store, tmp_path, capsys):
@@ -211,12 +214,13 @@ def test_cli_train_and_evaluate(model_store, tmp_path, capsys):
 def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
     import sys
 
-    from e2t.learn import train
+    from e2t.errors import TrainError
+    from e2t.learn.fit import fit
     from e2t.cli import main
 
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch now fails, as without it
-    with pytest.raises(train.TrainError, match="PyTorch"):
-        train.fit(model_store, "emg2pose")
+    with pytest.raises(TrainError, match="PyTorch"):
+        fit(model_store, "emg2pose")
     assert main(["train", str(model_store), "--quiet"]) == 2
     assert "pip install torch" in capsys.readouterr().err
 
@@ -224,16 +228,18 @@ def test_without_torch_a_clear_error(model_store, monkeypatch, capsys):
 def test_two_step_regression(model_store, tmp_path, capsys):
     torch = pytest.importorskip("torch")
     pytest.importorskip("lightning")
-    from e2t.learn import train
+    from e2t.learn.checkpoint import save
+    from e2t.learn.evaluate import evaluate, two_step
+    from e2t.learn.fit import fit
     from e2t.cli import main
     from e2t.loader import WindowDataset
 
     split = open_store(model_store).manifest["split"].mode()[0]
-    a = train.fit(model_store, "emg2tendon", network="tds-small", split=split, window=800, val_split=None, epochs=3, batch_size=4, progress=False)
-    b = train.fit(model_store, "tendon2pose", network="neuropose-small", split=split, window=800, val_split=None, epochs=3, batch_size=4, progress=False)
-    both = train.two_step(a.model, b.model)
+    a = fit(model_store, "emg2tendon", network="tds-small", split=split, window=800, val_split=None, epochs=3, batch_size=4, progress=False)
+    b = fit(model_store, "tendon2pose", network="neuropose-small", split=split, window=800, val_split=None, epochs=3, batch_size=4, progress=False)
+    both = two_step(a.model, b.model)
     assert both.left_context == a.model.left_context + b.model.left_context
-    per_user, summary = train.evaluate(both, model_store, "emg2pose", split=split, window=960)
+    per_user, summary = evaluate(both, model_store, "emg2pose", split=split, window=960)
     # the same by hand: windows of both contexts and the target, the whole span valid (emg2pose's), the second network on the first's output
     ds = WindowDataset(model_store, split, window=960 + both.left_context, fields=("emg", "joint_angles", "no_ik_failure"))
     b_ = ds.read_batch(range(len(ds)))
@@ -241,7 +247,7 @@ def test_two_step_regression(model_store, tmp_path, capsys):
         pred = b.model(a.model(torch.from_numpy(b_["emg"]))).numpy()
     sums = tasks.window_sums("emg2pose", pred, b_["joint_angles"][..., both.left_context :], b_["no_ik_failure"][..., both.left_context :])
     assert summary["pooled_angle_mae_deg"] == pytest.approx(tasks.scores("emg2pose", sums)["angle_mae_deg"], rel=1e-6)
-    pa, pb = train.save(a, tmp_path / "a.pt"), train.save(b, tmp_path / "b.pt")
+    pa, pb = save(a, tmp_path / "a.pt"), save(b, tmp_path / "b.pt")
     assert main(["evaluate", str(model_store), str(pa), str(pb), "--split", split, "--window", "960"]) == 0
     assert f"emg2pose on {split}" in capsys.readouterr().out
     assert main(["evaluate", str(model_store), str(pb), str(pa), "--split", split]) == 2
@@ -389,30 +395,32 @@ def test_bounded_networks_start_at_the_mean_controls(network):
 def test_fit_starts_a_scaled_decoder_at_the_training_mean(model_store):
     torch = pytest.importorskip("torch")
     pytest.importorskip("lightning")
-    from e2t.learn import train
+    from e2t.errors import TrainError
+    from e2t.learn.data import training_mean
+    from e2t.learn.fit import fit
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
-    mean = train.training_mean(model_store, "joint_angles", split)
+    mean = training_mean(model_store, "joint_angles", split)
     assert np.abs(mean).max() > 0.3  # a mean that 0 is far from
     # over some sessions: those spread evenly through the sorted names, pooled over their valid samples
     names = sorted(st.sessions(split=split))
     assert len(names) >= 3
     some = [names[0], names[int(np.round((len(names) - 1) / 2))], names[-1]]
     x = np.concatenate([np.asarray(st.session(n).joint_angles[:])[np.asarray(st.session(n).ik_valid[:], dtype=bool)] for n in some])
-    np.testing.assert_allclose(train.training_mean(model_store, "joint_angles", split, sessions=3), x.astype(np.float64).mean(axis=0), rtol=1e-10)
-    np.testing.assert_array_equal(train.training_mean(model_store, "joint_angles", split, sessions=len(names) + 5), mean)
+    np.testing.assert_allclose(training_mean(model_store, "joint_angles", split, sessions=3), x.astype(np.float64).mean(axis=0), rtol=1e-10)
+    np.testing.assert_array_equal(training_mean(model_store, "joint_angles", split, sessions=len(names) + 5), mean)
     x = torch.randn(1, 16, 3000)
     got = {}
     for init in ("mean", "default"):  # lr 0: the model as initialised
-        res = train.fit(model_store, "emg2pose", network="tds-small", split=split, val_split=None, window=600, batch_size=2, lr=0.0, max_steps=1, output_init=init, progress=False)
+        res = fit(model_store, "emg2pose", network="tds-small", split=split, val_split=None, window=600, batch_size=2, lr=0.0, max_steps=1, output_init=init, progress=False)
         assert res.recipe["output_init"] == init
         with torch.no_grad():
             got[init] = res.model(x[..., : res.model.left_context + 400]).numpy()[0]
     assert np.abs(got["mean"] - mean[:, None]).max() < 0.1
     assert np.abs(got["default"] - mean[:, None]).max() > 0.25
-    with pytest.raises(train.TrainError, match="output_init"):
-        train.fit(model_store, "emg2pose", network="tds-small", split=split, val_split=None, output_init="zeros", progress=False)
+    with pytest.raises(TrainError, match="output_init"):
+        fit(model_store, "emg2pose", network="tds-small", split=split, val_split=None, output_init="zeros", progress=False)
 
 
 def _fake_hand(tmp_path, seed=0):
@@ -463,7 +471,8 @@ def test_torch_fingertips_on_umetracks_own_hand():
 
 def test_losses_as_emg2pose(tmp_path, monkeypatch):
     torch = pytest.importorskip("torch")
-    from e2t.learn import train
+    from e2t.errors import TrainError
+    from e2t.learn.losses import loss_for, task_loss
     from e2t.hand.umetrack import load_hand_model
 
     monkeypatch.delenv("E2T_EMG2POSE", raising=False)
@@ -473,11 +482,11 @@ def test_losses_as_emg2pose(tmp_path, monkeypatch):
     mask = torch.rand(3, 200, generator=g) > 0.2
     m = mask[:, None, :].expand(-1, 20, -1)
     l1 = (pred - target).abs()[m].mean()
-    alone = train.loss_for(pose)  # no checkout: L1 alone, and it says so
+    alone = loss_for(pose)  # no checkout: L1 alone, and it says so
     assert alone.hand is None and "L1 alone" in alone.note and "E2T_EMG2POSE" in alone.note
-    torch.testing.assert_close(train._loss(torch, pose, pred, target, mask, alone).double(), l1)
+    torch.testing.assert_close(task_loss(torch, pose, pred, target, mask, alone).double(), l1)
     fake = _fake_hand(tmp_path)
-    full = train.loss_for(pose, emg2pose=str(fake))
+    full = loss_for(pose, emg2pose=str(fake))
     hand = load_hand_model(fake)
     # the oracle: numpy forward kinematics on every 40th sample the mask keeps
     sl = slice(None, None, 40)
@@ -485,29 +494,29 @@ def test_losses_as_emg2pose(tmp_path, monkeypatch):
     p = pred[:, :, sl].numpy().transpose(0, 2, 1)[keep]
     y = target[:, :, sl].numpy().transpose(0, 2, 1)[keep]
     fd = np.linalg.norm(hand.points(p)[:, :, 3] - hand.points(y)[:, :, 3], axis=-1).mean()
-    got = float(train._loss(torch, pose, pred, target, mask, full))
+    got = float(task_loss(torch, pose, pred, target, mask, full))
     assert got == pytest.approx(float(l1) + 0.01 * fd, rel=1e-5) and fd > 1.0
     monkeypatch.setenv("E2T_EMG2POSE", str(fake))  # the environment names the checkout
-    assert train.loss_for(pose).hand is not None and train.loss_for(pose, fingertip_weight=0).hand is None
+    assert loss_for(pose).hand is not None and loss_for(pose, fingertip_weight=0).hand is None
     # controls: L1 by default, MSE on request
     c_pred, c_target = torch.rand(2, 39, 50, generator=g), torch.rand(2, 39, 50, generator=g)
     cm = torch.ones(2, 50, dtype=torch.bool)
-    torch.testing.assert_close(train._loss(torch, ctrl, c_pred, c_target, cm, train.loss_for(ctrl)), (c_pred - c_target).abs().mean())
-    torch.testing.assert_close(train._loss(torch, ctrl, c_pred, c_target, cm, train.loss_for(ctrl, control_loss="mse")), ((c_pred - c_target) ** 2).mean())
-    with pytest.raises(train.TrainError, match="control_loss"):
-        train.loss_for(ctrl, control_loss="huber")
-    with pytest.raises(train.TrainError, match="hand model"):
-        train.loss_for(pose, emg2pose=str(tmp_path / "nothing"))
+    torch.testing.assert_close(task_loss(torch, ctrl, c_pred, c_target, cm, loss_for(ctrl)), (c_pred - c_target).abs().mean())
+    torch.testing.assert_close(task_loss(torch, ctrl, c_pred, c_target, cm, loss_for(ctrl, control_loss="mse")), ((c_pred - c_target) ** 2).mean())
+    with pytest.raises(TrainError, match="control_loss"):
+        loss_for(ctrl, control_loss="huber")
+    with pytest.raises(TrainError, match="hand model"):
+        loss_for(pose, emg2pose=str(tmp_path / "nothing"))
 
 
 def test_windows_span_only_valid_samples_context_included(model_store):
     pytest.importorskip("torch")
-    from e2t.learn import train
+    from e2t.learn.data import dataset
 
     st = open_store(model_store)
     split = st.manifest["split"].mode()[0]
     left, window = 700, 900
-    ds = train._dataset(st, tasks.task("emg2pose"), split, None, window, left, 0, jitter=False)
+    ds = dataset(st, tasks.task("emg2pose"), split, None, window, left, 0, jitter=False)
     for i in range(len(ds)):
         w = ds[i]
         s = st.session(w["session"])

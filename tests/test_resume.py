@@ -1,6 +1,6 @@
 """Resuming training: `last.ckpt` is the last step's state (model, optimizer, loop and
 loader position), and a run stopped at any step (mid-epoch or at an epoch's end) and
-resumed from it gives the uninterrupted run's losses and weights, through `e2t.learn.train.fit`,
+resumed from it gives the uninterrupted run's losses and weights, through `e2t.learn.fit.fit`,
 `e2t train --resume` and `e2t benchmark` (which resumes an interrupted model's run)."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("lightning")
 
-from e2t.learn import train  # noqa: E402
+from e2t.learn.data import EpochSampler  # noqa: E402
+from e2t.learn.fit import fit  # noqa: E402
 
 # a tiny network, tiny windows: 4 training windows of the synthetic store's train split,
 # 2 batches an epoch; TDS-small on emg2pose: jitter, shuffling and the electrode rotation
@@ -37,7 +38,7 @@ def _same_weights(a: dict, b: dict) -> None:
 def whole(synth_store, tmp_path_factory):
     """The uninterrupted run: its losses and its last checkpoint."""
     run = tmp_path_factory.mktemp("whole") / "run"
-    res = train.fit(synth_store, "emg2pose", epochs=EPOCHS, run_dir=run, **KW)
+    res = fit(synth_store, "emg2pose", epochs=EPOCHS, run_dir=run, **KW)
     steps_per_epoch = len(res.losses) // EPOCHS
     assert steps_per_epoch >= 2 and len(res.losses) == EPOCHS * steps_per_epoch  # stops mid-epoch exist
     return res, _last(run)
@@ -50,7 +51,7 @@ def test_a_run_stopped_anywhere_resumes_exactly(synth_store, whole, tmp_path):
     losses: list[float] = []
     for stop in (1, 3, None):  # mid-epoch 0, mid-epoch 1, then to the end (each resumed from the last)
         last = run / "checkpoints" / "last.ckpt"
-        res = train.fit(synth_store, "emg2pose", epochs=EPOCHS, max_steps=stop, run_dir=run, resume=last if last.is_file() else None, **KW)
+        res = fit(synth_store, "emg2pose", epochs=EPOCHS, max_steps=stop, run_dir=run, resume=last if last.is_file() else None, **KW)
         losses += res.losses
         ck = _last(run)
         assert ck["global_step"] == (stop or n)  # last.ckpt: the last step's state, rewritten by every resumed run
@@ -70,7 +71,7 @@ def test_sampler_resumes_its_rank_share_mid_epoch():
         def __len__(self):
             return 10
 
-    s = train.EpochSampler(Windows(), shuffle=True, seed=5, rank=1, world=2)
+    s = EpochSampler(Windows(), shuffle=True, seed=5, rank=1, world=2)
     s.set_epoch(4)
     full = [i for _, i in s]
     s.resume_at(4, 2)

@@ -335,7 +335,7 @@ def test_what_does_not_stream_says_so():
 
 
 def test_from_checkpoint_weights_only(tmp_path):
-    from e2t.learn.train import save
+    from e2t.learn.checkpoint import save
 
     m = _model("tds-small", "emg2tendon")
     p = save(m, tmp_path / "m.pt", task_name="emg2tendon", network="tds-small")
@@ -410,7 +410,7 @@ def test_export_command(stride, tmp_path, capsys):
     pytest.importorskip("onnxruntime", reason="e2t export checks with onnxruntime (the stream extra)")
     pytest.importorskip("onnx", reason="ONNX export needs onnx (the stream extra)")
     from e2t.cli import main
-    from e2t.learn.train import save
+    from e2t.learn.checkpoint import save
 
     m = _model("tds-small", "emg2tendon") if stride == 40 else _stride20_model("tds-stride20", "emg2tendon")
     assert m.net.stride == stride
@@ -496,7 +496,7 @@ def test_int8_export_is_an_option_within_its_bound(synth_store, tmp_path, capsys
     from e2t.cli import main
     from e2t.store import open_store
     from e2t.stream.export import read_metadata
-    from e2t.learn.train import save
+    from e2t.learn.checkpoint import save
 
     m = _model("tds", "emg2tendon")
     ck = save(m, tmp_path / "tds.pt", task_name="emg2tendon", network="tds")
@@ -544,7 +544,7 @@ def _lsl():
 
 @pytest.fixture
 def tendon_ckpt(tmp_path):
-    from e2t.learn.train import save
+    from e2t.learn.checkpoint import save
 
     return save(_model("tds-small", "emg2tendon"), tmp_path / "tendon.pt", task_name="emg2tendon", network="tds-small")
 

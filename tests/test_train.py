@@ -13,7 +13,13 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("lightning")
 
 from e2t.learn import tasks
-from e2t.learn import train  # noqa: E402
+from e2t.errors import TrainError  # noqa: E402
+from e2t.learn.checkpoint import load, load_checkpoint, save  # noqa: E402
+from e2t.learn.data import EpochSampler  # noqa: E402
+from e2t.learn.evaluate import evaluate, score  # noqa: E402
+from e2t.learn.experiments import experiment  # noqa: E402
+from e2t.learn.fit import fit  # noqa: E402
+from e2t.learn.lightning import lit_classes  # noqa: E402
 from e2t.convert.driver import convert  # noqa: E402
 from e2t.models import build, describe, from_description  # noqa: E402
 
@@ -115,7 +121,7 @@ def test_vemg2pose_learns_through_lightning():
 
     torch.manual_seed(0)
     model = build("vemg2pose-small", tasks.task("emg2pose"))
-    LitRegressor, _ = train._lit_classes()
+    LitRegressor, _ = lit_classes()
     module = LitRegressor(model, "emg2pose", lr=1e-2, rotation=False)
     dl = torch.utils.data.DataLoader(_Integrating(16, 640, model.left_context), batch_size=4, shuffle=True, generator=torch.Generator().manual_seed(0))
     L.Trainer(max_steps=40, accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False).fit(module, dl)
@@ -161,13 +167,13 @@ def test_epoch_sampler_shards_windows_by_rank():
     ds = _Windows(10)
     shards = []
     for rank in range(3):
-        s = train.EpochSampler(ds, shuffle=True, seed=5, rank=rank, world=3)
+        s = EpochSampler(ds, shuffle=True, seed=5, rank=rank, world=3)
         s.set_epoch(2)
         shards.append([i for _, i in s])
         assert len(s) == 4 and all(e == 2 for e, _ in s)
     flat = sum(shards, [])
     assert len(flat) == 12 and set(flat) == set(range(10))  # every window, two repeated to even the ranks
-    s = train.EpochSampler(ds, shuffle=True, seed=5)
+    s = EpochSampler(ds, shuffle=True, seed=5)
     s.set_epoch(2)
     again = [i for _, i in s]
     assert sorted(again) == list(range(10)) and again == [i for _, i in s]
@@ -181,28 +187,28 @@ def test_epoch_sampler_shards_windows_by_rank():
 
 def test_resumed_run_repeats_the_uninterrupted_one(store, tmp_path):
     kw = dict(network="sensingdynamics-small", seed=3, **TINY)  # dropout, batch norm, jitter, rotation
-    whole = train.fit(store, "emg2pose", epochs=3, run_dir=tmp_path / "a", **kw)
-    first = train.fit(store, "emg2pose", epochs=2, run_dir=tmp_path / "b", **kw)
+    whole = fit(store, "emg2pose", epochs=3, run_dir=tmp_path / "a", **kw)
+    first = fit(store, "emg2pose", epochs=2, run_dir=tmp_path / "b", **kw)
     k = len(first.losses)
     assert 0 < k < len(whole.losses) and first.losses == whole.losses[:k]
-    rest = train.fit(store, "emg2pose", epochs=3, run_dir=tmp_path / "b", resume=first.last_path, **kw)
+    rest = fit(store, "emg2pose", epochs=3, run_dir=tmp_path / "b", resume=first.last_path, **kw)
     np.testing.assert_allclose(rest.losses, whole.losses[k:], rtol=1e-6)
-    with pytest.raises(train.TrainError, match="no checkpoint"):
-        train.fit(store, "emg2pose", epochs=1, run_dir=tmp_path / "c", resume=tmp_path / "missing.ckpt", **kw)
+    with pytest.raises(TrainError, match="no checkpoint"):
+        fit(store, "emg2pose", epochs=1, run_dir=tmp_path / "c", resume=tmp_path / "missing.ckpt", **kw)
 
 
 def test_lightning_and_plain_scores_agree(store, tmp_path):
-    res = train.fit(store, "tendon2pose", network="vemg2pose-small", epochs=2, run_dir=tmp_path / "run", **TINY)
+    res = fit(store, "tendon2pose", network="vemg2pose-small", epochs=2, run_dir=tmp_path / "run", **TINY)
     assert res.best_path and res.last_path and res.best_val_loss is not None
     assert (tmp_path / "run" / "csv").is_dir() and (tmp_path / "run" / "tensorboard").is_dir()
-    _, lit = train.score(res.best_path, store, split="test", generalization="user", window=1000)
-    model, name = train.load(res.best_path)  # Lightning's checkpoint, read without Lightning
+    _, lit = score(res.best_path, store, split="test", generalization="user", window=1000)
+    model, name = load(res.best_path)  # Lightning's checkpoint, read without Lightning
     assert name == "tendon2pose"
-    _, plain = train.evaluate(model, store, name, split="test", generalization="user", window=1000)
+    _, plain = evaluate(model, store, name, split="test", generalization="user", window=1000)
     assert lit["angle_mae_deg"] == pytest.approx(plain["angle_mae_deg"], rel=1e-6)
     # the returned model is the best checkpoint's, and an e2t checkpoint of it loads the same
-    pt = train.save(res, tmp_path / "m.pt")
-    again, meta = train.load_checkpoint(pt)
+    pt = save(res, tmp_path / "m.pt")
+    again, meta = load_checkpoint(pt)
     assert meta["format"] == "e2t-model/2" and meta["name"] == "vemg2pose-small" and meta["recipe"]["val_window"] == 1000
     x, init = torch.randn(1, 39, model.left_context + 300), torch.randn(1, 20)
     with torch.no_grad():
@@ -214,13 +220,13 @@ def test_old_checkpoints_still_load(tmp_path):
     m = build("tds-small", tasks.task("emg2pose")).eval()
     path = tmp_path / "old.pt"
     torch.save({"format": "e2t-model/1", "task": "emg2pose", "network": describe(m), "state": m.state_dict()}, path)
-    again, name = train.load(path)
+    again, name = load(path)
     x = torch.randn(1, 16, m.left_context + 100)
     with torch.no_grad():
         torch.testing.assert_close(again(x), m(x))
     torch.save({"format": "something/9"}, tmp_path / "other.pt")
-    with pytest.raises(train.TrainError, match="other.pt"):
-        train.load(tmp_path / "other.pt")
+    with pytest.raises(TrainError, match="other.pt"):
+        load(tmp_path / "other.pt")
 
 
 def test_cli_list_config_and_resume(store, tmp_path, capsys):
@@ -230,8 +236,8 @@ def test_cli_list_config_and_resume(store, tmp_path, capsys):
     listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
     nets = ("tds", "neuropose", "sensingdynamics")
     assert set(listed) == {f"{t}-{n}" for t in tasks.TASKS for n in nets} | {f"{t}-vemg2pose{v}" for t in ("emg2pose", "tendon2pose") for v in ("", "-regression")}
-    assert train.experiment("emg2pose-vemg2pose-regression")["grad_clip"] == 0.0  # regression_vemg2pose: no clipping
-    assert train.experiment("emg2pose-vemg2pose")["window"] == 10000  # emg2pose's 11,790 less the context
+    assert experiment("emg2pose-vemg2pose-regression")["grad_clip"] == 0.0  # regression_vemg2pose: no clipping
+    assert experiment("emg2pose-vemg2pose")["window"] == 10000  # emg2pose's 11,790 less the context
     ck = tmp_path / "pose.pt"
     import torch
 
@@ -240,7 +246,7 @@ def test_cli_list_config_and_resume(store, tmp_path, capsys):
             "--threads", "1", "-o", str(ck), "--quiet"]  # fmt: skip
     assert main(args) == 0
     assert "emg2pose: neuropose-small" in capsys.readouterr().out
-    _, meta = train.load_checkpoint(ck)
+    _, meta = load_checkpoint(ck)
     assert meta["recipe"]["grad_clip"] == 0.0 and meta["recipe"]["window"] == 640  # the config's, then the flags
     assert meta["recipe"]["threads"] == 1 and torch.get_num_threads() == mine  # the count trained on, recorded; the caller's given back
     assert (tmp_path / "pose.run" / "checkpoints" / "last.ckpt").is_file()
@@ -256,11 +262,11 @@ def test_evaluate_simulate_needs_the_simulation(store, tmp_path, monkeypatch, ca
     from e2t.cli import main
 
     m = build("tds-small", tasks.task("emg2tendon"))
-    pt = train.save(m, tmp_path / "e2t.pt", "emg2tendon")
+    pt = save(m, tmp_path / "e2t.pt", "emg2tendon")
     monkeypatch.setitem(sys.modules, "e2t.learn.sim_eval", None)  # as without it
     assert main(["evaluate", str(store), str(pt), "--simulate", "--window", "1000"]) == 2
     assert "needs e2t.tendon.simulate" in capsys.readouterr().err
-    pose = train.save(build("tds-small", tasks.task("emg2pose")), tmp_path / "pose.pt", "emg2pose")
+    pose = save(build("tds-small", tasks.task("emg2pose")), tmp_path / "pose.pt", "emg2pose")
     assert main(["evaluate", str(store), str(pose), "--simulate"]) == 2
     assert "emg2tendon model" in capsys.readouterr().err
 

@@ -6,8 +6,27 @@ from pathlib import Path
 import numpy as np
 
 from e2t.errors import TrainError
+from e2t.learn.checkpoint import load, save
+from e2t.learn.evaluate import evaluate, two_step
+from e2t.learn.experiments import experiment, experiments
+from e2t.learn.fit import RECIPE_KEYS, Recipe, fit, train_network
+from e2t.learn.lightning import torch_threads
 from e2t.learn.tasks import task
-from e2t.learn.train import RECIPE_KEYS, Recipe, evaluate, experiment, experiments, load, save, torch_threads, train_for_cli, two_step
+
+
+def _train(args, taskname: str, network: str, run_dir: Path, resume, kw: dict):
+    """`e2t train`'s training: a CLDM's stages, or `fit`."""
+    if network.startswith("cldm"):  # the stages in order (autoencoders, then diffusion), each resumed from run_dir
+        return train_network(
+            args.store, taskname, network, run_dir, split=args.split, max_steps=args.max_steps, accelerator=args.accelerator,
+            devices=args.devices, precision=args.precision, progress=not args.quiet,
+            **{k: kw[k] for k in ("batch_size", "workers", "seed", "epochs") if k in kw},
+        )  # fmt: skip
+    return fit(
+        args.store, taskname, network=network, split=args.split, val_split=None if args.no_val else args.val_split,
+        max_steps=args.max_steps, accelerator=args.accelerator, devices=args.devices, precision=args.precision,
+        strategy=args.strategy, num_nodes=args.num_nodes, run_dir=run_dir, resume=resume, progress=not args.quiet, **kw,
+    )  # fmt: skip
 
 
 def _cmd_train(args) -> int:
@@ -40,7 +59,7 @@ def _cmd_train(args) -> int:
     if args.threads is not None and args.threads < 1:
         raise TrainError(f"--threads must be >= 1, got {args.threads}")
     with torch_threads(args.threads):
-        res = train_for_cli(args, taskname, network, run_dir, resume, kw)
+        res = _train(args, taskname, network, run_dir, resume, kw)
     if not res.is_global_zero:
         return 0
     path = save(res, out)

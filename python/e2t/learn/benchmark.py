@@ -45,7 +45,7 @@ import numpy as np
 import polars as pl
 
 from e2t.errors import E2TError
-from e2t.learn.train import training_mean  # re-exported: the reference row's mean
+from e2t.learn.data import training_mean  # re-exported: the reference row's mean
 
 GROUPS = {"user": "User", "stage": "Stage", "user_stage": "User, Stage"}
 SETTINGS = {
@@ -87,7 +87,7 @@ class Plan:
     out: Path
     networks: tuple[str, ...]
     quick: bool
-    train_kw: dict  # for e2t.learn.train.fit
+    train_kw: dict  # for e2t.learn.fit.fit
     eval_window: int
     eval_batch: int
     device: str | None
@@ -159,7 +159,8 @@ def _train_kw(network: str, task_name: str, plan: Plan) -> dict:
     """The recipe's settings, the experiment file's for (task, network) (full runs), then
     the benchmark's own (quick settings, steps, devices)."""
     from e2t.models import family
-    from e2t.learn.train import RECIPE_KEYS, Recipe, experiments
+    from e2t.learn.experiments import experiments
+    from e2t.learn.fit import RECIPE_KEYS, Recipe
 
     kw = Recipe().to_dict()
     if plan.use_config:
@@ -205,20 +206,20 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
     """The trained model for (task, network): loaded from DIR, or trained (resuming an
     interrupted run) and saved. A CLDM is loaded once per run of the grid and its
     outputs memoised (`_Memo`)."""
-    from e2t.learn import train
+    from e2t.learn import checkpoint, fit, lightning
 
     path = plan.out / "models" / task_name / f"{network}.pt"
     if network.startswith("cldm"):
         kept = plan.loaded.get((task_name, network))
         if kept is None and path.is_file():
-            kept = plan.loaded[(task_name, network)] = train.load(path)[0]
+            kept = plan.loaded[(task_name, network)] = checkpoint.load(path)[0]
             if plan.cldm_samples is not None and hasattr(kept, "set_sampler"):
                 kept.set_sampler(kept.sampler, kept.steps, kept.seed, plan.cldm_samples)
             kept.forward = _Memo(kept.forward)
         if kept is not None:
             return kept
     if path.is_file():
-        return train.load(path)[0]
+        return checkpoint.load(path)[0]
     if bar is not None:
         bar.set_postfix_str(f"training {task_name} {network}")
     kw = _train_kw(network, task_name, plan)
@@ -233,10 +234,10 @@ def model(plan: Plan, task_name: str, network: str, bar=None):
             kw["cldm_lr"] = plan.cldm_lr
     elif plan.max_time_s:
         kw["callbacks"] = (_timer(plan.max_time_s),)
-    with train.torch_threads(plan.threads):
-        res = train.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
+    with lightning.torch_threads(plan.threads):
+        res = fit.train_network(plan.store, task_name, network, run_dir, progress=False, **kw)
         if res.is_global_zero:
-            train.save(res, path, task_name, network=network)
+            checkpoint.save(res, path, task_name, network=network)
             _note_loss(plan, task_name, network, res)  # torch's thread count as the training ended
     if network.startswith("cldm") and path.is_file():
         return model(plan, task_name, network, bar)  # as it will be read back: its sampler as the plan has it, memoised
@@ -355,7 +356,7 @@ def _scores(plan: Plan, setting: str, network: str, group: str, compute):
         return pl.read_parquet(path)
     if empty.is_file():
         return None
-    from e2t.learn.train import TrainError
+    from e2t.errors import TrainError
 
     try:
         per_user, _ = compute()
@@ -384,7 +385,7 @@ def _evaluate_unit(plan: Plan, network: str, group: str, bar=None, simulate: boo
     """{(setting, network, group): per-user frame or None or a note} for one row in one
     test group (the CLDM's outputs memoised across its cells). `simulate` False: the
     simulation columns say they need e2t.tendon.simulate (the parent had none)."""
-    from e2t.learn import train
+    from e2t.learn import evaluate
     from e2t.models import POSE_ONLY, family
 
     sim = _simulator() if simulate else None
@@ -421,16 +422,16 @@ def _evaluate_unit(plan: Plan, network: str, group: str, bar=None, simulate: boo
             def compute():
                 t = "emg2pose" if s == "two_step" else s
                 const = constant_predictor(refs["ctrl"] if s == "emg2tendon" else refs["joint_angles"], 39 if s == "tendon2pose" else 16)
-                return train.evaluate(const, plan.store, t, split="test", generalization=g, device=plan.device, **ev)
+                return evaluate.evaluate(const, plan.store, t, split="test", generalization=g, device=plan.device, **ev)
         elif s == "two_step":
 
             def compute():
-                chain = train.two_step(model(plan, "emg2tendon", _first_step(n), bar), model(plan, "tendon2pose", n, bar))
-                return train.evaluate(chain, plan.store, "emg2pose", split="test", generalization=g, device=plan.device, **ev)
+                chain = evaluate.two_step(model(plan, "emg2tendon", _first_step(n), bar), model(plan, "tendon2pose", n, bar))
+                return evaluate.evaluate(chain, plan.store, "emg2pose", split="test", generalization=g, device=plan.device, **ev)
         else:
 
             def compute():
-                return train.evaluate(model(plan, s, n, bar), plan.store, s, split="test", generalization=g, device=plan.device, **ev)
+                return evaluate.evaluate(model(plan, s, n, bar), plan.store, s, split="test", generalization=g, device=plan.device, **ev)
 
         return _scores(plan, s, n, g, compute)
 
@@ -459,10 +460,10 @@ class _QueueBar:
 def _evaluate_worker(plan: Plan, network: str, group: str, simulate: bool, queue) -> dict:
     """One `--jobs` worker's unit of the evaluation, on `plan.threads` torch threads, its
     progress cell by cell on `queue`."""
-    from e2t.learn import train
+    from e2t.learn.lightning import torch_threads
 
     try:
-        with train.torch_threads(plan.threads):
+        with torch_threads(plan.threads):
             return _evaluate_unit(plan, network, group, _QueueBar(queue), simulate=simulate)
     except E2TError:
         raise
@@ -478,7 +479,7 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
     (the slowest: sampling) first."""
     from tqdm import tqdm
 
-    from e2t.learn import train
+    from e2t.learn.lightning import torch_threads
 
     units = [(n, g) for n in (*REFERENCES, *plan.networks) for g in GROUPS]
     total = sum(len(_unit_cells(n)) for n, _ in units)
@@ -487,7 +488,7 @@ def _evaluate_all(plan: Plan, progress: bool, jobs: int = 1) -> dict:
     _reference_means(plan)  # DIR/reference.json, written once before any worker reads it
     try:
         if jobs <= 1:
-            with train.torch_threads(plan.threads):
+            with torch_threads(plan.threads):
                 for n, g in units:
                     cells.update(_evaluate_unit(plan, n, g, bar))
         else:
@@ -639,8 +640,8 @@ def _cldm_stages(plan: Plan, task_name: str, network: str, steps: int | None) ->
     """A CLDM's training in the rows' legend, from its stage files in DIR/runs/cldm/:
     the diffusion model's steps and each autoencoder's steps and reconstruction R^2;
     and the diffusion model's best validation loss."""
-    from e2t.models import cldm
     from e2t.learn.tasks import task
+    from e2t.models import cldm
 
     folder = plan.out / "runs" / "cldm" / network
     diff = cldm.stage_report(folder / f"{network}-{task_name}.pt") or {}
@@ -661,7 +662,7 @@ def rows_legend(plan: Plan, tasks) -> str:
     (steps, best validation loss): what a cell of the tables is the work of. No times:
     they are not a function of the inputs (DIR/losses.json has them).
     Models DIR lacks are left out; the reference rows are not trained."""
-    from e2t.learn import train
+    from e2t.learn.checkpoint import load_checkpoint
 
     got = json.loads((plan.out / "losses.json").read_text()) if (plan.out / "losses.json").is_file() else {}
     lines = ["| Row | task | parameters | left context (samples) | windows: train / validation | batch | Adam lr | loss | trained | best val_loss |",
@@ -671,7 +672,7 @@ def rows_legend(plan: Plan, tasks) -> str:
             path = plan.out / "models" / t / f"{n}.pt"
             if not path.is_file():
                 continue
-            m, meta = train.load_checkpoint(path)
+            m, meta = load_checkpoint(path)
             params = sum(x.numel() for x in m.parameters())
             rec, note = meta.get("recipe") or {}, got.get(f"{t}/{n}", {})
             steps = note.get("steps")
@@ -808,9 +809,9 @@ def run(
     torch threads (the default 1: a model's bits are then the same on any machine and
     under any `jobs`; torch's own default, the machine's cores, would make them
     depend on the machine). Returns the paths written."""
-    from e2t.learn import train
+    from e2t.learn.lightning import lightning_module
 
-    train.lightning_module()
+    lightning_module()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     from e2t.models import network_names
@@ -902,7 +903,7 @@ def run(
 
 
 def preset_settings(preset: str, *, budget: bool = False, steps: int | None = None) -> tuple[dict, dict]:
-    """A preset's training settings (for `e2t.learn.train.fit`, with its `eval_window`) and its
+    """A preset's training settings (for `e2t.learn.fit.fit`, with its `eval_window`) and its
     settings of the plan: the CLDM's (`Plan.cldm_lr`, `Plan.cldm_samples`) and single
     networks' own (`Plan.per_network`). `steps` replaces its
     `max_steps`; under a time budget (`budget`) it has none, and no early stopping: the

@@ -1,9 +1,10 @@
 """e2t's model checkpoints, read and written without Lightning: `save` (format
 e2t-model/2: the weights, the task, the network's description and name, the recipe, the
 best validation loss), `load_checkpoint` (that format, e2t-model/1, or a Lightning
-checkpoint written by `e2t.learn.train.fit`), always with ``weights_only=True`` and
-only from a regular file, and the network checked against its task. Training
-(`e2t.learn.train`) and live decoding (`e2t.stream`) both read checkpoints here."""
+checkpoint written by `e2t.learn.fit.fit`), always with ``weights_only=True`` and
+only from a regular file, and the network checked against its task. Training and
+scoring (`e2t.learn.fit`, `e2t.learn.evaluate`) and live decoding (`e2t.stream`) read
+checkpoints here."""
 
 from __future__ import annotations
 

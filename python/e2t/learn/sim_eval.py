@@ -2,7 +2,7 @@
 controls drive MyoHand (`e2t.tendon.simulate`) from the recorded state, reset as a protocol
 says (`PROTOCOLS`: at each test window's start, or once per run of valid frames, and
 optionally every N seconds), and the simulated pose is scored per user as
-`e2t.learn.train.evaluate` scores poses.
+`e2t.learn.evaluate.evaluate` scores poses.
 `e2t evaluate STORE A.pt --simulate` and `e2t benchmark` use it."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from e2t.tendon.simulate import SimulateError
 
 PROTOCOLS = ("window", "run")
 """How a simulation is reset to the recorded state (the paper leaves it open):
-``"window"``: at the start of every test window (the windows `e2t.learn.train.evaluate`
+``"window"``: at the start of every test window (the windows `e2t.learn.evaluate.evaluate`
 scores), and every `reset_s` seconds within it when given; ``"run"``: the model
 predicts each whole run of valid frames at once, and MyoHand starts from the recorded
 state at the run's first predicted frame, then every `reset_s` seconds (None: once per
@@ -67,13 +67,13 @@ def evaluate_simulated(
     threads: int | None = None, progress: bool = True, protocol: str = "window", reset_s: float | None = None,
 ):  # fmt: skip
     """The two-step simulation setting: scores, per user, of the pose MyoHand reaches
-    under an emg2tendon `model`'s predicted controls, as `e2t.learn.train.evaluate` scores the
+    under an emg2tendon `model`'s predicted controls, as `e2t.learn.evaluate.evaluate` scores the
     emg2pose task (angular MAE in degrees over valid samples; mean and std across users,
     and pooled).
 
     `protocol` (`PROTOCOLS`) ``"window"``: every window of `window` 2 kHz samples (plus
     the model's left context, the whole span inside one valid tendon run, as
-    `e2t.learn.train.evaluate` cuts them) is a test window, simulated from the recorded state
+    `e2t.learn.evaluate.evaluate` cuts them) is a test window, simulated from the recorded state
     at its first frame (and every `reset_s` seconds when given); ``"run"``: every valid
     tendon run whole, the model's controls for all of it, simulated from the recorded
     state at its first predicted frame and every `reset_s` seconds (None: once).
@@ -83,7 +83,7 @@ def evaluate_simulated(
     ``model=None``: the stored (ground-truth) controls instead, which reproduce the
     stored achieved pose (the floor: the score is the tracking error of the stored run).
 
-    Returns ``(per_user, summary)`` as `e2t.learn.train.evaluate`."""
+    Returns ``(per_user, summary)`` as `e2t.learn.evaluate.evaluate`."""
     from tqdm import tqdm
 
     from e2t.loader import WindowDataset

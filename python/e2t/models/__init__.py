@@ -107,7 +107,7 @@ that is always 0 would need an infinite logit)."""
 
 
 class MeanStart:
-    """A network whose outputs can start at a given per-channel mean (`e2t.learn.train`'s
+    """A network whose outputs can start at a given per-channel mean (`e2t.learn.fit`'s
     `output_init="mean"`): the bias of the layer that gives the outputs is set so that,
     with that layer's weights at zero, the network would output the mean. Bounded
     networks (controls, through a sigmoid): the bias is the logit of the mean (clipped by

@@ -16,7 +16,7 @@ and the simulated pose is scored as emg2pose scores poses. Three layers:
   (NaN after it).
 - `e2t.learn.sim_eval.evaluate_simulated(model, store)` (its own module, above the store and
   the loader): the setting's scores, per user, as
-  `e2t.learn.train.evaluate` gives them for the emg2pose task; ``model=None`` uses the stored
+  `e2t.learn.evaluate.evaluate` gives them for the emg2pose task; ``model=None`` uses the stored
   (ground-truth) controls.
 
 Why exact states and exact controls: MyoHand driven open loop is unstable (the
