@@ -143,6 +143,7 @@ def store_run(args) -> None:
 
     import numpy as np
 
+    from e2t.learn.cldm_stages import fit_stages
     from e2t.learn.fit import fit
     from e2t.learn.tasks import task
     from e2t.loader import WindowDataset
@@ -151,8 +152,8 @@ def store_run(args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    model = cldm.fit_stages(args.store, t.name, out, "cldm-small", batch_size=32, progress=False, max_time={"minutes": args.minutes}, val_windows=256, lr=args.lr,
-                            config={"prediction": args.prediction} if args.prediction != "v_prediction" else None)  # fmt: skip
+    model = fit_stages(args.store, t.name, out, "cldm-small", batch_size=32, progress=False, max_time={"minutes": args.minutes}, val_windows=256, lr=args.lr,
+                       config={"prediction": args.prediction} if args.prediction != "v_prediction" else None)  # fmt: skip
     print(f"cldm-small stages: {time.perf_counter() - t0:.0f} s; reports: {json.dumps({k: {kk: v for kk, v in r.items() if kk != 'history'} for k, r in model.stage_report.items()})}")
     t0 = time.perf_counter()
     reg = None

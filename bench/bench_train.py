@@ -140,7 +140,7 @@ def lightning_throughput(store, networks, task_names, steps, *, batch=16, window
             if not suits(net, t):
                 continue
             timer = StepTimer(sync=accelerator in ("gpu", "cuda"))
-            if net.startswith("cldm"):  # trained in stages by e2t.models.cldm: timed whole
+            if net.startswith("cldm"):  # trained in stages by e2t.learn.cldm_stages: timed whole
                 import tempfile
 
                 try:

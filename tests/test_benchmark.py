@@ -317,6 +317,7 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
 
     if not cldm_available():
         pytest.skip("needs e2t.models.cldm (diffusers)")
+    from e2t.learn import cldm_stages
     from e2t.learn import fit as fitting
     from e2t.models import cldm
 
@@ -330,7 +331,7 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
         seen["fit"] = kw
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(cldm, "fit_stages", fake_stages)
+    monkeypatch.setattr(cldm_stages, "fit_stages", fake_stages)
     monkeypatch.setattr(fitting, "fit", fake_fit)
     for net in ("cldm-small", "tds-small"):
         with pytest.raises(RuntimeError, match="stop here"):
@@ -352,16 +353,17 @@ def test_rows_legend_reads_the_cldm_stages(tmp_path):
     and each stage's steps, the autoencoders' reconstruction R^2 and the diffusion
     model's validation loss from its stage files in DIR/runs/cldm/."""
     pytest.importorskip("diffusers")
-    from e2t.models import cldm
+    from e2t.learn.cldm_stages import save_stage, stage_report
     from e2t.learn.tasks import task
+    from e2t.models import cldm
 
     m = cldm.build("cldm-small", task("emg2tendon"))
     save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")
     folder = tmp_path / "runs" / "cldm" / "cldm-small"
     folder.mkdir(parents=True)
-    cldm._save_stage(folder / "cldm-small-emg2tendon.pt", {"stage": "diffusion"}, m, {"step": 7365, "val_loss": 0.21889})
-    cldm._save_stage(folder / "ae-emg-cldm-small.pt", {"stage": "autoencoder"}, m.input_ae, {"step": 5522, "r2": 0.326})
-    cldm._save_stage(folder / "ae-ctrl-cldm-small.pt", {"stage": "autoencoder"}, m.output_ae, {"step": 6770, "r2": 0.624})
+    save_stage(folder / "cldm-small-emg2tendon.pt", {"stage": "diffusion"}, m, {"step": 7365, "val_loss": 0.21889})
+    save_stage(folder / "ae-emg-cldm-small.pt", {"stage": "autoencoder"}, m.input_ae, {"step": 5522, "r2": 0.326})
+    save_stage(folder / "ae-ctrl-cldm-small.pt", {"stage": "autoencoder"}, m.output_ae, {"step": 6770, "r2": 0.624})
     plan = benchmark.Plan("s", tmp_path, ("cldm-small",), False, {"batch_size": 16}, 2000, 8, None, cldm_lr=1e-3, cldm_samples=2)
     lines = benchmark.rows_legend(plan, ("emg2pose", "emg2tendon")).splitlines()
     assert len(lines) == 3  # the header, and the one model DIR has
@@ -369,4 +371,4 @@ def test_rows_legend_reads_the_cldm_stages(tmp_path):
     assert line.startswith("| CLDM (small) | sEMG -> controls |") and f"| {sum(p.numel() for p in m.parameters()):,} | 0 |" in line
     assert "| pieces of 64 (latent 4 channels at 1/2 the rate) | 16 | 0.001 |" in line and "mean of 2 samples" in line
     assert "| diffusion 7,365 steps; sEMG autoencoder 5,522 steps, R^2 0.33; controls autoencoder 6,770 steps, R^2 0.62 | 0.2189 (diffusion) |" in line
-    assert cldm.stage_report(folder / "missing.pt") is None
+    assert stage_report(folder / "missing.pt") is None

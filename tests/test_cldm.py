@@ -1,6 +1,7 @@
-"""The CLDM (e2t.models.cldm, e2t.models.autoencoder): shapes, the joining of pieces,
-the sampler against exact oracles (v and epsilon), and a toy CLDM trained on synthetic
-windows (CPU, tiny configuration)."""
+"""The CLDM (e2t.models.cldm, e2t.models.autoencoder) and its stages' training
+(e2t.learn.cldm_stages): shapes, the joining of pieces, the sampler against exact
+oracles (v and epsilon), and a toy CLDM trained on synthetic windows (CPU, tiny
+configuration)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ pytest.importorskip("diffusers")
 pytest.importorskip("lightning")
 
 from e2t.models import cldm as C  # noqa: E402
+from e2t.learn import cldm_stages as S  # noqa: E402
 from e2t.models.autoencoder import Autoencoder1d, AutoencoderConfig  # noqa: E402
 from e2t.learn.tasks import TASKS, Task  # noqa: E402
 
@@ -72,7 +74,7 @@ def trained(tmp_path_factory):
     torch.manual_seed(0)
     model = C.Cldm(3, 2, C.CldmConfig.small())
     out = tmp_path_factory.mktemp("cldm")
-    losses = C.fit_loaders(model, TOY, _loader(), out, network="cldm-small", lr=3e-3, ae_steps={"emg": 100, "joint_angles": 500}, diffusion_steps=250, progress=False, log=lambda m: None)
+    losses = S.fit_loaders(model, TOY, _loader(), out, network="cldm-small", lr=3e-3, ae_steps={"emg": 100, "joint_angles": 500}, diffusion_steps=250, progress=False, log=lambda m: None)
     return model, losses, out
 
 
@@ -242,7 +244,7 @@ def test_stages_resume_from_out_dir(trained):
     torch.manual_seed(1)
     fresh = C.Cldm(3, 2, C.CldmConfig.small())
     said = []
-    losses = C.fit_loaders(fresh, TOY, _loader(32), out, network="cldm-small", ae_steps=1, diffusion_steps=1, progress=False, log=said.append)
+    losses = S.fit_loaders(fresh, TOY, _loader(32), out, network="cldm-small", ae_steps=1, diffusion_steps=1, progress=False, log=said.append)
     assert losses == {} and all("reusing" in s for s in said) and len(said) == 3  # every stage reused, none trained
     for k, v in model.state_dict().items():
         torch.testing.assert_close(fresh.state_dict()[k], v, rtol=0, atol=0)
@@ -252,7 +254,7 @@ def test_stages_resume_from_out_dir(trained):
     other = C.Cldm(3, 2, C.CldmConfig(sample_size=64, overlap=16, unet_channels=(16, 32), input_ae=AutoencoderConfig(channels=(8, 16), latent=4, groups=4),
                                       output_ae=AutoencoderConfig.small()))  # fmt: skip
     with pytest.raises(TrainError, match="ae-emg-cldm-small.pt"):
-        C.fit_loaders(other, TOY, _loader(32), out, network="cldm-small", ae_steps=1, diffusion_steps=1, progress=False, log=lambda m: None)
+        S.fit_loaders(other, TOY, _loader(32), out, network="cldm-small", ae_steps=1, diffusion_steps=1, progress=False, log=lambda m: None)
 
 
 def test_autoencoder_ignores_samples_outside_the_mask():
@@ -401,8 +403,8 @@ def test_stages_validate_stop_early_keep_the_best_and_set_epochs():
     model = C.Cldm(3, 2, C.CldmConfig.small())
     ds = _Jittered(*toy(64, seed=5))
     said = []
-    C.fit_loaders(model, TOY, C.window_loader(ds, 32, seed=0), None, network="cldm-small", lr=3e-3, progress=False, log=said.append,
-                  val_loader=C.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False), max_epochs=3)  # fmt: skip
+    S.fit_loaders(model, TOY, S.window_loader(ds, 32, seed=0), None, network="cldm-small", lr=3e-3, progress=False, log=said.append,
+                  val_loader=S.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False), max_epochs=3)  # fmt: skip
     assert 1 in ds.epochs and 2 in ds.epochs  # new offsets each epoch
     rep = model.stage_report
     for k in ("ae-emg", "ae-joint_angles", "diffusion"):
@@ -413,9 +415,9 @@ def test_stages_validate_stop_early_keep_the_best_and_set_epochs():
     # the kept autoencoder is the best epoch's: its validation R^2 recomputed equals the report's
     sums: dict = {}
     with torch.no_grad():
-        for b in C.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False):
-            C._add(sums, C.reconstruction_sums(model.output_ae, b["joint_angles"], b["no_ik_failure"]))
-    assert abs(C.reconstruction_r2(sums) - rep["ae-joint_angles"]["r2"]) < 1e-6
+        for b in S.window_loader(_Windows(*toy(32, seed=6)), 32, shuffle=False):
+            S.add_sums(sums, S.reconstruction_sums(model.output_ae, b["joint_angles"], b["no_ik_failure"]))
+    assert abs(S.reconstruction_r2(sums) - rep["ae-joint_angles"]["r2"]) < 1e-6
 
 
 def _latent_toy(n, g):

@@ -162,18 +162,17 @@ def _tiny_python(monkeypatch):
     except ImportError:
         pass
     try:
-        from e2t.models import cldm
-
-        if hasattr(cldm, "fit_stages"):
-            orig_stages = cldm.fit_stages
-
-            def tiny_stages(store, task_name, out_dir, network="cldm", **kw):
-                kw.update(ae_steps=1, diffusion_steps=1, batch_size=2, val_windows=2, progress=False)
-                return orig_stages(store, task_name, out_dir, "cldm-small", **kw)
-
-            monkeypatch.setattr(cldm, "fit_stages", tiny_stages)
-    except ImportError:
+        from e2t.learn import cldm_stages
+    except ImportError:  # no diffusers: no CLDM
         pass
+    else:
+        orig_stages = cldm_stages.fit_stages
+
+        def tiny_stages(store, task_name, out_dir, network="cldm", **kw):
+            kw.update(ae_steps=1, diffusion_steps=1, batch_size=2, val_windows=2, progress=False)
+            return orig_stages(store, task_name, out_dir, "cldm-small", **kw)
+
+        monkeypatch.setattr(cldm_stages, "fit_stages", tiny_stages)
     from e2t.pictures import render
 
     traj = render.render_trajectory

@@ -640,16 +640,16 @@ def _cldm_stages(plan: Plan, task_name: str, network: str, steps: int | None) ->
     """A CLDM's training in the rows' legend, from its stage files in DIR/runs/cldm/:
     the diffusion model's steps and each autoencoder's steps and reconstruction R^2;
     and the diffusion model's best validation loss."""
+    from e2t.learn.cldm_stages import stage_report
     from e2t.learn.tasks import task
-    from e2t.models import cldm
 
     folder = plan.out / "runs" / "cldm" / network
-    diff = cldm.stage_report(folder / f"{network}-{task_name}.pt") or {}
+    diff = stage_report(folder / f"{network}-{task_name}.pt") or {}
     steps = diff.get("step", steps)
     parts = [f"diffusion {steps:,} steps" if steps else "diffusion"]
     t = task(task_name)
     for field in (t.input, t.target):
-        r = cldm.stage_report(folder / f"ae-{field}-{network}.pt") or {}
+        r = stage_report(folder / f"ae-{field}-{network}.pt") or {}
         if "r2" in r:
             parts.append(f"{FIELD_LABELS.get(field, field)} autoencoder {r.get('step', 0):,} steps, R^2 {r['r2']:.2f}")
     best = f"{diff['val_loss']:.4g} (diffusion)" if diff.get("val_loss") is not None else ""

@@ -1,5 +1,5 @@
-"""The training windows of the regressors (`e2t.learn.fit`): datasets, their epoch order
-and loaders.
+"""The training windows: datasets, their epoch order and loaders (both trainers: the
+regressors' `e2t.learn.fit` and the CLDM's stages, `e2t.learn.cldm_stages`).
 
 `dataset` cuts a task's windows as emg2pose does; `EpochSampler` orders one epoch's
 windows, shuffled by (seed, epoch) and dealt out by rank; `loader` is a DataLoader in
@@ -73,7 +73,8 @@ class EpochSampler:
     """Window indices for one epoch, as (epoch, index) pairs: shuffled by (seed, epoch)
     when `shuffle`, and this rank's share of them (every `world`-th, the order padded by
     wrapping so that all ranks take the same number of steps). `set_epoch` (called by
-    Lightning) also moves the dataset's jitter to that epoch."""
+    Lightning) also moves the dataset's jitter to that epoch (a dataset without
+    ``jitter``, such as a `torch.utils.data.Subset`, has none to move)."""
 
     def __init__(self, ds, *, shuffle: bool, seed: int = 0, rank: int = 0, world: int = 1):
         self.ds, self.shuffle, self.seed, self.rank, self.world = ds, shuffle, int(seed), int(rank), max(1, int(world))
@@ -88,7 +89,7 @@ class EpochSampler:
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
-        if self.ds.jitter and self.ds.epoch != self.epoch:
+        if getattr(self.ds, "jitter", False) and self.ds.epoch != self.epoch:
             self.ds.set_epoch(self.epoch)
 
     def _order(self) -> np.ndarray:
@@ -113,7 +114,7 @@ class EpochSampler:
 class _EpochWindows:
     """A map-style dataset of (epoch, index) keys: the windows of `ds` at that epoch's
     jitter (worker processes keep their own copy of `ds`, so the epoch travels with the
-    keys)."""
+    keys). A dataset without `__getitems__` is read window by window."""
 
     def __init__(self, ds):
         self.ds = ds
@@ -123,22 +124,26 @@ class _EpochWindows:
 
     def __getitems__(self, keys):
         epoch = keys[0][0]
-        if self.ds.jitter and self.ds.epoch != epoch:
+        if getattr(self.ds, "jitter", False) and self.ds.epoch != epoch:
             self.ds.set_epoch(epoch)
-        return self.ds.__getitems__([i for _, i in keys])
+        many = getattr(self.ds, "__getitems__", None)
+        return many([i for _, i in keys]) if many is not None else [self.ds[i] for _, i in keys]
 
     def __getitem__(self, key):
         return self.__getitems__([key])[0]
 
 
-def loader(ds, batch_size: int, sampler, workers: int, pin: bool = False, progress=None):
-    """A DataLoader of `ds` in `sampler`'s order; with `progress` (a function giving the
-    batches trained so far, all epochs), one Lightning saves and restores in its
-    checkpoints (`state_dict` / `load_state_dict`), so a run resumed mid-epoch goes on
-    with the windows it had not trained on."""
+def loader(ds, batch_size: int, sampler, workers: int, pin: bool = False, progress=None, *, drop_last: bool = False, persistent: bool = True):
+    """A DataLoader of `ds` in `sampler`'s order (an `EpochSampler`), `workers` spawned
+    processes (kept from epoch to epoch when `persistent`), the last short batch left
+    out when `drop_last`. With `progress` (a function giving the batches trained so far,
+    all epochs), one Lightning saves and restores in its checkpoints (`state_dict` /
+    `load_state_dict`), so a run resumed mid-epoch goes on with the windows it had not
+    trained on."""
     from torch.utils.data import DataLoader
 
-    kw = dict(batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin, multiprocessing_context="spawn" if workers else None, persistent_workers=bool(workers))
+    kw = dict(batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin, drop_last=drop_last,
+              multiprocessing_context="spawn" if workers else None, persistent_workers=persistent and bool(workers))  # fmt: skip
     if progress is None:
         return DataLoader(_EpochWindows(ds), **kw)
 

@@ -24,8 +24,8 @@ reaches max_steps, with the loader's position in the epoch (`e2t.learn.data.load
 
 `train_network` trains a network in its run directory, resuming from the last
 checkpoint there: a regressor by `fit`, a CLDM by its stages
-(`e2t.models.cldm.fit_stages`). Checkpoints: `e2t.learn.checkpoint`; scores:
-`e2t.learn.evaluate`.
+(`e2t.learn.cldm_stages.fit_stages`) on the same trainer. Checkpoints: `e2t.learn.checkpoint`;
+scores: `e2t.learn.evaluate`.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from pathlib import Path
 
 from e2t.errors import TrainError
 from e2t.learn.data import MEAN_START_SESSIONS, training_mean
-from e2t.learn.lightning import lightning_module, lit_classes, precision_for, quiet, torch_module, trainer
+from e2t.learn.lightning import lightning_module, lit_classes, quiet, torch_module, trainer
 from e2t.learn.losses import loss_for
 from e2t.learn.tasks import Task, task
 
@@ -210,7 +210,7 @@ def fit(
 def train_network(store, task_name: str, network: str, out_dir, *, resume: bool = True, stage_seconds: float | None = None, **kwargs) -> FitResult:
     """Train `network` for `task_name` with its run directory in `out_dir` (resuming from
     its last checkpoint there when `resume` and one exists). CLDM networks are trained
-    by their stages (`e2t.models.cldm.fit_stages`, each resumed from its file in
+    by their stages (`e2t.learn.cldm_stages.fit_stages`, each resumed from its file in
     `out_dir`) when the CLDM is installed; `stage_seconds` bounds each of their stages'
     training time (Lightning's `max_time`); `cldm_lr`, their learning rate (default: the
     CLDM's own, the paper's 1e-4)."""
@@ -229,7 +229,7 @@ def _train_stages(store, task_name: str, network: str, out: Path, stage_seconds:
     """`train_network` for a CLDM: the regressors' settings that the stages share (split,
     batch, workers, seed, progress; `max_steps` caps each stage, else `epochs` bounds
     it), the device settings, and the precision as the regressors resolve it."""
-    from e2t.models import cldm
+    from e2t.learn import cldm_stages
 
     ck = {k: kwargs[k] for k in ("split", "batch_size", "workers", "seed", "progress") if k in kwargs}
     if kwargs.get("cldm_lr") is not None:  # the stages' own rate (the regressors' `lr` is not theirs)
@@ -238,13 +238,13 @@ def _train_stages(store, task_name: str, network: str, out: Path, stage_seconds:
     if steps:
         ck["ae_steps"] = ck["diffusion_steps"] = int(steps)
     trainer_kwargs = {k: kwargs[k] for k in ("accelerator", "devices") if k in kwargs}
-    trainer_kwargs["precision"] = precision_for(kwargs.get("precision"), kwargs.get("accelerator", "auto"))  # as the regressors train
+    trainer_kwargs["precision"] = kwargs.get("precision")  # None / "auto": bf16-mixed on GPUs, as the regressors train
     if not steps and "epochs" in kwargs:
         trainer_kwargs["max_epochs"] = int(kwargs["epochs"])
     if stage_seconds:
         trainer_kwargs["max_time"] = {"seconds": float(stage_seconds)}
     t0 = time.perf_counter()
-    model = cldm.fit_stages(store, task_name, out, network, **ck, **trainer_kwargs)
+    model = cldm_stages.fit_stages(store, task_name, out, network, **ck, **trainer_kwargs)
     seconds = time.perf_counter() - t0
     diffusion = (getattr(model, "stage_report", None) or {}).get("diffusion") or {}
     # the diffusion stage's losses and epochs (one validation each); the seconds of every stage this call trained

@@ -1,5 +1,6 @@
-"""PyTorch Lightning for the regressors' training (`e2t.learn.fit`): the Trainer
-(`trainer`), quieted by `quiet`, run at the precision `precision_for` gives.
+"""PyTorch Lightning for both trainers: the regressors' (`e2t.learn.fit`) and the
+CLDM's stages (`e2t.learn.cldm_stages`) are built by the same `trainer`, quieted by
+the same `quiet`, and run at the precision `precision_for` gives.
 
 `lit_classes` gives `LitRegressor` (a LightningModule wrapping a plain `torch.nn`
 network of `e2t.models`: masked loss, Adam, rotation augmentation, test-time scores per
@@ -182,13 +183,15 @@ def lit_classes():
 
 
 # ---------------------------------------------------------------------------
-# the trainer
+# the trainer, for the regressors and the CLDM's stages alike
 
 
 NOISE = (
-    r".*does not have many workers.*", r".*LeafSpec.*", r".*exists and is not empty.*", r".*callbacks used to create the checkpoint.*",
-    r".*You defined a `validation_step` but have no `val_dataloader`.*", r".*is smaller than the logging interval.*",
+    r".*does not have many workers.*", r".*num_workers.*", r".*LeafSpec.*", r".*exists and is not empty.*",
+    r".*callbacks used to create the checkpoint.*", r".*You defined a `validation_step` but have no `val_dataloader`.*",
+    r".*is smaller than the logging interval.*",
     r".*could not find the monitored key.*",  # an epoch cut by max_steps before its validation: best.ckpt stays as it was
+    r".*in eval mode at the start of training.*",  # the CLDM's frozen autoencoders stay in eval mode while its UNet trains
 )  # fmt: skip
 """Lightning's known, harmless warnings (message patterns) that `quiet` filters."""
 
@@ -275,18 +278,31 @@ def _last_checkpoint(path: Path):
     return LastCheckpoint()
 
 
-def trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, validate, accelerator, devices, precision, strategy, num_nodes, progress, extra=()):
-    """A Trainer with the recipe's callbacks, and its best-weights callback; `run_dir`
-    None: no files (no checkpoints, no logs), the best weights kept in memory."""
+def trainer(run_dir: Path | None = None, *, epochs: int = 500, max_steps: int | None = None, grad_clip: float | None = 1.0,
+            patience: int = 50, validate: bool = True, accelerator: str = "auto", devices="auto", precision: str | None = "auto",
+            strategy: str = "auto", num_nodes: int = 1, progress: bool = True, extra=(), keep_best: bool = True, **options):  # fmt: skip
+    """A Trainer and its best-weights callback, as both trainers use it: at most `epochs`
+    epochs (-1: no limit) and `max_steps` steps (None: no limit), gradient norm clipped
+    to `grad_clip` (0 / None: not), validation every epoch when `validate` (else none)
+    with early stopping after `patience` epochs without a better ``val_loss``, no sanity
+    validation, no model summary, Lightning's distributed sampler off (the loaders deal
+    windows out by rank), `precision_for(precision, accelerator)`. `run_dir`: the best
+    checkpoint by ``val_loss`` (``checkpoints/best.ckpt``), ``last.ckpt`` after every
+    epoch and at max_steps, CSV and TensorBoard logs, a learning-rate monitor; None: no
+    files, and with `keep_best` the best weights kept in memory (the callback returned;
+    without `keep_best`, None: a module that keeps its own best, as the CLDM's stages
+    do). `extra`: more callbacks; `options`: more of Lightning's Trainer arguments
+    (`max_time`, `val_check_interval`, ...), over these."""
     L = lightning_module()
     from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
 
+    stop = [EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)] if validate else []
     if run_dir is None:
-        ck = _best_in_memory()
-        callbacks = [ck] + ([EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)] if validate else [])
+        ck = _best_in_memory() if keep_best else None
+        callbacks = ([ck] if ck is not None else []) + stop
     elif validate:
         ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_last=False, save_top_k=1, enable_version_counter=False)
-        callbacks = [ck, EarlyStopping(monitor="val_loss", mode="min", patience=patience, check_on_train_epoch_end=False)]
+        callbacks = [ck, *stop]
     else:
         ck = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best", save_last=False, save_top_k=1, enable_version_counter=False)
         callbacks = [ck]
@@ -307,7 +323,7 @@ def trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, val
         except ImportError:
             pass
         callbacks.append(LearningRateMonitor(logging_interval="epoch"))
-    tr = L.Trainer(
+    opts = dict(
         max_epochs=epochs, max_steps=-1 if max_steps is None else int(max_steps), gradient_clip_val=grad_clip or None,
         accelerator=accelerator, devices=devices, precision=precision_for(precision, accelerator), strategy=strategy,
         num_nodes=num_nodes, callbacks=callbacks, logger=logger, use_distributed_sampler=False,
@@ -315,7 +331,8 @@ def trainer(run_dir: Path | None, *, epochs, max_steps, grad_clip, patience, val
         check_val_every_n_epoch=1, limit_val_batches=None if validate else 0, default_root_dir=run_dir,
         enable_checkpointing=run_dir is not None,
     )  # fmt: skip
-    return tr, ck
+    opts.update(options)
+    return L.Trainer(**opts), ck
 
 
 __all__ = ["NOISE", "lightning_module", "lit_classes", "precision_for", "quiet", "torch_module", "torch_threads", "trainer"]

@@ -1,5 +1,5 @@
 """Training-time augmentation shared by every network's training (the regressors' in
-`e2t.learn.lightning`, the CLDM's stages in `e2t.models.cldm`)."""
+`e2t.learn.lightning`, the CLDM's stages in `e2t.learn.cldm_stages`)."""
 
 from __future__ import annotations
 
