@@ -14,6 +14,7 @@ pytest.importorskip("lightning")
 pytest.importorskip("scipy")
 
 from e2t.learn import benchmark
+from e2t.learn.benchmark import cells as bcells, plan as bplan
 from e2t.learn.checkpoint import load, save  # noqa: E402
 from e2t.learn.evaluate import evaluate, two_step  # noqa: E402
 from e2t.convert.driver import convert  # noqa: E402
@@ -191,7 +192,7 @@ def test_presets_budget_and_curves_checked(tmp_path):
     stateful = ("tds-small", "vemg2pose-regression-small")
     assert plan_kw["per_network"] == {n: {"window": steps["val_window"]} for n in stateful} and steps["window"] == 1000
     plan = benchmark.Plan("s", tmp_path, NETS, False, steps, 2000, 8, None, use_config=False, **plan_kw)
-    assert {n: benchmark._train_kw(n, "emg2pose", plan)["window"] for n in NETS} == {n: 2000 if n in stateful else 1000 for n in NETS}
+    assert {n: bplan.train_kw(n, "emg2pose", plan)["window"] for n in NETS} == {n: 2000 if n in stateful else 1000 for n in NETS}
     timed, _ = benchmark.preset_settings("cpu", budget=True)
     assert "max_steps" not in timed and timed["patience"] > timed["epochs"]  # never reached
     assert {k: v for k, v in timed.items() if k != "patience"} == {k: v for k, v in steps.items() if k not in ("patience", "max_steps")}
@@ -214,15 +215,15 @@ def test_budget_is_split_over_regressors_and_cldm_stages(tmp_path):
     angles) once; what is on disk already is not counted."""
     nets = ("tds-small", "cldm-small")
     # tds-small: emg2tendon, emg2pose, tendon2pose; cldm-small: 3 diffusion models + 3 autoencoders
-    assert benchmark._stages_to_train(tmp_path, nets) == 3 + 3 + 3
+    assert bplan.stages_to_train(tmp_path, nets) == 3 + 3 + 3
     cl = tmp_path / "runs" / "cldm" / "cldm-small"
     cl.mkdir(parents=True)
     (cl / "ae-emg-cldm-small.pt").write_bytes(b"")
     (tmp_path / "models" / "emg2pose").mkdir(parents=True)
     (tmp_path / "models" / "emg2pose" / "tds-small.pt").write_bytes(b"")
-    assert benchmark._stages_to_train(tmp_path, nets) == 2 + 3 + 2
+    assert bplan.stages_to_train(tmp_path, nets) == 2 + 3 + 2
     (tmp_path / "models" / "emg2pose" / "cldm-small.pt").write_bytes(b"")
-    assert benchmark._stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles
+    assert bplan.stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles
 
 
 def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
@@ -230,11 +231,11 @@ def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
     but no more than lets a CLDM's stages (one process, in turn) finish within it; a
     CLDM's tasks are one group (they share autoencoders), scheduled first."""
     nets = ("tds-small", "cldm-small")  # 3 regressors + 6 CLDM stages
-    assert benchmark._share_seconds(tmp_path, nets, 9.0, 1) == pytest.approx(60.0)
-    assert benchmark._share_seconds(tmp_path, nets, 9.0, 2) == pytest.approx(9 * 60 / 6)  # capped by the CLDM's 6 stages
-    assert benchmark._share_seconds(tmp_path, ("tds-small", "sensingdynamics-small"), 9.0, 2) == pytest.approx(9 * 60 * 2 / 6)
-    assert benchmark._share_seconds(tmp_path, ("tds-small",), 9.0, 8) == pytest.approx(9 * 60)  # never more than the budget
-    groups = benchmark._groups(benchmark._models_to_train(tmp_path, nets))
+    assert bplan.share_seconds(tmp_path, nets, 9.0, 1) == pytest.approx(60.0)
+    assert bplan.share_seconds(tmp_path, nets, 9.0, 2) == pytest.approx(9 * 60 / 6)  # capped by the CLDM's 6 stages
+    assert bplan.share_seconds(tmp_path, ("tds-small", "sensingdynamics-small"), 9.0, 2) == pytest.approx(9 * 60 * 2 / 6)
+    assert bplan.share_seconds(tmp_path, ("tds-small",), 9.0, 8) == pytest.approx(9 * 60)  # never more than the budget
+    groups = bcells.training_groups(bplan.models_to_train(tmp_path, nets))
     assert groups[0] == [("emg2pose", "cldm-small"), ("emg2tendon", "cldm-small"), ("tendon2pose", "cldm-small")]
     assert sorted(g[0] for g in groups[1:]) == [("emg2pose", "tds-small"), ("emg2tendon", "tds-small"), ("tendon2pose", "tds-small")]
     with pytest.raises(benchmark.BenchmarkError, match="--jobs"):
@@ -296,7 +297,7 @@ def test_memo_gives_a_repeated_call_its_first_output():
         calls.append(x.shape)
         return x * 2 + torch.rand(x.shape, generator=torch.Generator().manual_seed(len(calls)))
 
-    memo = benchmark._Memo(sample)
+    memo = bcells.Memo(sample)
     x = torch.arange(12.0).reshape(1, 3, 4)
     a = memo(x)
     b = memo(x.clone())
@@ -305,7 +306,7 @@ def test_memo_gives_a_repeated_call_its_first_output():
     assert torch.equal(memo(x), a) and len(calls) == 1
     c = memo(x + 1)
     assert len(calls) == 2 and not torch.equal(c, a)
-    tight = benchmark._Memo(sample, limit=0)
+    tight = bcells.Memo(sample, limit=0)
     tight(x), tight(x)
     assert len(calls) == 4 and tight.hits == 0
 
@@ -345,7 +346,7 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
     save(m, path, "emg2tendon", network="cldm-small")
     got = benchmark.model(plan, "emg2tendon", "cldm-small")
     assert got.samples == p["cldm_samples"] != m.cfg.samples
-    assert isinstance(got.forward, benchmark._Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got
+    assert isinstance(got.forward, bcells.Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got
 
 
 def test_rows_legend_reads_the_cldm_stages(tmp_path):
