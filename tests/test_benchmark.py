@@ -14,7 +14,9 @@ pytest.importorskip("lightning")
 pytest.importorskip("scipy")
 
 from e2t.learn import benchmark
-from e2t.learn import train  # noqa: E402
+from e2t.learn.benchmark import cells as bcells, plan as bplan
+from e2t.learn.checkpoint import load, save  # noqa: E402
+from e2t.learn.evaluate import evaluate, two_step  # noqa: E402
 from e2t.convert.driver import convert  # noqa: E402
 from e2t.store import open_store  # noqa: E402
 
@@ -115,7 +117,7 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
         assert t1_rows.count(f"| {lab} |") == 3  # one row per test group
     assert t2_rows.count(f"| {labels[3]} |") == 0 and t2_rows.count(f"| {labels[2]} |") == 3 and t2.count(benchmark.REF_LABELS[benchmark.FLOOR]) == 0
     # under each table, how each row's models were trained, read from their checkpoints
-    tds = train.load(out / "models" / "emg2pose" / "tds-small.pt")[0]
+    tds = load(out / "models" / "emg2pose" / "tds-small.pt")[0]
     row = next(line for line in legend1.splitlines() if line.startswith(f"| {labels[2]} | sEMG -> pose |"))
     assert f"| {sum(p.numel() for p in tds.parameters()):,} | {tds.left_context:,} | 600 / 1,000 | 4 | 0.001 |" in row and "| 1 steps |" in row
     assert legend2.count(f"| {labels[2]} | sEMG -> controls |") == 1 and "controls -> pose" not in legend2 and "| controls: L1 |" in legend2
@@ -130,16 +132,16 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
     st = open_store(store)
     direct = [np.asarray(st.session(n).joint_angles[:], dtype=np.float64)[np.asarray(st.session(n).ik_valid[:])] for n in st.sessions(split="train")]
     np.testing.assert_allclose(mean_pose, np.concatenate(direct).mean(axis=0), rtol=1e-9)
-    _, sm = train.evaluate(benchmark.constant_predictor(mean_pose, 16), store, "emg2pose", split="test", generalization="stage", window=1000)
+    _, sm = evaluate(benchmark.constant_predictor(mean_pose, 16), store, "emg2pose", split="test", generalization="stage", window=1000)
     cell = df.filter((pl.col("table") == 1) & (pl.col("group") == "stage") & (pl.col("network") == benchmark.MEAN) & (pl.col("setting") == "emg2pose"))
     assert cell["mean"][0] == pytest.approx(sm["angle_mae_deg"], rel=1e-9)
     # a cell is the model's score, as e2t evaluate gives it
-    model, _ = train.load(out / "models" / "emg2pose" / "tds-small.pt")
-    _, s = train.evaluate(model, store, "emg2pose", split="test", generalization="stage", window=1000)
+    model, _ = load(out / "models" / "emg2pose" / "tds-small.pt")
+    _, s = evaluate(model, store, "emg2pose", split="test", generalization="stage", window=1000)
     cell = df.filter((pl.col("table") == 1) & (pl.col("group") == "stage") & (pl.col("network") == "tds-small") & (pl.col("setting") == "emg2pose"))
     assert cell["mean"][0] == pytest.approx(s["angle_mae_deg"], rel=1e-9)
-    chain = train.two_step(train.load(out / "models" / "emg2tendon" / "tds-small.pt")[0], train.load(out / "models" / "tendon2pose" / "vemg2pose-regression-small.pt")[0])
-    _, s2 = train.evaluate(chain, store, "emg2pose", split="test", generalization="user", window=1000)
+    chain = two_step(load(out / "models" / "emg2tendon" / "tds-small.pt")[0], load(out / "models" / "tendon2pose" / "vemg2pose-regression-small.pt")[0])
+    _, s2 = evaluate(chain, store, "emg2pose", split="test", generalization="user", window=1000)
     cell = df.filter((pl.col("group") == "user") & (pl.col("network") == "vemg2pose-regression-small") & (pl.col("setting") == "two_step"))
     assert cell["mean"][0] == pytest.approx(s2["angle_mae_deg"], rel=1e-9)  # vemg2pose's first step is TDS's
 
@@ -147,14 +149,14 @@ def test_quick_benchmark_end_to_end_and_resumed(store, tmp_path, monkeypatch, ca
     models = sorted((out / "models").rglob("*.pt"))
     stamps = {p: p.stat().st_mtime_ns for p in models}
     lost = out / "models" / "emg2pose" / "neuropose-small.pt"
-    before, _ = train.load(lost)
+    before, _ = load(lost)
     lost.unlink()
     (out / "table1.md").unlink()
     (out / "scores" / "emg2pose" / "neuropose-small" / "user.parquet").unlink()
     assert main(args) == 0
     assert (out / "table1.md").read_text() == t1 and (out / "table2.md").read_text() == t2
     assert all(p.stat().st_mtime_ns == stamps[p] for p in models if p != lost)  # nothing else retrained
-    again, _ = train.load(lost)  # the interrupted run resumed from its last checkpoint: the same weights
+    again, _ = load(lost)  # the interrupted run resumed from its last checkpoint: the same weights
     for a, b in zip(before.state_dict().values(), again.state_dict().values()):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     assert main(["benchmark", str(store), "--out", str(out), "--networks", "tds,nothing"]) == 2
@@ -190,7 +192,7 @@ def test_presets_budget_and_curves_checked(tmp_path):
     stateful = ("tds-small", "vemg2pose-regression-small")
     assert plan_kw["per_network"] == {n: {"window": steps["val_window"]} for n in stateful} and steps["window"] == 1000
     plan = benchmark.Plan("s", tmp_path, NETS, False, steps, 2000, 8, None, use_config=False, **plan_kw)
-    assert {n: benchmark._train_kw(n, "emg2pose", plan)["window"] for n in NETS} == {n: 2000 if n in stateful else 1000 for n in NETS}
+    assert {n: bplan.train_kw(n, "emg2pose", plan)["window"] for n in NETS} == {n: 2000 if n in stateful else 1000 for n in NETS}
     timed, _ = benchmark.preset_settings("cpu", budget=True)
     assert "max_steps" not in timed and timed["patience"] > timed["epochs"]  # never reached
     assert {k: v for k, v in timed.items() if k != "patience"} == {k: v for k, v in steps.items() if k not in ("patience", "max_steps")}
@@ -213,15 +215,15 @@ def test_budget_is_split_over_regressors_and_cldm_stages(tmp_path):
     angles) once; what is on disk already is not counted."""
     nets = ("tds-small", "cldm-small")
     # tds-small: emg2tendon, emg2pose, tendon2pose; cldm-small: 3 diffusion models + 3 autoencoders
-    assert benchmark._stages_to_train(tmp_path, nets) == 3 + 3 + 3
+    assert bplan.stages_to_train(tmp_path, nets) == 3 + 3 + 3
     cl = tmp_path / "runs" / "cldm" / "cldm-small"
     cl.mkdir(parents=True)
     (cl / "ae-emg-cldm-small.pt").write_bytes(b"")
     (tmp_path / "models" / "emg2pose").mkdir(parents=True)
     (tmp_path / "models" / "emg2pose" / "tds-small.pt").write_bytes(b"")
-    assert benchmark._stages_to_train(tmp_path, nets) == 2 + 3 + 2
+    assert bplan.stages_to_train(tmp_path, nets) == 2 + 3 + 2
     (tmp_path / "models" / "emg2pose" / "cldm-small.pt").write_bytes(b"")
-    assert benchmark._stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles
+    assert bplan.stages_to_train(tmp_path, nets) == 2 + 2 + 2  # emg2tendon, tendon2pose: ctrl, joint_angles
 
 
 def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
@@ -229,11 +231,11 @@ def test_jobs_share_the_budget_and_keep_a_cldm_in_one_process(tmp_path):
     but no more than lets a CLDM's stages (one process, in turn) finish within it; a
     CLDM's tasks are one group (they share autoencoders), scheduled first."""
     nets = ("tds-small", "cldm-small")  # 3 regressors + 6 CLDM stages
-    assert benchmark._share_seconds(tmp_path, nets, 9.0, 1) == pytest.approx(60.0)
-    assert benchmark._share_seconds(tmp_path, nets, 9.0, 2) == pytest.approx(9 * 60 / 6)  # capped by the CLDM's 6 stages
-    assert benchmark._share_seconds(tmp_path, ("tds-small", "sensingdynamics-small"), 9.0, 2) == pytest.approx(9 * 60 * 2 / 6)
-    assert benchmark._share_seconds(tmp_path, ("tds-small",), 9.0, 8) == pytest.approx(9 * 60)  # never more than the budget
-    groups = benchmark._groups(benchmark._models_to_train(tmp_path, nets))
+    assert bplan.share_seconds(tmp_path, nets, 9.0, 1) == pytest.approx(60.0)
+    assert bplan.share_seconds(tmp_path, nets, 9.0, 2) == pytest.approx(9 * 60 / 6)  # capped by the CLDM's 6 stages
+    assert bplan.share_seconds(tmp_path, ("tds-small", "sensingdynamics-small"), 9.0, 2) == pytest.approx(9 * 60 * 2 / 6)
+    assert bplan.share_seconds(tmp_path, ("tds-small",), 9.0, 8) == pytest.approx(9 * 60)  # never more than the budget
+    groups = bcells.training_groups(bplan.models_to_train(tmp_path, nets))
     assert groups[0] == [("emg2pose", "cldm-small"), ("emg2tendon", "cldm-small"), ("tendon2pose", "cldm-small")]
     assert sorted(g[0] for g in groups[1:]) == [("emg2pose", "tds-small"), ("emg2tendon", "tds-small"), ("tendon2pose", "tds-small")]
     with pytest.raises(benchmark.BenchmarkError, match="--jobs"):
@@ -268,8 +270,8 @@ def test_jobs_train_the_same_models_as_one_process(store, tmp_path):
     assert sorted(a) == sorted(b) and len(b) == 6 and all(b[k]["steps"] == a[k]["steps"] == 2 for k in b)
     assert {v["threads"] for v in a.values()} == {v["threads"] for v in b.values()} == {threads}  # to the end of each training
     for p in sorted((tmp_path / "serial" / "models").rglob("*.pt")):
-        m1, _ = train.load(p)
-        m2, _ = train.load(tmp_path / "jobs" / p.relative_to(tmp_path / "serial"))
+        m1, _ = load(p)
+        m2, _ = load(tmp_path / "jobs" / p.relative_to(tmp_path / "serial"))
         for (k, x), y in zip(m1.state_dict().items(), m2.state_dict().values()):
             np.testing.assert_array_equal(y.numpy(), x.numpy(), err_msg=f"{p} {k}")
 
@@ -295,7 +297,7 @@ def test_memo_gives_a_repeated_call_its_first_output():
         calls.append(x.shape)
         return x * 2 + torch.rand(x.shape, generator=torch.Generator().manual_seed(len(calls)))
 
-    memo = benchmark._Memo(sample)
+    memo = bcells.Memo(sample)
     x = torch.arange(12.0).reshape(1, 3, 4)
     a = memo(x)
     b = memo(x.clone())
@@ -304,7 +306,7 @@ def test_memo_gives_a_repeated_call_its_first_output():
     assert torch.equal(memo(x), a) and len(calls) == 1
     c = memo(x + 1)
     assert len(calls) == 2 and not torch.equal(c, a)
-    tight = benchmark._Memo(sample, limit=0)
+    tight = bcells.Memo(sample, limit=0)
     tight(x), tight(x)
     assert len(calls) == 4 and tight.hits == 0
 
@@ -316,6 +318,8 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
 
     if not cldm_available():
         pytest.skip("needs e2t.models.cldm (diffusers)")
+    from e2t.learn import cldm_stages
+    from e2t.learn import fit as fitting
     from e2t.models import cldm
 
     seen: dict = {}
@@ -328,21 +332,21 @@ def test_cpu_preset_gives_the_cldm_its_own_rate_and_samples(tmp_path, monkeypatc
         seen["fit"] = kw
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(cldm, "fit_stages", fake_stages)
-    monkeypatch.setattr(train, "fit", fake_fit)
+    monkeypatch.setattr(cldm_stages, "fit_stages", fake_stages)
+    monkeypatch.setattr(fitting, "fit", fake_fit)
     for net in ("cldm-small", "tds-small"):
         with pytest.raises(RuntimeError, match="stop here"):
-            train.train_network("STORE", "emg2tendon", net, tmp_path / net, lr=3e-3, cldm_lr=1e-3, progress=False)
+            fitting.train_network("STORE", "emg2tendon", net, tmp_path / net, lr=3e-3, cldm_lr=1e-3, progress=False)
     assert seen["stages"]["lr"] == 1e-3
     assert seen["fit"]["lr"] == 3e-3 and "cldm_lr" not in seen["fit"]
     p = benchmark.PRESETS["cpu"]
     plan = benchmark.Plan("STORE", tmp_path, ("cldm-small",), False, {}, 2000, 8, None, cldm_lr=p["cldm_lr"], cldm_samples=p["cldm_samples"])
     m = cldm.build("cldm-small", __import__("e2t.learn.tasks", fromlist=["task"]).task("emg2tendon"))
     path = tmp_path / "models" / "emg2tendon" / "cldm-small.pt"
-    train.save(m, path, "emg2tendon", network="cldm-small")
+    save(m, path, "emg2tendon", network="cldm-small")
     got = benchmark.model(plan, "emg2tendon", "cldm-small")
     assert got.samples == p["cldm_samples"] != m.cfg.samples
-    assert isinstance(got.forward, benchmark._Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got
+    assert isinstance(got.forward, bcells.Memo) and benchmark.model(plan, "emg2tendon", "cldm-small") is got
 
 
 def test_rows_legend_reads_the_cldm_stages(tmp_path):
@@ -350,16 +354,17 @@ def test_rows_legend_reads_the_cldm_stages(tmp_path):
     and each stage's steps, the autoencoders' reconstruction R^2 and the diffusion
     model's validation loss from its stage files in DIR/runs/cldm/."""
     pytest.importorskip("diffusers")
-    from e2t.models import cldm
+    from e2t.learn.cldm_stages import save_stage, stage_report
     from e2t.learn.tasks import task
+    from e2t.models import cldm
 
     m = cldm.build("cldm-small", task("emg2tendon"))
-    train.save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")
+    save(m, tmp_path / "models" / "emg2tendon" / "cldm-small.pt", "emg2tendon", network="cldm-small")
     folder = tmp_path / "runs" / "cldm" / "cldm-small"
     folder.mkdir(parents=True)
-    cldm._save_stage(folder / "cldm-small-emg2tendon.pt", {"stage": "diffusion"}, m, {"step": 7365, "val_loss": 0.21889})
-    cldm._save_stage(folder / "ae-emg-cldm-small.pt", {"stage": "autoencoder"}, m.input_ae, {"step": 5522, "r2": 0.326})
-    cldm._save_stage(folder / "ae-ctrl-cldm-small.pt", {"stage": "autoencoder"}, m.output_ae, {"step": 6770, "r2": 0.624})
+    save_stage(folder / "cldm-small-emg2tendon.pt", {"stage": "diffusion"}, m, {"step": 7365, "val_loss": 0.21889})
+    save_stage(folder / "ae-emg-cldm-small.pt", {"stage": "autoencoder"}, m.input_ae, {"step": 5522, "r2": 0.326})
+    save_stage(folder / "ae-ctrl-cldm-small.pt", {"stage": "autoencoder"}, m.output_ae, {"step": 6770, "r2": 0.624})
     plan = benchmark.Plan("s", tmp_path, ("cldm-small",), False, {"batch_size": 16}, 2000, 8, None, cldm_lr=1e-3, cldm_samples=2)
     lines = benchmark.rows_legend(plan, ("emg2pose", "emg2tendon")).splitlines()
     assert len(lines) == 3  # the header, and the one model DIR has
@@ -367,4 +372,4 @@ def test_rows_legend_reads_the_cldm_stages(tmp_path):
     assert line.startswith("| CLDM (small) | sEMG -> controls |") and f"| {sum(p.numel() for p in m.parameters()):,} | 0 |" in line
     assert "| pieces of 64 (latent 4 channels at 1/2 the rate) | 16 | 0.001 |" in line and "mean of 2 samples" in line
     assert "| diffusion 7,365 steps; sEMG autoencoder 5,522 steps, R^2 0.33; controls autoencoder 6,770 steps, R^2 0.62 | 0.2189 (diffusion) |" in line
-    assert cldm.stage_report(folder / "missing.pt") is None
+    assert stage_report(folder / "missing.pt") is None
