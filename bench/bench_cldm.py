@@ -136,7 +136,6 @@ def toy(steps: int) -> None:
 
 
 def store_run(args) -> None:
-    import dataclasses
     import json
     import time
     from pathlib import Path

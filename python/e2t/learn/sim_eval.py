@@ -136,7 +136,7 @@ def evaluate_simulated(
         users.extend(user_of[n] for n in names)
 
     if protocol == "run":
-        rs, ra, rl = ds._runs
+        rs, ra, rl = ds.runs
         runs = [(ds.sessions[i], int(a), int(n)) for i, a, n in zip(rs, ra, rl) if n > left + 4]
         if not runs:
             raise SimulateError(f"{st.url}: no valid tendon runs longer than the model's context ({left} samples) in split {split!r}" + (f", group {generalization!r}" if generalization else ""))

@@ -147,7 +147,11 @@ class StatefulPose(MeanStart, nn.Module):
     def _output_layer(self):
         return self.head[-1]
 
-    def _decode(self, inputs: torch.Tensor, hidden):
+    def decode_step(self, inputs: torch.Tensor, hidden):
+        """One rollout step of the decoder: (batch, features) inputs (the step's
+        features with the previous pose) and the LSTM state (None for the MLP decoder)
+        -> (the head's output, the new state). The streaming decoder calls it frame by
+        frame."""
         if self.config.decoder == "lstm":
             out, hidden = self.lstm(inputs[:, None], hidden)
             return self.head(out[:, 0]), hidden
@@ -190,7 +194,7 @@ class StatefulPose(MeanStart, nn.Module):
         preds = []
         for t in range(steps):
             inputs = torch.cat([feats[:, :, t], state], dim=-1) if cfg.state_condition else feats[:, :, t]
-            o, hidden = self._decode(inputs, hidden)
+            o, hidden = self.decode_step(inputs, hidden)
             state = self.next_state(o, state, t)
             preds.append(state)
         y = torch.stack(preds, dim=-1)

@@ -68,7 +68,7 @@ def _offline_rollout(model, x, every, initial_pose):
     hidden, preds = None, []
     for t in range(steps):
         inputs = torch.cat([g[:, t][None], state], dim=-1) if cfg.state_condition else g[:, t][None]
-        o, hidden = model._decode(inputs, hidden)
+        o, hidden = model.decode_step(inputs, hidden)
         state = model.next_state(o, state, t)
         preds.append(state[0])
     y = torch.stack(preds, dim=-1)[None]  # (1, out, steps): step i at sample i*R

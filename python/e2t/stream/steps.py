@@ -279,7 +279,7 @@ class RolloutStep(nn.Module):
         m = self.model
         feat = (1 - w) * fa + w * fb
         inputs = torch.cat([feat, state], dim=-1) if m.config.state_condition else feat
-        o, hid = m._decode(inputs, (hidden[0], hidden[1]) if self.lstm else None)
+        o, hid = m.decode_step(inputs, (hidden[0], hidden[1]) if self.lstm else None)
         late = m.next_state(o, state, m.position_steps)  # the rule after the position steps
         nxt = position * m.next_state(o, state, 0) + (1 - position) * late if m.position_steps else late
         return (nxt, *hid) if self.lstm else (nxt,)
