@@ -55,7 +55,8 @@ def speed(args) -> None:
     import mujoco
     from mujoco import rollout
 
-    from e2t.tendon import loop as tendon
+    from e2t.tendon.engine import engine
+    from e2t.tendon.params import Params
 
     with TemporaryDirectory() as tmp:
         st = _store(Path(tmp), args.sessions, args.seconds)
@@ -70,7 +71,7 @@ def speed(args) -> None:
         b = len(wins)
         print(f"{b} windows of {n} frames (5 s) from stored states; simulation model: {sm.changed}")
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
-        for label, m in (("e2t.tendon.simulate model", sm.model), ("stock model (tracking loop's)", tendon.engine(tendon.Params()).model)):
+        for label, m in (("e2t.tendon.simulate model", sm.model), ("stock model (tracking loop's)", engine(Params()).model)):
             d = mujoco.MjData(m)
             s_init = np.empty((b, mujoco.mj_stateSize(m, spec)))
             for i, x in enumerate(states):

@@ -298,7 +298,8 @@ def _tiny_writer(args) -> int:
     warnings.filterwarnings("ignore")
     from e2t import store as st
     from e2t.convert.payload import session_payload
-    from e2t.tendon.loop import Params, TendonResult
+    from e2t.tendon.params import Params
+    from e2t.tendon.loop import TendonResult
 
     loc = st.location(root)
     rng = np.random.default_rng(lo)

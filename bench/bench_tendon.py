@@ -26,7 +26,9 @@ import numpy as np
 
 import e2t
 from e2t.source.synth import synthesize
-from e2t.tendon.loop import Params, compute_tendons, engine
+from e2t.tendon.params import Params
+from e2t.tendon.engine import engine
+from e2t.tendon.loop import compute_tendons
 
 
 def _best(f, repeat=3):

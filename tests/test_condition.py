@@ -15,7 +15,7 @@ import e2t
 from e2t import _core
 from e2t.hand.myohand import JOINT_NAMES
 from e2t.source.synth import Measurement, make_session, plan_dataset
-from e2t.tendon.loop import PRESETS, Params
+from e2t.tendon.params import PRESETS, Params
 
 
 @dataclass

@@ -12,7 +12,8 @@ import pytest
 import e2t
 from e2t.tendon import simulate as sim
 from e2t.learn.sim_eval import evaluate_simulated
-from e2t.tendon import loop as tendon
+from e2t.tendon.engine import engine, replay
+from e2t.tendon.params import Params
 from e2t.convert.driver import convert, validate
 from e2t.hand.myohand import JointMap
 from e2t.source.synth import synthesize
@@ -55,10 +56,10 @@ def test_stored_controls_from_a_stored_state_give_back_the_stored_pose(long_run)
     rms = np.degrees(np.sqrt(np.mean((got - stored) ** 2)))
     assert rms < 0.05, rms
     # the oracle: the loop's own (stock) model stepped by plain mj_step from the run's
-    # first state (e2t.tendon.loop.replay), the same stored controls
-    eng = tendon.engine(tendon.Params(**{k_: v for k_, v in s.params.items() if k_ in tendon.Params.__dataclass_fields__}))
+    # first state (e2t.tendon.engine.replay), the same stored controls
+    eng = engine(Params(**{k_: v for k_, v in s.params.items() if k_ in Params.__dataclass_fields__}))
     run = s.runs[[r["first_frame"] for r in s.runs].index(f0)]
-    q = tendon.replay(eng, run, _ctrl(s, f0, k - f0 + WINDOW))[k - f0 :]
+    q = replay(eng, run, _ctrl(s, f0, k - f0 + WINDOW))[k - f0 :]
     jm = JointMap.from_dict(s.report["model"]["joint_map"])
     want = jm.to_emg2pose(q[:, jm.qpos_index(eng.model)])
     assert np.max(np.abs(got - want)) < 1e-9
@@ -130,9 +131,9 @@ def test_the_reduced_model_steps_bitwise_like_the_loops(long_run):
     s, f0, n = long_run
     sm = sim.sim_model(s.params)
     assert "contact" in sm.changed and "sites" in sm.changed
-    assert sm.model.nsite < tendon.engine(tendon.Params()).model.nsite
+    assert sm.model.nsite < engine(Params()).model.nsite
     st = sim.start_state(s, f0 + 50)
-    ref = tendon.engine(tendon.Params()).model
+    ref = engine(Params()).model
     d = mujoco.MjData(ref)
     d.qpos[:], d.qvel[:], d.act[:] = st["qpos"], st["qvel"], st["act"]
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value

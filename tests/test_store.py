@@ -20,7 +20,8 @@ import e2t
 from e2t import store as st
 from e2t.convert.driver import convert, validate
 from e2t.hand.myohand import JOINT_NAMES
-from e2t.tendon.loop import QP_STATUS, compute_tendons
+from e2t.tendon.params import QP_STATUS
+from e2t.tendon.loop import compute_tendons
 
 
 @pytest.fixture(scope="module")

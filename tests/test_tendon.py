@@ -14,7 +14,9 @@ import e2t
 from e2t.hand.myohand import JointMap
 from e2t.source.emg2pose import Session
 from e2t.source.synth import GROUND_TRUTH
-from e2t.tendon.loop import PRESETS, QP_STATUS, Params, compute_tendons, engine, replay, simulate_run
+from e2t.tendon.params import PRESETS, QP_STATUS, Params
+from e2t.tendon.engine import engine, replay, simulate_run
+from e2t.tendon.loop import compute_tendons
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ from e2t.loader import WindowDataset
 from e2t.source.emg2pose import Session, SessionMeta, read_session
 from e2t.source.metadata import Problem, Source, open_source, split_filter
 from e2t.store import Store, open_store
-from e2t.tendon.loop import PRESETS, Params, TendonResult, compute_tendons
+from e2t.tendon.params import Params, PRESETS
+from e2t.tendon.loop import compute_tendons, TendonResult
 from e2t.tendon.simulate import simulate_session
 
 __all__ = [

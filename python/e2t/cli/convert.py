@@ -23,7 +23,7 @@ def _bool(s: str) -> bool:
 
 
 def _param_fields() -> list[tuple[str, type, Any, str]]:
-    from e2t.tendon.loop import Params
+    from e2t.tendon.params import Params
 
     out = []
     default = Params()
@@ -91,7 +91,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def add_commands(subparsers) -> None:
     """Add ``convert``, ``validate`` and ``info`` to an argparse subparsers object."""
-    from e2t.tendon.loop import DEFAULT_PRESET, PRESETS
+    from e2t.tendon.params import DEFAULT_PRESET, PRESETS
 
     c = subparsers.add_parser(
         "convert",

@@ -63,11 +63,11 @@ BYTES_PER_SAMPLE = 152  # float64 time + 20 float32 angles + 16 float32 EMG: for
 
 def conversion_params(preset: str = "track", overrides: dict | None = None, keep_bits: int = st.DEFAULT_KEEP_BITS, layout: str = st.DEFAULT_LAYOUT, joint_map=None) -> dict:
     """Every parameter that decides a converted session's content: the tendon method's
-    (`e2t.tendon.loop.Params`, in full), the store's rounding of tendon outputs, and the
+    (`e2t.tendon.params.Params`, in full), the store's rounding of tendon outputs, and the
     array layout (`e2t.store.LAYOUTS`), and the joint map (name and content digest;
     ``calibrated``, the default, ``identity`` or a file, docs/joint-map.md)."""
     from e2t.hand.myohand import JointMap
-    from e2t.tendon.loop import Params
+    from e2t.tendon.params import Params
 
     if not 1 <= int(keep_bits) <= 23:
         raise ConvertError(f"--keep-bits must be in 1..23, got {keep_bits}")

@@ -17,7 +17,7 @@ from e2t.store.payload import DEFAULT_KEEP_BITS, SessionPayload, round_mantissa
 def session_payload(session, result, *, row: dict, source: dict, params: dict, phash: str, keep_bits: int = DEFAULT_KEEP_BITS, layout: str = DEFAULT_LAYOUT) -> SessionPayload:
     """Arrays and attributes of one converted session (`session`: an e2t.Session;
     `result`: its e2t.tendon.loop.TendonResult)."""
-    from e2t.tendon.loop import QP_STATUS
+    from e2t.tendon.params import QP_STATUS
 
     name = session.meta.filename
     time = np.asarray(session.time, dtype=np.float64)

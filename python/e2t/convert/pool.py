@@ -53,7 +53,8 @@ def _worker_init(init: dict) -> None:
     _WORKER.update(init)
     if init.get("warm"):  # load MyoHand now, while the driver is still planning
         with contextlib.suppress(Exception):
-            from e2t.tendon.loop import Params, engine
+            from e2t.tendon.params import Params
+            from e2t.tendon.engine import engine
 
             preset, tendon, _ = split_params(init["warm"])
             engine(Params.preset_(preset, **tendon))

@@ -150,7 +150,7 @@ def _check_session(loc: st.Location, row: dict, marker: dict, quick: bool, rep: 
                 P(f"{where}/{k}: values outside [0, 1]")
         status = data.get("tendon/status")
         if status is not None:
-            from e2t.tendon.loop import QP_STATUS
+            from e2t.tendon.params import QP_STATUS
 
             if np.any(status >= len(QP_STATUS)):
                 P(f"{where}/tendon/status: codes outside 0..{len(QP_STATUS) - 1}")

@@ -16,7 +16,7 @@ Layout (docs/store.md has the measurements behind every choice)::
             ctrl         (n, 39) float32
             act          (n, 39) float32
             joint_angles (n, 20) float32   achieved pose, emg2pose order, radians
-            status       (n,)    uint8     codes into attributes["codes"] (e2t.tendon.loop.QP_STATUS)
+            status       (n,)    uint8     codes into attributes["codes"] (e2t.tendon.params.QP_STATUS)
             valid        (n,)    bool
             time         (n,)    float64   only when the source time is not regular
 

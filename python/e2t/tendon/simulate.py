@@ -13,7 +13,7 @@ and the simulated pose is scored as emg2pose scores poses. Three layers:
   exact (float64) state every `KEYFRAME_EVERY` frames of each valid run
   (``tendon/keyframe*``); the state at any frame is that keyframe resumed with the stored
   controls, which are exactly the controls the tracking loop applied
-  (`e2t.tendon.loop.Params.ctrl_bits`). A window that reaches the end of its run stops there
+  (`e2t.tendon.params.Params.ctrl_bits`). A window that reaches the end of its run stops there
   (NaN after it).
 - `e2t.learn.sim_eval.evaluate_simulated(model, store)` (its own module, above the store and
   the loader): the setting's scores, per user, as
@@ -26,7 +26,7 @@ every 0.3-0.5 s), so float32 states or controls rounded after the fact reproduce
 recorded motion for a second or two, not for a 5 s window (docs/tendon.md, "Simulating
 stored sessions").
 
-The simulation model is the tracking loop's model (`e2t.tendon.loop.Engine`: the same
+The simulation model is the tracking loop's model (`e2t.tendon.engine.Engine`: the same
 myo-sim MyoHand, `tausmooth`, hand) with two changes that provably change nothing in
 the dynamics and are checked when it is built: the 864 sites no tendon passes through
 are removed (MuJoCo computes every site's pose at every step), and contact is switched
@@ -78,13 +78,13 @@ class SimModel:
     nv: int
     na: int
     nu: int
-    changed: dict  # what differs from e2t.tendon.loop.Engine's model, and why it changes nothing
+    changed: dict  # what differs from e2t.tendon.engine.Engine's model, and why it changes nothing
     qpos_adr: int  # where qpos starts in a mjSTATE_FULLPHYSICS state
 
 
 def _tendon_params(params) -> object:
-    """An e2t.tendon.loop.Params from a Params, a stored parameter dict, or None (default)."""
-    from e2t.tendon.loop import Params
+    """An e2t.tendon.params.Params from a Params, a stored parameter dict, or None (default)."""
+    from e2t.tendon.params import Params
 
     if params is None:
         return Params()
@@ -93,7 +93,7 @@ def _tendon_params(params) -> object:
     if isinstance(params, Mapping):
         names = {f.name for f in dataclasses.fields(Params)}
         return Params(**{k: v for k, v in params.items() if k in names})
-    raise TypeError(f"params must be an e2t.tendon.loop.Params or a dict, got {type(params).__name__}")
+    raise TypeError(f"params must be an e2t.tendon.params.Params or a dict, got {type(params).__name__}")
 
 
 def _spec(hand: str):
@@ -220,7 +220,8 @@ def _swept_distance(m, mov: int, sta: int, samples: int = 721) -> float:
 def _sim_model(hand: str, tausmooth: float) -> SimModel:
     import mujoco
 
-    from e2t.tendon.loop import Params, engine
+    from e2t.tendon.params import Params
+    from e2t.tendon.engine import engine
 
     ref = engine(Params(tausmooth=tausmooth, hand=hand)).model
     changed: dict = {}
@@ -259,7 +260,7 @@ def _sim_model(hand: str, tausmooth: float) -> SimModel:
 
 
 def sim_model(params=None) -> SimModel:
-    """The simulation model for tendon parameters `params` (an `e2t.tendon.loop.Params`, a
+    """The simulation model for tendon parameters `params` (an `e2t.tendon.params.Params`, a
     store's parameter dict, or None for the defaults), built once per process."""
     p = _tendon_params(params)
     return _sim_model(p.hand, float(p.tausmooth))
@@ -356,7 +357,7 @@ def simulate(init_states, ctrl, *, threads: int | None = None, at_source: bool =
     list of B such dicts, or one state without the B axis). `ctrl`: (B, n, 39) controls in
     [0, 1] at the model rate (500 Hz), ``ctrl[:, k]`` applied from frame k to k+1 (the
     last one is not used), or (n, 39) for one window. `params`: the tendon parameters
-    of the run (an `e2t.tendon.loop.Params` or a store's parameter dict: ``tausmooth`` and
+    of the run (an `e2t.tendon.params.Params` or a store's parameter dict: ``tausmooth`` and
     ``hand`` decide the model); `joint_map`: the map of the run (default: e2t's).
     `threads`: rollout threads (default: the cores this process may use).
 
