@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from e2t.hand.calibrate import fit, structure_mask
-from e2t.errors import E2TError
+from e2t.errors import E2TError, HandModelError
 from e2t.hand.myohand import JOINT_NAMES, JointMap
-from e2t.hand.umetrack import HAND_MODEL_RELPATH, HandModelError, load_hand_model
+from e2t.hand.umetrack import HAND_MODEL_RELPATH, load_hand_model
 
 EMG2POSE = os.environ.get("E2T_EMG2POSE")
 needs_emg2pose = pytest.mark.skipif(not EMG2POSE, reason="E2T_EMG2POSE is not set: needs an emg2pose checkout (github.com/facebookresearch/emg2pose), whose hand model e2t does not ship (CC BY-NC)")
@@ -133,7 +133,8 @@ def test_old_sign_offset_maps_load(tmp_path):
 
 
 def test_conversion_records_the_joint_map(tmp_path):
-    from e2t.convert.driver import ConvertError, conversion_params
+    from e2t.convert.driver import conversion_params
+    from e2t.errors import ConvertError
     from e2t.store import params_hash
 
     cal, ident = conversion_params(), conversion_params(joint_map="identity")

@@ -23,7 +23,8 @@ import pytest
 from conftest import write_h5
 from e2t import store as st
 from e2t.cli import main as main_for_tests
-from e2t.convert.driver import ConvertError, convert, info, validate
+from e2t.convert.driver import convert, info, validate
+from e2t.errors import ConvertError
 
 BAD_TRUNC = "2023-01-01-1672531200-aaaaa-cv-emg-pose-train@2-recording-0_left"
 BAD_GARBAGE = "2023-01-01-1672531200-aaaaa-cv-emg-pose-train@2-recording-1_right"

@@ -21,8 +21,8 @@ import pytest
 from conftest import RangeHandler
 import e2t.store.layout
 from e2t.convert.driver import convert
-from e2t.errors import E2TError
-from e2t.loader import LoaderError, WindowDataset
+from e2t.errors import E2TError, LoaderError
+from e2t.loader import WindowDataset
 
 FIELDS = ("emg", "joint_angles", "ctrl", "no_ik_failure")
 EMPTY = (1 << 64) - 1
@@ -477,7 +477,7 @@ def test_open_store_info_and_validate_over_http_use_the_loaders_bounds(store, mo
     import aiohttp
 
     from e2t.cli import main
-    from e2t.store.remote import RemoteError
+    from e2t.errors import RemoteError
     from e2t.store import open_store
 
     url, close = _misbehaving(store, mode)

@@ -13,7 +13,8 @@ import pytest
 from test_store_faults import _group_bytes, make_dataset, marker, row, stem
 
 from e2t import store as st
-from e2t.convert.driver import ConvertError, convert, validate
+from e2t.convert.driver import convert, validate
+from e2t.errors import ConvertError
 
 
 @pytest.fixture
@@ -133,7 +134,8 @@ def _edit_array_meta(dst, name, array, change):
 def _readers_refuse(dst, name, match):
     import warnings
 
-    from e2t.loader import LoaderError, WindowDataset
+    from e2t.loader import WindowDataset
+    from e2t.errors import LoaderError
 
     with pytest.raises(st.StoreError, match=match):
         s = st.open_store(dst).session(name)
@@ -227,10 +229,10 @@ def test_metadata_moving_a_session_moves_its_marker_and_its_row(two):
 _READERS = r"""
 import sys, warnings
 warnings.simplefilter("ignore")
-from e2t.errors import E2TError
 from e2t import store as st
 from e2t.loader import WindowDataset
 from e2t.convert import validate
+from e2t.errors import E2TError
 dst, name = sys.argv[1], sys.argv[2]
 said = []
 for what, f in (("Store.session", lambda: [st.open_store(dst).session(name).emg[...]]), ("validate", lambda: validate(dst)),

@@ -21,8 +21,8 @@ import zarr
 
 from conftest import write_h5
 from e2t import store as st
-from e2t.convert.driver import ConvertError, convert, info, validate
-from e2t.errors import SourceError
+from e2t.convert.driver import convert, info, validate
+from e2t.errors import ConvertError, SourceError
 
 BASE = "2023-02-01-1675209600-fault-cv-emg-pose-train@2"
 HEADER = ["session", "user", "stage", "start", "end", "side", "filename", "moving_hand", "held_out_user", "held_out_stage", "split", "generalization"]

@@ -18,7 +18,8 @@ torch = pytest.importorskip("torch", reason="the streaming decoder needs PyTorch
 _LSL_CFG = Path(__import__("tempfile").gettempdir()) / f"e2t-lsl-test-{os.getpid()}.cfg"
 
 from e2t.models import build  # noqa: E402
-from e2t.stream import Decoder, StreamError, offline_outputs  # noqa: E402
+from e2t.stream import Decoder, offline_outputs  # noqa: E402
+from e2t.errors import StreamError
 from e2t.learn.tasks import task  # noqa: E402
 
 CHUNKS = (1, 7, 20, 40, 1000)

@@ -1,4 +1,6 @@
-"""Errors e2t raises for bad input. Each names the file and the problem."""
+"""Every error e2t raises for bad input or a run it cannot do, in one place: each names
+the file (or store, session, array) and the problem. All but `NotRegular` (an OSError,
+for the callers that handle OS errors) derive from `E2TError`."""
 
 from __future__ import annotations
 
@@ -51,6 +53,75 @@ class RenderError(E2TError):
         self.where = str(where)
         self.problem = problem
         super().__init__(f"{self.where}: {problem}")
+
+
+class StoreError(E2TError):
+    """A store is missing, not an e2t store, or inconsistent: names the store and the problem."""
+
+    def __init__(self, where: str, problem: str) -> None:
+        self.where = str(where)
+        self.problem = problem
+        super().__init__(f"{self.where}: {problem}")
+
+
+class StoreLocked(StoreError):
+    """Another process holds the store's lock: names it (pid, host, since when)."""
+
+
+class MarkerDisagrees(StoreError):
+    """A session's marker is not the version its manifest row describes. `problem` says
+    how (the error of `Store.session`); `reason` says it in a few words, for a list of
+    sessions left out (`Store.complete`, the loader's warning)."""
+
+    def __init__(self, where: str, problem: str, reason: str) -> None:
+        super().__init__(where, problem)
+        self.reason = reason
+
+
+class RemoteError(E2TError):
+    """A remote read failed (after its retries), or its answer was refused."""
+
+
+class UnreadableSource(SourceError):
+    """The file could not be found, stat'ed, opened or read (an OS error: a dangling
+    symbolic link, an unmounted disk, no permission), or is not a regular file (a FIFO,
+    a device, a directory): as opposed to read and found bad. `e2t convert` keeps an
+    earlier converted version of such a session as it was."""
+
+
+class HandModelError(E2TError):
+    """The emg2pose checkout or its hand-model file is missing or unusable."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class SimulateError(E2TError):
+    """A simulation cannot run as asked: names the window, session or store, and the problem."""
+
+
+class SchedulerError(E2TError):
+    """The Dask scheduler cannot be reached or used."""
+
+
+class BenchmarkError(E2TError):
+    """The benchmark cannot run as asked."""
+
+
+class PlotError(E2TError):
+    """A picture cannot be made: names the store / session / file and the problem."""
+
+    def __init__(self, where: str, problem: str) -> None:
+        self.where = str(where)
+        self.problem = problem
+        super().__init__(f"{self.where}: {problem}")
+
+
+class NotRegular(OSError):
+    """The path is not a regular file: `filename` names it and `strerror` says what it
+    is."""
 
 
 _OS_PROBLEMS = {

@@ -197,7 +197,8 @@ class WindowDataset:
         bounded, and only sessions whose group is complete and is the one the manifest
         describes (`e2t.store.check_lengths` and `check_marker`; others left out with a
         warning)."""
-        from e2t.store import SPLIT_FIELDS, MarkerDisagrees, StoreError, check_lengths, check_marker, check_name, read_markers
+        from e2t.store import SPLIT_FIELDS, check_lengths, check_marker, check_name, read_markers
+        from e2t.errors import MarkerDisagrees, StoreError
 
         for col in ("filename", "samples", "frames"):
             if col not in rows.columns:

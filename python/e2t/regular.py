@@ -13,13 +13,9 @@ from __future__ import annotations
 import os
 import stat
 from typing import BinaryIO
+from e2t.errors import NotRegular
 
 _KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
-
-
-class NotRegular(OSError):
-    """The path is not a regular file: `filename` names it and `strerror` says what it
-    is."""
 
 
 def kind(mode: int) -> str:

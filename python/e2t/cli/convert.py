@@ -10,7 +10,8 @@ import dataclasses
 from e2t import store as st
 from e2t.convert.validate import validate
 from e2t.store.info import info
-from e2t.convert.driver import ConvertError, convert
+from e2t.convert.driver import convert
+from e2t.errors import ConvertError
 
 
 def _bool(s: str) -> bool:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from e2t.pictures.plot import PlotError, plot_store_summary, plot_stored_session, png_size, save_figure, stream_log_figure
+from e2t.pictures.plot import plot_store_summary, plot_stored_session, png_size, save_figure, stream_log_figure
+from e2t.errors import PlotError
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:

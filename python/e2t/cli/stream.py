@@ -37,7 +37,7 @@ def _initial_pose(args, src):
         return None
     if src is None:
         raise_ = f"{last} starts from the true pose at its first output: e2t stream gives it one only with --replay (the recorded pose)"
-        from e2t.stream.decoder import StreamError
+        from e2t.errors import StreamError
 
         raise StreamError(raise_)
     probe = Decoder.from_checkpoint(args.model, args.then, output_hz=args.output_hz, mode=args.mode, initial_pose=np.zeros(model.out_channels, np.float32))
@@ -46,7 +46,7 @@ def _initial_pose(args, src):
 
 
 def _cmd_stream(args: argparse.Namespace) -> int:
-    from e2t.stream.decoder import StreamError
+    from e2t.errors import StreamError
     from e2t.stream.lsl import LslSink, LslSource, ReplaySource, run_stream
 
     torch = _torch()
@@ -78,8 +78,9 @@ def _cmd_stream(args: argparse.Namespace) -> int:
 
 def _simulate(args, dec, src, log) -> None:
     from e2t.pictures.render import render_trajectory
-    from e2t.tendon.simulate import SimulateError, simulate_session
-    from e2t.stream.decoder import StreamError
+    from e2t.tendon.simulate import simulate_session
+    from e2t.errors import SimulateError
+    from e2t.errors import StreamError
 
     out = log.output()
     if not len(out):

@@ -22,11 +22,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from e2t.errors import E2TError
-
-
-class SchedulerError(E2TError):
-    """The Dask scheduler cannot be reached or used."""
+from e2t.errors import SchedulerError
 
 
 def _require_distributed():

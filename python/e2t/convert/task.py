@@ -111,7 +111,8 @@ def run_task(task: dict, compute: Callable | None = None, loc: st.Location | Non
 
 def _run_task(task: dict, compute: Callable | None, loc: st.Location | None) -> dict:
     from e2t.source.emg2pose import read_session
-    from e2t.source.files import UnreadableSource, source_checksum, source_stat
+    from e2t.source.files import source_checksum, source_stat
+    from e2t.errors import UnreadableSource
 
     t0 = time.perf_counter()
     name, path = task["filename"], task["path"]

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from e2t.errors import E2TError
+from e2t.errors import HandModelError
 
 HAND_MODEL_RELPATH = "emg2pose/UmeTrack/dataset/generic_hand_model.json"
 """Where the hand model lies in an emg2pose checkout."""
@@ -42,15 +42,6 @@ BONES: dict[str, tuple[str, str, str]] = {
     **{d: ("proximal", "middle", "distal") for d in DIGITS[1:]},
 }
 _NJ = 20
-
-
-class HandModelError(E2TError):
-    """The emg2pose checkout or its hand-model file is missing or unusable."""
-
-    def __init__(self, path: str | Path, problem: str) -> None:
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
 
 @dataclass(frozen=True)

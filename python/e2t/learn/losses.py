@@ -41,7 +41,8 @@ def loss_for(t: Task, *, control_loss: str = "l1", fingertip_weight: float = 0.0
         return Loss(control=control_loss, note=f"controls: {'L1' if control_loss == 'l1' else 'mean squared error'}")
     if not fingertip_weight:
         return Loss(control=control_loss, note="joint angles: L1 (fingertip term off)")
-    from e2t.hand.umetrack import HandModelError, default_checkout, load_hand_model
+    from e2t.hand.umetrack import default_checkout, load_hand_model
+    from e2t.errors import HandModelError
 
     path = emg2pose or default_checkout()
     if path is None:

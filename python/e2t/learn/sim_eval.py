@@ -11,8 +11,7 @@ import sys
 
 import numpy as np
 
-from e2t.errors import TrainError
-from e2t.tendon.simulate import SimulateError
+from e2t.errors import SimulateError, TrainError
 
 
 PROTOCOLS = ("window", "run")

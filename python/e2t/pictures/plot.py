@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from e2t.errors import E2TError
+from e2t.errors import PlotError
 from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE
 from e2t.store.session_window import check_window, resolve_session
 
@@ -40,15 +40,6 @@ GROUPS: tuple[tuple[str, str | None, str], ...] = (
 _SEP = " \u00b7 "
 _SHADE = "0.86"  # not simulated (IK failure or too short a run): the same grey everywhere
 _JOINT_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd")
-
-
-class PlotError(E2TError):
-    """A picture cannot be made: names the store / session / file and the problem."""
-
-    def __init__(self, where: str, problem: str) -> None:
-        self.where = str(where)
-        self.problem = problem
-        super().__init__(f"{self.where}: {problem}")
 
 
 def _figure_class():

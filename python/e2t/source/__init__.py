@@ -3,7 +3,8 @@ reconciled (`emg2pose`: one session file; `files`: a file's bytes, externals and
 truth (`synth`), and `e2t inspect`'s summary (`summary`)."""
 
 from e2t.source.emg2pose import Session, SessionMeta, read_session
-from e2t.source.files import UnreadableSource, source_stat
+from e2t.source.files import source_stat
+from e2t.errors import UnreadableSource
 from e2t.source.metadata import Problem, Source, open_source, split_filter
 
 __all__ = ["Problem", "Session", "SessionMeta", "Source", "UnreadableSource", "open_source", "read_session", "source_stat", "split_filter"]

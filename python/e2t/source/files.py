@@ -10,19 +10,10 @@ import os
 import stat as _stat
 from pathlib import Path
 
-from e2t.errors import SourceError
+from e2t.errors import SourceError, UnreadableSource
 
 GROUP = "emg2pose"
 DATASET = "timeseries"
-
-
-class UnreadableSource(SourceError):
-    """The file could not be found, stat'ed, opened or read (an OS error: a dangling
-    symbolic link, an unmounted disk, no permission), or is not a regular file (a FIFO,
-    a device, a directory): as opposed to read and found bad. `e2t convert` keeps an
-    earlier converted version of such a session as it was."""
-
-
 
 
 def source_stat(path: str | os.PathLike) -> os.stat_result:
@@ -48,7 +39,8 @@ def source_stat(path: str | os.PathLike) -> os.stat_result:
 def _sha256_regular(path: str, h, bufsize: int = 1 << 22) -> None:
     """Feed a regular file's bytes to `h`: opened non-blocking (a FIFO put in its place
     since the stat cannot block) and checked again on the open descriptor."""
-    from e2t.regular import NotRegular, open_regular
+    from e2t.regular import open_regular
+    from e2t.errors import NotRegular
 
     try:
         f = open_regular(path)

@@ -65,7 +65,8 @@ from e2t.store.location import (
     Location,
     location,
 )
-from e2t.store.lock import StoreLocked, store_lock
+from e2t.store.lock import store_lock
+from e2t.errors import StoreLocked
 from e2t.store.layout import (
     CHUNK_SAMPLES,
     CHUNK_CRC32C,

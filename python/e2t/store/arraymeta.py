@@ -12,7 +12,7 @@ import json
 import math
 from typing import Any
 
-from e2t.store.common import StoreError
+from e2t.errors import StoreError
 
 DTYPES = {"bool": 1, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "int64": 8, "uint64": 8, "float32": 4, "float64": 8}
 """The data types an e2t array may have, with their item sizes."""

@@ -11,22 +11,12 @@ from __future__ import annotations
 import hashlib
 
 from e2t.store.arraymeta import check_array_meta
-from e2t.store.common import StoreError
+from e2t.errors import MarkerDisagrees, StoreError
 from e2t.store.location import Location
 from e2t.store.markers import session_key, split_disagreement
 
 SAMPLE_ARRAYS = ("emg", "joint_angles", "ik_valid", "time")
 FRAME_ARRAYS = ("tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status", "tendon/valid", "tendon/time", "tendon/tracking_error")
-
-
-class MarkerDisagrees(StoreError):
-    """A session's marker is not the version its manifest row describes. `problem` says
-    how (the error of `Store.session`); `reason` says it in a few words, for a list of
-    sessions left out (`Store.complete`, the loader's warning)."""
-
-    def __init__(self, where: str, problem: str, reason: str) -> None:
-        super().__init__(where, problem)
-        self.reason = reason
 
 
 def check_lengths(row: dict, marker: dict) -> None:

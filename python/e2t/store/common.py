@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from e2t.errors import E2TError
 from e2t.dataformat import EMG_CHANNELS
 
 FORMAT = "e2t-store/1"
@@ -29,15 +28,6 @@ EMG_NAMES: tuple[str, ...] = tuple(f"emg{i:02d}" for i in range(EMG_CHANNELS))
 
 SOURCE_ARRAYS = ("emg", "joint_angles", "ik_valid")
 TENDON_ARRAYS = ("tendon/ctrl", "tendon/act", "tendon/joint_angles", "tendon/status", "tendon/valid")
-
-
-class StoreError(E2TError):
-    """A store is missing, not an e2t store, or inconsistent: names the store and the problem."""
-
-    def __init__(self, where: str, problem: str) -> None:
-        self.where = str(where)
-        self.problem = problem
-        super().__init__(f"{self.where}: {problem}")
 
 
 @contextlib.contextmanager

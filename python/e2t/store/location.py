@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from e2t.store.common import LOCK, StoreError, warnings_off
+from e2t.store.common import LOCK, warnings_off
+from e2t.errors import StoreError
 
 
 def is_url(s: str) -> bool:
@@ -88,7 +89,8 @@ class Location:
     def read_bytes(self, key: str) -> bytes | None:
         """A raw file's bytes; None if there is none (or a folder is there). Local files
         only if regular (`e2t.regular`): a FIFO or a device is a StoreError naming it."""
-        from e2t.regular import NotRegular, cat
+        from e2t.regular import cat
+        from e2t.errors import NotRegular
 
         p = self.path(key)
         try:

@@ -22,13 +22,9 @@ import socket
 from collections.abc import Iterator
 from pathlib import Path
 
-from e2t.errors import os_problem
-from e2t.store.common import LOCK, StoreError, utcnow
+from e2t.errors import StoreError, StoreLocked, os_problem
+from e2t.store.common import LOCK, utcnow
 from e2t.store.location import Location
-
-
-class StoreLocked(StoreError):
-    """Another process holds the store's lock: names it (pid, host, since when)."""
 
 
 def process_start(pid: int) -> str | None:

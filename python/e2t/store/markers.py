@@ -10,7 +10,8 @@ import re
 
 import orjson
 
-from e2t.store.common import LOCK, MANIFEST, SESSION_FORMAT, SESSIONS, StoreError
+from e2t.store.common import LOCK, MANIFEST, SESSION_FORMAT, SESSIONS
+from e2t.errors import StoreError
 from e2t.store.location import Location
 
 

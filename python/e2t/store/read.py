@@ -11,7 +11,8 @@ import polars as pl
 
 from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE, split_filter
 from e2t.store.checks import check_marker, check_session_arrays
-from e2t.store.common import EMG_NAMES, StoreError, warnings_off
+from e2t.store.common import EMG_NAMES, warnings_off
+from e2t.errors import StoreError
 from e2t.store.layout import regular_time
 from e2t.store.location import Location
 from e2t.store.manifest import read_manifest

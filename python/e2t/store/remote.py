@@ -35,7 +35,7 @@ import re
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-from e2t.errors import E2TError
+from e2t.errors import RemoteError
 
 DEFAULT_TIMEOUT = (10.0, 15.0)
 """Seconds to connect, and without a byte while reading an answer."""
@@ -43,10 +43,6 @@ DEFAULT_RETRIES = 2
 """Tries after the first for a 5xx, a dropped connection or a timeout."""
 BACKOFF_S = 0.5
 """Wait before the first retry (doubled for each next one)."""
-
-
-class RemoteError(E2TError):
-    """A remote read failed (after its retries), or its answer was refused."""
 
 
 @dataclass(frozen=True)

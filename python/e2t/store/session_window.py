@@ -12,7 +12,7 @@ from e2t.errors import E2TError
 def resolve_session(store, name: str) -> str:
     """A converted session of `store` by name (file stem), or by a part of its name that
     only one converted session has. Errors name the store and list some candidates."""
-    from e2t.store import StoreError
+    from e2t.errors import StoreError
 
     names = store.sessions()
     if name in names:

@@ -14,8 +14,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from e2t.errors import LoaderError
-from e2t.regular import NotRegular
+from e2t.errors import LoaderError, NotRegular
 from e2t.regular import cat as regular_cat
 from e2t.store.shards import ShardArray
 
@@ -212,7 +211,8 @@ class ShardReader:
         got = self.sessions.get(session)
         if got is not None:
             return got
-        from e2t.store import StoreError, array_write_id, check_array_meta_digests, check_record, expected_arrays
+        from e2t.store import array_write_id, check_array_meta_digests, check_record, expected_arrays
+        from e2t.errors import StoreError
 
         self.write_ids[session] = write_id
         marker = self.check_version(session)

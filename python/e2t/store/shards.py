@@ -195,7 +195,7 @@ class ShardArray:
     def _fetch(self, f: str, start: int, end: int | None, c: int | None, what: str) -> bytes:
         """Bytes `start..end` of remote file `f` (a negative start without end: the last
         bytes); any failure (status other than success, timeout, missing file) raises."""
-        from e2t.store.remote import RemoteError
+        from e2t.errors import RemoteError
 
         try:
             return regular_cat(self.fs, f, start=start, end=end)

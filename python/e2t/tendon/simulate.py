@@ -51,17 +51,13 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from e2t.errors import E2TError
+from e2t.errors import SimulateError
 from e2t.hand.myohand import JOINT_NAMES, JointMap
 
 KEYFRAME_EVERY = 100
 """Model frames between stored start states in a run (0.2 s at 500 Hz): a window starts
 at most 99 replayed frames after one. Measured costs in docs/store.md."""
 KEYFRAME_ARRAYS = ("tendon/keyframe", "tendon/keyframe_qpos", "tendon/keyframe_qvel", "tendon/keyframe_act")
-
-
-class SimulateError(E2TError):
-    """A simulation cannot run as asked: names the window, session or store, and the problem."""
 
 
 # ---------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import dataclasses
 import os
 from pathlib import Path
 
-from e2t.errors import E2TError
+from e2t.errors import BenchmarkError
 
 GROUPS = {"user": "User", "stage": "Stage", "user_stage": "User, Stage"}
 SETTINGS = {
@@ -39,10 +39,6 @@ PRESETS = {
             # 1,000: TDS sEMG -> pose 0.2840 / 0.2888, controls 0.01877 / 0.01901; vemg2pose 0.2989 / 0.3111 (docs/benchmarks.md)
             "per_network": {"tds-small": {"window": 2000}, "vemg2pose-regression-small": {"window": 2000}}},
 }
-
-
-class BenchmarkError(E2TError):
-    """The benchmark cannot run as asked."""
 
 
 @dataclasses.dataclass

@@ -10,7 +10,8 @@ import polars as pl
 
 from e2t.learn.benchmark.cells import evaluate_all, train_parallel
 from e2t.learn.benchmark.figures import figure, learning_curves
-from e2t.learn.benchmark.plan import NO_EARLY_STOP, PRESETS, BenchmarkError, Plan, networks, preset_settings, share_seconds, write_atomic
+from e2t.learn.benchmark.plan import NO_EARLY_STOP, PRESETS, Plan, networks, preset_settings, share_seconds, write_atomic
+from e2t.errors import BenchmarkError
 from e2t.learn.benchmark.report import rows_legend, tables
 
 
