@@ -255,7 +255,7 @@ class WindowDataset:
         if got is not None:
             starts, lens = got
         else:
-            from e2t import _core
+            import e2t._core as _core
 
             starts, lens = [], []
             for name in self.sessions:
@@ -273,7 +273,7 @@ class WindowDataset:
         return rs, ra, rl
 
     def _build_index(self) -> None:
-        from e2t import _core
+        import e2t._core as _core
 
         rs, ra, rl = self._runs
         try:
@@ -440,7 +440,7 @@ class WindowDataset:
         samples by the Rust resampler (per cached stretch of a session when decoding
         whole chunks, else per window), or the frames the window covers
         (``tendon_rate="model"``)."""
-        from e2t import _core
+        import e2t._core as _core
 
         f = self.factor
         arrs = [self.array(nm, f"tendon/{name}") for nm in names]
@@ -482,7 +482,7 @@ class WindowDataset:
         """Chunk `c` (source samples c*UP_ROWS ..) of a tendon array brought to 2 kHz,
         (muscles, UP_ROWS) float32, cached: the chunk-decoding path resamples each
         stretch of a session once, not once per window."""
-        from e2t import _core
+        import e2t._core as _core
 
         key = (a.path, "2kHz", c)
         x = a.cache.get(key)

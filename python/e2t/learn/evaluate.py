@@ -12,19 +12,8 @@ import numpy as np
 from e2t.errors import TrainError
 from e2t.learn.checkpoint import read_checkpoint
 from e2t.learn.data import EpochSampler, dataset, loader
-from e2t.learn.lightning import lightning_module, lit_classes, quiet, torch_module
+from e2t.learn.lightning import lightning_module, lit_classes, predict, quiet, torch_module
 from e2t.learn.tasks import report, task, window_sums
-
-
-def predict(model, x, target=None):
-    """`model(x)`; a model that starts from the true pose (`needs_initial_pose`) is given
-    the target at its first output sample."""
-    if getattr(model, "needs_initial_pose", False):
-        if target is None:
-            raise TrainError("this model starts from the true initial pose: it needs the target")
-        torch = torch_module()
-        return model(x, torch.nan_to_num(target[..., 0].to(x.dtype)))
-    return model(x)
 
 
 def evaluate(model, store, task_name: str, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, device: str | None = None):

@@ -61,6 +61,17 @@ def lightning_module():
     return lightning
 
 
+def predict(model, x, target=None):
+    """`model(x)`; a model that starts from the true pose (`needs_initial_pose`) is given
+    the target at its first output sample."""
+    if getattr(model, "needs_initial_pose", False):
+        if target is None:
+            raise TrainError("this model starts from the true initial pose: it needs the target")
+        torch = torch_module()
+        return model(x, torch.nan_to_num(target[..., 0].to(x.dtype)))
+    return model(x)
+
+
 def _step_seed(seed: int, step: int, rank: int) -> int:
     return ((int(seed) * 1_000_003 + int(step)) * 1024 + int(rank)) % (2**63 - 1)
 
@@ -73,7 +84,6 @@ def lit_classes():
     """(LitRegressor, WindowDataModule), made when asked for (Lightning imported then)."""
     L = lightning_module()
     torch = torch_module()
-    from e2t.learn.evaluate import predict
 
     class LitRegressor(L.LightningModule):
         """A `torch.nn` network of `e2t.models` trained for a task: masked loss, Adam,

@@ -42,7 +42,6 @@ from e2t.store.common import (
     EMG_NAMES,
     SOURCE_ARRAYS,
     TENDON_ARRAYS,
-    StoreError,
     warnings_off,
     utcnow,
     e2t_version,
@@ -66,7 +65,7 @@ from e2t.store.location import (
     location,
 )
 from e2t.store.lock import store_lock
-from e2t.errors import StoreLocked
+from e2t.errors import MarkerDisagrees, StoreError, StoreLocked
 from e2t.store.layout import (
     CHUNK_SAMPLES,
     CHUNK_CRC32C,
@@ -130,7 +129,6 @@ from e2t.store.write import (
 from e2t.store.checks import (
     FRAME_ARRAYS,
     SAMPLE_ARRAYS,
-    MarkerDisagrees,
     array_write_id,
     check_lengths,
     check_marker,

@@ -46,7 +46,7 @@ def utcnow() -> str:
 
 def e2t_version() -> str:
     try:
-        from e2t import __version__
+        from e2t._core import __version__
 
         return str(__version__)
     except Exception:  # the compiled core missing must not stop reading a store

@@ -9,7 +9,7 @@ from typing import Any
 
 import polars as pl
 
-from e2t import store as st
+import e2t.store as st
 from e2t.dataformat import JOINT_NAMES
 
 

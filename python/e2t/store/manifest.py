@@ -12,7 +12,8 @@ import numpy as np
 import polars as pl
 
 from e2t.dataformat import JOINT_NAMES, SAMPLE_RATE
-from e2t.store.common import FORMAT, MANIFEST, StoreError, e2t_version, jsonable
+from e2t.errors import StoreError
+from e2t.store.common import FORMAT, MANIFEST, e2t_version, jsonable
 from e2t.store.location import Location
 from e2t.store.payload import SessionPayload
 

@@ -18,15 +18,11 @@ the shard, the shard indexes' and chunks' CRC32C are verified, and any failure i
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from e2t.errors import LoaderError
 from e2t.regular import cat as regular_cat
-
-if TYPE_CHECKING:
-    from e2t.store.shard_reader import ShardReader
 
 _EMPTY = (1 << 64) - 1
 PARTIAL_MAX_BLOCK = 1 << 16
@@ -101,15 +97,15 @@ class ShardArray:
     shard index must match its CRC32C. Anything else raises LoaderError naming the
     session, the array and the chunk.
 
-    `reader` gives the file system, the cache, the file maps (local stores) and whether
-    checksums are verified; `path` is the array's folder there, `meta` its parsed
+    `reader` (the process's `e2t.store.shard_reader.ShardReader`) gives the file system,
+    the cache, the file maps (local stores) and whether checksums are verified; `path` is the array's folder there, `meta` its parsed
     ``zarr.json`` (refused here if it is not a layout this reader knows) and `where` the
     words naming it in errors. Public attributes: `shape`, `dtype`, `rows` (of an inner
     chunk), `n_chunks`, `chunk_crc` (chunks carry a CRC32C), `raw_f32` (uncompressed
     and mapped: copied straight out), `verified` (mapped chunks whose CRC32C was
     checked: each once), `write_id` (its attributes'), `session`, `cache`."""
 
-    def __init__(self, reader: ShardReader, path: str, meta: dict, where: str, session: str | None = None):
+    def __init__(self, reader, path: str, meta: dict, where: str, session: str | None = None):
         self.reader, self.path, self.where, self.session = reader, path, where, session
         self.fs, self.cache, self.files = reader.fs, reader.cache, reader.files
         self.verify = reader.verify
@@ -298,7 +294,7 @@ class ShardArray:
     def _decode_py(self, raw, c: int) -> np.ndarray:
         """A chunk of any supported codec chain, decoded into the declared chunk shape
         (sizes checked against the compressed headers before anything is allocated)."""
-        from e2t import _core
+        import e2t._core as _core
 
         order, endian, comp, _ = self.dec
         n = self.chunk_nbytes
@@ -407,7 +403,7 @@ class ShardArray:
 
 def crc32c(data) -> int:
     """The CRC32C (Castagnoli) of `data`, as Zarr's ``crc32c`` codec stores it (in Rust)."""
-    from e2t import _core
+    import e2t._core as _core
 
     return _core.crc32c(data)
 
@@ -426,7 +422,7 @@ def decode_many(need: dict, threads: int, keep: bool = True) -> dict:
     cache (if `keep`); returns them by key."""
     if not need:
         return {}
-    from e2t import _core
+    import e2t._core as _core
 
     items = list(need.values())
     try:
@@ -448,7 +444,7 @@ def blosc_gather(tasks: list, out: np.ndarray, threads: int) -> None:
     decoded raises the LoaderError naming its array and chunk."""
     if not tasks:
         return
-    from e2t import _core
+    import e2t._core as _core
 
     try:
         _core.blosc_gather([t for _, t in tasks], out, threads=threads)

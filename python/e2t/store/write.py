@@ -30,7 +30,8 @@ import uuid
 
 import numpy as np
 
-from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, StoreError, warnings_off, e2t_version, utcnow
+from e2t.errors import StoreError
+from e2t.store.common import FORMAT, MANIFEST, SESSION_FORMAT, SESSIONS, warnings_off, e2t_version, utcnow
 from e2t.store.layout import ARRAY_ATTRS, array_spec
 from e2t.store.location import Location
 from e2t.store.manifest import empty_manifest, write_manifest

@@ -36,11 +36,12 @@ every cell's scores (`cells`), the tables and the rows' legend (`report`), the f
 re-exported here.
 """
 
+from e2t.errors import BenchmarkError
 from e2t.learn.benchmark.cells import constant_predictor, model
 from e2t.learn.benchmark.figures import figure, learning_curves
 from e2t.learn.benchmark.plan import (
     CONTROL_METRICS, FLOOR, FULL, GROUPS, LABELS, MEAN, NO_EARLY_STOP, NO_SIM, PRESETS, QUICK, REF_LABELS, REFERENCES, SETTINGS,
-    SIM_SETTINGS, BenchmarkError, Plan, label, networks, preset_settings,
+    SIM_SETTINGS, Plan, label, networks, preset_settings,
 )  # fmt: skip
 from e2t.learn.benchmark.report import FIELD_LABELS, SCHEMA, TASK_LABELS, rows_legend, tables
 from e2t.learn.benchmark.runner import run

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from e2t.errors import E2TError
+from e2t.errors import BenchmarkError, E2TError
 from e2t.learn.benchmark.plan import (
-    FLOOR, GROUPS, MEAN, NO_SIM, REFERENCES, SETTINGS, SIM_SETTINGS, BenchmarkError, Plan, first_step, models_to_train, timer, train_kw,
+    FLOOR, GROUPS, MEAN, NO_SIM, REFERENCES, SETTINGS, SIM_SETTINGS, Plan, first_step, models_to_train, timer, train_kw,
     write_atomic,
 )  # fmt: skip
 from e2t.learn.data import training_mean
