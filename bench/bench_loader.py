@@ -156,6 +156,7 @@ def loader_rate(ds, reads, workers=2, batch=32, passes=4, seed=0):
 def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
     """A copy of store `src` whose EMG and joint angles are re-encoded as `fast` would
     write them with FAST_CODEC = `codec` (values, attributes and checksums unchanged)."""
+    import hashlib
     import shutil
 
     import zarr
@@ -174,6 +175,11 @@ def recode(src: Path, dst: Path, codec: tuple[str, int] | None) -> None:
                 del grp[name]
                 b = grp.create_array(name, shape=x.shape, dtype=x.dtype, attributes=attrs, dimension_names=dims, **{k: v for k, v in st.array_spec(name, x, "fast").items() if k != "dimension_names"})
                 b[...] = x
+            # the copy's marker records its re-encoded arrays' documents, as a conversion
+            # writing them would (readers refuse an array whose zarr.json is not the one recorded)
+            e = dict(grp.attrs["e2t"])
+            e["array_meta_sha256"] = {**e["array_meta_sha256"], **{n: hashlib.sha256((g / n / "zarr.json").read_bytes()).hexdigest() for n in st.FAST_ARRAYS}}
+            grp.attrs.put({"e2t": e})
     finally:
         st.layout.FAST_CODEC = old
 
