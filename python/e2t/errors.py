@@ -30,6 +30,13 @@ class LoaderError(E2TError):
     and its shard reader, `e2t.store.shards`): names session, array and chunk."""
 
 
+class StoreChanged(LoaderError):
+    """A file of the store was replaced since the session was checked."""
+
+    def __init__(self, path: str):
+        super().__init__(f"{path}: the store changed: this file was replaced since the dataset opened it (the session was converted again); open the dataset again")
+
+
 class TrainError(E2TError):
     """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
 

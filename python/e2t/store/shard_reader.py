@@ -14,7 +14,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from e2t.errors import LoaderError, NotRegular
+from e2t.errors import LoaderError, NotRegular, StoreChanged
 from e2t.regular import cat as regular_cat
 from e2t.store.shards import ShardArray
 
@@ -84,7 +84,6 @@ class ChunkCache:
             self.bytes = 0
 
 
-
 class OutputBuffers:
     """Output buffers handed out again once nothing refers to them any more: a batch of
     windows is megabytes of fresh memory otherwise, and first touches of fresh pages
@@ -109,14 +108,6 @@ class OutputBuffers:
             if len(pool) < self.KEEP:
                 pool.append(b)
             return b
-
-
-class StoreChanged(LoaderError):
-    """A file of the store was replaced since the session was checked."""
-
-    def __init__(self, path: str):
-        super().__init__(f"{path}: the store changed: this file was replaced since the dataset opened it (the session was converted again); open the dataset again")
-
 
 
 class MappedFiles:
