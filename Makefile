@@ -53,12 +53,20 @@ $(VENV)/.stream: $(VENV)/.deps pyproject.toml
 	  || (echo "the stream extra could not be installed: the LSL and ONNX tests will skip")
 	touch $@
 
+# The `view` extra (rerun-sdk with its catalog reader, ~150 MB) for `e2t view` and its tests,
+# which skip, saying so, where it could not be installed.
+VIEW_EXTRA = $(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['view']))"
+$(VENV)/.view: $(VENV)/.deps pyproject.toml
+	@($(PY) -m pip install -q $$($(VIEW_EXTRA)) && $(PY) -c "import rerun, datafusion") \
+	  || (echo "the view extra could not be installed: the e2t view tests will skip")
+	touch $@
+
 # pytest-xdist: one worker per core, at most 4; a test file's tests stay in one worker (its module fixtures built once)
 PYTEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
 # emg2pose's own code as a test oracle (CC BY-NC-SA, never copied into e2t): its UmeTrack
 # hand model for the calibration and fingertip-loss tests, where ../shared has it.
 E2T_EMG2POSE ?= $(if $(wildcard ../shared/emg2pose/emg2pose/UmeTrack),$(abspath ../shared/emg2pose),)
-py-test: build $(VENV)/.torch $(VENV)/.stream
+py-test: build $(VENV)/.torch $(VENV)/.stream $(VENV)/.view
 	$(if $(E2T_EMG2POSE),,@echo "no ../shared/emg2pose: the tests against emg2pose's code skip")
 	E2T_EMG2POSE=$(E2T_EMG2POSE) $(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
 

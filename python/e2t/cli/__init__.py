@@ -1,6 +1,6 @@
 """The `e2t` command line: `main` and the parser; each group of commands (its parsers
 and what they run) in a file of its own: `source` (synth, inspect), `convert` (convert,
-validate, info), `pictures` (plot, render), `learn` (train, evaluate), `benchmark`,
+validate, info), `pictures` (plot, render, view), `learn` (train, evaluate), `benchmark`,
 `hand` (calibrate-joints), `stream` (stream, export)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The command line of `e2t plot`, `e2t render`."""
+"""The command line of `e2t plot`, `e2t render`, `e2t view`."""
 
 from __future__ import annotations
 
@@ -40,8 +40,22 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from e2t.pictures.view import view_session
+
+    info = view_session(
+        args.store, args.session, args.out, start=args.start, end=args.end, envelope_emg=args.envelope, hand=not args.no_hand,
+        serve=args.serve, web=args.web, progress=not args.quiet,
+    )
+    print(
+        f"wrote {info.out}: {info.end - info.start:.1f} s of {info.session} ({info.samples} samples, {info.frames} model frames, "
+        f"{info.bodies} bodies) in {info.seconds:.1f} s; open it with `rerun {info.out}`"
+    )
+    return 0
+
+
 def add_commands(subparsers) -> None:
-    """Add ``plot`` and ``render`` to an argparse subparsers object."""
+    """Add ``plot``, ``render`` and ``view`` to an argparse subparsers object."""
     p = subparsers.add_parser(
         "plot",
         help="a PNG of one stored session (EMG, joint angles, tendon controls, fidelity), or --summary of a store",
@@ -79,3 +93,24 @@ def add_commands(subparsers) -> None:
     r.add_argument("--elevation", type=float, default=None, help="camera elevation in degrees (default -45: from above)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_render)
+
+    v = subparsers.add_parser(
+        "view",
+        help="a stored session as one synchronized Rerun recording: sEMG, joint angles, controls, tracking error, MyoHand in 3D",
+        description="Log a stored session for the Rerun viewer on one timeline (seconds from the session's start): the 16 sEMG "
+        "channels (or their envelope), the recorded and achieved joint angles, the 39 controls and activations, the tracking "
+        "error and QP status, where the pose and the controls are valid, and MyoHand's bones at the achieved pose. Needs the "
+        "view extra: pip install 'e2t[view]'.",
+    )
+    v.add_argument("store", help="store: a local path or an fsspec URL")
+    v.add_argument("session", help="session name (file stem), or a part of it that only one session has")
+    where = v.add_mutually_exclusive_group(required=True)
+    where.add_argument("-o", "--out", help="write a .rrd recording (open it with `rerun FILE.rrd`)")
+    where.add_argument("--serve", action="store_true", help="serve it to Rerun's web viewer on this machine until Ctrl-C")
+    where.add_argument("--web", action="store_true", help="as --serve, and open the web viewer in a browser")
+    v.add_argument("--start", type=float, default=0.0, help="window start, seconds from the session's start (default 0)")
+    v.add_argument("--end", type=float, default=None, help="window end, seconds from the session's start (default: the session's end)")
+    v.add_argument("--envelope", action="store_true", help="the sEMG's RMS over 50 ms at the model rate instead of every sample")
+    v.add_argument("--no-hand", action="store_true", help="leave MyoHand's 3D bones out")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_cmd_view)

@@ -516,6 +516,19 @@ class JointMap:
         """(..., 20) emg2pose angles -> (..., 20) MyoHand joint values (same order)."""
         return _apply(self.A, np.asarray(angles, dtype=np.float64)) + self.b
 
+    def qpos(self, model, angles: np.ndarray) -> np.ndarray:
+        """(..., 20) emg2pose angles -> (..., nq) MyoHand positions: `model.qpos0` with
+        the mapped joints set and clipped to their ranges (the wrist at 0, as in the
+        tendon computation); a row with a non-finite angle is the rest pose."""
+        a = np.asarray(angles, dtype=np.float64)
+        q = self.to_myohand(a.reshape(-1, 20))
+        out = np.tile(np.asarray(model.qpos0, dtype=np.float64), (len(q), 1))
+        idx = self.qpos_index(model)
+        jnt = self.joint_ids(model)
+        ok = np.all(np.isfinite(q), axis=1)
+        out[np.ix_(ok, idx)] = np.clip(q[ok], model.jnt_range[jnt, 0], model.jnt_range[jnt, 1])
+        return out.reshape(*a.shape[:-1], out.shape[-1])
+
     def to_emg2pose(self, q: np.ndarray) -> np.ndarray:
         """(..., 20) MyoHand joint values (mapped order) -> emg2pose angles (the exact inverse)."""
         return _apply(self._inv, np.asarray(q, dtype=np.float64) - self.b)
@@ -531,6 +544,26 @@ class JointMap:
             return np.zeros(20)
         r = np.asarray(ranges, dtype=np.float64)
         return np.mean((q < r[:, 0] - tol) | (q > r[:, 1] + tol), axis=0)
+
+
+def body_id(model, stem: str) -> int:
+    """The id of MyoHand's body `stem` (``ulna``, ``lunate``, ...) in the right hand
+    (``<stem>_r``) or the left (``<stem>_l``). Raises ModelError if it has none."""
+    import mujoco
+
+    for suffix in ("_r", "_l", ""):
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, stem + suffix)
+        if b >= 0:
+            return b
+    raise ModelError(f"MyoHand has no body named {stem}_r or {stem}_l")
+
+
+def subtree(model, root: int) -> np.ndarray:
+    """(nbody,) bool: the bodies at or below `root`."""
+    inside = np.zeros(model.nbody, dtype=bool)
+    for b in range(model.nbody):  # parents come before children in MuJoCo's body order
+        inside[b] = b == root or (b > 0 and inside[model.body_parentid[b]])
+    return inside
 
 
 @functools.cache

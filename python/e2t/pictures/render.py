@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from e2t.errors import RenderError
-from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE, JointMap, load_model
+from e2t.hand.myohand import JOINT_NAMES, SAMPLE_RATE, JointMap, body_id, load_model, subtree
 from e2t.pictures.gl import Offscreen, mujoco
 from e2t.pictures.frames import BACKDROP, activation_rgb, compose_frame, writer_for
 
@@ -46,22 +46,6 @@ _HIDDEN_GROUP = 5  # geoms of everything but the forearm and hand go here, and g
 
 # ---------------------------------------------------------------------------
 # the hand
-
-
-def _body(model, stem: str) -> int:
-    for suffix in ("_r", "_l", ""):
-        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, stem + suffix)
-        if b >= 0:
-            return b
-    raise RenderError("MyoHand", f"the model has no body named {stem}_r or {stem}_l")
-
-
-def _subtree(model, root: int) -> np.ndarray:
-    """(nbody,) bool: the bodies at or below `root`."""
-    inside = np.zeros(model.nbody, dtype=bool)
-    for b in range(model.nbody):  # parents come before children in MuJoCo's body order
-        inside[b] = b == root or (b > 0 and inside[model.body_parentid[b]])
-    return inside
 
 
 @dataclass
@@ -122,8 +106,8 @@ class HandRenderer:
         m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), self.width)
         m.vis.global_.offheight = max(int(m.vis.global_.offheight), self.height)
         m.vis.quality.numslices, m.vis.quality.numstacks = _SLICES, _STACKS
-        arm = _subtree(m, _body(m, "ulna"))
-        in_hand = _subtree(m, _body(m, "lunate"))
+        arm = subtree(m, body_id(m, "ulna"))
+        in_hand = subtree(m, body_id(m, "lunate"))
         m.geom_group[~arm[m.geom_bodyid]] = _HIDDEN_GROUP
         self.model = m
         self.data = mujoco.MjData(m)
@@ -155,13 +139,7 @@ class HandRenderer:
         """emg2pose joint angles (20,) in radians (None or NaN: the rest pose); the
         wrist at 0 as in the tendon computation."""
         d = self.data
-        d.qpos[:] = self.model.qpos0
-        if angles is not None:
-            q = self.joint_map.to_myohand(np.asarray(angles, dtype=np.float64).reshape(len(JOINT_NAMES)))
-            if np.all(np.isfinite(q)):
-                lo, hi = self.model.jnt_range[:, 0], self.model.jnt_range[:, 1]
-                jnt = np.searchsorted(self.model.jnt_qposadr, self.qidx)  # hinge joints: one qpos each
-                d.qpos[self.qidx] = np.clip(q, lo[jnt], hi[jnt])
+        d.qpos[:] = self.model.qpos0 if angles is None else self.joint_map.qpos(self.model, np.asarray(angles).reshape(len(JOINT_NAMES)))
         mujoco.mj_kinematics(self.model, d)
         mujoco.mj_comPos(self.model, d)
         mujoco.mj_tendon(self.model, d)

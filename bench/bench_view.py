@@ -1,0 +1,68 @@
+"""`e2t view` against `e2t plot` and `e2t render`, on the same stored session, in one run.
+
+    .venv/bin/python bench/bench_view.py [--seconds 60] [--rounds 3]
+
+A synthetic session of `--seconds` is converted once; then, alternating in each round, the
+three commands run in-process on it (one thread each for the MuJoCo and BLAS work; the
+viewer's recording is written to a .rrd file): `view_session` over the whole session
+(with MyoHand's bones, and without), `plot_stored_session` over the whole session, and
+`render_session` of 5 s at 25 fps, 320x240 a hand (its defaults). Reports the best time of
+each over the rounds, and seconds of session per second of work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--no-render", action="store_true", help="leave e2t render out (it needs OSMesa)")
+    a = ap.parse_args()
+    import e2t
+    from e2t.convert import convert
+    from e2t.pictures.plot import plot_stored_session
+    from e2t.pictures.view import view_session
+    from e2t.source.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        synthesize(tmp / "src", sessions=1, seconds=a.seconds, seed=0, progress=False)
+        assert convert(tmp / "src", tmp / "s.zarr", workers=0, progress=False).exit_code == 0
+        store = e2t.open_store(tmp / "s.zarr")
+        name = store.sessions()[0]
+        jobs = {
+            "e2t view (with the hand)": lambda: view_session(store, name, tmp / "a.rrd", progress=False),
+            "e2t view --no-hand": lambda: view_session(store, name, tmp / "b.rrd", hand=False, progress=False),
+            "e2t plot (the whole session)": lambda: plot_stored_session(store, name, tmp / "a.png", seconds=None),
+        }
+        if not a.no_render:
+            from e2t.pictures.render import render_session
+
+            jobs["e2t render (5 s, 25 fps)"] = lambda: render_session(store, name, tmp / "a.gif", seconds=5.0, progress=False)
+        best = {k: float("inf") for k in jobs}
+        for r in range(a.rounds):
+            for k in list(jobs) if r % 2 == 0 else list(jobs)[::-1]:
+                t0 = time.perf_counter()
+                jobs[k]()
+                best[k] = min(best[k], time.perf_counter() - t0)
+        size = (tmp / "a.rrd").stat().st_size
+    print(f"one session of {a.seconds:g} s, best of {a.rounds} rounds; the recording with the hand: {size / 1e6:.1f} MB")
+    print("| command | seconds | session seconds per second |")
+    print("| --- | ---: | ---: |")
+    for k, v in best.items():
+        covered = 5.0 if "render" in k else a.seconds
+        print(f"| {k} | {v:.2f} | {covered / v:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

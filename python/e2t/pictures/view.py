@@ -1,0 +1,268 @@
+"""A stored session as one synchronized recording for the Rerun viewer (`e2t view`).
+
+Everything is logged on one timeline, ``time``: seconds from the session's first sample
+(a duration), so the sEMG at 2 kHz and the tendon outputs at the model rate line up.
+The entities (`ENTITIES` lists them with their rate and unit):
+
+- ``emg``: the 16 sEMG channels as recorded (or, with ``envelope=True``, their RMS over
+  50 ms at the model rate);
+- ``joint_angles/reference`` (2 kHz) and ``joint_angles/achieved`` (model rate): the
+  recorded pose and the pose the controls reach, the 20 emg2pose angles in radians;
+- ``tendon/ctrl`` and ``tendon/act``: the 39 controls and activations;
+- ``tendon/tracking_error`` (degrees: the worst joint's) and ``tendon/status`` (the QP
+  status codes of `e2t.tendon.params.QP_STATUS`);
+- ``valid/ik`` and ``valid/tendon``: 1 where the recording's pose is valid (no IK
+  failure) and where the controls are, 0 elsewhere, logged at each change (a square wave);
+- ``hand/<body>``: each MyoHand body's pose at every model frame (a Transform3D in the
+  world frame) from the achieved pose through MuJoCo's forward kinematics, with the
+  bones' meshes logged once under ``hand/<body>/<geom>``.
+
+Long sessions go out in batches of columns (`rr.send_columns`), with a progress bar.
+Reading back: Rerun's catalog API over a local server (tests/test_view.py does).
+Needs the ``view`` extra (``pip install 'e2t[view]'``).
+"""
+
+from __future__ import annotations
+
+import os
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from e2t.errors import E2TError, PlotError
+
+ENTITIES = {
+    "emg": ("2 kHz (envelope: the model rate)", "as recorded"),
+    "joint_angles/reference": ("2 kHz", "rad"),
+    "joint_angles/achieved": ("model rate", "rad"),
+    "tendon/ctrl": ("model rate", "0..1"),
+    "tendon/act": ("model rate", "0..1"),
+    "tendon/tracking_error": ("model rate", "deg"),
+    "tendon/status": ("model rate", "QP_STATUS code"),
+    "valid/ik": ("at each change", "0 / 1"),
+    "valid/tendon": ("at each change", "0 / 1"),
+    "hand/<body>": ("model rate", "m, quaternion xyzw"),
+}
+"""Entity path -> (rate, unit) of what `view_session` logs."""
+
+BATCH_SECONDS = 10.0  # of session time per send_columns call
+ENVELOPE_SECONDS = 0.05
+
+
+def _rerun():
+    try:
+        import rerun as rr
+    except ImportError:
+        raise E2TError("e2t view needs Rerun: pip install 'e2t[view]'") from None
+    return rr
+
+
+@dataclass
+class ViewInfo:
+    """What was logged: where to, how much, and how long it took."""
+
+    out: str | None
+    session: str
+    start: float
+    end: float
+    samples: int
+    frames: int
+    bodies: int
+    seconds: float
+
+
+def envelope(emg: np.ndarray, factor: int, window: int) -> np.ndarray:
+    """(T, C) sEMG -> (ceil(T / factor), C) its RMS over `window` samples centred on every
+    `factor`-th sample (shorter at the ends)."""
+    x = np.asarray(emg, dtype=np.float64) ** 2
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    centre = np.arange(0, len(x), factor)
+    lo = np.clip(centre - window // 2, 0, len(x))
+    hi = np.clip(centre + (window - window // 2), 0, len(x))
+    return np.sqrt((c[hi] - c[lo]) / np.maximum(hi - lo, 1)[:, None])
+
+
+def changes(t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The times and 0/1 values of a square wave that is `valid` along `t`: the first
+    value, then at each change the old value at the last sample before it and the new one
+    at the change (so a line plot draws the steps)."""
+    v = np.asarray(valid, dtype=bool)
+    if len(v) == 0:
+        return np.zeros(0), np.zeros(0)
+    k = np.flatnonzero(v[1:] != v[:-1]) + 1
+    times = [t[:1]]
+    values = [v[:1].astype(np.float64)]
+    for i in k:
+        times.append(t[[i - 1, i]])
+        values.append(np.array([float(v[i - 1]), float(v[i])]))
+    times.append(t[-1:])
+    values.append(v[-1:].astype(np.float64))
+    return np.concatenate(times), np.concatenate(values)
+
+
+class HandPoses:
+    """MyoHand's bones for the viewer: the bodies of the forearm and hand, their bone
+    meshes (in each body's frame), and their world poses at given joint angles."""
+
+    def __init__(self, hand: str = "right", joint_map=None):
+        import mujoco
+
+        from e2t.hand.myohand import JointMap, body_id, load_model, subtree
+
+        self.mj = mujoco
+        self.model = m = load_model(hand)
+        self.joint_map = joint_map or JointMap.default()
+        self.data = mujoco.MjData(m)
+        inside = subtree(m, body_id(m, "ulna"))
+        self.geoms = [g for g in range(m.ngeom) if inside[m.geom_bodyid[g]] and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and m.geom_group[g] == 0]
+        self.bodies = sorted({int(m.geom_bodyid[g]) for g in self.geoms})
+
+    def body_name(self, b: int) -> str:
+        return self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_BODY, b) or f"body{b}"
+
+    def geom_name(self, g: int) -> str:
+        return self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
+
+    def mesh(self, g: int) -> tuple[np.ndarray, np.ndarray]:
+        """The vertices (in its body's frame) and triangles of bone geom `g`."""
+        m = self.model
+        k = int(m.geom_dataid[g])
+        v0, nv = int(m.mesh_vertadr[k]), int(m.mesh_vertnum[k])
+        f0, nf = int(m.mesh_faceadr[k]), int(m.mesh_facenum[k])
+        v = np.asarray(m.mesh_vert[v0 : v0 + nv], dtype=np.float64)
+        rot = np.zeros(9)
+        self.mj.mju_quat2Mat(rot, m.geom_quat[g])
+        v = v @ rot.reshape(3, 3).T + m.geom_pos[g]
+        return v.astype(np.float32), np.asarray(m.mesh_face[f0 : f0 + nf], dtype=np.uint32)
+
+    def poses(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 20) emg2pose angles -> world positions (n, bodies, 3) and quaternions
+        (n, bodies, 4, Rerun's xyzw) of `bodies` (a non-finite row: the rest pose)."""
+        m, d = self.model, self.data
+        q = self.joint_map.qpos(m, np.asarray(angles, dtype=np.float64).reshape(-1, 20))
+        pos = np.empty((len(q), len(self.bodies), 3))
+        quat = np.empty((len(q), len(self.bodies), 4))
+        for i, qi in enumerate(q):
+            d.qpos[:] = qi
+            self.mj.mj_kinematics(m, d)
+            pos[i] = d.xpos[self.bodies]
+            quat[i] = d.xquat[self.bodies][:, [1, 2, 3, 0]]
+        return pos, quat
+
+
+def view_session(
+    store, name: str, out: str | os.PathLike | None = None, *, start: float = 0.0, end: float | None = None,
+    envelope_emg: bool = False, hand: bool = True, serve: bool = False, web: bool = False, progress: bool = True,
+) -> ViewInfo:
+    """Log a stored session's window [start, end) (seconds from its first sample) for
+    Rerun: to the ``.rrd`` file `out`, or, with `serve` (or `web`, which also opens a
+    browser), to a gRPC server and Rerun's web viewer on this machine until interrupted.
+    `store`: an `e2t.store.Store` or its URL; `name`: a session name, or a part of one
+    that only one session has. The entities are `ENTITIES`."""
+    from tqdm import tqdm
+
+    from e2t.store import open_store
+    from e2t.store.session_window import check_window, resolve_session
+
+    rr = _rerun()
+    if out is None and not (serve or web):
+        raise PlotError("e2t view", "say where the recording goes: -o FILE.rrd, --serve or --web")
+    if out is not None:
+        out = Path(out)
+        if out.suffix != ".rrd":
+            raise PlotError(str(out), "a Rerun recording is a .rrd file")
+        if not out.parent.is_dir():
+            raise PlotError(str(out), "its folder does not exist")
+    t_begin = _time.perf_counter()
+    if isinstance(store, (str, os.PathLike)):
+        store = open_store(store)
+    name = resolve_session(store, name)
+    s = store.session(name)
+    start, stop = check_window(s, start, None if end is None else end - start, PlotError)
+    data = s.read(start, stop)
+    t0 = float(s.time(0, 1)[0])
+    rate = float(s.tendon.rate)
+    factor = int(s.tendon.factor)
+    k0 = int(data["tendon_offset"])
+    k1 = k0 + len(data["tendon_time"])
+    err = np.asarray(s.tendon.tracking_error[k0:k1]) if s.tendon.tracking_error is not None else None
+
+    rec = rr.RecordingStream("e2t", recording_id=f"{store.url}#{name}")
+    if out is not None:
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        rec.save(str(tmp))
+    else:
+        server = rec.serve_grpc()
+        rr.serve_web_viewer(connect_to=server, open_browser=web)
+    ts = np.asarray(data["time"], dtype=np.float64) - t0
+    tf = np.asarray(data["tendon_time"], dtype=np.float64) - t0
+    poses = HandPoses((s.params or {}).get("hand", "right")) if hand else None
+    if poses is not None:
+        for g in poses.geoms:
+            v, f = poses.mesh(g)
+            rec.log(f"hand/{poses.body_name(int(poses.model.geom_bodyid[g]))}/{poses.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=[0.9, 0.88, 0.82]), static=True)
+    rec.log("emg", rr.SeriesLines(names=[f"emg{c}" for c in range(data["emg"].shape[1])]), static=True)
+    rec.log("joint_angles/reference", rr.SeriesLines(names=list(_joint_names())), static=True)
+    rec.log("joint_angles/achieved", rr.SeriesLines(names=list(_joint_names())), static=True)
+
+    def send(path: str, t: np.ndarray, values: np.ndarray) -> None:
+        if len(t):
+            rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=t)], columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
+
+    emg = envelope(data["emg"], factor, round(ENVELOPE_SECONDS * 2000)) if envelope_emg else data["emg"]
+    emg_t = ts[::factor] if envelope_emg else ts
+    step_s = max(1, int(BATCH_SECONDS * 2000))
+    step_f = max(1, int(BATCH_SECONDS * rate))
+    n_batches = max(1, -(-len(ts) // step_s))
+    with tqdm(total=n_batches, desc=f"e2t view {name[:24]}", unit="batch", disable=not progress) as bar:
+        for b in range(n_batches):
+            i0, i1 = b * step_s, min(len(ts), (b + 1) * step_s)
+            j0, j1 = b * step_f, min(len(tf), (b + 1) * step_f) if b < n_batches - 1 else len(tf)
+            e0, e1 = (j0, j1) if envelope_emg else (i0, i1)
+            send("emg", emg_t[e0:e1], emg[e0:e1])
+            send("joint_angles/reference", ts[i0:i1], data["joint_angles"][i0:i1])
+            send("joint_angles/achieved", tf[j0:j1], data["tendon_joint_angles"][j0:j1])
+            send("tendon/ctrl", tf[j0:j1], data["tendon_ctrl"][j0:j1])
+            send("tendon/act", tf[j0:j1], data["tendon_act"][j0:j1])
+            send("tendon/status", tf[j0:j1], data["tendon_status"][j0:j1, None])
+            if err is not None:
+                send("tendon/tracking_error", tf[j0:j1], err[j0:j1, None])
+            if poses is not None and j1 > j0:
+                pos, quat = poses.poses(data["tendon_joint_angles"][j0:j1])
+                for i, body in enumerate(poses.bodies):
+                    rec.send_columns(
+                        f"hand/{poses.body_name(body)}", indexes=[rr.TimeColumn("time", duration=tf[j0:j1])],
+                        columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]),
+                    )
+            bar.update(1)
+    for path, t, v in (("valid/ik", ts, data["ik_valid"]), ("valid/tendon", tf, data["tendon_valid"])):
+        ct, cv = changes(t, v)
+        send(path, ct, cv[:, None])
+    rec.flush()
+    if out is not None:
+        rec.disconnect()
+        os.replace(tmp, out)
+    info = ViewInfo(
+        out=None if out is None else str(out), session=name, start=start, end=stop, samples=len(ts), frames=len(tf),
+        bodies=0 if poses is None else len(poses.bodies), seconds=_time.perf_counter() - t_begin,
+    )
+    if out is None:
+        _serve_forever()
+    return info
+
+
+def _joint_names() -> tuple[str, ...]:
+    from e2t.dataformat import JOINT_NAMES
+
+    return JOINT_NAMES
+
+
+def _serve_forever() -> None:  # pragma: no cover (interactive)
+    print("e2t view: serving the recording; the web viewer's address is above; Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            _time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
