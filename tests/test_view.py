@@ -155,3 +155,47 @@ def test_without_the_extra_the_message_says_how_to_install_it(synth_store, tmp_p
     name = e2t.open_store(synth_store).sessions()[0]
     assert cli(["view", str(synth_store), name, "-o", str(tmp_path / "a.rrd")]) == 2
     assert "pip install 'e2t[view]'" in capsys.readouterr().err
+
+
+def test_a_live_stream_is_logged_as_it_goes(synth_store, tmp_path):
+    """`run_stream` with a LiveView: the recording holds every pushed sEMG sample and
+    every output, at their sample times, as the stream log has them."""
+    torch = pytest.importorskip("torch", reason="streaming needs PyTorch (the models extra)")
+    from e2t.learn.tasks import task
+    from e2t.models import build
+    from e2t.stream.decoder import Decoder
+    from e2t.stream.lsl import ReplaySource, run_stream
+
+    torch.manual_seed(0)
+    dec = Decoder(build("tds-small", task("emg2tendon")).eval(), output_hz=500.0)
+    src = ReplaySource(synth_store, e2t.open_store(synth_store).sessions()[0], speed=0, chunk=40, seconds=0.6)
+    live = view.LiveView(tmp_path / "live.rrd", outputs=dec.out_channels)
+    log = run_stream(dec, src, view=live)
+    out = live.close()
+    assert live.chunks == len(log.samples) > 0
+    t, emg = _series(out, "stream/emg")
+    np.testing.assert_allclose(t, np.arange(len(src.emg)) / 2000.0, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(emg, src.emg.astype(np.float64))
+    o = log.output()
+    t, ctrl = _series(out, "stream/ctrl")
+    np.testing.assert_allclose(t, o.index / 2000.0, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(ctrl, o.values.astype(np.float64))
+    assert not list(tmp_path.glob(".live.rrd.tmp-*"))
+
+
+def test_cli_stream_view_writes_the_recording(synth_store, tmp_path, capsys):
+    torch = pytest.importorskip("torch", reason="streaming needs PyTorch (the models extra)")
+    from e2t.learn.checkpoint import save
+    from e2t.learn.tasks import task
+    from e2t.models import build
+
+    torch.manual_seed(0)
+    ck = save(build("tds-small", task("emg2tendon")).eval(), tmp_path / "t.pt", task_name="emg2tendon", network="tds-small")
+    name = e2t.open_store(synth_store).sessions()[0]
+    out = tmp_path / "live.rrd"
+    assert cli(["stream", str(ck), "--replay", str(synth_store), name, "--speed", "0", "--seconds", "1", "--quiet", "--view", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    t, ctrl = _series(out, "stream/ctrl")
+    assert ctrl.shape[1] == 39 and len(t) > 0
+    assert cli(["stream", str(ck), "--replay", str(synth_store), name, "--speed", "0", "--seconds", "0.3", "--quiet", "--view", str(tmp_path / "x.png")]) == 2
+    assert "a Rerun recording is a .rrd file" in capsys.readouterr().err

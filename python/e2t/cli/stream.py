@@ -67,16 +67,28 @@ def _cmd_stream(args: argparse.Namespace) -> int:
         sink = LslSink(args.lsl_out, dec.out_channels, dec.output_hz, "Pose" if pose else "Control")
         if args.wait_consumer > 0:
             sink.outlet.wait_for_consumers(args.wait_consumer)
-    log = run_stream(dec, source, sink, progress=not args.quiet)
+    view = None
+    if args.view:
+        from e2t.pictures.view import LiveView
+
+        view = LiveView(args.view, outputs=dec.out_channels)
+    try:
+        log = run_stream(dec, source, sink, progress=not args.quiet, view=view)
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
     print(f"e2t stream: {log.summary()}; algorithmic latency {log.hop_ms + log.lookahead_ms:.1f} ms (hop {log.hop_ms:.1f} + look-ahead {log.lookahead_ms:.1f})")
     if args.log:
         print(f"stream log: {log.write(args.log)}")
     if args.simulate:
-        _simulate(args, dec, src, log)
+        _simulate(args, dec, src, log, view)
+    if view is not None:
+        print(f"wrote {view.close()}: the stream's {view.chunks} chunks" + (" and the simulated hand" if args.simulate else "") + "; open it with `rerun FILE.rrd`")
     return 0
 
 
-def _simulate(args, dec, src, log) -> None:
+def _simulate(args, dec, src, log, view=None) -> None:
     from e2t.pictures.render import render_trajectory
     from e2t.tendon.simulate import simulate_session
     from e2t.errors import SimulateError
@@ -107,6 +119,8 @@ def _simulate(args, dec, src, log) -> None:
     a = a[np.isfinite(a)]
     print(f"latency: compute per chunk median {np.median(c):.3f} ms, p99 {np.percentile(c, 99):.3f} ms, max {c.max():.3f} ms; look-ahead {log.lookahead_ms:.1f} ms" + (f"; output age at publication median {np.median(a):.1f} ms" if len(a) else ""))
     t0 = float(src.i0 + out.index[0]) / 2000.0
+    if view is not None:  # the simulated hand on the stream's timeline, at the model frames
+        view.add_hand(np.asarray(out.index, dtype=np.float64) / 2000.0, pose, hand=(s.params or {}).get("hand", "right"))
     info = render_trajectory(args.simulate, pose, reference=ref, reference_valid=ref_ok, rate=500.0, t0=t0, fps=args.fps, title=f"streamed: {Path(args.model).name}", progress=not args.quiet)
     print(f"wrote {info.path} ({info.frames} frames, {info.seconds:.1f} s to render)")
 
@@ -221,6 +235,7 @@ def add_commands(sub) -> None:
     st.add_argument("--simulate", default=None, metavar="OUT", help="with --replay: MyoHand driven by the streamed controls (or the streamed pose) beside the recorded pose, to OUT (.gif/.mp4/.png)")
     st.add_argument("--fps", type=float, default=25.0, help="--simulate's video frames per second (default 25)")
     st.add_argument("--threads", type=int, default=1, help="torch threads for the decoder (default 1: one core)")
+    st.add_argument("--view", default=None, metavar="FILE.rrd", help="log the incoming sEMG and the decoded outputs (with --simulate, the simulated hand too) to a Rerun recording as they happen (the view extra)")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(func=_cmd_stream)
 

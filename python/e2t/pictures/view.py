@@ -49,6 +49,7 @@ ENTITIES = {
 
 BATCH_SECONDS = 10.0  # of session time per send_columns call
 ENVELOPE_SECONDS = 0.05
+SEND_EVERY_S = 0.1  # the live view sends what is queued at most this often
 
 
 def _rerun():
@@ -251,6 +252,106 @@ def view_session(
     if out is None:
         _serve_forever()
     return info
+
+
+class LiveView:
+    """A live stream as a Rerun recording (`e2t stream --view FILE.rrd`): each chunk of
+    sEMG pushed and the outputs it completed, on the ``time`` timeline (seconds from the
+    first sample pushed, at 2 kHz), under ``stream/emg`` and ``stream/ctrl`` (39
+    controls) or ``stream/joint_angles`` (a pose); `add_hand` adds MyoHand's bones at
+    a pose (the simulated one of ``--simulate``) under ``hand/<body>``.
+
+    The decoder's thread only queues each chunk (`push`); a thread of its own sends
+    what is queued every `SEND_EVERY_S`, so logging costs the decoder a queue put per
+    hop and the view lags the stream by at most about that. `close` sends what is
+    left and renames the recording into place."""
+
+    def __init__(self, out: str | os.PathLike, *, outputs: int, sample_hz: float = 2000.0):
+        import queue
+        import threading
+
+        rr = self.rr = _rerun()
+        self.out = Path(out)
+        if self.out.suffix != ".rrd":
+            raise PlotError(str(self.out), "a Rerun recording is a .rrd file")
+        if not self.out.parent.is_dir():
+            raise PlotError(str(self.out), "its folder does not exist")
+        self.tmp = self.out.with_name(f".{self.out.name}.tmp-{os.getpid()}")
+        self.rec = rr.RecordingStream("e2t-stream")
+        self.rec.save(str(self.tmp))
+        self.output = "stream/ctrl" if outputs == 39 else "stream/joint_angles"
+        self.rate = float(sample_hz)
+        self.pushed = 0
+        self.chunks = 0
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="e2t-view", daemon=True)
+        self._thread.start()
+
+    def push(self, x: np.ndarray, out) -> None:
+        """Queue one chunk of sEMG (n, channels) and the decoder's `Output` for it."""
+        self._q.put((self.pushed, x, out))
+        self.pushed += len(x)
+
+    def _run(self) -> None:
+        """Send the queued chunks, all that are waiting at once, every `SEND_EVERY_S` at
+        most: few large sends leave the decoder's thread the interpreter."""
+        import queue
+
+        rr = self.rr
+        done = False
+        while not done:
+            items = [self._q.get()]
+            while True:
+                try:
+                    items.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
+            if items[-1] is None:
+                items.pop()
+                done = True
+            if not items:
+                continue
+            try:
+                t = np.concatenate([first + np.arange(len(x)) for first, x, _ in items]) / self.rate
+                x = np.concatenate([np.asarray(x, dtype=np.float64) for _, x, _ in items])
+                self.rec.send_columns("stream/emg", indexes=[rr.TimeColumn("time", duration=t)], columns=rr.Scalars.columns(scalars=x))
+                outs = [o for _, _, o in items if len(o)]
+                if outs:
+                    self.rec.send_columns(
+                        self.output, indexes=[rr.TimeColumn("time", duration=np.concatenate([o.index for o in outs]) / self.rate)],
+                        columns=rr.Scalars.columns(scalars=np.concatenate([np.asarray(o.values, dtype=np.float64) for o in outs])),
+                    )
+                self.chunks += len(items)
+            except BaseException as e:  # reported by close(); the stream goes on
+                self._error = e
+                return
+            if not done:
+                _time.sleep(SEND_EVERY_S)
+
+    def add_hand(self, times: np.ndarray, angles: np.ndarray, hand: str = "right") -> None:
+        """MyoHand's bones at (n, 20) emg2pose `angles`, at `times` (seconds on the
+        stream's timeline), with their meshes."""
+        rr = self.rr
+        poses = HandPoses(hand)
+        for g in poses.geoms:
+            v, f = poses.mesh(g)
+            self.rec.log(f"hand/{poses.body_name(int(poses.model.geom_bodyid[g]))}/{poses.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f), static=True)
+        pos, quat = poses.poses(angles)
+        for i, body in enumerate(poses.bodies):
+            self.rec.send_columns(f"hand/{poses.body_name(body)}", indexes=[rr.TimeColumn("time", duration=np.asarray(times, dtype=np.float64))], columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]))
+
+    def close(self) -> Path:
+        """Send what is queued, close the recording and rename it into place."""
+        self._q.put(None)
+        self._thread.join()
+        self.rec.flush()
+        self.rec.disconnect()
+        if self._error is not None:
+            self.tmp.unlink(missing_ok=True)
+            raise PlotError(str(self.out), f"the live view failed: {type(self._error).__name__}: {self._error}")
+        os.replace(self.tmp, self.out)
+        return self.out
 
 
 def _joint_names() -> tuple[str, ...]:

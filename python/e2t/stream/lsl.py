@@ -231,8 +231,9 @@ class StreamLog:
         return out
 
 
-def run_stream(decoder: Decoder, source, sink: LslSink | None = None, *, keep: bool = True, progress: bool = False) -> StreamLog:
-    """Push every chunk of `source` through `decoder`, publish to `sink`; the log."""
+def run_stream(decoder: Decoder, source, sink: LslSink | None = None, *, keep: bool = True, progress: bool = False, view=None) -> StreamLog:
+    """Push every chunk of `source` through `decoder`, publish to `sink` (and hand each
+    chunk with its outputs to `view`, an `e2t.pictures.view.LiveView`); the log."""
     import torch
     from tqdm import tqdm
 
@@ -249,6 +250,8 @@ def run_stream(decoder: Decoder, source, sink: LslSink | None = None, *, keep: b
             if sink is not None:
                 sink.push(out)
             pub = clock()
+            if view is not None:
+                view.push(x, out)
             log.received.append(rec)
             log.samples.append(len(x))
             log.outputs.append(len(out))
