@@ -153,6 +153,32 @@ class HandPoses:
         return pos, quat
 
 
+def blueprint(hand: bool = True, points: np.ndarray | None = None):
+    """The viewer's layout: MyoHand in 3D on the left (with `hand`; the camera aimed at
+    `points`, (n, 3) world positions of its bodies, when given); on the right the time
+    series, legends hidden where a view has many channels."""
+    import rerun.blueprint as rrb
+
+    quiet = rrb.PlotLegend(visible=False)
+    series = rrb.Grid(
+        rrb.TimeSeriesView(origin="emg", name="sEMG", plot_legend=quiet),
+        rrb.TimeSeriesView(origin="joint_angles/reference", name="joint angles, recorded (rad)", plot_legend=quiet),
+        rrb.TimeSeriesView(origin="joint_angles/achieved", name="joint angles, achieved (rad)", plot_legend=quiet),
+        rrb.TimeSeriesView(origin="tendon/ctrl", name="controls", plot_legend=quiet),
+        rrb.TimeSeriesView(origin="tendon/act", name="activations", plot_legend=quiet),
+        rrb.TimeSeriesView(origin="/", contents=["tendon/tracking_error", "tendon/status", "valid/**"], name="tracking error (deg), QP status, valid"),
+    )
+    if not hand:
+        return rrb.Blueprint(series, collapse_panels=True)
+    eye = None
+    if points is not None and len(points):
+        centre = (points.min(axis=0) + points.max(axis=0)) / 2
+        size = float(np.max(points.max(axis=0) - points.min(axis=0))) or 0.2
+        eye = rrb.EyeControls3D(position=centre + size * np.array([0.55, -0.6, 0.45]), look_target=centre, eye_up=[0.0, 0.0, 1.0])
+    view3d = rrb.Spatial3DView(origin="hand", name="MyoHand (achieved)", eye_controls=eye) if eye is not None else rrb.Spatial3DView(origin="hand", name="MyoHand (achieved)")
+    return rrb.Blueprint(rrb.Horizontal(view3d, series, column_shares=[2, 3]), collapse_panels=True)
+
+
 def view_session(
     store, name: str, out: str | os.PathLike | None = None, *, start: float = 0.0, end: float | None = None,
     envelope_emg: bool = False, hand: bool = True, serve: bool = False, web: bool = False, progress: bool = True,
@@ -190,57 +216,64 @@ def view_session(
     k1 = k0 + len(data["tendon_time"])
     err = np.asarray(s.tendon.tracking_error[k0:k1]) if s.tendon.tracking_error is not None else None
 
+    poses = HandPoses((s.params or {}).get("hand", "right")) if hand else None
+    points = poses.poses(data["tendon_joint_angles"][:1])[0][0] if poses is not None and len(data["tendon_joint_angles"]) else None
     rec = rr.RecordingStream("e2t", recording_id=f"{store.url}#{name}")
     if out is not None:
         tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-        rec.save(str(tmp))
+        rec.save(str(tmp), default_blueprint=blueprint(hand, points))
     else:
-        server = rec.serve_grpc()
+        server = rec.serve_grpc(default_blueprint=blueprint(hand, points))
         rr.serve_web_viewer(connect_to=server, open_browser=web)
-    ts = np.asarray(data["time"], dtype=np.float64) - t0
-    tf = np.asarray(data["tendon_time"], dtype=np.float64) - t0
-    poses = HandPoses((s.params or {}).get("hand", "right")) if hand else None
-    if poses is not None:
-        for g in poses.geoms:
-            v, f = poses.mesh(g)
-            rec.log(f"hand/{poses.body_name(int(poses.model.geom_bodyid[g]))}/{poses.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=[0.9, 0.88, 0.82]), static=True)
-    rec.log("emg", rr.SeriesLines(names=[f"emg{c}" for c in range(data["emg"].shape[1])]), static=True)
-    rec.log("joint_angles/reference", rr.SeriesLines(names=list(_joint_names())), static=True)
-    rec.log("joint_angles/achieved", rr.SeriesLines(names=list(_joint_names())), static=True)
+    try:
+        ts = np.asarray(data["time"], dtype=np.float64) - t0
+        tf = np.asarray(data["tendon_time"], dtype=np.float64) - t0
+        if poses is not None:
+            for g in poses.geoms:
+                v, f = poses.mesh(g)
+                rec.log(f"hand/{poses.body_name(int(poses.model.geom_bodyid[g]))}/{poses.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=[0.9, 0.88, 0.82]), static=True)
+        rec.log("emg", rr.SeriesLines(names=[f"emg{c}" for c in range(data["emg"].shape[1])]), static=True)
+        rec.log("joint_angles/reference", rr.SeriesLines(names=list(_joint_names())), static=True)
+        rec.log("joint_angles/achieved", rr.SeriesLines(names=list(_joint_names())), static=True)
 
-    def send(path: str, t: np.ndarray, values: np.ndarray) -> None:
-        if len(t):
-            rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=t)], columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
+        def send(path: str, t: np.ndarray, values: np.ndarray) -> None:
+            if len(t):
+                rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=t)], columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
-    emg = envelope(data["emg"], factor, round(ENVELOPE_SECONDS * 2000)) if envelope_emg else data["emg"]
-    emg_t = ts[::factor] if envelope_emg else ts
-    step_s = max(1, int(BATCH_SECONDS * 2000))
-    step_f = max(1, int(BATCH_SECONDS * rate))
-    n_batches = max(1, -(-len(ts) // step_s))
-    with tqdm(total=n_batches, desc=f"e2t view {name[:24]}", unit="batch", disable=not progress) as bar:
-        for b in range(n_batches):
-            i0, i1 = b * step_s, min(len(ts), (b + 1) * step_s)
-            j0, j1 = b * step_f, min(len(tf), (b + 1) * step_f) if b < n_batches - 1 else len(tf)
-            e0, e1 = (j0, j1) if envelope_emg else (i0, i1)
-            send("emg", emg_t[e0:e1], emg[e0:e1])
-            send("joint_angles/reference", ts[i0:i1], data["joint_angles"][i0:i1])
-            send("joint_angles/achieved", tf[j0:j1], data["tendon_joint_angles"][j0:j1])
-            send("tendon/ctrl", tf[j0:j1], data["tendon_ctrl"][j0:j1])
-            send("tendon/act", tf[j0:j1], data["tendon_act"][j0:j1])
-            send("tendon/status", tf[j0:j1], data["tendon_status"][j0:j1, None])
-            if err is not None:
-                send("tendon/tracking_error", tf[j0:j1], err[j0:j1, None])
-            if poses is not None and j1 > j0:
-                pos, quat = poses.poses(data["tendon_joint_angles"][j0:j1])
-                for i, body in enumerate(poses.bodies):
-                    rec.send_columns(
-                        f"hand/{poses.body_name(body)}", indexes=[rr.TimeColumn("time", duration=tf[j0:j1])],
-                        columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]),
-                    )
-            bar.update(1)
-    for path, t, v in (("valid/ik", ts, data["ik_valid"]), ("valid/tendon", tf, data["tendon_valid"])):
-        ct, cv = changes(t, v)
-        send(path, ct, cv[:, None])
+        emg = envelope(data["emg"], factor, round(ENVELOPE_SECONDS * 2000)) if envelope_emg else data["emg"]
+        emg_t = ts[::factor] if envelope_emg else ts
+        step_s = max(1, int(BATCH_SECONDS * 2000))
+        step_f = max(1, int(BATCH_SECONDS * rate))
+        n_batches = max(1, -(-len(ts) // step_s))
+        with tqdm(total=n_batches, desc=f"e2t view {name[:24]}", unit="batch", disable=not progress) as bar:
+            for b in range(n_batches):
+                i0, i1 = b * step_s, min(len(ts), (b + 1) * step_s)
+                j0, j1 = b * step_f, min(len(tf), (b + 1) * step_f) if b < n_batches - 1 else len(tf)
+                e0, e1 = (j0, j1) if envelope_emg else (i0, i1)
+                send("emg", emg_t[e0:e1], emg[e0:e1])
+                send("joint_angles/reference", ts[i0:i1], data["joint_angles"][i0:i1])
+                send("joint_angles/achieved", tf[j0:j1], data["tendon_joint_angles"][j0:j1])
+                send("tendon/ctrl", tf[j0:j1], data["tendon_ctrl"][j0:j1])
+                send("tendon/act", tf[j0:j1], data["tendon_act"][j0:j1])
+                send("tendon/status", tf[j0:j1], data["tendon_status"][j0:j1, None])
+                if err is not None:
+                    send("tendon/tracking_error", tf[j0:j1], err[j0:j1, None])
+                if poses is not None and j1 > j0:
+                    pos, quat = poses.poses(data["tendon_joint_angles"][j0:j1])
+                    for i, body in enumerate(poses.bodies):
+                        rec.send_columns(
+                            f"hand/{poses.body_name(body)}", indexes=[rr.TimeColumn("time", duration=tf[j0:j1])],
+                            columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]),
+                        )
+                bar.update(1)
+        for path, t, v in (("valid/ik", ts, data["ik_valid"]), ("valid/tendon", tf, data["tendon_valid"])):
+            ct, cv = changes(t, v)
+            send(path, ct, cv[:, None])
+    except BaseException:
+        if out is not None:
+            rec.disconnect()
+            Path(tmp).unlink(missing_ok=True)
+        raise
     rec.flush()
     if out is not None:
         rec.disconnect()
