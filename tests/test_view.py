@@ -199,3 +199,23 @@ def test_cli_stream_view_writes_the_recording(synth_store, tmp_path, capsys):
     assert ctrl.shape[1] == 39 and len(t) > 0
     assert cli(["stream", str(ck), "--replay", str(synth_store), name, "--speed", "0", "--seconds", "0.3", "--quiet", "--view", str(tmp_path / "x.png")]) == 2
     assert "a Rerun recording is a .rrd file" in capsys.readouterr().err
+
+
+def test_the_live_views_hand_is_the_simulated_pose(tmp_path):
+    """`LiveView.add_hand` (the pose of `e2t stream --simulate`): MyoHand's bodies at the
+    given angles and times, as `HandPoses` computes them."""
+    from e2t.dataformat import JOINT_NAMES
+
+    live = view.LiveView(tmp_path / "h.rrd", outputs=39)
+    angles = np.random.default_rng(1).uniform(-0.3, 0.8, size=(5, len(JOINT_NAMES)))
+    times = np.arange(5) / 500.0
+    live.add_hand(times, angles)
+    out = live.close()
+    hp = view.HandPoses("right")
+    body = hp.bodies[len(hp.bodies) // 2]
+    entity = f"/hand/{hp.body_name(body)}"
+    tbl = _read(out, entity)
+    got = np.array([v[0] for v in tbl.column(f"{entity}:Transform3D:translation").to_pylist()])
+    pos, _ = hp.poses(angles)
+    np.testing.assert_allclose(_seconds(tbl.column("time")), times, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got, pos[:, hp.bodies.index(body)], rtol=0, atol=1e-6)
