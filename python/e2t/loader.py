@@ -547,6 +547,7 @@ class WindowDataset:
         return order
 
     def cache_stats(self) -> dict:
+        """This process's decoded-chunk cache: hits, misses and the bytes it holds."""
         c = self._open().cache
         return {"hits": c.hits, "misses": c.misses, "bytes": c.bytes}
 

@@ -120,13 +120,16 @@ class ConvertReport:
 
     @property
     def exit_code(self) -> int:
+        """The CLI's exit status: 1 when a session failed or is pending, or the run was stopped; else 0."""
         return 0 if self.failed == 0 and self.pending == 0 and self.stopped is None else 1
 
     @property
     def frames_per_second(self) -> float:
+        """Model frames converted per second of the run's wall time."""
         return self.frames / self.seconds if self.seconds > 0 else 0.0
 
     def table(self) -> str:
+        """The run's summary as `e2t convert` prints it: counts, speed, the sessions by split and every failure."""
         lines = [f"e2t convert: {self.src} -> {self.dst}"]
         lines.append(
             f"  {self.selected} sessions selected: {self.converted} converted, {self.up_to_date + self.unchanged} up to date, "

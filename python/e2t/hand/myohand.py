@@ -398,6 +398,7 @@ class JointMap:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> JointMap:
+        """A map from a JSON file written by `e2t calibrate-joints` (or the older per-joint sign/offset form)."""
         from e2t.errors import E2TError
 
         p = Path(path)
@@ -488,6 +489,7 @@ class JointMap:
 
     @property
     def offset(self) -> np.ndarray:
+        """The offsets b of `q_myohand = A q_emg2pose + b` (radians, a copy)."""
         return self.b.copy()
 
     def qpos_index(self, model) -> np.ndarray:

@@ -52,6 +52,7 @@ def save(result_or_model, path, task_name: str | None = None, *, network: str | 
 
 
 def read_checkpoint(path) -> dict:
+    """The raw contents of a checkpoint file (e2t's or Lightning's `.ckpt`), read with `weights_only=True`."""
     torch = _torch()
     import pickle
 

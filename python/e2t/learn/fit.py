@@ -64,6 +64,7 @@ class Recipe:
     output_init: str = "mean"
 
     def to_dict(self) -> dict:
+        """The recipe as a plain dict (what a checkpoint records)."""
         return dataclasses.asdict(self)
 
 

@@ -41,6 +41,7 @@ TASKS: dict[str, Task] = {
 
 
 def task(name: str) -> Task:
+    """The task of that name (`emg2pose`, `emg2tendon` or `tendon2pose`); ValueError for another."""
     try:
         return TASKS[name]
     except KeyError:

@@ -98,6 +98,7 @@ def suits(name: str, task) -> bool:
 
 
 def count_parameters(model) -> int:
+    """The number of parameters of a torch module."""
     return sum(p.numel() for p in model.parameters())
 
 
@@ -204,6 +205,7 @@ def describe(model) -> dict:
 
 
 def from_description(d: dict):
+    """The network a description (`describe`, kept in checkpoints) stands for, with fresh weights."""
     fam = d["family"]
     if fam == "cldm":
         if not cldm_available():

@@ -71,6 +71,7 @@ class Session:
 
     @property
     def name(self) -> str:
+        """The session's name: its file name without `.hdf5`."""
         return self.meta.filename
 
     @property

@@ -110,15 +110,18 @@ class Source:
         return df.filter(where) if where is not None else df
 
     def paths(self, **selection) -> list[str]:
+        """The file paths of the rows `select(**selection)` gives."""
         return self.select(**selection)["path"].to_list()
 
     def row(self, filename: str) -> dict:
+        """The metadata row of a session (by file name without `.hdf5`); KeyError if there is none."""
         rows = self.metadata.filter(pl.col("filename") == filename)
         if rows.height == 0:
             raise KeyError(f"no session {filename!r} in {self.root}")
         return rows.row(0, named=True)
 
     def read(self, filename: str, start: float | None = None, end: float | None = None) -> Session:
+        """Read a session of the folder by name, its metadata row reconciled (`read_session`)."""
         r = self.row(filename)
         return read_session(r["path"], start, end, row=r)
 

@@ -41,10 +41,12 @@ def warnings_off():
 
 
 def utcnow() -> str:
+    """The current UTC time, ISO 8601 to the second."""
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 def e2t_version() -> str:
+    """The installed e2t version ("unknown" without the compiled core)."""
     try:
         from e2t._core import __version__
 
@@ -77,6 +79,7 @@ def params_hash(params: dict) -> str:
 
 
 def file_sha256(path: str | os.PathLike, bufsize: int = 1 << 22) -> str:
+    """The SHA-256 (hex) of a file's bytes."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while True:
@@ -88,4 +91,5 @@ def file_sha256(path: str | os.PathLike, bufsize: int = 1 << 22) -> str:
 
 
 def array_sha256(x: np.ndarray) -> str:
+    """The SHA-256 (hex) of an array's data in C order (what the store records per array)."""
     return hashlib.sha256(np.ascontiguousarray(x).view(np.uint8).reshape(-1).data).hexdigest()

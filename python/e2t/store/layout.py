@@ -39,6 +39,7 @@ def time_layout(time: np.ndarray, rate: float = SAMPLE_RATE) -> dict:
 
 
 def regular_time(layout: dict, i0: int, i1: int) -> np.ndarray:
+    """Samples i0..i1 of a regular time column: `start + k / rate_hz` in float64."""
     return layout["start"] + np.arange(i0, i1, dtype=np.float64) / layout["rate_hz"]
 
 

@@ -17,6 +17,7 @@ from e2t.errors import StoreError
 
 
 def is_url(s: str) -> bool:
+    """Whether `s` is a URL (has a scheme) rather than a local path."""
     return "://" in s
 
 
@@ -63,10 +64,12 @@ class Location:
     # which processes can see it
     @property
     def local(self) -> bool:
+        """Whether the store is a local folder (no fsspec file system)."""
         return self.fs is None
 
     @property
     def protocol(self) -> str:
+        """The store's protocol: "local", or fsspec's ("file", "memory", "s3", "http", ...)."""
         if self.fs is None:
             return "local"
         p = self.fs.protocol
@@ -78,6 +81,7 @@ class Location:
         return self.protocol != "memory"
 
     def picklable(self) -> tuple:
+        """(url, storage_options): what another process needs to open the same location."""
         return (self.url, self.storage_options)
 
     # raw files
@@ -103,6 +107,7 @@ class Location:
             raise StoreError(self.url, f"{key}: {e.strerror} (a store holds only regular files and folders)") from None
 
     def read_many(self, keys: list[str]) -> dict[str, bytes | None]:
+        """The bytes of several keys (None for a missing one), in one request where the file system allows."""
         if self.fs is None or not keys:
             return {k: self.read_bytes(k) for k in keys}
         paths = [self.path(k) for k in keys]
@@ -134,10 +139,12 @@ class Location:
             self.fs.mv(tmp, p)
 
     def exists(self, key: str) -> bool:
+        """Whether a file or folder is at `key`."""
         p = self.path(key)
         return os.path.exists(p) if self.fs is None else bool(self.fs.exists(p))
 
     def delete(self, key: str) -> None:
+        """Delete the file or folder at `key` (nothing if there is none)."""
         p = self.path(key)
         with contextlib.suppress(FileNotFoundError):
             if self.fs is None:
@@ -149,6 +156,7 @@ class Location:
                 self.fs.rm(p, recursive=True)
 
     def list_dir(self, key: str) -> list[str]:
+        """The sorted names in the folder at `key` ([] if there is none)."""
         p = self.path(key)
         try:
             if self.fs is None:
@@ -158,6 +166,7 @@ class Location:
             return []
 
     def is_empty(self) -> bool:
+        """Whether the store's root holds nothing but its lock file."""
         return not [n for n in self.list_dir("") if n != LOCK]
 
     def stored_size(self, key: str) -> int | None:
@@ -188,6 +197,7 @@ class Location:
 
     # zarr
     def group(self, path: str = "", mode: str = "r"):
+        """The Zarr v3 group at `path` (the root by default), opened through zarr-python."""
         import zarr
 
         with warnings_off():

@@ -115,6 +115,7 @@ def runs_of(mask: np.ndarray) -> tuple[list[int], list[int]]:
 
 
 def empty_manifest() -> pl.DataFrame:
+    """A manifest with the base columns and no rows."""
     return pl.DataFrame(schema=BASE_COLUMNS)
 
 
@@ -169,12 +170,14 @@ def merge_manifest(old: pl.DataFrame, rows: list[dict]) -> pl.DataFrame:
 
 
 def write_manifest(loc: Location, df: pl.DataFrame) -> None:
+    """Write the manifest (Parquet, zstd) to the store, atomically (`Location.write_bytes`)."""
     buf = io.BytesIO()
     df.write_parquet(buf, compression="zstd", statistics=False)
     loc.write_bytes(MANIFEST, buf.getvalue())
 
 
 def read_manifest(loc: Location) -> pl.DataFrame:
+    """The store's manifest; StoreError if it is missing or unreadable."""
     raw = loc.read_bytes(MANIFEST)
     if raw is None:
         raise StoreError(loc.url, f"no {MANIFEST} (not a finished e2t store?)")

@@ -39,6 +39,7 @@ def read_root_attrs(loc: Location) -> dict | None:
 
 
 def session_key(name: str) -> str:
+    """The key of a session's group in the store (``sessions/<name>``)."""
     return f"{SESSIONS}/{name}"
 
 
@@ -113,6 +114,7 @@ def is_temp_name(name: str, base: str = SESSIONS) -> bool:
 
 
 def list_session_groups(loc: Location) -> list[str]:
+    """The names of the session groups in ``sessions/``, temporary groups left out."""
     return [n for n in loc.list_dir(SESSIONS) if n != "zarr.json" and not n.startswith(".") and not is_temp_name(n)]
 
 

@@ -45,4 +45,5 @@ class SessionPayload:
 
     @property
     def nbytes(self) -> int:
+        """Bytes of the session's arrays, uncompressed."""
         return sum(a.nbytes for a in self.arrays.values())

@@ -102,21 +102,26 @@ class TendonArrays:
 
     @property
     def frames(self) -> int:
+        """Number of 500 Hz tendon frames."""
         return int(self.ctrl.shape[0])
 
     @property
     def rate(self) -> float:
+        """The tendon arrays' rate in Hz (500)."""
         return float(self.attrs["rate_hz"])
 
     @property
     def factor(self) -> int:
+        """Source samples per tendon frame (4): frame k is at source sample 4k."""
         return int(self.attrs["factor"])
 
     @property
     def muscle_names(self) -> tuple[str, ...]:
+        """MyoHand's 39 actuators, in the order of the ctrl and act columns."""
         return tuple(self.attrs["muscles"])
 
     def time(self, k0: int = 0, k1: int | None = None) -> np.ndarray:
+        """Unix seconds of tendon frames k0..k1."""
         k1 = self.frames if k1 is None else min(k1, self.frames)
         if self._time is not None:
             return np.asarray(self._time[k0:k1])
@@ -154,6 +159,7 @@ class StoredSession:
     # metadata
     @property
     def meta(self) -> dict:
+        """The session's manifest row (a dict)."""
         return self.row
 
     @property
@@ -179,14 +185,17 @@ class StoredSession:
 
     @property
     def channel_names(self) -> tuple[str, ...]:
+        """Names of the 16 EMG channels, in the file's order."""
         return tuple(self.attrs.get("channels", EMG_NAMES))
 
     @property
     def joint_names(self) -> tuple[str, ...]:
+        """Names of the 20 emg2pose joints, in the order of the joint-angle columns."""
         return tuple(self.attrs.get("joints", JOINT_NAMES))
 
     @property
     def samples(self) -> int:
+        """Number of 2 kHz source samples."""
         return int(self.emg.shape[0])
 
     def __len__(self) -> int:
@@ -194,6 +203,7 @@ class StoredSession:
 
     @property
     def duration(self) -> float:
+        """Length of the session in seconds (samples / 2000)."""
         return self.samples / SAMPLE_RATE
 
     def __repr__(self) -> str:
@@ -259,6 +269,7 @@ class Store:
 
     @property
     def url(self) -> str:
+        """The store's path or URL, as opened."""
         return self.loc.url
 
     def __repr__(self) -> str:

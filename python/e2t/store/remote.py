@@ -65,6 +65,7 @@ def _origin(url: str) -> tuple[str, str, int | None]:
 
 
 def is_http(url: str) -> bool:
+    """Whether `url` is an http:// or https:// URL."""
     return str(url).split("://", 1)[0].lower() in ("http", "https")
 
 

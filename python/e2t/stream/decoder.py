@@ -321,6 +321,7 @@ class Decoder:
 
     @staticmethod
     def chain(first, second, **kwargs) -> Decoder:
+        """A decoder of the two-step chain: an emg2tendon model's controls into a tendon2pose model."""
         from e2t.models.chain import Chain
 
         return Decoder(Chain(first, second), "emg2pose", **kwargs)
@@ -337,6 +338,7 @@ class Decoder:
 
     @property
     def stride(self) -> int:
+        """Input samples per network frame (per step of the stream)."""
         return self.outer.stride if self.inner is not None else int(self.step.stride)
 
     def needed(self, o: int) -> int:
@@ -355,6 +357,7 @@ class Decoder:
 
     # -- streaming
     def reset(self) -> None:
+        """Forget every pushed sample: the next push starts a new stream from sample 0."""
         if self.inner is not None:
             self.inner.reset()
             self.outer.reset()
@@ -368,6 +371,7 @@ class Decoder:
         self._t0 = None
 
     def push(self, x, times=None) -> Output:
+        """Push a chunk of sEMG, (n, 16) float32 at 2 kHz (optionally its LSL `times`); returns the outputs it completes."""
         x = np.asarray(x, dtype=np.float32)
         if x.ndim == 1 and self.in_channels == x.shape[0]:
             x = x[None]

@@ -111,6 +111,7 @@ class FoldedStep(nn.Module):
         self.n_state = len(step.state_shapes)
 
     def forward(self, x, fprev, dstate, first, position, *rest):
+        """One frame step and its m decoder steps (the inputs and outputs of the class docstring)."""
         import torch
 
         out = self.step(x, *rest[: self.n_state])

@@ -171,6 +171,7 @@ class LslSink:
         self.outlet = lsl.StreamOutlet(info, chunk_size=0, max_buffered=60)
 
     def push(self, out: Output) -> None:
+        """Send the outputs, each sample with its own timestamp."""
         if len(out):
             self.outlet.push_chunk(np.ascontiguousarray(out.values, dtype=np.float32), out.times.tolist())
 
@@ -198,11 +199,13 @@ class StreamLog:
     lookahead_ms: float = float("nan")
 
     def output(self) -> Output:
+        """Every output of the stream, concatenated."""
         if not self.index:
             return Output(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 0), np.float32))
         return Output(np.concatenate(self.index), np.concatenate(self.times), np.concatenate(self.values))
 
     def frame(self):
+        """The per-chunk log as a Polars DataFrame."""
         import polars as pl
 
         return pl.DataFrame({
@@ -212,11 +215,13 @@ class StreamLog:
         })  # fmt: skip
 
     def write(self, path) -> Path:
+        """Write the per-chunk log as CSV (what `e2t plot LOG --stream-log` draws)."""
         path = Path(path)
         self.frame().write_csv(path)
         return path
 
     def summary(self) -> str:
+        """One line: samples, outputs, real-time factor, compute per chunk and output age."""
         c = np.asarray(self.compute_ms, np.float64)
         a = np.asarray(self.age_ms, np.float64)
         a = a[np.isfinite(a)]

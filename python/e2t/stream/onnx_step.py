@@ -31,6 +31,7 @@ def _json_or_text(v: str):
 
 
 def read_metadata(path, kind: str = "stream-step/1") -> dict:
+    """The e2t metadata of an exported ONNX step; StreamError if the file is not one."""
     onnx = need("onnx", "reading an ONNX step")
     try:
         m = onnx.load(str(path), load_external_data=False)
@@ -82,6 +83,7 @@ class OnnxRunner:
 
     @staticmethod
     def from_step(step, path) -> OnnxRunner:
+        """A runner of the ONNX file at `path`, checked to be the export of `step`'s network."""
         if path is None:
             raise StreamError("backend='onnx' needs onnx_path (a file written by e2t export)")
         r = OnnxRunner(path)
@@ -98,6 +100,7 @@ class OnnxRunner:
         self.initial = np.zeros((1, self.out_channels), np.float32) if pose is None else np.asarray(pose, np.float32).reshape(1, -1)
 
     def initial_state(self):
+        """The state before the first call: zeros, in fresh buffers."""
         if self.fold:
             self.calls = 0
             self.steps: collections.deque = collections.deque()  # (state (1, out), None) per step, for the rollout

@@ -90,6 +90,7 @@ class Params:
 
     @classmethod
     def preset_(cls, name: str, **overrides) -> Params:
+        """The parameters of a preset (`paper` or `track`) with `overrides`; unknown names are an error."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; presets are {sorted(PRESETS)}")
         unknown = set(overrides) - {f.name for f in fields(cls)}
@@ -98,6 +99,7 @@ class Params:
         return replace(PRESETS[name], **overrides)
 
     def check(self) -> None:
+        """Raise ValueError naming the first parameter out of its range."""
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}")
         if self.solver not in ("newton", "clarabel"):
