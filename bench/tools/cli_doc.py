@@ -1,6 +1,6 @@
-"""docs/cli.md, the command line's reference, generated from e2t's argparse parser.
+"""docs/reference/cli.md, the command line's reference, generated from e2t's argparse parser.
 
-    .venv/bin/python bench/tools/cli_doc.py            # rewrite docs/cli.md
+    .venv/bin/python bench/tools/cli_doc.py            # rewrite docs/reference/cli.md
     .venv/bin/python bench/tools/cli_doc.py --check    # exit 1 (and say what differs) when it is stale
 
 tests/test_docs.py runs the check, so a flag added without regenerating fails CI.
@@ -14,16 +14,17 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-DOC = ROOT / "docs" / "cli.md"
+DOC = ROOT / "docs" / "reference" / "cli.md"
 
 HEADER = """# The command line
 
-Every command and flag of `e2t`, generated from its parser by
-`bench/tools/cli_doc.py` (`--check` says whether this page is current; tests/test_docs.py
-runs it). `e2t COMMAND --help` prints the same. The other pages say what the commands
-are for: README.md, docs/store.md (convert, validate, info), docs/loader.md,
-docs/models.md (train, evaluate, benchmark), docs/pictures.md (plot, render),
-docs/joint-map.md (calibrate-joints), docs/source-format.md (synth, inspect).
+Every command and flag of `e2t`, generated from its parser by `bench/tools/cli_doc.py`
+(`--check` says whether this page is current; the docs test runs it). `e2t COMMAND
+--help` prints the same. What the commands are for: [the source](../source-format.md)
+(synth, inspect), [the store](../store.md) (convert, validate, info),
+[training](../models.md) (train, evaluate, benchmark), [streaming](../stream.md)
+(stream, export), [pictures](../pictures.md) (plot, render), [the joint
+map](../joint-map.md) (calibrate-joints).
 """
 
 
