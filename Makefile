@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO   ?= demo
 
-.PHONY: setup build demo test rust-check py-test py313-test stubs bench clean
+.PHONY: setup build demo test rust-check py-test py313-test stubs docs bench clean
 
 $(VENV)/.deps: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -53,6 +53,21 @@ $(VENV)/.stream: $(VENV)/.deps pyproject.toml
 	  || (echo "the stream extra could not be installed: the LSL and ONNX tests will skip")
 	touch $@
 
+# The `docs` extra (mkdocs, mkdocs-material, mkdocstrings-python; ~15 MB) for the site. `make docs`
+# builds it in strict mode (a warning, a broken link or anchor, a page left out of the nav:
+# an error) into site/; it reads the API from the source, so it needs no build. Skipped,
+# saying so, where the extra could not be installed.
+DOCS_EXTRA = $(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['docs']))"
+$(VENV)/.docs: $(VENV)/.deps pyproject.toml
+	@($(PY) -m pip install -q $$($(DOCS_EXTRA)) && $(PY) -c "import mkdocs, material, mkdocstrings_handlers.python") \
+	  || (echo "the docs extra could not be installed: the docs site will not be built")
+	touch $@
+
+docs: $(VENV)/.docs  ## the documentation site, built with warnings as errors, into site/
+	@if $(PY) -c "import mkdocs, material, mkdocstrings_handlers.python" 2>/dev/null; then \
+	  NO_MKDOCS_2_WARNING=1 PYTHONPATH=python $(PY) -m mkdocs build --strict --quiet && echo "docs: site/ built"; \
+	else echo "no docs extra (mkdocs): the docs site is not built"; fi
+
 # pytest-xdist: one worker per core, at most 4; a test file's tests stay in one worker (its module fixtures built once)
 PYTEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
 # emg2pose's own code as a test oracle (CC BY-NC-SA, never copied into e2t): its UmeTrack
@@ -79,10 +94,10 @@ py313-test:
 	  $(VENV313)/bin/python -c "import numpy, zarr, numcodecs, scipy, mujoco; print('Python 3.13:', ', '.join(f'{m.__name__} {m.__version__}' for m in (numpy, zarr, numcodecs, scipy, mujoco)))" && \
 	  $(VENV313)/bin/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile -p no:cacheprovider $(DATA_TESTS); fi
 
-test: rust-check stubs py-test py313-test  ## everything CI runs
+test: rust-check stubs py-test py313-test docs  ## everything CI runs
 
 bench: build
 	$(PY) bench/run_all.py
 
 clean:
-	rm -rf $(VENV) $(VENV313) target $(DEMO)
+	rm -rf $(VENV) $(VENV313) target $(DEMO) site
