@@ -1,7 +1,8 @@
 """The documentation runs as written: every ```sh and ```python block of README.md and
-docs/*.md (tests/mdblocks.py reads them) is run against a small synthetic store, made
-once per test run the way the docs say (`e2t synth`, 6 sessions, seed 0, but 6 s each;
-`e2t convert`), and docs/cli.md is what the parser gives.
+of every page under docs/ (subfolders included; tests/mdblocks.py reads them) is run
+against a small synthetic store, made once per test run the way the docs say
+(`e2t synth`, 6 sessions, seed 0, but 6 s each; `e2t convert`), and
+docs/reference/cli.md is what the parser gives.
 
 Placeholders are bound, nothing else is changed: each file's blocks run in a folder of
 their own where ``STORE``, ``DST``, ``store``, ``emg2tendon.zarr`` and ``docst`` are a
@@ -16,6 +17,13 @@ evaluation windows are 1,000 samples, renders 2 frames a second of 80x60 picture
 syntheses 2 sessions of 1 s, conversions 1 session (`--limit 1`), benchmarks `--quick`
 with TDS-small and 1 step; `<!-- tiny: ... -->` notes in the Markdown say what else.
 Blocks marked ``<!-- not-run: reason -->`` are not run (the reason is required).
+
+The pages also keep a few rules, checked here without building the site (`make docs`
+builds it with mkdocs in strict mode, which checks its links again): no scratch paths
+(``/tmp/...``) on any page; no issue or commit numbers on the user pages (README.md and
+docs/, the design notes in docs/notes/ excepted); every relative link resolves to a
+file, and every ``#anchor`` into a page to one of its headings; every public name of
+the packages the API reference shows has a docstring, and the reference shows them all.
 """
 
 from __future__ import annotations
@@ -37,7 +45,9 @@ from conftest import RangeHandler
 import mdblocks
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+NOTES = ROOT / "docs" / "notes"
+CLI_DOC = ROOT / "docs" / "reference" / "cli.md"
 STORE_ALIASES = ("STORE", "DST", "store", "emg2tendon.zarr", "docst")
 SOURCE_ALIASES = ("SRC", "src", "path/to/emg2pose")
 SECONDS = 6.0
@@ -281,32 +291,34 @@ def test_doc_blocks_run(path, workdir, monkeypatch):
 
 
 def test_cli_reference_is_current():
-    """docs/cli.md is what bench/tools/cli_doc.py makes of the parser (regenerate it
-    after adding a flag), and it names every flag of every command. It is written with
-    the models extra installed: without it `--network` lists no CLDM, so the check skips."""
+    """docs/reference/cli.md is what bench/tools/cli_doc.py makes of the parser
+    (regenerate it after adding a flag), and it names every flag of every command. It is
+    written with the models extra installed: without it `--network` lists no CLDM, so the
+    check skips."""
     from e2t.models import cldm_available
 
     if not cldm_available():
-        pytest.skip("docs/cli.md lists the CLDM networks, which need the models extra (torch, diffusers)")
+        pytest.skip("docs/reference/cli.md lists the CLDM networks, which need the models extra (torch, diffusers)")
     sys.path.insert(0, str(ROOT / "bench" / "tools"))
     try:
         import cli_doc
     finally:
         sys.path.pop(0)
     diff = cli_doc.stale()
-    assert diff is None, f"docs/cli.md is stale: run .venv/bin/python bench/tools/cli_doc.py\n{diff[:3000]}"
+    assert cli_doc.DOC == CLI_DOC
+    assert diff is None, f"docs/reference/cli.md is stale: run .venv/bin/python bench/tools/cli_doc.py\n{diff[:3000]}"
     import argparse
 
     from e2t.cli import build_parser
 
-    text = (ROOT / "docs" / "cli.md").read_text()
+    text = CLI_DOC.read_text()
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     for name, p in sub.choices.items():
         assert f"## e2t {name}" in text
         for a in p._actions:
             for flag in a.option_strings:
                 if flag not in ("-h", "--help"):
-                    assert f"`{flag}`" in text, f"e2t {name} {flag} is not in docs/cli.md"
+                    assert f"`{flag}`" in text, f"e2t {name} {flag} is not in docs/reference/cli.md"
 
 
 def test_every_picture_has_the_command_that_makes_it():
@@ -330,3 +342,139 @@ def test_every_picture_has_the_command_that_makes_it():
         assert f"`{cmd}`" in text, f"docs/pictures.md does not print the command of {name}: {cmd}"
     for cmd in docs_figures.DATA:
         assert cmd.removesuffix(" --quiet") in text, f"docs/pictures.md does not print the data's command: {cmd}"
+
+
+# ---------------------------------------------------------------------------
+# rules the pages keep
+
+USER_PAGES = [p for p in DOCS if NOTES not in p.parents]
+SCRATCH = re.compile(r"(?<![\w.])/tmp/")
+ISSUE = re.compile(r"(?<![\w&/#-])#\d+\b|\b(?:issue|pull request|PR)s? #?\d+\b", re.I)
+COMMIT = re.compile(r"\b(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b")
+
+
+def _lines(path: Path):
+    """(line number, text) of a page, the contents of its code blocks included."""
+    return enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+
+
+def test_no_scratch_paths_on_any_page():
+    """No page names a scratch folder (/tmp/...): the notes keep what a run showed, not
+    where it ran."""
+    bad = [f"{_doc_id(p)}:{i}: {line.strip()[:100]}" for p in DOCS for i, line in _lines(p) if SCRATCH.search(line)]
+    assert not bad, "scratch paths on the pages:\n" + "\n".join(bad)
+
+
+def test_no_issue_or_commit_numbers_on_user_pages():
+    """README.md and the guide say what the code does now; issue numbers, pull requests
+    and commit ids belong to the design notes (docs/notes/) and the history."""
+    bad = []
+    for p in USER_PAGES:
+        for i, line in _lines(p):
+            for rx in (ISSUE, COMMIT):
+                if m := rx.search(line):
+                    bad.append(f"{_doc_id(p)}:{i}: {m.group(0)!r} in {line.strip()[:100]}")
+    assert not bad, "issue or commit numbers on user pages:\n" + "\n".join(bad)
+
+
+def test_the_rules_catch_what_they_are_for():
+    assert SCRATCH.search("see /tmp/r30/out") and not SCRATCH.search("a/tmp/b")
+    assert ISSUE.search("as issue 12 asks") and ISSUE.search("fixed in #12") and ISSUE.search("PR 7")
+    assert not ISSUE.search("[`e2t synth`](#e2t-synth)") and not ISSUE.search("&#39;") and not ISSUE.search("C#1")
+    assert COMMIT.search("the loop of commit 604009d") and COMMIT.search("at 6052526a")
+    assert not COMMIT.search("1342f-cv-emg-pose-train@2") and not COMMIT.search("1677196800") and not COMMIT.search("deadbeef-free")
+
+
+_LINK = re.compile(r"(?<!!)\[(?:[^\]\[]|\[[^\]]*\])*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)|!\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _slug(heading: str) -> str:
+    """The anchor Python-Markdown's toc (mkdocs) gives a heading."""
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", heading)  # links: their text
+    text = re.sub(r"[`*_]", "", text)
+    text = re.sub(r"[^\w\s-]", "", text).strip().lower()
+    return re.sub(r"[-\s]+", "-", text)
+
+
+@functools.cache
+def _anchors(path: Path) -> frozenset:
+    text = path.read_text(encoding="utf-8")
+    text = re.sub(r"^(`{3,}).*?^\1\s*$", "", text, flags=re.M | re.S)  # headings only outside code blocks
+    return frozenset(_slug(m.group(1)) for m in re.finditer(r"^#{1,6}\s+(.*?)\s*#*\s*$", text, re.M))
+
+
+def _links(path: Path):
+    text = path.read_text(encoding="utf-8")
+    text = re.sub(r"^(`{3,}).*?^\1\s*$", "", text, flags=re.M | re.S)  # not in code blocks
+    text = re.sub(r"`[^`\n]*`", "", text)  # nor in code spans
+    for m in _LINK.finditer(text):
+        yield m.group(1) or m.group(2)
+
+
+def test_relative_links_resolve():
+    """Every relative link of README.md and docs/ names a file that exists, and every
+    #anchor into a Markdown page one of its headings (mkdocs checks the site's again)."""
+    bad = []
+    for p in DOCS:
+        for target in _links(p):
+            if re.match(r"^[a-z][a-z0-9+.-]*:", target):  # http:, https:, mailto:
+                continue
+            file, _, anchor = target.partition("#")
+            dest = (p.parent / file).resolve() if file else p
+            if not dest.exists():
+                bad.append(f"{_doc_id(p)}: {target}: no such file")
+            elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
+                bad.append(f"{_doc_id(p)}: {target}: no heading #{anchor} in {dest.relative_to(ROOT)}")
+    assert not bad, "broken links:\n" + "\n".join(bad)
+
+
+API = (
+    "e2t", "e2t.source", "e2t.tendon", "e2t.tendon.simulate", "e2t.hand", "e2t.store", "e2t.store.remote",
+    "e2t.convert", "e2t.loader", "e2t.learn.tasks", "e2t.learn.fit", "e2t.learn.evaluate", "e2t.learn.checkpoint",
+    "e2t.learn.sim_eval", "e2t.learn.cldm_stages", "e2t.learn.benchmark", "e2t.models", "e2t.stream",
+    "e2t.stream.lsl", "e2t.stream.export",
+)  # fmt: skip
+"""The modules the API reference (docs/reference/) shows."""
+
+
+def test_the_api_reference_shows_every_public_module():
+    """Each module of API has its `::: module` block on a reference page, and no block
+    names another module."""
+    shown = set()
+    for p in sorted((ROOT / "docs" / "reference").glob("*.md")):
+        shown |= set(re.findall(r"^:::\s+(\S+)", p.read_text(encoding="utf-8"), re.M))
+    assert shown == set(API), f"reference pages show {sorted(shown - set(API))} beyond API, lack {sorted(set(API) - shown)}"
+
+
+def _public(mod) -> list[str]:
+    if hasattr(mod, "__all__"):
+        return list(mod.__all__)
+    return [n for n, o in vars(mod).items() if not n.startswith("_") and getattr(o, "__module__", None) == mod.__name__]
+
+
+@pytest.mark.parametrize("name", API)
+def test_every_public_name_has_a_docstring(name):
+    """Every module of the API reference, every public function and class it exports
+    (`__all__`, or what it defines), and every public method and property of those
+    classes has a docstring of its own."""
+    import importlib
+    import inspect
+
+    try:
+        mod = importlib.import_module(name)
+    except ImportError as e:  # the models or stream extra
+        pytest.skip(f"{name} needs {e.name} (an extra that is not installed)")
+    missing = [] if (mod.__doc__ or "").strip() else [f"{name} (the module)"]
+    for n in _public(mod):
+        o = getattr(mod, n)
+        if not (inspect.isclass(o) or inspect.isroutine(o) or inspect.ismodule(o)):
+            continue  # data: its docstring is the source's string after it, which the reference shows when there is one
+        own = vars(o).get("__doc__") if inspect.isclass(o) else o.__doc__
+        if not (own or "").strip():
+            missing.append(f"{name}.{n}")
+        if inspect.isclass(o) and o.__module__.startswith("e2t"):
+            for k, v in vars(o).items():
+                f = v.fget if isinstance(v, property) else getattr(v, "__func__", v)
+                if not k.startswith("_") and (inspect.isroutine(f) or isinstance(v, property)) and not (f.__doc__ or "").strip():
+                    missing.append(f"{name}.{n}.{k}")
+    assert not missing, "public names without a docstring:\n" + "\n".join(missing)
