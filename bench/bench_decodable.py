@@ -21,7 +21,7 @@ themselves carry to a linear read-out, the level the sEMG row sits under.
 `--max-ms` keeps only the windows up to that length: what a decoder that reads that
 much EMG (its left context) could get from the amplitude.
 
-Prints a markdown table (docs/benchmarks.md holds one per store).
+Prints a markdown table (docs/notes/synthetic-anatomy.md holds them).
 """
 
 from __future__ import annotations

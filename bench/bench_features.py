@@ -10,7 +10,7 @@ deviation over time.
 
     python bench/bench_features.py MODEL.pt STORE [MODEL2.pt ...] [--windows 8]
 
-docs/benchmarks.md ("The benchmark at CPU scale") has what it showed for TDS (small).
+docs/notes/mean-start.md has what it showed for TDS (small).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ e2t is measured in two regimes:
   `batches(pool_chunks=8)`.
 `--rows zarr`: the same windows through zarr-python (`Store.session`'s checked arrays,
 nothing cached), against the loader's reader decoding every read (why both readers
-exist: docs/loader.md "Reading").
+exist: docs/notes/two-readers.md).
 `--rows verify`: the cost of verifying the CRC32C checksums (shard indexes and chunks),
 the same reads with `verify_checksums` True and False alternated, in both regimes.
 Both readers are also measured through torch's DataLoader with 2 spawned workers

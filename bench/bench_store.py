@@ -1,4 +1,4 @@
-"""Benchmarks behind the store's layout and codec choices (docs/store.md).
+"""Benchmarks behind the store's layout and codec choices (docs/notes/store-codecs.md, docs/notes/fast-layout.md).
 
     .venv/bin/python bench/bench_store.py codecs  [--sessions 4 --seconds 60] [--work DIR]
     .venv/bin/python bench/bench_store.py layout  [--sessions 4 --seconds 60] [--work DIR]

@@ -12,7 +12,7 @@ through a real LSL outlet (`run_stream`), unpaced and paced at 20x and 40x real 
 (a decoder that falls behind is handed the chunks due at once, as an LSL inlet hands
 it every sample that has arrived: paced, it keeps up if the wall time is the
 session's over the speed), as a multiple of real time. Untrained weights (time
-does not depend on them). Prints a markdown table (docs/stream.md holds one).
+does not depend on them). Prints a markdown table (docs/notes/stream-latency.md holds them).
 
 Before the table: for `--variants` (default the full TDS), the decoder in torch float32,
 ONNX float32 and ONNX int8 (`e2t export --quantize int8`) timed in alternating blocks in
