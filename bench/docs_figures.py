@@ -40,6 +40,7 @@ FIGURES = {
 MEASURED = {
     "benchmark_cpu_curves.png": ("docs/benchmarks.md", "e2t benchmark STORE --out DIR --preset cpu --budget 50 --jobs 2"),
     "benchmark_cpu_table1.png": ("docs/benchmarks.md", "e2t benchmark STORE --out DIR --preset cpu --budget 50 --jobs 2"),
+    "view.png": ("docs/view.md", "rerun --serve-web FILE.rrd"),  # a screenshot of Rerun's web viewer (headless Chromium)
 }
 """Pictures of long measured runs (not remade here): the page that prints the command
 beside them, and the command (its start: the page has it whole)."""
