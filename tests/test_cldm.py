@@ -432,7 +432,7 @@ def test_trained_sampler_recovers_a_target_the_condition_determines():
     # the same tiny UNet and budget (150 Adam steps of 32 latents) for each target, then
     # DDIM 10 steps: v recovers the target (measured 0.075, the mean predictor 1.0),
     # epsilon, whose clean estimate at high noise divides its error by sqrt(alpha-bar)
-    # (0.006 at t = 999), does not at this budget (measured 1.04; docs/cldm.md)
+    # (0.006 at t = 999), does not at this budget (measured 1.04; docs/notes/cldm-sampler.md)
     import dataclasses
 
     err = {}

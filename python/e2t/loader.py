@@ -99,7 +99,7 @@ class WindowDataset:
     Nothing is made up: a chunk that is missing, short, corrupt or unreadable, an
     array that disagrees with the manifest, or a session converted again since the
     manifest was read raises `LoaderError` naming session, array and chunk
-    (docs/loader.md "What is checked").
+    (docs/loader.md "What is guaranteed").
     """
 
     def __init__(

@@ -26,7 +26,7 @@ def add_commands(sub) -> None:
     b.add_argument("store")
     b.add_argument("--out", required=True, help="folder for models, runs, scores, tables and figures (reused: a stopped benchmark resumes)")
     b.add_argument("--quick", action="store_true", help="the small networks, tiny windows and a few steps each: a check of the pipeline (< 10 min), not of the networks")
-    b.add_argument("--preset", choices=tuple(PRESETS), default=None, help="cpu: the small networks trained long enough to learn on 2 CPU cores (docs/benchmarks.md)")
+    b.add_argument("--preset", choices=tuple(PRESETS), default=None, help="cpu: the small networks trained long enough to learn on 2 CPU cores (docs/models.md)")
     b.add_argument("--budget", type=float, default=None, metavar="MINUTES", help="training (wall) time in all, split evenly over the models still to train, --jobs at a time")
     b.add_argument("--jobs", type=int, default=1, help="models trained at once, each in its own process, before the evaluation, which then runs in as many processes (default 1: each model when first needed, one process)")
     b.add_argument("--threads", type=int, default=1, help="torch threads per model while it trains, and per process while the cells are scored (default 1: the models' and the scores' bits are the same on any machine and under any --jobs; more changes their last bits)")

@@ -1,6 +1,6 @@
 """The training loader's reader of an e2t store's shards: one array of one session read
 chunk-wise straight from its Zarr v3 shard files (`ShardArray`), faster than
-zarr-python for random windows (docs/loader.md "Why two readers").
+zarr-python for random windows (docs/notes/two-readers.md).
 
 A read takes the shard index, then one byte range per inner chunk: local shards are
 memory-mapped and sliced without a copy (`e2t.store.shard_reader.MappedFiles`), remote

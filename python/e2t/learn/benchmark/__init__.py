@@ -28,7 +28,7 @@ again, picks up where it stopped.
 `--quick` runs the whole grid with the small networks, tiny windows and a few steps
 each: a check of the pipeline, not of the networks. `--preset cpu` (with `--budget
 MINUTES`) trains the small networks long enough to learn on 2 CPU cores
-(docs/benchmarks.md has the recipe and a run).
+(docs/models.md has the recipe; docs/notes/cpu-preset.md its runs).
 
 The package: the grid and what a run is asked for (`plan`), the trained models and
 every cell's scores (`cells`), the tables and the rows' legend (`report`), the figures

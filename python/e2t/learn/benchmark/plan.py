@@ -32,11 +32,11 @@ PRESETS = {
     # (none under --budget: preset_settings)
     "cpu": {"window": 1000, "val_window": 2000, "batch_size": 16, "lr": 3e-3, "patience": 8, "epochs": 200, "max_steps": 1500, "eval_window": 2000,
             # the CLDM's stages: Adam at 1e-3, not the paper's 1e-4 (90 s of the controls' autoencoder reach reconstruction R^2 0.26
-            # at 1e-3, 0.11 at 1e-4; docs/benchmarks.md), and the mean of 2 samples scored, not 4 (sampling is most of the evaluation)
+            # at 1e-3, 0.11 at 1e-4; docs/notes/cpu-preset.md), and the mean of 2 samples scored, not 4 (sampling is most of the evaluation)
             "cldm_lr": 1e-3, "cldm_samples": 2,
             # a network's own settings over the preset's: the stateful decoders (fed their previous output) train on windows as
             # long as they are validated and tested on; in one-core trials of 353 s, best val_loss on 2,000-sample windows against
-            # 1,000: TDS sEMG -> pose 0.2840 / 0.2888, controls 0.01877 / 0.01901; vemg2pose 0.2989 / 0.3111 (docs/benchmarks.md)
+            # 1,000: TDS sEMG -> pose 0.2840 / 0.2888, controls 0.01877 / 0.01901; vemg2pose 0.2989 / 0.3111 (docs/notes/cpu-preset.md)
             "per_network": {"tds-small": {"window": 2000}, "vemg2pose-regression-small": {"window": 2000}}},
 }
 
@@ -131,7 +131,7 @@ def preset_settings(preset: str, *, budget: bool = False, steps: int | None = No
     budget bounds the training, and the best checkpoint on `val_loss` picks the model.
     Time a model hands back goes to no other model, and a noisy validation loss stopped
     vemg2pose's decoder before it learnt (tendon -> pose: best val 0.326 at step 128,
-    stopped at step 1,160; trained its whole 353 s, 0.287; docs/benchmarks.md)."""
+    stopped at step 1,160; trained its whole 353 s, 0.287; docs/notes/cpu-preset.md)."""
     if preset not in PRESETS:
         raise BenchmarkError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
     p = dict(PRESETS[preset])
