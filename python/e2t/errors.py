@@ -41,6 +41,12 @@ class TrainError(E2TError):
     """Training or evaluation cannot run as asked (no torch, no windows, bad checkpoint)."""
 
 
+class KeyMapError(TrainError):
+    """e2t's network and emg2pose's do not correspond (`e2t.models.emg2pose_keys`): a
+    network emg2pose does not have, or a checkpoint whose entries are not the
+    network's; names the entries unknown, missing or of another shape."""
+
+
 class StreamError(E2TError):
     """The streaming decoder cannot run as asked (a model that does not stream, a bad
     chunk, an LSL stream of the wrong shape): names which and why."""
