@@ -18,7 +18,7 @@ torch = pytest.importorskip("torch", reason="the streaming decoder needs PyTorch
 _LSL_CFG = Path(__import__("tempfile").gettempdir()) / f"e2t-lsl-test-{os.getpid()}.cfg"
 
 from e2t.models import build  # noqa: E402
-from e2t.stream import Decoder, offline_outputs  # noqa: E402
+from e2t.stream import Decoder, offline_frames, offline_outputs  # noqa: E402
 from e2t.errors import StreamError
 from e2t.learn.tasks import task  # noqa: E402
 
@@ -126,25 +126,36 @@ def test_two_layer_lstm_equals_offline():
 
 def test_frame_networks_offline_is_their_forward():
     """The oracle of the frame networks is their own forward pass on the whole input:
-    the decoder's output at sample o is model(x)[o - left] (an aligned window)."""
+    the decoder's output at sample o is model(x)[o - left] (a window of left + S*m
+    samples, on which the frames are brought to 2 kHz as emg2pose's align_predictions
+    does: frame k at sample k*S + (S - 1) / 2), up to the last frame's own sample."""
     m = _model("tds-linear-small", "emg2tendon")
     S = m.net.stride
-    x = _input(m, 40 * S + 1, 16)  # left + S*m + 1 samples
+    x = _input(m, 40 * S, 16)  # left + S*m samples
     y = _fwd(m, x)[0].numpy().T
     o = Decoder(m, "emg2tendon").run(x, 13)
     np.testing.assert_allclose(o.values, y[o.index - m.left_context], atol=1e-5)
-    assert len(o) == len(range(-(-m.left_context // 4) * 4, len(x), 4))
+    last = m.left_context + 39 * S + (S - 1) // 2  # after it the window holds its last frame; the stream waits for the next
+    assert list(o.index) == list(range(-(-m.left_context // 4) * 4, last + 1, 4))
+    assert (np.abs(np.diff(o.values[:3], axis=0)) < 1e-7).all()  # before frame 0's place the outputs hold it, as emg2pose's
 
 
 def test_stateful_rollout_matches_forward_where_grids_meet():
-    """A StatefulPose's forward spreads its steps over the window; at its first output
-    sample (step 0, frame 0) it and the streaming rollout agree exactly, and with the
-    grid of forward nearly (the warp is one step over the window)."""
+    """A StatefulPose's forward spreads its steps over the window; where the window is
+    a whole number of rollout steps and the steps fall on the TDS frames (the small TDS:
+    a stride of 40 samples, one step), its outputs are the streaming rollout's, every
+    sample up to the last step's place; at the first output sample (step 0, frame 0)
+    they agree on every window."""
     m = _model("tds-small", "emg2pose")
+    assert m.net.stride == 40
+    x = _input(m, 40 * 100, 16)
+    y = _fwd(m, x)[0].numpy().T
+    o = Decoder(m, "emg2pose", output_hz=2000).run(x, 40)
+    assert o.index[0] == m.left_context and o.index[-1] == m.left_context + 40 * 99 + 19
+    np.testing.assert_allclose(o.values, y[o.index - m.left_context], atol=1e-5)
     x = _input(m, 4001, 16)
     y = _fwd(m, x)[0].numpy().T
     o = Decoder(m, "emg2pose", output_hz=2000).run(x, 40)
-    assert o.index[0] == m.left_context
     np.testing.assert_allclose(o.values[0], y[0], atol=1e-5)
 
 
@@ -176,18 +187,19 @@ def test_chain_equals_the_offline_two_steps():
 
 
 def test_chain_of_frame_networks_against_their_forwards():
+    """The chain's stream is the second network's forward on the first's, each on a
+    window of left + S*m samples, wherever the first's outputs are its stream's (up to
+    its last frame's place)."""
     a, b = _model("tds-linear-small", "emg2tendon"), _model("tds-linear-small", "tendon2pose", seed=1)
-    Sa = a.net.stride
-    n1 = b.left_context + 30 * b.net.stride + 1  # the second's aligned window
-    n1 += (-(n1 - 1)) % Sa  # the first's output of S*m + 1 samples
-    x = _input(a, n1, 16)
+    Sa, Sb = a.net.stride, b.net.stride
+    x = _input(a, 60 * Sa, 16)
     mid = _fwd(a, x)[0].numpy().T
-    assert mid.shape[0] == n1
-    L2 = b.left_context + ((n1 - b.left_context - 1) // b.net.stride) * b.net.stride + 1
+    streamed = 59 * Sa + (Sa - 1) // 2 + 1  # the first's outputs its stream gives too
+    L2 = b.left_context + (streamed - b.left_context) // Sb * Sb
     y = _fwd(b, mid[:L2])[0].numpy().T
     o = Decoder.chain(a, b, output_hz=2000).run(x, 40)
     k = o.index - a.left_context - b.left_context
-    sel = k < len(y)
+    sel = k <= (L2 - b.left_context) // Sb * Sb - Sb + (Sb - 1) // 2
     np.testing.assert_allclose(o.values[sel], y[k[sel]], atol=1e-5)
     assert sel.sum() > 100
 
@@ -196,7 +208,7 @@ def test_hold_mode_has_no_lookahead_and_the_frames_are_exact():
     m = _model("tds-linear-small", "emg2tendon")
     S = m.net.stride
     x = _input(m, 800, 16)
-    i_ref, v_ref = offline_outputs(m, x, 4)
+    at, frames = offline_frames(m, x)
     d = Decoder(m, "emg2tendon", mode="hold")
     assert d.lookahead == 0
     seen = 0
@@ -205,11 +217,9 @@ def test_hold_mode_has_no_lookahead_and_the_frames_are_exact():
         seen += 1
         assert all(idx == seen - 1 for idx in o.index)  # out as soon as its own sample is in
         for idx, v in zip(o.index, o.values):
-            k = (idx - m.left_context) // S
-            frame_sample = m.left_context + k * S
-            j = np.searchsorted(i_ref, frame_sample)
-            if j < len(i_ref) and i_ref[j] == frame_sample:
-                np.testing.assert_allclose(v, v_ref[j], atol=1e-5)  # the held frame is the offline one
+            k = (idx - m.left_context) // S  # the last frame whose samples are in
+            assert at[k] <= idx < at[k] + S
+            np.testing.assert_allclose(v, frames[k], atol=1e-5)  # the held frame is the offline one
 
 
 def _stride80_pose_model(seed=0):
@@ -241,8 +251,8 @@ def test_hold_mode_of_a_rollout_slower_than_its_steps_has_no_lookahead():
     m = _stride80_pose_model()
     left, S, R = m.left_context, 80, 40
     x = _input(m, 900, 16)
-    i_ref, v_ref = offline_outputs(m, x, 1)  # every sample from the left context on
-    assert i_ref[0] == left
+    at, steps = offline_frames(m, x)  # the rollout's steps, step i at sample left + i*R
+    assert at[0] == left and (np.diff(at) == R).all()
     d = Decoder(m, "emg2tendon", mode="hold")
     assert d.lookahead == 0
     held = []
@@ -255,7 +265,7 @@ def test_hold_mode_of_a_rollout_slower_than_its_steps_has_no_lookahead():
     assert len(idx) > 150 and (np.diff(idx) == 4).all()
     step = np.minimum((idx - left) // R, ((idx - left) // S) * S // R)  # the last step the samples up to idx give
     assert (step < (idx - left) // R).any()  # some outputs do hold an earlier step
-    np.testing.assert_allclose(vals, v_ref[step * R], atol=1e-5)
+    np.testing.assert_allclose(vals, steps[step], atol=1e-5)
     for chunk in (7, 40):
         o = Decoder(m, "emg2tendon", mode="hold").run(x, chunk)
         np.testing.assert_array_equal(o.index, idx[: len(o)])
@@ -266,8 +276,9 @@ def test_hold_mode_of_a_rollout_slower_than_its_steps_has_no_lookahead():
         n = min(len(o), len(i4))
         np.testing.assert_array_equal(o.index[:n], i4[:n])
         np.testing.assert_allclose(o.values[:n], v4[:n], atol=1e-5)
-    # interpolate: the output just after a frame's sample waits for the next frame
-    assert Decoder(m, "emg2tendon").lookahead == S - ((-left) % 4 or 4) > R
+    # interpolate: the output just after a frame's sample waits for the next frame, less
+    # the half step by which emg2pose's alignment puts a step after its own sample
+    assert Decoder(m, "emg2tendon").lookahead == S - ((-left) % 4 or 4) - R // 2 > R
 
 
 def test_streaming_runner_with_partial_sums_equals_the_step():

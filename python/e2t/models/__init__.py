@@ -145,6 +145,19 @@ class MeanStart:
             layer.bias[:n] = torch.as_tensor(bias, dtype=layer.bias.dtype)
 
 
+def align_predictions(y, n: int):
+    """emg2pose's `align_predictions` (its `pose_modules.py`): a network's frames (N, C,
+    F) stretched onto the n target samples by torch's linear interpolation without
+    aligned corners: frame k lands at sample (k + 0.5) n / F - 0.5, the samples before
+    the first frame's and after the last's hold them. Every e2t network that gives
+    fewer outputs than target samples (TDS read-out, SensingDynamics, the stateful
+    decoders' rollouts, NeuroPose on a window its pooling does not divide) brings them
+    to 2 kHz so."""
+    from torch.nn import functional as F
+
+    return y if y.shape[-1] == n else F.interpolate(y, size=n, mode="linear", align_corners=False)
+
+
 def build(name: str, task):
     """A network for `task` (an `e2t.learn.tasks.Task`) by name (see `network_names()`)."""
     if name.startswith("cldm"):

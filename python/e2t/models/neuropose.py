@@ -8,10 +8,14 @@ upsampled channel axis to the outputs at every sample. `NeuroPoseConfig.emg2pose
 holds emg2pose's figures (`config/network/neuropose.yaml`: pooling 10x8x4 = 320 in time
 for its 2 kHz data, 2x2x4 = 16 over channels).
 
-No context is lost ("same" padding): outputs cover the whole window. Windows whose
-length is not a multiple of the time pooling are zero-padded at the end and the output
-cropped; inputs whose channel count is not a multiple of the channel pooling (39
-muscle controls) are zero-padded in channels.
+No context is lost ("same" padding): outputs cover the whole window. As in emg2pose,
+each max-pooling rounds its frame count down, so a window whose length the time
+pooling (320) does not divide gives fewer frames than samples (4,000 samples: 3,840;
+10,000: 9,920), and they are stretched linearly over the window as emg2pose's
+`align_predictions` does (`e2t.models.align_predictions`). Beyond emg2pose: a window
+shorter than the time pooling is zero-padded to it and the output cropped; inputs whose
+channel count is not a multiple of the channel pooling (39 muscle controls) are
+zero-padded in channels (16 electrodes need no padding).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from e2t.models import MeanStart
+from e2t.models import MeanStart, align_predictions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,11 +139,11 @@ class NeuroPose(MeanStart, nn.Module):
         n, c, t = x.shape
         if c != self.in_channels:
             raise ValueError(f"expected {self.in_channels} input channels, got {c}")
-        pad_t = -t % self.config.time_pool
-        x = F.pad(x, (0, pad_t, 0, self.padded_channels - c))  # zeros after the window, extra channels
+        pad_t = max(0, self.config.time_pool - t)  # a window shorter than one pooled frame: zeros after it
+        x = F.pad(x, (0, pad_t, 0, self.padded_channels - c))  # and zero channels up to the channel pooling
         y = self.body(x.transpose(1, 2)[:, None])  # (N, 1, T, C): time and channel as the image axes
-        y = self.linear(y.permute(0, 2, 1, 3).flatten(2))  # (N, T, features * width) -> (N, T, out)
-        y = y[:, :t].transpose(1, 2)
+        y = self.linear(y.permute(0, 2, 1, 3).flatten(2)).transpose(1, 2)  # (N, T', features * width) -> (N, out, T')
+        y = y[..., :t] if pad_t else align_predictions(y, t)  # T' = the pooling's frames, rounded down, x 320
         return torch.sigmoid(y) if self.bounded else y
 
 

@@ -18,7 +18,7 @@ The adaptations here (also in docs/models.md):
   so one output frame depends on `left_context + 1` samples and frames come every
   `event_stride` samples; the MLP is applied to every frame (over channels x
   electrodes), and the frames are interpolated linearly onto every target sample, as
-  TDS's are. The temporal context is that of TDS (1,790 samples, 0.9 s at 2 kHz: an
+  TDS's are (emg2pose's `align_predictions`, `e2t.models.align_predictions`). The temporal context is that of TDS (1,790 samples, 0.9 s at 2 kHz: an
   event search of 63 samples at a stride of 32, then 55 frames in the spatio-temporal
   convolution), so both read the same span of EMG for each output (the earlier
   31-sample kernel at stride 8 over 18 frames saw 83 ms, a tenth of TDS's);
@@ -37,7 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from e2t.models import MeanStart
+from e2t.models import MeanStart, align_predictions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,7 +131,7 @@ class SensingDynamics(MeanStart, nn.Module):
             raise ValueError(f"input of {length} samples: the network needs more than its left context of {self.left_context}")
         f = self.features(x)  # (N, c2, C, frames)
         y = self.mlp(f.flatten(1, 2).transpose(1, 2)).transpose(1, 2)  # (N, out, frames)
-        y = F.interpolate(y, size=n_out, mode="linear", align_corners=True) if y.shape[-1] > 1 else y.expand(-1, -1, n_out)
+        y = align_predictions(y, n_out)
         return torch.sigmoid(y) if self.bounded else y
 
 

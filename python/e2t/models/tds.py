@@ -11,7 +11,7 @@ No padding anywhere: an output frame depends on `left_context + 1` input samples
 last of which is the frame's own; outputs cover the input from sample `left_context`
 on, at the network's overall stride. `Regressor` adds a linear read-out and brings the
 frames back onto every input sample past the left context (linear interpolation, as
-emg2pose does).
+emg2pose's `align_predictions`: `e2t.models.align_predictions`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from e2t.models import MeanStart, count_parameters  # count_parameters: re-exported
+from e2t.models import MeanStart, align_predictions, count_parameters  # count_parameters: re-exported
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,8 +224,9 @@ class Pointwise(nn.Module):
 
 class Regressor(MeanStart, nn.Module):
     """TDS features, a linear read-out to `out_channels`, interpolated onto every input
-    sample after the left context: (N, in_channels, L) -> (N, out_channels,
-    L - left_context). `bounded=True` squashes the outputs into [0, 1] (muscle controls)."""
+    sample after the left context as emg2pose does (`e2t.models.align_predictions`;
+    frame k at sample (k + 0.5) * n / frames - 0.5 of the n outputs): (N, in_channels,
+    L) -> (N, out_channels, L - left_context). `bounded=True` squashes the outputs into [0, 1] (muscle controls)."""
 
     def __init__(self, in_channels: int, out_channels: int, config: TdsConfig | None = None, bounded: bool = False):
         super().__init__()
@@ -242,7 +243,7 @@ class Regressor(MeanStart, nn.Module):
         if n_out < 1:
             raise ValueError(f"input of {x.shape[-1]} samples: the network needs more than its left context of {self.left_context}")
         y = self.head(self.net(x))
-        y = F.interpolate(y, size=n_out, mode="linear", align_corners=True) if y.shape[-1] > 1 else y.expand(-1, -1, n_out)
+        y = align_predictions(y, n_out)
         return torch.sigmoid(y) if self.bounded else y
 
 

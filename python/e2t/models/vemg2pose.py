@@ -14,7 +14,10 @@ pose. In the regression configuration (`vemg2pose-regression`,
 `VEMG2PoseWithInitialState`) the rollout starts from zeros and the decoder gives a
 position and a velocity: the position for the first `num_position_steps` samples (500,
 250 ms), the previous pose plus the velocity after. The rolled-out poses are
-interpolated linearly back onto every target sample.
+interpolated linearly back onto every target sample as emg2pose's `align_predictions`
+does (`e2t.models.align_predictions`: torch's linear interpolation without aligned
+corners, step i at sample (i + 0.5) * 40 - 0.5 of a window of 40 samples a step); the
+features are resampled to the steps with aligned corners, as emg2pose's are.
 
 The MLP decoder (`config/pose_module/decoder/mlp.yaml`, `pose_stateful.yaml`): the
 features and the previous output (84 inputs for poses) through Linear 512, LayerNorm,
@@ -33,7 +36,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from e2t.models import MeanStart
+from e2t.models import MeanStart, align_predictions
 from e2t.models.tds import TdsConfig, TdsNetwork
 
 
@@ -198,7 +201,7 @@ class StatefulPose(MeanStart, nn.Module):
             state = self.next_state(o, state, t)
             preds.append(state)
         y = torch.stack(preds, dim=-1)
-        return F.interpolate(y, size=n_out, mode="linear", align_corners=True) if steps > 1 else y.expand(-1, -1, n_out)
+        return align_predictions(y, n_out)
 
 
 __all__ = ["StatefulConfig", "StatefulPose"]

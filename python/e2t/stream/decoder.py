@@ -50,12 +50,24 @@ def _sigmoid(v: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-v))
 
 
+def aligned(rel: int, period: int) -> tuple[int, int]:
+    """Where output sample `rel` (counted from the first output sample) falls among
+    frames (or rollout steps) one `period` of samples apart, as emg2pose's
+    `align_predictions` puts them (torch's linear interpolation without aligned
+    corners; `e2t.models.align_predictions`): at coordinate (rel + 0.5) / period - 0.5,
+    held at frame 0 before it. Returns (k, r): between frame k and k + 1 with weight
+    r / (2 * period) on k + 1 (r = 0: frame k itself)."""
+    num = 2 * rel + 1 - period
+    return (0, 0) if num <= 0 else divmod(num, 2 * period)
+
+
 class _FrameOutputs:
-    """Frames f_k at samples left + k*stride -> outputs at samples left + j*every:
-    linear interpolation between neighbouring frames (`interpolate`, as the offline
-    network's align-corners interpolation on a window of left + stride*m + 1 samples)
-    or the last frame held (`hold`: no look-ahead). A push's outputs are computed
-    together (numpy, element by element the same as one at a time)."""
+    """Frames f_k (frame k: the samples up to left + k*stride) -> outputs at samples
+    left + j*every: linear interpolation between neighbouring frames as the offline
+    network's (`interpolate`: `aligned`, frame k at sample left + k*stride + (stride -
+    1) / 2, as on a window of left + stride*m samples) or the last frame held (`hold`:
+    frame (o - left) // stride at sample o, no look-ahead). A push's outputs are
+    computed together (numpy, element by element the same as one at a time)."""
 
     def __init__(self, left: int, stride: int, every: int, mode: str, bounded: bool):
         self.left, self.S, self.E, self.mode, self.bounded = left, stride, every, mode, bounded
@@ -72,15 +84,19 @@ class _FrameOutputs:
         self.frames = np.array(frames, np.float32) if self.frames is None or not len(self.frames) else np.concatenate([self.frames, frames])
         self.n_frames += len(frames)
 
+    def _where(self, o: int) -> tuple[int, int]:
+        """Output sample o's frame and the numerator of the next frame's weight (of 2 * stride)."""
+        return ((o - self.left) // self.S, 0) if self.mode == "hold" else aligned(o - self.left, self.S)
+
     def take(self, samples_seen: int) -> tuple[np.ndarray, np.ndarray]:
         ks, ws = [], []  # per ready output: its frame (from k0) and the weight of the next
         o = self.first + self.j * self.E
         while o < samples_seen:
-            k, r = divmod(o - self.left, self.S)
-            if (k if self.mode == "hold" or r == 0 else k + 1) >= self.n_frames:
+            k, r = self._where(o)
+            if (k + 1 if r else k) >= self.n_frames:
                 break
             ks.append(k - self.k0)
-            ws.append(0.0 if self.mode == "hold" else r / self.S)
+            ws.append(r / (2 * self.S))
             o += self.E
         n = len(ks)
         if n == 0:
@@ -88,18 +104,19 @@ class _FrameOutputs:
         idx = self.first + self.E * np.arange(self.j, self.j + n, dtype=np.int64)
         v = _lerp(self.frames, ks, ws)
         self.j += n
-        keep = (self.first + self.j * self.E - self.left) // self.S  # the first frame a later output needs
+        keep = self._where(self.first + self.j * self.E)[0]  # the first frame a later output needs
         if keep > self.k0:
             self.frames = self.frames[keep - self.k0 :]
             self.k0 = keep
         return idx, (_sigmoid(v) if self.bounded else v)
 
     def needed(self, o: int) -> int:
-        """The input sample whose arrival completes output sample o."""
-        k, r = divmod(o - self.left, self.S)
+        """The input sample whose arrival completes output sample o (no output comes
+        before its own sample, though the frames it needs may be in earlier)."""
         if self.mode == "hold":
             return o
-        return self.left + (k if r == 0 else k + 1) * self.S
+        k, r = aligned(o - self.left, self.S)
+        return max(o, self.left + (k + 1 if r else k) * self.S)
 
 
 _NO_VALUES = np.zeros((0, 0), np.float32)
@@ -123,11 +140,12 @@ class _Rollout:
     """A `StatefulPose` decoder (LSTM or MLP fed its previous output) rolled out on a
     fixed grid: step i at sample left + i*R (R = sample_hz / rollout_hz), its features
     interpolated from the TDS frames at coordinate i*R/stride (step i waits for frame
-    ceil(i*R/stride)); outputs at samples left + j*every interpolated between steps
-    (`interpolate`), or (`hold`) the last step that the samples up to the output's own
-    give: min(i, floor(k*stride/R)) with k the last frame in (where the stride exceeds
-    R, as the full TDS's 80 samples to 40, the steps between two frames wait for the
-    next frame: a hold output shows the last step at or before its frame)."""
+    ceil(i*R/stride)); outputs at samples left + j*every interpolated between steps as
+    the offline model's (`interpolate`: `aligned`, step i at sample left + i*R + (R -
+    1) / 2), or (`hold`) the last step that the samples up to the output's own give:
+    min(i, floor(k*stride/R)) with k the last frame in (where the stride exceeds R, as
+    the full TDS's 80 samples to 40, the steps between two frames wait for the next
+    frame: a hold output shows the last step at or before its frame)."""
 
     def __init__(self, model, every: int, mode: str, initial=None, onnx=None):
         cfg = model.config
@@ -193,13 +211,11 @@ class _Rollout:
         steps, ws = [], []  # per ready output: its step (from s0) and the weight of the next
         o = self.first + self.j * self.E
         while o < samples_seen:
-            i, r = divmod(o - self.left, self.R)
-            if self.mode == "hold":
-                i, r = min(i, (o - self.left) // self.S * self.S // self.R), 0
-            if (i if r == 0 else i + 1) >= self.i:
+            i, r = self._where(o)
+            if (i + 1 if r else i) >= self.i:
                 break
             steps.append(i - self.s0)
-            ws.append(r / self.R)
+            ws.append(r / (2 * self.R))
             o += self.E
         n = len(steps)
         if n:
@@ -208,10 +224,7 @@ class _Rollout:
         else:
             o, v = _NO_INDEX, _NO_VALUES
         # forget what no later output needs
-        nxt = self.first + self.j * self.E
-        lo_step = (nxt - self.left) // self.R
-        if self.mode == "hold":
-            lo_step = min(lo_step, (nxt - self.left) // self.S * self.S // self.R)
+        lo_step = self._where(self.first + self.j * self.E)[0]
         if lo_step - 1 > self.s0:
             del self.states[: lo_step - 1 - self.s0]
             self.s0 = lo_step - 1
@@ -221,12 +234,18 @@ class _Rollout:
             self.f0 = lo_frame - 1
         return o, v
 
+    def _where(self, o: int) -> tuple[int, int]:
+        """Output sample o's step and the numerator of the next step's weight (of 2 * R)."""
+        if self.mode == "hold":
+            rel = o - self.left
+            return min(rel // self.R, rel // self.S * self.S // self.R), 0
+        return aligned(o - self.left, self.R)
+
     def needed(self, o: int) -> int:
-        i, r = divmod(o - self.left, self.R)
         if self.mode == "hold":
             return o
-        last = i if r == 0 else i + 1
-        return self.left + self._frame_needed(last) * self.S
+        i, r = aligned(o - self.left, self.R)
+        return max(o, self.left + self._frame_needed(i + 1 if r else i) * self.S)
 
 
 def _task_of(model, task_name: str | None):
@@ -244,8 +263,8 @@ class Decoder:
     samples from the model's left context on. `mode="interpolate"` (default) gives the
     offline model's outputs (equal to `offline_outputs`), which between two network
     frames needs the later one (look-ahead `lookahead` samples); `mode="hold"` gives
-    each output sample the last frame computed (no look-ahead; equal to the offline
-    output at the frames' own samples).
+    each output sample the last frame computed (no look-ahead; the offline model's
+    frames, or rollout steps, themselves: `offline_frames`).
 
     `Decoder.from_checkpoint(path, then=None)`; `Decoder.chain(first, second)` for the
     two-step sEMG -> controls -> pose regression (the first's 2 kHz outputs fed to the
@@ -411,4 +430,4 @@ class Decoder:
         )
 
 
-__all__ = ["SAMPLE_HZ", "Decoder", "Output", "StreamError"]
+__all__ = ["SAMPLE_HZ", "Decoder", "Output", "StreamError", "aligned"]

@@ -255,6 +255,20 @@ class _SensingDynamicsFrame(nn.Module):
         return self.model.mlp(f.flatten(1, 2).transpose(1, 2)).transpose(1, 2)
 
 
+def network_frames(model, x: torch.Tensor) -> torch.Tensor:
+    """A frame network's frames on a whole input x (N, in_channels, L): (N, out, F), as
+    its forward computes them before bringing them to 2 kHz and any sigmoid (the TDS
+    read-out's `head(net(x))`, SensingDynamics' MLP on its features)."""
+    from e2t.models.sensingdynamics import SensingDynamics
+    from e2t.models.tds import Regressor
+
+    if isinstance(model, Regressor):
+        return model.head(model.net(x))
+    if isinstance(model, SensingDynamics):
+        return _SensingDynamicsFrame(model)(x)
+    raise StreamError(no_stream_reason(model))
+
+
 class RolloutStep(nn.Module):
     """One step of a `StatefulPose`'s decoder (the MLP or LSTM fed its previous output)
     as a module: `forward(fa, fb, w, state, position, *hidden)` -> `(state, *hidden)`.
@@ -313,4 +327,4 @@ def no_stream_reason(model) -> str:
     return f"{name} is not a network the streaming decoder knows"
 
 
-__all__ = ["ConvOp", "FcOp", "LinearOp", "RolloutStep", "TdsConvOp", "TdsStep", "WindowStep", "conv_norm", "frame_step", "layer_norm_args", "no_stream_reason", "tds_ops", "time_major_shape"]
+__all__ = ["ConvOp", "FcOp", "LinearOp", "RolloutStep", "TdsConvOp", "TdsStep", "WindowStep", "conv_norm", "frame_step", "layer_norm_args", "network_frames", "no_stream_reason", "tds_ops", "time_major_shape"]
