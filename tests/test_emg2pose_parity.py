@@ -104,3 +104,62 @@ def test_key_map_is_one_to_one_both_ways(ns, experiment):
     back = from_emg2pose(mine, theirs.state_dict(), LIGHTNING_PREFIX)
     for k, v in mine.state_dict().items():
         assert torch.equal(back[k], v), k
+
+
+def emg2pose_step(theirs, b, stage="train"):
+    """emg2pose's `Emg2PoseModule._step` on batch b: (its loss, the metrics it logs)."""
+    logged: dict = {}
+    theirs.log_dict = lambda d, **kw: logged.update({k: float(v) for k, v in d.items()})
+    theirs.log = lambda name, v, **kw: logged.__setitem__(name, float(v))
+    with torch.no_grad():
+        loss = theirs._step({k: v.clone() for k, v in b.items()}, stage)
+    return float(loss), logged
+
+
+@pytest.mark.parametrize("experiment", ["tracking_emg2pose", "regression_vemg2pose"])
+def test_loss_and_angular_error_equal_emg2pose(ns, experiment):
+    """L1 + 0.01 x the fingertip distance (UmeTrack's hand, every 40th sample) over the
+    samples the IK-failure mask keeps; a tracking network's window that starts in an IK
+    failure counts for nothing (emg2pose's `update_ik_failure_mask`); the angular error
+    (e2t's degrees, pooled) is emg2pose's `mae`."""
+    from e2t.learn.losses import fingertip_distance, initial_pose_mask, loss_for, task_loss
+    from e2t.learn.tasks import scores, window_sums
+
+    t = task("emg2pose")
+    mine, theirs = pair(experiment)
+    left = mine.left_context
+    b = batch(left, 4000, seed=5, windows=3)
+    b["no_ik_failure"][1, left : left + 300] = False  # window 1 starts in an IK failure
+    b["joint_angles"][1, :, left : left + 300] = 0.0
+    want, logged = emg2pose_step(theirs, b)
+    y, m = b["joint_angles"][..., left:], b["no_ik_failure"][..., left:]
+    m = initial_pose_mask(m, mine.needs_initial_pose)
+    assert bool(m[1].any()) != mine.needs_initial_pose
+    pred = e2t_outputs(mine, b)
+    loss = loss_for(t, emg2pose=EMG2POSE)
+    assert loss.hand is not None and loss.fingertip_weight == 0.01
+    got = float(task_loss(torch, t, pred, y, m, loss))
+    fd = float(fingertip_distance(torch, loss, pred, y, m))
+    assert abs(fd - logged["train_fingertip_distance"]) <= 1e-3 and fd > 1.0  # mm
+    assert abs(got - want) <= TOL * max(1.0, abs(want)), (got, want)
+    mae = scores("emg2pose", window_sums("emg2pose", pred.numpy(), y.numpy(), m.numpy()))["angle_mae_deg"]
+    assert abs(np.radians(mae) - logged["train_mae"]) <= TOL
+
+
+def test_rotation_augmentation_equals_emg2pose(ns, monkeypatch):
+    """e2t's rotation (a shift of -1, 0 or +1 electrodes per window) is emg2pose's
+    `RotationAugmentation` (torch.roll of the window's (time, electrode) samples) with
+    the same draw."""
+    from e2t.models.augment import roll_electrodes, rotate_electrodes
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(12, 16, 50, generator=g)
+    got = rotate_electrodes(x, torch.Generator().manual_seed(11))
+    shifts = torch.randint(-1, 2, (12,), generator=torch.Generator().manual_seed(11))  # the same draw
+    assert set(shifts.tolist()) == {-1, 0, 1}
+    aug = ns.transforms.RotationAugmentation()
+    for i, s in enumerate(shifts.tolist()):
+        monkeypatch.setattr(ns.transforms.np.random, "choice", lambda options, s=s: (options.index(s), s)[1])
+        want = aug(x[i].T.clone()).T  # emg2pose's windows are (time, electrodes) when it rotates them
+        assert torch.equal(got[i], want), (i, s)
+        assert torch.equal(roll_electrodes(x[i : i + 1], torch.tensor([s]))[0], want)

@@ -13,6 +13,7 @@ from e2t.errors import TrainError
 from e2t.learn.checkpoint import read_checkpoint
 from e2t.learn.data import EpochSampler, dataset, loader
 from e2t.learn.lightning import lightning_module, lit_classes, predict, quiet, torch_module
+from e2t.learn.losses import initial_pose_mask
 from e2t.learn.tasks import report, task, window_sums
 
 
@@ -39,7 +40,7 @@ def evaluate(model, store, task_name: str, *, split: str = "test", generalizatio
         for b in ds.batches(batch_size, shuffle=False):
             y = b[t.target][..., left:]
             pred = predict(model, torch.from_numpy(b[t.input]).to(dev), torch.from_numpy(y).to(dev)).float().cpu().numpy()
-            s = window_sums(t.name, pred, y, b[t.mask][..., left:])
+            s = window_sums(t.name, pred, y, initial_pose_mask(b[t.mask][..., left:], bool(getattr(model, "needs_initial_pose", False))))
             for k in sums:
                 sums[k].append(s[k])
             users += [user_of[n] for n in b["session"]]

@@ -24,7 +24,7 @@ import numpy as np
 from e2t.errors import TrainError
 from e2t.learn.checkpoint import FORMAT
 from e2t.learn.data import EpochSampler, dataset, loader
-from e2t.learn.losses import Loss, task_loss
+from e2t.learn.losses import Loss, initial_pose_mask, task_loss
 from e2t.learn.tasks import report, task, window_sums
 
 
@@ -105,7 +105,8 @@ def lit_classes():
 
         def _split(self, batch):
             left = self.model.left_context
-            return batch[self.t.input], batch[self.t.target][..., left:], batch[self.t.mask][..., left:]
+            m = initial_pose_mask(batch[self.t.mask][..., left:], bool(getattr(self.model, "needs_initial_pose", False)))
+            return batch[self.t.input], batch[self.t.target][..., left:], m
 
         def on_train_batch_start(self, batch, batch_idx):
             torch.manual_seed(_step_seed(self.seed, self.global_step, self.global_rank))  # dropout

@@ -3,8 +3,9 @@ for joint angles L1 (the angular MAE, rad) + 0.01 x the mean fingertip distance 
 UmeTrack's hand (`e2t.hand.umetrack.fingertips_torch`, from the user's emg2pose
 checkout: `emg2pose=` / ``E2T_EMG2POSE``; without one, L1 alone, and the run says so);
 for controls L1 (`control_loss="mse"`: mean squared error). Only the task's valid
-samples count (IK-failure and tendon-validity masks). `loss_for` picks a task's loss,
-`task_loss` computes it on a batch."""
+samples count (IK-failure and tendon-validity masks; for a tracking network a window
+starting in an IK failure not at all, `initial_pose_mask`). `loss_for` picks a task's
+loss, `task_loss` computes it on a batch."""
 
 from __future__ import annotations
 
@@ -70,6 +71,15 @@ def fingertip_distance(torch, loss: Loss, pred, target, mask):
     return torch.linalg.norm(d, dim=-1).mean()
 
 
+def initial_pose_mask(mask, needs_initial_pose: bool):
+    """emg2pose's `update_ik_failure_mask`: for a network started from the true pose at
+    its first output sample (`needs_initial_pose`), a window whose first output sample
+    is an IK failure counts for nothing (its start is no pose); `mask` (N, L), from the
+    first output sample on, torch or numpy. e2t's windows lie in valid runs, so this
+    changes nothing on them; emg2pose's may start in a failure."""
+    return mask & mask[:, :1] if needs_initial_pose else mask
+
+
 def task_loss(torch, t: Task, pred, target, mask, loss: Loss | None = None):
     """The loss of task `t` (`loss`: what `loss_for` gave; None: L1) on predictions and
     targets (N, C, L) over the samples `mask` (N, L) keeps; `torch`: the module."""
@@ -85,4 +95,4 @@ def task_loss(torch, t: Task, pred, target, mask, loss: Loss | None = None):
     return out
 
 
-__all__ = ["FINGERTIP_STRIDE", "Loss", "fingertip_distance", "loss_for", "task_loss"]
+__all__ = ["FINGERTIP_STRIDE", "Loss", "fingertip_distance", "initial_pose_mask", "loss_for", "task_loss"]

@@ -6,13 +6,21 @@ from __future__ import annotations
 import torch
 
 
-def rotate_electrodes(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """emg2pose's `RotationAugmentation`: each window's channels (x: (n, channels, t))
-    rolled by a random choice of -1, 0 or +1 positions (the band is a ring)."""
+def roll_electrodes(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Each window's channels (x: (n, channels, t)) rolled by its own `shift` (n,)
+    positions, as `torch.roll` rolls them: out[:, i] = x[:, i - shift] (the band is a
+    ring)."""
     n, c, _ = x.shape
-    shift = torch.randint(-1, 2, (n,), generator=generator).to(x.device)
-    src = (torch.arange(c, device=x.device)[None, :] - shift[:, None]) % c  # out[i] = x[i - shift]
+    src = (torch.arange(c, device=x.device)[None, :] - shift.to(x.device)[:, None]) % c
     return torch.gather(x, 1, src[:, :, None].expand(-1, -1, x.shape[-1]))
 
 
-__all__ = ["rotate_electrodes"]
+def rotate_electrodes(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """emg2pose's `RotationAugmentation`: each window's channels (x: (n, channels, t))
+    rolled by a random choice of -1, 0 or +1 positions (`roll_electrodes`), drawn from
+    `generator` (emg2pose draws from numpy's global generator, per window)."""
+    shift = torch.randint(-1, 2, (x.shape[0],), generator=generator)
+    return roll_electrodes(x, shift)
+
+
+__all__ = ["roll_electrodes", "rotate_electrodes"]
