@@ -135,12 +135,20 @@ def test_neuropose_keeps_the_window_and_pads_channels():
         torch.nn.init.constant_(bn.bias, 1.0)  # untrained, the last ReLU may be dead everywhere: wake it
     with torch.no_grad():
         x = torch.randn(2, 39, 1000)  # not a multiple of 320
+        frames = []
+        hook = m.linear.register_forward_hook(lambda mod, inp, out: frames.append(out))
         y = m(x)
+        hook.remove()
         assert tuple(y.shape) == (2, 20, 1000)
-        # the window is zero-padded to 4 x 320 samples and 48 channels, the output cropped
-        padded = torch.zeros(2, 39, 1280)
-        padded[..., :1000] = x
-        torch.testing.assert_close(m(padded)[..., :1000], y)
+        # as emg2pose's: the pooling rounds down (1000 samples: 3 x 320 frames), stretched over the window
+        from e2t.models import align_predictions
+
+        assert frames[0].shape[1] == 960
+        torch.testing.assert_close(y, align_predictions(frames[0].transpose(1, 2), 1000))
+        # a window shorter than the pooling is zero-padded to it, the output cropped
+        short = torch.zeros(2, 39, 320)
+        short[..., :200] = x[..., :200]
+        torch.testing.assert_close(m(x[..., :200]), m(short)[..., :200])
         assert not torch.equal(m(x[..., :640])[..., :320], y[..., :320])  # later samples matter
     with pytest.raises(ValueError, match="input channels"):
         m(torch.randn(1, 16, 320))
