@@ -1,4 +1,4 @@
-"""The command line of `e2t train`, `e2t evaluate`."""
+"""The command line of `e2t train`, `e2t evaluate`, `e2t import-emg2pose`."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ from pathlib import Path
 import numpy as np
 
 from e2t.errors import TrainError
-from e2t.learn.checkpoint import load, save
+from e2t.learn.checkpoint import load, model_checkpoint_meta, save
 from e2t.learn.evaluate import evaluate, two_step
 from e2t.learn.experiments import experiment, experiments
 from e2t.learn.fit import RECIPE_KEYS, Recipe, fit, train_network
+from e2t.learn.import_emg2pose import EXPERIMENTS
 from e2t.learn.lightning import torch_threads
 from e2t.learn.tasks import task
 
@@ -41,8 +42,19 @@ def _cmd_train(args) -> int:
     conf: dict = {}
     if args.config:
         conf = dict(experiment(args.config))
-    taskname = args.task or conf.get("task", "emg2tendon")
-    network = args.network or conf.get("network", "tds")
+    out = Path(args.output)
+    run_dir = Path(args.run_dir) if args.run_dir else out.with_name(out.stem + ".run")
+    resume = None
+    if args.resume is not None:
+        resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
+    start: dict = {}  # an e2t model to fine-tune (train's -o, import-emg2pose's): its task and network by default
+    if resume is not None and resume.is_file():
+        try:
+            start = model_checkpoint_meta(resume) or {}
+        except TrainError:  # a Lightning checkpoint that fit reads (or refuses, saying why)
+            pass
+    taskname = args.task or conf.get("task") or start.get("task") or "emg2tendon"
+    network = args.network or conf.get("network") or start.get("name") or "tds"
     if network not in network_names():
         raise TrainError(f"unknown network {network!r}; networks: {', '.join(network_names())}")
     rec = Recipe()
@@ -51,11 +63,6 @@ def _cmd_train(args) -> int:
         v = getattr(args, k, None)
         if v is not None:
             kw[k] = v
-    out = Path(args.output)
-    run_dir = Path(args.run_dir) if args.run_dir else out.with_name(out.stem + ".run")
-    resume = None
-    if args.resume is not None:
-        resume = Path(args.resume) if args.resume != "last" else run_dir / "checkpoints" / "last.ckpt"
     if args.threads is not None and args.threads < 1:
         raise TrainError(f"--threads must be >= 1, got {args.threads}")
     with torch_threads(args.threads):
@@ -103,6 +110,16 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_import_emg2pose(args) -> int:
+    from e2t.learn.import_emg2pose import import_emg2pose
+    from e2t.models import count_parameters
+
+    model, meta = import_emg2pose(args.checkpoint, args.output, experiment=args.experiment)
+    src = meta["recipe"]["imported"]
+    print(f"{args.checkpoint}: emg2pose's {src['emg2pose_experiment']} -> e2t's {meta['name']} ({count_parameters(model):,} parameters, left context {model.left_context} samples); saved {args.output}")
+    return 0
+
+
 def parse_devices(v: str):
     return v if v == "auto" or not v.lstrip("-").isdigit() else int(v)
 
@@ -142,7 +159,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--strategy", default="auto", help="Lightning's (ddp, ...); auto picks DDP for several devices")
     tr.add_argument("--num-nodes", dest="num_nodes", type=int, default=1)
     tr.add_argument("--run-dir", default=None, help="Lightning checkpoints and logs (default: OUTPUT without its suffix + .run)")
-    tr.add_argument("--resume", nargs="?", const="last", default=None, help="continue from a checkpoint (default: the run directory's last.ckpt)")
+    tr.add_argument("--resume", nargs="?", const="last", default=None, help="continue from a checkpoint (default: the run directory's last.ckpt); an e2t model (e2t train's -o, e2t import-emg2pose's): fine-tune it (its weights, task and network; a fresh optimizer)")
     tr.add_argument("-o", "--output", default="model.pt", help="the best model as an e2t checkpoint (default model.pt)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
@@ -158,3 +175,9 @@ def add_commands(sub) -> None:
     ev.add_argument("--batch-size", type=int, default=8)
     ev.add_argument("--device", default=None, help="torch device to run the model on (default cpu)")
     ev.set_defaults(func=_cmd_evaluate)
+
+    im = sub.add_parser("import-emg2pose", help="an emg2pose Lightning checkpoint (e.g. its published regression_vemg2pose.ckpt) as an e2t checkpoint, for evaluate, train --resume and stream")
+    im.add_argument("checkpoint", help="emg2pose's .ckpt (read without running its pickled code)")
+    im.add_argument("-o", "--output", default="model.pt", help="the e2t checkpoint to write (default model.pt)")
+    im.add_argument("--experiment", default=None, choices=EXPERIMENTS, help="emg2pose's experiment (default: the checkpoint's configuration says; needed only for an MLP decoder's checkpoint without one)")
+    im.set_defaults(func=_cmd_import_emg2pose)

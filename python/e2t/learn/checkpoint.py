@@ -71,6 +71,14 @@ def read_checkpoint(path) -> dict:
     return ck
 
 
+def model_checkpoint_meta(path) -> dict | None:
+    """The metadata (task, network description and name, recipe) of an e2t model
+    checkpoint (`save`'s, e2t-model/1 or /2: e2t train's -o, e2t import-emg2pose's), or
+    None for another checkpoint (a Lightning run's)."""
+    ck = read_checkpoint(path)
+    return {k: v for k, v in ck.items() if k != "state"} if ck.get("format") in FORMATS else None
+
+
 def load_checkpoint(path) -> tuple[object, dict]:
     """(model, metadata) from an e2t checkpoint (`save`, formats e2t-model/1 and /2) or
     a Lightning checkpoint written by `fit`; metadata has the task, the network's name
@@ -108,4 +116,4 @@ def load(path):
     return model, meta["task"]
 
 
-__all__ = ["FORMAT", "FORMATS", "load", "load_checkpoint", "read_checkpoint", "save"]
+__all__ = ["FORMAT", "FORMATS", "load", "load_checkpoint", "model_checkpoint_meta", "read_checkpoint", "save"]

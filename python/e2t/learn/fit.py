@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 from e2t.errors import TrainError
+from e2t.learn.checkpoint import load_checkpoint, model_checkpoint_meta
 from e2t.learn.data import MEAN_START_SESSIONS, training_mean
 from e2t.learn.lightning import lightning_module, lit_classes, quiet, torch_module, trainer
 from e2t.learn.losses import loss_for
@@ -128,7 +129,9 @@ def fit(
     the Lightning checkpoints (`checkpoints/best.ckpt`, `last.ckpt`) and the logs
     (`csv/`, `tensorboard/`); None: no files (the best weights are kept in memory; a
     multi-process DDP run needs a run directory). `resume`: a
-    checkpoint of an earlier run to continue. `accelerator`, `devices`, `precision`
+    Lightning checkpoint of an earlier run to continue, or an e2t model checkpoint
+    (`e2t.learn.checkpoint.save`'s: e2t train's model, e2t import-emg2pose's) to
+    fine-tune: its weights (of this network and task), a fresh optimizer, no mean start. `accelerator`, `devices`, `precision`
     ("auto": bf16-mixed on GPUs, 32-bit otherwise), `strategy`, `num_nodes`:
     Lightning's; `callbacks`: more Lightning callbacks. `control_loss`,
     `fingertip_weight`, `emg2pose`: the loss (`loss_for`; what it is goes into the
@@ -146,6 +149,10 @@ def fit(
         model = build(network, t)
     except ValueError as e:
         raise TrainError(str(e)) from None
+    start = None  # an e2t model checkpoint to fine-tune from
+    if resume is not None and Path(resume).is_file() and _is_model_checkpoint(resume):
+        start, resume = resume, None
+        _start_from(model, start, network, t)
     if output_init not in ("mean", "default"):
         raise TrainError(f"output_init must be 'mean' or 'default', got {output_init!r}")
     recipe = Recipe(
@@ -153,7 +160,7 @@ def fit(
         patience=patience, workers=workers, seed=seed, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose,
         output_init=output_init,
     )  # fmt: skip
-    if output_init == "mean" and resume is None and getattr(model, "starts_at_mean", False):
+    if output_init == "mean" and resume is None and start is None and getattr(model, "starts_at_mean", False):
         model.init_output(training_mean(store, t.target, split, sessions=MEAN_START_SESSIONS))
     loss = loss_for(t, control_loss=control_loss, fingertip_weight=fingertip_weight, emg2pose=emg2pose)
     if progress:
@@ -205,6 +212,26 @@ def fit(
         best_path=best if run is not None else None, last_path=str(last) if last is not None and last.exists() else None,
         run_dir=str(run) if run is not None else None, is_global_zero=tr.is_global_zero, steps=int(tr.global_step),
     )  # fmt: skip
+
+
+def _is_model_checkpoint(path) -> bool:
+    try:
+        return model_checkpoint_meta(path) is not None
+    except TrainError:  # not one of e2t's model files: Lightning reads (or refuses) it
+        return False
+
+
+def _start_from(model, path, network: str, t: Task) -> None:
+    """`model` given the weights of the e2t model checkpoint `path`, which must be of
+    the same network (its description) and task."""
+    from e2t.models import describe
+
+    src, meta = load_checkpoint(path)
+    if meta.get("task") != t.name:
+        raise TrainError(f"{path}: a {meta.get('task')} model; this run trains {t.name}")
+    if describe(src) != describe(model):
+        raise TrainError(f"{path}: its network ({meta.get('name') or src.__class__.__name__}) is not {network} as e2t builds it: pass --network {meta.get('name') or '?'}")
+    model.load_state_dict(src.state_dict())
 
 
 def train_network(store, task_name: str, network: str, out_dir, *, resume: bool = True, stage_seconds: float | None = None, **kwargs) -> FitResult:
