@@ -163,3 +163,39 @@ def test_rotation_augmentation_equals_emg2pose(ns, monkeypatch):
         want = aug(x[i].T.clone()).T  # emg2pose's windows are (time, electrodes) when it rotates them
         assert torch.equal(got[i], want), (i, s)
         assert torch.equal(roll_electrodes(x[i : i + 1], torch.tensor([s]))[0], want)
+
+
+def test_test_windows_tile_every_run_as_emg2pose(ns, synth_dir, synth_store):
+    """`e2t evaluate`'s windows (tile=True) are emg2pose's test windows
+    (`test_analysis.py`: window + context samples stepping by the window, inside runs
+    without IK failures) on the same sessions: every one of emg2pose's spans is one of
+    e2t's; e2t has more only where emg2pose's run ends stop two samples early (its
+    `blocks` take a run's last index, inclusive, minus one as the end)."""
+    import numpy as np
+
+    from e2t.learn.data import dataset
+    from e2t.store import open_store
+
+    W, left = 1000, 790
+    st = open_store(synth_store)
+    mine: dict[str, set] = {}
+    for split in sorted(set(st.manifest["split"].to_list())):
+        ds = dataset(st, task("emg2pose"), split, None, W, left, 0, jitter=False, tile=True)
+        for i in range(len(ds)):
+            w = ds[i]
+            mine.setdefault(w["session"], set()).add(int(w["start"]))
+    from emg2pose.data import WindowedEmgDataset
+
+    extra = 0
+    for name, starts in mine.items():
+        theirs = WindowedEmgDataset(synth_dir / f"{name}.hdf5", window_length=W + left, stride=W, jitter=False, skip_ik_failures=True)
+        want = {int(a) for a, _ in theirs.windows}
+        assert want <= starts, name
+        for a in starts - want:  # within two samples of its run's end
+            valid = np.asarray(st.session(name).ik_valid[:], dtype=bool)
+            tail = valid[a + W + left : a + W + left + 2]
+            assert len(tail) < 2 or not tail.all(), (name, a)
+            extra += 1
+        steps = np.diff(sorted(starts))
+        assert ((steps == W) | (steps > W + left)).all()  # tiles inside a run, a gap between runs
+    assert sum(len(s) for s in mine.values()) > 5 and extra <= len(mine)

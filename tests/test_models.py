@@ -248,8 +248,9 @@ def test_two_step_regression(model_store, tmp_path, capsys):
     both = two_step(a.model, b.model)
     assert both.left_context == a.model.left_context + b.model.left_context
     per_user, summary = evaluate(both, model_store, "emg2pose", split=split, window=960)
-    # the same by hand: windows of both contexts and the target, the whole span valid (emg2pose's), the second network on the first's output
-    ds = WindowDataset(model_store, split, window=960 + both.left_context, fields=("emg", "joint_angles", "no_ik_failure"))
+    # the same by hand: windows of both contexts and the target, the whole span valid, stepping by the target (emg2pose's
+    # test windows: the scored samples tile the runs), the second network on the first's output
+    ds = WindowDataset(model_store, split, window=960 + both.left_context, stride=960, fields=("emg", "joint_angles", "no_ik_failure"))
     b_ = ds.read_batch(range(len(ds)))
     with torch.no_grad():
         pred = b.model(a.model(torch.from_numpy(b_["emg"]))).numpy()

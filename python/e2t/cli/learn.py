@@ -99,7 +99,7 @@ def _cmd_evaluate(args) -> int:
             if (name, name2) != ("emg2tendon", "tendon2pose"):
                 raise TrainError(f"a two-step evaluation chains an emg2tendon model and a tendon2pose model, got {name} then {name2}")
             model, name = two_step(model, second), "emg2pose"
-        per_user, summary = evaluate(model, args.store, name, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size, device=args.device)
+        per_user, summary = evaluate(model, args.store, name, split=args.split, generalization=args.generalization, window=args.window, batch_size=args.batch_size, device=args.device, tile=not args.no_tile)
     import polars as pl
 
     with pl.Config(tbl_rows=-1, tbl_hide_dataframe_shape=True, float_precision=4):
@@ -171,7 +171,8 @@ def add_commands(sub) -> None:
     ev.add_argument("--simulate", action="store_true", help="the two-step simulation: an emg2tendon model's controls drive MyoHand, the simulated pose is scored (needs e2t.tendon.simulate)")
     ev.add_argument("--split", choices=("train", "val", "test"), default="test")
     ev.add_argument("--generalization", choices=("user", "stage", "user_stage"), default=None)
-    ev.add_argument("--window", type=int, default=10000)
+    ev.add_argument("--window", type=int, default=10000, help="scored samples per window; the model's left context is added before them (default 10000, emg2pose's)")
+    ev.add_argument("--no-tile", action="store_true", help="windows step by their whole span, context included, instead of by --window (emg2pose's test windows, whose scored samples tile every run)")
     ev.add_argument("--batch-size", type=int, default=8)
     ev.add_argument("--device", default=None, help="torch device to run the model on (default cpu)")
     ev.set_defaults(func=_cmd_evaluate)

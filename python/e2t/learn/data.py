@@ -49,17 +49,19 @@ def training_mean(store, field: str, split: str = "train", sessions: int | None 
     return np.asarray(total / count)
 
 
-def dataset(store, t: Task, split, generalization, window: int, left: int, seed: int, jitter: bool, storage_options=None, info: bool = True):
+def dataset(store, t: Task, split, generalization, window: int, left: int, seed: int, jitter: bool, storage_options=None, info: bool = True, tile: bool = False):
     """The windows of a task, as emg2pose cuts them: `left + window` samples whose whole
     span (context included) lies in one valid run; the first `left` are the network's
-    context. `info=False`: without their session names and offsets (training needs
-    none; fewer objects through DataLoader workers). A window's ``start`` is its span's
-    first sample."""
+    context. Spans step by their whole length, or with `tile` by `window` (emg2pose's
+    `test_analysis.py`: the spans overlap by the context, and their scored samples tile
+    every run after its first `left`). `info=False`: without their session names and
+    offsets (training needs none; fewer objects through DataLoader workers). A window's
+    ``start`` is its span's first sample."""
     from e2t.loader import WindowDataset
 
     try:
         ds = WindowDataset(
-            store, split, generalization, window=window + left, padding=(0, 0), jitter=jitter, seed=seed,
+            store, split, generalization, window=window + left, stride=window if tile else None, padding=(0, 0), jitter=jitter, seed=seed,
             fields=(t.input, t.target, t.mask), storage_options=storage_options, window_info=info,
         )  # fmt: skip
     except ValueError as e:

@@ -17,17 +17,21 @@ from e2t.learn.losses import initial_pose_mask
 from e2t.learn.tasks import report, task, window_sums
 
 
-def evaluate(model, store, task_name: str, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, device: str | None = None):
+def evaluate(model, store, task_name: str, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, device: str | None = None, tile: bool = True):
     """Scores of `model` on every window of `window` samples of a split (or test group,
     `generalization`): a per-user Polars frame and the summary (the metrics' mean and
-    std across users, and pooled over all windows). `device`: where to run the model
+    std across users, and pooled over all windows). `tile` (default, emg2pose's
+    `test_analysis.py`): the windows step by `window`, their context overlapping the
+    window before, so the scored samples tile every valid run after its first left
+    context; False: they step by the whole span, context included (e2t's earlier
+    windows: the context of each span unscored). `device`: where to run the model
     (default: where its weights are)."""
     torch = torch_module()
     from e2t.store import Store, open_store
 
     t = task(task_name)
     st = store if isinstance(store, Store) else open_store(store)
-    ds = dataset(st, t, split, generalization, window, model.left_context, 0, jitter=False)
+    ds = dataset(st, t, split, generalization, window, model.left_context, 0, jitter=False, tile=tile)
     user_of = dict(zip(st.manifest["filename"].to_list(), st.manifest["user"].to_list()))
     left = model.left_context
     sums: dict[str, list] = {"values": [], "abs": [], "sq": []}
@@ -56,9 +60,9 @@ def two_step(first, second):
     return Chain(first, second)
 
 
-def score(checkpoint, store, task_name: str | None = None, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, accelerator: str = "cpu", progress: bool = False):
+def score(checkpoint, store, task_name: str | None = None, *, split: str = "test", generalization: str | None = None, window: int = 10000, batch_size: int = 8, accelerator: str = "cpu", progress: bool = False, tile: bool = True):
     """The scores of a Lightning checkpoint written by `e2t.learn.fit.fit`, computed through
-    Lightning (`Trainer.test`): the same `(per_user, summary)` as `evaluate`."""
+    Lightning (`Trainer.test`): the same `(per_user, summary)` as `evaluate` (`tile`: its)."""
     L = lightning_module()
 
     from e2t.models import from_description
@@ -73,7 +77,7 @@ def score(checkpoint, store, task_name: str | None = None, *, split: str = "test
     module = LitRegressor(from_description(meta["network"]), name, network=meta.get("name", ""))
     st = store if isinstance(store, Store) else open_store(store)
     module.user_of = dict(zip(st.manifest["filename"].to_list(), st.manifest["user"].to_list()))
-    ds = dataset(st, task(name), split, generalization, window, module.model.left_context, 0, jitter=False)
+    ds = dataset(st, task(name), split, generalization, window, module.model.left_context, 0, jitter=False, tile=tile)
     with quiet(progress):
         tr = L.Trainer(accelerator=accelerator, devices=1, logger=False, enable_progress_bar=progress, enable_model_summary=False, enable_checkpointing=False)
     with quiet(progress):
