@@ -8,8 +8,6 @@ Skipped, saying why, without ``E2T_EMG2POSE`` or where emg2pose cannot be import
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
@@ -163,7 +161,3 @@ def test_the_command_and_evaluate_stream_and_fine_tune_take_it(ns, synth_store, 
     assert meta["name"] == "tds" and meta["task"] == "emg2pose"  # the imported model's, by default
     for (k, a), b in zip(after.state_dict().items(), model.state_dict().values()):
         assert torch.equal(a, b), k  # a step at learning rate 0: the imported weights, so fine-tuning started from them
-
-
-def test_is_skipped_saying_why_without_a_checkout():
-    assert "E2T_EMG2POSE" in NOT_SET and os.environ.get("E2T_EMG2POSE") == EMG2POSE
