@@ -135,12 +135,20 @@ def test_neuropose_keeps_the_window_and_pads_channels():
         torch.nn.init.constant_(bn.bias, 1.0)  # untrained, the last ReLU may be dead everywhere: wake it
     with torch.no_grad():
         x = torch.randn(2, 39, 1000)  # not a multiple of 320
+        frames = []
+        hook = m.linear.register_forward_hook(lambda mod, inp, out: frames.append(out))
         y = m(x)
+        hook.remove()
         assert tuple(y.shape) == (2, 20, 1000)
-        # the window is zero-padded to 4 x 320 samples and 48 channels, the output cropped
-        padded = torch.zeros(2, 39, 1280)
-        padded[..., :1000] = x
-        torch.testing.assert_close(m(padded)[..., :1000], y)
+        # as emg2pose's: the pooling rounds down (1000 samples: 3 x 320 frames), stretched over the window
+        from e2t.models import align_predictions
+
+        assert frames[0].shape[1] == 960
+        torch.testing.assert_close(y, align_predictions(frames[0].transpose(1, 2), 1000))
+        # a window shorter than the pooling is zero-padded to it, the output cropped
+        short = torch.zeros(2, 39, 320)
+        short[..., :200] = x[..., :200]
+        torch.testing.assert_close(m(x[..., :200]), m(short)[..., :200])
         assert not torch.equal(m(x[..., :640])[..., :320], y[..., :320])  # later samples matter
     with pytest.raises(ValueError, match="input channels"):
         m(torch.randn(1, 16, 320))
@@ -240,8 +248,9 @@ def test_two_step_regression(model_store, tmp_path, capsys):
     both = two_step(a.model, b.model)
     assert both.left_context == a.model.left_context + b.model.left_context
     per_user, summary = evaluate(both, model_store, "emg2pose", split=split, window=960)
-    # the same by hand: windows of both contexts and the target, the whole span valid (emg2pose's), the second network on the first's output
-    ds = WindowDataset(model_store, split, window=960 + both.left_context, fields=("emg", "joint_angles", "no_ik_failure"))
+    # the same by hand: windows of both contexts and the target, the whole span valid, stepping by the target (emg2pose's
+    # test windows: the scored samples tile the runs), the second network on the first's output
+    ds = WindowDataset(model_store, split, window=960 + both.left_context, stride=960, fields=("emg", "joint_angles", "no_ik_failure"))
     b_ = ds.read_batch(range(len(ds)))
     with torch.no_grad():
         pred = b.model(a.model(torch.from_numpy(b_["emg"]))).numpy()
