@@ -98,3 +98,4 @@ nav:
       - The CPU preset: notes/cpu-preset.md
       - The CLDM at CPU scale: notes/cldm-cpu-scale.md
       - The house by stage: notes/house-by-stage.md
+      - Parity with emg2pose: notes/emg2pose-parity.md

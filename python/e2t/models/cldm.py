@@ -54,7 +54,7 @@ class CldmConfig:
     beta_start: float = 1e-4
     beta_end: float = 0.02
     beta_schedule: str = "linear"
-    prediction: str = "v_prediction"  # what the UNet predicts: "v_prediction" (chosen by validation, docs/cldm.md), "epsilon" (the noise) or "sample"
+    prediction: str = "v_prediction"  # what the UNet predicts: "v_prediction" (chosen by validation, docs/notes/cldm-sampler.md), "epsilon" (the noise) or "sample"
     clip: float | None = 4.0  # the clean latent estimate clipped to [-clip, clip] at every sampling step (latents have unit variance); None: no clipping
     full_up: bool = True  # as many up blocks as down blocks (the finest skip used); False: one fewer (checkpoints of before)
     renoise_pad: bool = True  # the latent's padded positions (500 -> 504) set to noised zeros, as in training, after every sampling step

@@ -51,7 +51,7 @@ class NeuroPoseConfig:
         """emg2pose's pooling and upsampling with a quarter of its widths (8-32-64, 32-8-1)
         and one residual block of 2 convolutions. Narrower at the bottleneck (16 features
         every 160 ms, 9,354 parameters) it plateaued on the controls at val L1 0.0209 on
-        the CPU recipe; this one reaches 0.0201 at the same step rate (docs/benchmarks.md)."""
+        the CPU recipe; this one reaches 0.0201 at the same step rate (docs/notes/cpu-preset.md)."""
         return NeuroPoseConfig(encoder=((8, (10, 2)), (32, (8, 2)), (64, (4, 4))), residual=(2,), decoder=((32, (10, 4)), (8, (8, 4)), (1, (4, 2))))
 
     @property

@@ -70,7 +70,7 @@ class TdsConfig:
         a stride-4 input convolution: 750 samples (375 ms) of left context at a stride
         of 40, and batch norm in the strided convolutions. With emg2pose's per-frame
         layer norm there, the pose models sat at the mean pose's loss for thousands of
-        steps (docs/benchmarks.md, "What ends TDS's plateau")."""
+        steps (docs/notes/small-tds-batchnorm.md)."""
         return TdsConfig(
             convs=(ConvSpec(32, 11, 5), ConvSpec(32, 5, 2)),
             stages=(StageSpec(in_kernel=9, in_stride=4, blocks=2, channels=4, feature_width=8, kernel=9, out_channels=32),),

@@ -74,7 +74,7 @@ class StatefulConfig:
     def regression_small() -> StatefulConfig:
         """`regression_vemg2pose` at CPU size: the small TDS and one LSTM layer of 64 units
         (best sEMG -> pose val_loss in 353 s on one core: 0.2964, against 0.2989 with 32
-        units; docs/benchmarks.md)."""
+        units; docs/notes/cpu-preset.md)."""
         return dataclasses.replace(StatefulConfig.regression(), tds=TdsConfig.small(), hidden=64, layers=1)
 
     @staticmethod
