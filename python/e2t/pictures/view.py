@@ -388,7 +388,7 @@ class LiveView:
 
 
 def _joint_names() -> tuple[str, ...]:
-    from e2t.dataformat import JOINT_NAMES
+    from e2t.hand.myohand import JOINT_NAMES  # as plot and render name them
 
     return JOINT_NAMES
 
