@@ -468,7 +468,10 @@ def test_every_public_name_has_a_docstring(name):
         pytest.skip(f"{name} needs {e.name} (an extra that is not installed)")
     missing = [] if (mod.__doc__ or "").strip() else [f"{name} (the module)"]
     for n in _public(mod):
-        o = getattr(mod, n)
+        try:
+            o = getattr(mod, n)  # a lazy package (e2t.stream) imports the extra here
+        except ImportError as e:
+            pytest.skip(f"{name}.{n} needs {e.name} (an extra that is not installed)")
         if not (inspect.isclass(o) or inspect.isroutine(o) or inspect.ismodule(o)):
             continue  # data: its docstring is the source's string after it, which the reference shows when there is one
         own = vars(o).get("__doc__") if inspect.isclass(o) else o.__doc__
