@@ -109,3 +109,15 @@ class RangeHandler(http.server.SimpleHTTPRequestHandler):
         if n is None:
             return super().copyfile(source, outputfile)
         outputfile.write(source.read(n))
+
+
+@pytest.fixture(scope="module")
+def ns():
+    """emg2pose's own package (tests/emg2pose_oracle.py), or the test skips saying why it
+    cannot be imported."""
+    from emg2pose_oracle import oracle
+
+    got, why = oracle()
+    if got is None:
+        pytest.skip(why)
+    return got

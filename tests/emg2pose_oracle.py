@@ -7,7 +7,8 @@ cannot evaluate its module-level ``NamedTuple | Any``), and pandas, which only i
 analysis helpers use, is stood in for while `emg2pose.utils` imports when it is not
 installed (and taken out of `sys.modules` after). `lightning_module(name)` builds the
 `Emg2PoseModule` of experiment `name` from its own configs (Hydra's compose of
-`config/base.yaml` with ``experiment=name``), as its `train.py` does.
+`config/base.yaml` with ``experiment=name``), as its `train.py` does. `perturbed` makes a
+network's every weight count (conftest's `ns` fixture is the oracle, or a skip saying why).
 """
 
 from __future__ import annotations
@@ -94,3 +95,18 @@ def lightning_module(name: str):
 
 
 __all__ = ["EMG2POSE", "NOT_SET", "config", "lightning_module", "oracle"]
+
+
+def perturbed(model, seed=0):
+    """Untrained norms are ones and zeros: every parameter and floating buffer perturbed,
+    so that no layer is an identity the comparison could not see through."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+        for b in model.buffers():
+            if b.dtype.is_floating_point:
+                b.add_(0.05 * torch.rand(b.shape, generator=g, dtype=b.dtype))
+    return model

@@ -15,7 +15,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the parity tests need PyTorch (the models extra)")
 
-from emg2pose_oracle import EMG2POSE, NOT_SET, lightning_module, oracle  # noqa: E402
+from emg2pose_oracle import EMG2POSE, NOT_SET, lightning_module, perturbed  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not EMG2POSE, reason=NOT_SET)
 
@@ -28,25 +28,6 @@ LENGTHS = (4000, 10000, 4321)  # target samples: emg2pose's training and test wi
 TOL = 1e-5
 
 
-@pytest.fixture(scope="module")
-def ns():
-    got, why = oracle()
-    if got is None:
-        pytest.skip(why)
-    return got
-
-
-def perturbed(model, seed=0):
-    """Untrained norms are ones and zeros: every parameter and floating buffer perturbed,
-    so that no layer is an identity the comparison could not see through."""
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=g, dtype=p.dtype))
-        for b in model.buffers():
-            if b.dtype.is_floating_point:
-                b.add_(0.05 * torch.rand(b.shape, generator=g, dtype=b.dtype))
-    return model
 
 
 def pair(experiment: str, seed: int = 0):

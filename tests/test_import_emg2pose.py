@@ -13,7 +13,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="importing emg2pose's checkpoints needs PyTorch (the models extra)")
 
-from emg2pose_oracle import EMG2POSE, NOT_SET, lightning_module, oracle  # noqa: E402
+from emg2pose_oracle import EMG2POSE, NOT_SET, lightning_module, perturbed  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not EMG2POSE, reason=NOT_SET)
 
@@ -21,23 +21,6 @@ from e2t.errors import KeyMapError, TrainError  # noqa: E402
 from e2t.learn.import_emg2pose import EXPERIMENTS, import_emg2pose  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def ns():
-    got, why = oracle()
-    if got is None:
-        pytest.skip(why)
-    return got
-
-
-def perturbed(module, seed=0):
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for p in module.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=g, dtype=p.dtype))
-        for b in module.buffers():
-            if b.dtype.is_floating_point:
-                b.add_(0.05 * torch.rand(b.shape, generator=g, dtype=b.dtype))
-    return module
 
 
 def emg2pose_checkpoint(experiment: str, path, seed=0):

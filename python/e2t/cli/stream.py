@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -76,7 +77,8 @@ def _cmd_stream(args: argparse.Namespace) -> int:
         log = run_stream(dec, source, sink, progress=not args.quiet, view=view)
     except BaseException:
         if view is not None:
-            view.close()
+            with contextlib.suppress(Exception):  # the stream's own error is the one to report
+                view.close()
         raise
     print(f"e2t stream: {log.summary()}; algorithmic latency {log.hop_ms + log.lookahead_ms:.1f} ms (hop {log.hop_ms:.1f} + look-ahead {log.lookahead_ms:.1f})")
     if args.log:

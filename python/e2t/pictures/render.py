@@ -112,7 +112,6 @@ class HandRenderer:
         self.model = m
         self.data = mujoco.MjData(m)
         self.joint_map = joint_map or JointMap.default()
-        self.qidx = self.joint_map.qpos_index(m)
         self.hand_geoms = np.flatnonzero(in_hand[m.geom_bodyid] & (m.geom_group == 0))
         self.muscle_tendon = np.array([m.actuator_trnid[i, 0] if m.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_TENDON else -1 for i in range(m.nu)])
         self.rest_tendon_rgba = m.tendon_rgba.copy()

@@ -49,6 +49,7 @@ ENTITIES = {
 
 BATCH_SECONDS = 10.0  # of session time per send_columns call
 ENVELOPE_SECONDS = 0.05
+BONE = [0.9, 0.88, 0.82]  # the meshes' colour
 SEND_EVERY_S = 0.1  # the live view sends what is queued at most this often
 
 
@@ -138,6 +139,20 @@ class HandPoses:
         v = v @ rot.reshape(3, 3).T + m.geom_pos[g]
         return v.astype(np.float32), np.asarray(m.mesh_face[f0 : f0 + nf], dtype=np.uint32)
 
+    def log_bones(self, rec, rr) -> None:
+        """Each bone's mesh, once (static), under ``hand/<body>/<geom>``."""
+        for g in self.geoms:
+            v, f = self.mesh(g)
+            rec.log(f"hand/{self.body_name(int(self.model.geom_bodyid[g]))}/{self.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=BONE), static=True)
+
+    def send_poses(self, rec, rr, times: np.ndarray, angles: np.ndarray) -> None:
+        """Each body's world pose at (n, 20) `angles`, at `times` (seconds on the
+        ``time`` timeline), under ``hand/<body>``."""
+        pos, quat = self.poses(angles)
+        index = [rr.TimeColumn("time", duration=np.asarray(times, dtype=np.float64))]
+        for i, body in enumerate(self.bodies):
+            rec.send_columns(f"hand/{self.body_name(body)}", indexes=index, columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]))
+
     def poses(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, 20) emg2pose angles -> world positions (n, bodies, 3) and quaternions
         (n, bodies, 4, Rerun's xyzw) of `bodies` (a non-finite row: the rest pose)."""
@@ -207,6 +222,8 @@ def view_session(
         store = open_store(store)
     name = resolve_session(store, name)
     s = store.session(name)
+    if end is not None and not end > start:
+        raise PlotError(f"{store.url}: session {name!r}", f"--end {end:g} must be after --start {start:g}")
     start, stop = check_window(s, start, None if end is None else end - start, PlotError)
     data = s.read(start, stop)
     t0 = float(s.time(0, 1)[0])
@@ -229,9 +246,7 @@ def view_session(
         ts = np.asarray(data["time"], dtype=np.float64) - t0
         tf = np.asarray(data["tendon_time"], dtype=np.float64) - t0
         if poses is not None:
-            for g in poses.geoms:
-                v, f = poses.mesh(g)
-                rec.log(f"hand/{poses.body_name(int(poses.model.geom_bodyid[g]))}/{poses.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=[0.9, 0.88, 0.82]), static=True)
+            poses.log_bones(rec, rr)
         rec.log("emg", rr.SeriesLines(names=[f"emg{c}" for c in range(data["emg"].shape[1])]), static=True)
         rec.log("joint_angles/reference", rr.SeriesLines(names=list(_joint_names())), static=True)
         rec.log("joint_angles/achieved", rr.SeriesLines(names=list(_joint_names())), static=True)
@@ -259,12 +274,7 @@ def view_session(
                 if err is not None:
                     send("tendon/tracking_error", tf[j0:j1], err[j0:j1, None])
                 if poses is not None and j1 > j0:
-                    pos, quat = poses.poses(data["tendon_joint_angles"][j0:j1])
-                    for i, body in enumerate(poses.bodies):
-                        rec.send_columns(
-                            f"hand/{poses.body_name(body)}", indexes=[rr.TimeColumn("time", duration=tf[j0:j1])],
-                            columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]),
-                        )
+                    poses.send_poses(rec, rr, tf[j0:j1], data["tendon_joint_angles"][j0:j1])
                 bar.update(1)
         for path, t, v in (("valid/ik", ts, data["ik_valid"]), ("valid/tendon", tf, data["tendon_valid"])):
             ct, cv = changes(t, v)
@@ -365,14 +375,9 @@ class LiveView:
     def add_hand(self, times: np.ndarray, angles: np.ndarray, hand: str = "right") -> None:
         """MyoHand's bones at (n, 20) emg2pose `angles`, at `times` (seconds on the
         stream's timeline), with their meshes."""
-        rr = self.rr
         poses = HandPoses(hand)
-        for g in poses.geoms:
-            v, f = poses.mesh(g)
-            self.rec.log(f"hand/{poses.body_name(int(poses.model.geom_bodyid[g]))}/{poses.geom_name(g)}", rr.Mesh3D(vertex_positions=v, triangle_indices=f), static=True)
-        pos, quat = poses.poses(angles)
-        for i, body in enumerate(poses.bodies):
-            self.rec.send_columns(f"hand/{poses.body_name(body)}", indexes=[rr.TimeColumn("time", duration=np.asarray(times, dtype=np.float64))], columns=rr.Transform3D.columns(translation=pos[:, i], quaternion=quat[:, i]))
+        poses.log_bones(self.rec, self.rr)
+        poses.send_poses(self.rec, self.rr, times, angles)
 
     def close(self) -> Path:
         """Send what is queued, close the recording and rename it into place."""
