@@ -280,3 +280,16 @@ def test_no_traceback_at_interpreter_exit():
     assert p.returncode == 0, p.stderr
     assert "DREW" in p.stdout
     assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr
+
+
+def test_rendering_then_training_in_one_process_does_not_crash():
+    """OSMesa loads the system's libLLVM; triton (which Lightning imports) crashed the
+    process when it loaded after it. e2t.pictures.gl loads triton first where it is
+    installed."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("lightning", reason="the crash needs PyTorch's stack (the models extra)")
+    code = "import e2t.pictures.render\nimport lightning\nprint('both loaded')"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "both loaded" in p.stdout, p.stderr[-2000:]

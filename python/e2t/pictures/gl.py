@@ -10,6 +10,7 @@ import atexit
 import contextlib
 import functools
 import os
+import sys
 import weakref
 
 import numpy as np
@@ -31,10 +32,26 @@ def _osmesa_loadable() -> bool:
     return False
 
 
+def _triton_before_osmesa() -> None:
+    """Import triton (PyTorch's compiler, which Lightning imports), where it is installed,
+    before OSMesa is loaded: OSMesa brings the system's libLLVM, and triton, which carries
+    an LLVM of its own, crashes the process (a segmentation fault in its import) when it
+    is loaded after it. Loaded first, both work. About 0.1 s, once, and only where
+    PyTorch's stack is installed."""
+    import importlib
+    import importlib.util
+
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        with contextlib.suppress(Exception):  # a broken triton is PyTorch's to report, when it is used
+            importlib.import_module("triton")
+
+
 def _gl_defaults() -> None:
     """MUJOCO_GL=osmesa (and PYOPENGL_PLATFORM=osmesa) unless the user chose, but only
     when the OSMesa library loads: with MUJOCO_GL=osmesa and no library, `import mujoco`
     itself fails (in this process and in every child that inherits the variable)."""
+    if os.environ.get("MUJOCO_GL", "").strip().lower() in ("", "osmesa"):
+        _triton_before_osmesa()
     if not os.environ.get("MUJOCO_GL", "").strip() and _osmesa_loadable():
         os.environ["MUJOCO_GL"] = "osmesa"
     if os.environ.get("MUJOCO_GL", "").strip().lower() == "osmesa" and not os.environ.get("PYOPENGL_PLATFORM"):
